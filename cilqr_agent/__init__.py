@@ -1,0 +1,28 @@
+"""cilqr-agent: a receding-horizon Constrained Iterative LQR planner that drives highway-env's ego car.
+
+The planner's core (dynamics, reference curves, costs, constraints, the solver and headless
+planning on snapshots) knows nothing of the simulator.
+"""
+
+from importlib.metadata import PackageNotFoundError, version as _version
+
+from .config import (BarrierConfig, BoundsConfig, CostWeights, PlannerConfig, SafetyConfig,
+                     SolverOptions)
+from .dynamics import VehicleModel
+from .errors import (CilqrError, ConfigError, EnvError, ObservationError, ProblemError,
+                     SnapshotError)
+from .problem import Obstacles, Problem
+from .reference import ReferenceCurve
+from .solver import CILQRSolver, IterationRecord, SolveResult, Status, solve
+
+try:
+    __version__ = _version("cilqr-agent")
+except PackageNotFoundError:  # running from a source tree that is not installed
+    __version__ = "0.0.0+unknown"
+
+__all__ = [
+    "BarrierConfig", "BoundsConfig", "CILQRSolver", "CilqrError", "ConfigError", "CostWeights",
+    "EnvError", "IterationRecord", "ObservationError", "Obstacles", "PlannerConfig", "Problem",
+    "ProblemError", "ReferenceCurve", "SafetyConfig", "SnapshotError", "SolveResult", "SolverOptions",
+    "Status", "VehicleModel", "__version__", "solve",
+]

@@ -1,0 +1,240 @@
+"""Planner configuration: frozen, typed, grouped dataclasses with defaults, loadable from TOML.
+
+Unknown or misspelt keys are errors that name the key and list the allowed ones; values are checked
+for type and range when the config is built.
+
+    >>> cfg = PlannerConfig.from_dict({"horizon": 40, "weights": {"velocity": 2.0}})
+    >>> cfg.horizon, cfg.weights.velocity
+    (40, 2.0)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .errors import ConfigError
+
+
+@dataclass(frozen=True)
+class CostWeights:
+    """Weights of the objective (see :mod:`cilqr_agent.costs`)."""
+
+    acceleration: float = 1.0          # on a^2                      [1 / (m/s^2)^2]
+    steering: float = 200.0            # on delta^2 or omega^2       [1 / rad^2]
+    offset: float = 0.5                # on d^2, offset to reference [1 / m^2]
+    velocity: float = 1.0              # on (v_t - v_des)^2          [1 / (m/s)^2]
+    terminal: float = 1.0              # multiplies offset and velocity at the last state
+    acceleration_change: float = 0.5   # on (a_0 - a_prev)^2, first stage only
+    steering_change: float = 200.0     # on (u2_0 - u2_prev)^2, first stage only
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Obstacle ellipses and road margins (see :mod:`cilqr_agent.geometry`)."""
+
+    t_safe: float = 0.5          # ellipse length grows by v * t_safe                 [s]
+    s_safe: float = 0.3          # margin added to both half axes                     [m]
+    ego_circles: int = 3         # circles covering the ego's footprint               range: 1..8
+    lateral_factor: float = 1.25 # lateral stretch of the ellipse around its rectangle range: (1, 3]
+    road_margin: float = 0.1     # the ego's corners keep this far inside the edges  [m]
+
+
+@dataclass(frozen=True)
+class BoundsConfig:
+    """Control bounds, enforced by the barrier."""
+
+    acceleration: tuple[float, float] = (-5.0, 3.0)   # [m/s^2]
+    steering: tuple[float, float] = (-0.25, 0.25)     # front wheel angle, bicycle model [rad]
+    yaw_rate: tuple[float, float] = (-0.5, 0.5)       # paper model [rad/s]
+    speed: tuple[float, float] = (0.0, 40.0)          # soft speed limits of the simulator's ego [m/s]
+
+
+@dataclass(frozen=True)
+class BarrierConfig:
+    """The exponential barrier ``q1 exp(q2 c)`` on the scaled constraints."""
+
+    q1: float = 1.0                    # range: > 0
+    q2: float = 20.0                   # range: > 0
+    growth: float = 10.0               # q1 *= growth while a converged plan still violates
+    max_updates: int = 2               # how many times q1 may grow in one solve
+    violation_tolerance: float = 0.0   # largest scaled c accepted as feasible
+
+
+@dataclass(frozen=True)
+class SolverOptions:
+    """Iteration control of the CILQR solver."""
+
+    max_iterations: int = 60           # range: >= 1
+    tolerance: float = 1e-4            # stop when the relative cost decrease is below this
+    mu_init: float = 1e-6              # Levenberg-Marquardt regularisation of Q_uu, first value
+    mu_min: float = 1e-8
+    mu_max: float = 1e8
+    mu_factor: float = 10.0            # mu grows by this after a failed pass, shrinks after a good one
+    line_search_steps: int = 8         # alpha = 1, 1/2, ... tried before mu grows
+    armijo: float = 1e-4               # sufficient-decrease fraction of the expected reduction
+    time_budget_s: float | None = None # wall-clock budget of one solve [s]; None = unlimited
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Everything one planning step needs besides the scene."""
+
+    horizon: int = 30                  # planner steps N
+    dt: float = 0.2                    # planner step = 1 / policy frequency [s]
+    model: str = "bicycle"             # "bicycle" (highway-env's ego) or "paper"
+    substeps: int = 3                  # simulator sub-steps per planner step (bicycle model)
+    ego_length: float = 5.0            # [m]
+    ego_width: float = 2.0             # [m]
+    reference_spacing: float = 2.0     # knot spacing of the fitted reference curves [m]
+    lane_change_cost: float = 20.0     # added to a candidate plan that leaves the ego's lane
+    weights: CostWeights = field(default_factory=CostWeights)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    bounds: BoundsConfig = field(default_factory=BoundsConfig)
+    barrier: BarrierConfig = field(default_factory=BarrierConfig)
+    solver: SolverOptions = field(default_factory=SolverOptions)
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None) -> "PlannerConfig":
+        """Build from a nested dict (as read from TOML); unknown keys raise :class:`ConfigError`."""
+        return _build(cls, data or {}, "")
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> "PlannerConfig":
+        """Load a TOML file; its ``[planner]`` table if it has one, else the whole file."""
+        try:
+            with open(path, "rb") as fh:
+                data = tomllib.load(fh)
+        except FileNotFoundError:
+            raise ConfigError(f"config file {str(path)!r} does not exist") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"config file {str(path)!r} is not valid TOML: {exc}") from None
+        return cls.from_dict(data.get("planner", data))
+
+    def to_dict(self) -> dict[str, Any]:
+        """A plain nested dict (JSON- and TOML-friendly) that :meth:`from_dict` reads back."""
+        return dataclasses.asdict(self)
+
+    def replace(self, **changes: Any) -> "PlannerConfig":
+        """A copy with some top-level fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+
+def as_config(config: "PlannerConfig | dict | str | Path | None") -> PlannerConfig:
+    """Accept a config object, a nested dict, a TOML path, or None (defaults)."""
+    if config is None:
+        return PlannerConfig()
+    if isinstance(config, PlannerConfig):
+        return config
+    if isinstance(config, dict):
+        return PlannerConfig.from_dict(config)
+    if isinstance(config, (str, Path)):
+        return PlannerConfig.from_toml(config)
+    raise ConfigError(f"config must be a PlannerConfig, a dict, a TOML path or None; got {type(config).__name__}")
+
+
+def _build(cls, data: Any, prefix: str):
+    if not isinstance(data, dict):
+        raise ConfigError(f"config section {prefix or '<root>'!r} must be a table/dict; got {data!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        where = f" in section {prefix!r}" if prefix else ""
+        raise ConfigError(f"unknown config key(s) {unknown}{where}; allowed: {sorted(fields)}")
+    kwargs = {}
+    for name, value in data.items():
+        key = f"{prefix}.{name}" if prefix else name
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            kwargs[name] = _build(hint, value, key)
+        else:
+            kwargs[name] = _coerce(value, hint, key)
+    return cls(**kwargs)
+
+
+def _coerce(value: Any, hint: Any, key: str) -> Any:
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"config key {key!r} must be a number; got {value!r}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"config key {key!r} must be an integer; got {value!r}")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"config key {key!r} must be a string; got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, (list, tuple)) or len(value) != len(args):
+            raise ConfigError(f"config key {key!r} must be a list of {len(args)} numbers [low, high]; got {value!r}")
+        return tuple(_coerce(v, a, key) for v, a in zip(value, args))
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)) and type(None) in args:
+        if value is None:
+            return None
+        return _coerce(value, next(a for a in args if a is not type(None)), key)
+    return value
+
+
+def _check(ok: bool, key: str, value: Any, allowed: str) -> None:
+    if not ok:
+        raise ConfigError(f"config key {key!r} = {value!r} is out of range; allowed: {allowed}")
+
+
+def _positive(value: float) -> bool:
+    return isinstance(value, (int, float)) and math.isfinite(value) and value > 0
+
+
+def _validate(cfg: PlannerConfig) -> None:
+    _check(isinstance(cfg.horizon, int) and 2 <= cfg.horizon <= 1000, "horizon", cfg.horizon, "integer 2..1000")
+    _check(_positive(cfg.dt) and cfg.dt <= 5.0, "dt", cfg.dt, "0 < dt <= 5 [s]")
+    _check(cfg.model in ("bicycle", "paper"), "model", cfg.model, "'bicycle' or 'paper'")
+    _check(isinstance(cfg.substeps, int) and 1 <= cfg.substeps <= 100, "substeps", cfg.substeps, "integer 1..100")
+    _check(_positive(cfg.ego_length), "ego_length", cfg.ego_length, "> 0 [m]")
+    _check(_positive(cfg.ego_width), "ego_width", cfg.ego_width, "> 0 [m]")
+    _check(_positive(cfg.reference_spacing), "reference_spacing", cfg.reference_spacing, "> 0 [m]")
+    _check(math.isfinite(cfg.lane_change_cost) and cfg.lane_change_cost >= 0, "lane_change_cost",
+           cfg.lane_change_cost, ">= 0")
+    for f in dataclasses.fields(cfg.weights):
+        value = getattr(cfg.weights, f.name)
+        _check(math.isfinite(value) and value >= 0, f"weights.{f.name}", value, ">= 0")
+    s = cfg.safety
+    _check(math.isfinite(s.t_safe) and s.t_safe >= 0, "safety.t_safe", s.t_safe, ">= 0 [s]")
+    _check(math.isfinite(s.s_safe) and s.s_safe >= 0, "safety.s_safe", s.s_safe, ">= 0 [m]")
+    _check(isinstance(s.ego_circles, int) and 1 <= s.ego_circles <= 8, "safety.ego_circles", s.ego_circles, "1..8")
+    _check(1.0 < s.lateral_factor <= 3.0, "safety.lateral_factor", s.lateral_factor, "1 < k <= 3")
+    _check(math.isfinite(s.road_margin) and s.road_margin >= 0, "safety.road_margin", s.road_margin, ">= 0 [m]")
+    for f in dataclasses.fields(cfg.bounds):
+        lo, hi = getattr(cfg.bounds, f.name)
+        _check(math.isfinite(lo) and math.isfinite(hi) and lo < hi, f"bounds.{f.name}", (lo, hi),
+               "finite [low, high] with low < high")
+    b = cfg.barrier
+    _check(_positive(b.q1), "barrier.q1", b.q1, "> 0")
+    _check(_positive(b.q2), "barrier.q2", b.q2, "> 0")
+    _check(_positive(b.growth) and b.growth >= 1, "barrier.growth", b.growth, ">= 1")
+    _check(isinstance(b.max_updates, int) and b.max_updates >= 0, "barrier.max_updates", b.max_updates, ">= 0")
+    _check(math.isfinite(b.violation_tolerance) and b.violation_tolerance >= 0, "barrier.violation_tolerance",
+           b.violation_tolerance, ">= 0")
+    o = cfg.solver
+    _check(isinstance(o.max_iterations, int) and o.max_iterations >= 1, "solver.max_iterations",
+           o.max_iterations, "integer >= 1")
+    _check(_positive(o.tolerance), "solver.tolerance", o.tolerance, "> 0")
+    _check(_positive(o.mu_min) and o.mu_min <= o.mu_init <= o.mu_max, "solver.mu_init", o.mu_init,
+           "mu_min <= mu_init <= mu_max, all > 0")
+    _check(_positive(o.mu_factor) and o.mu_factor > 1, "solver.mu_factor", o.mu_factor, "> 1")
+    _check(isinstance(o.line_search_steps, int) and o.line_search_steps >= 1, "solver.line_search_steps",
+           o.line_search_steps, "integer >= 1")
+    _check(0 < o.armijo < 1, "solver.armijo", o.armijo, "0 < armijo < 1")
+    _check(o.time_budget_s is None or _positive(o.time_budget_s), "solver.time_budget_s", o.time_budget_s,
+           "None or > 0 [s]")

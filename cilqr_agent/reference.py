@@ -1,0 +1,186 @@
+"""Reference curves: a lane centreline as a smooth curve, and the distance and tangent the paper uses.
+
+The paper fits the reference as a polynomial so that the distance to it is continuously
+differentiable. A single polynomial cannot follow a lane that turns by more than a few tens of
+degrees over the horizon (racetrack bends, roundabouts), so we fit a cubic spline in arc length
+``s`` with uniform knots instead: C2 like a polynomial, accurate on straight lines, circular arcs and
+sine ramps alike, and cheap to evaluate (the segment of ``s`` is found in O(1)).
+
+Fitting (:meth:`ReferenceCurve.fit`): the centre polyline is cut to the window of arc length that
+the horizon can reach, interpolated by a chord-length cubic spline through its vertices, and
+resampled at uniform arc length; a second spline through those samples is the curve ``c(s)``.
+Beyond its ends the curve continues as straight lines along the end tangents.
+
+Projection (:func:`project`): the closest point ``s*`` of ``p`` is found by Newton's method on
+``g(s) = (c(s) - p) . c'(s) = 0`` from a guess (the previous stage's ``s*`` along a trajectory), so
+a whole rollout costs O(N). The results are
+
+    d       signed distance, positive to the left of the tangent: ``d = (p - c(s*)) . n``  [m]
+    theta_r tangent heading at ``s*``  [rad]
+    dtheta_r / dp = kappa |c'| c'^T / g'(s*)  (implicit function theorem), and ``dd/dp = n``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from ._jit import njit
+from .errors import ProblemError
+
+
+@njit
+def _eval(s0, h, coef, s):
+    """Point, first and second derivative of the curve at ``s``; straight extensions beyond the ends."""
+    K = coef.shape[0]
+    s_end = s0 + K * h
+    if s < s0:
+        i, t, ext = 0, 0.0, s - s0
+    elif s >= s_end:
+        i, t, ext = K - 1, h, s - s_end
+    else:
+        i = min(int((s - s0) / h), K - 1)
+        t, ext = s - (s0 + i * h), 0.0
+    c = coef[i]  # (2, 4): ascending powers of t
+    x = c[0, 0] + t * (c[0, 1] + t * (c[0, 2] + t * c[0, 3]))
+    y = c[1, 0] + t * (c[1, 1] + t * (c[1, 2] + t * c[1, 3]))
+    dx = c[0, 1] + t * (2.0 * c[0, 2] + 3.0 * t * c[0, 3])
+    dy = c[1, 1] + t * (2.0 * c[1, 2] + 3.0 * t * c[1, 3])
+    if ext != 0.0:
+        return x + ext * dx, y + ext * dy, dx, dy, 0.0, 0.0
+    ddx = 2.0 * c[0, 2] + 6.0 * t * c[0, 3]
+    ddy = 2.0 * c[1, 2] + 6.0 * t * c[1, 3]
+    return x, y, dx, dy, ddx, ddy
+
+
+@njit
+def project(s0, h, coef, px, py, s_guess):
+    """Closest point of the curve to ``(px, py)``, starting Newton's method at ``s_guess``.
+
+    ``s_guess = nan`` starts from the nearest knot (a global search, O(K)).
+    Returns ``(s, d, theta_r, dth_dpx, dth_dpy)``; see the module docstring.
+    """
+    K = coef.shape[0]
+    s = s_guess
+    if not np.isfinite(s):
+        best = np.inf
+        for i in range(K + 1):
+            j = min(i, K - 1)
+            t = h if i == K else 0.0
+            cx = coef[j, 0, 0] + t * (coef[j, 0, 1] + t * (coef[j, 0, 2] + t * coef[j, 0, 3]))
+            cy = coef[j, 1, 0] + t * (coef[j, 1, 1] + t * (coef[j, 1, 2] + t * coef[j, 1, 3]))
+            dist = (cx - px) ** 2 + (cy - py) ** 2
+            if dist < best:
+                best = dist
+                s = s0 + i * h
+    x, y, dx, dy, ddx, ddy = _eval(s0, h, coef, s)
+    gp = 1.0
+    for _ in range(20):
+        ex, ey = x - px, y - py
+        g = ex * dx + ey * dy
+        gp = dx * dx + dy * dy + ex * ddx + ey * ddy
+        if gp < 1e-6:  # past a centre of curvature: fall back to the Gauss-Newton step
+            gp = dx * dx + dy * dy
+        step = -g / gp
+        if step > h:
+            step = h
+        elif step < -h:
+            step = -h
+        s += step
+        x, y, dx, dy, ddx, ddy = _eval(s0, h, coef, s)
+        if abs(step) < 1e-10:
+            break
+    ex, ey = x - px, y - py
+    gp = dx * dx + dy * dy + ex * ddx + ey * ddy
+    if gp < 1e-6:
+        gp = dx * dx + dy * dy
+    speed = np.sqrt(dx * dx + dy * dy)
+    tx, ty = dx / speed, dy / speed
+    d = -(px - x) * ty + (py - y) * tx
+    theta_r = np.arctan2(dy, dx)
+    # d theta_r / ds = (x' y'' - y' x'') / |c'|^2 ; ds*/dp = c'^T / g'(s*)
+    dth_ds = (dx * ddy - dy * ddx) / (speed * speed)
+    return s, d, theta_r, dth_ds * dx / gp, dth_ds * dy / gp
+
+
+@dataclass(frozen=True)
+class ReferenceCurve:
+    """A C2 cubic spline ``c(s)`` in arc length with uniform knots ``s0 + i h``.
+
+    Attributes:
+        s0: arc length of the first knot, measured along the source polyline [m].
+        h: knot spacing [m].
+        coef: ``(K, 2, 4)`` coefficients of x and y in ascending powers of ``s - s_i``.
+    """
+
+    s0: float
+    h: float
+    coef: np.ndarray
+
+    @property
+    def s_end(self) -> float:
+        return self.s0 + self.coef.shape[0] * self.h
+
+    @classmethod
+    def fit(cls, polyline, s_from: float | None = None, s_to: float | None = None,
+            spacing: float = 2.0) -> "ReferenceCurve":
+        """Fit the curve to a centre polyline ``(M, 2)``, over arc lengths ``[s_from, s_to]`` of it [m].
+
+        The window defaults to the whole polyline; it is clipped to the polyline's extent.
+        ``spacing`` is the knot spacing [m] (finer where the lane curves sharply).
+        """
+        P = np.asarray(polyline, dtype=np.float64)
+        if P.ndim != 2 or P.shape[1] != 2 or P.shape[0] < 2:
+            raise ProblemError(f"a centre polyline must have shape (M >= 2, 2); got {P.shape}")
+        if not np.all(np.isfinite(P)):
+            raise ProblemError("a centre polyline has non-finite points; give finite [x, y] pairs [m]")
+        if not spacing > 0:
+            raise ProblemError(f"spacing={spacing!r} must be positive [m]")
+        seg = np.hypot(*np.diff(P, axis=0).T)
+        keep = np.concatenate([[True], seg > 1e-9])
+        P, seg = P[keep], seg[seg > 1e-9]
+        if len(P) < 2:
+            raise ProblemError("a centre polyline has fewer than two distinct points")
+        t = np.concatenate([[0.0], np.cumsum(seg)])
+        # Chord-length spline through the vertices; a two-point polyline gives the straight line.
+        through = CubicSpline(t, P, bc_type="not-a-knot") if len(P) > 2 else None
+        lo = 0.0 if s_from is None else float(np.clip(s_from, 0.0, t[-1]))
+        hi = t[-1] if s_to is None else float(np.clip(s_to, 0.0, t[-1]))
+        if hi - lo < spacing:
+            lo, hi = max(0.0, min(lo, t[-1] - spacing)), min(t[-1], max(hi, lo + spacing))
+        if through is None:
+            direction = (P[1] - P[0]) / seg[0]
+            knots = np.linspace(lo, hi, max(1, int(np.ceil((hi - lo) / spacing))) + 1)
+            pts = P[0] + knots[:, None] * direction
+            curve = CubicSpline(knots - knots[0], pts, bc_type="natural")
+        else:
+            # Arc length of the interpolating spline, measured on a fine grid, then uniform resampling.
+            fine_t = np.linspace(0.0, t[-1], max(200, 20 * len(P)))
+            fine_p = through(fine_t)
+            arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(fine_p, axis=0).T))])
+            # Map the window (given on the polyline's chord length) onto the spline's arc length.
+            a_lo, a_hi = np.interp([lo, hi], fine_t, arc)
+            knots_arc = np.linspace(a_lo, a_hi, max(1, int(np.ceil((a_hi - a_lo) / spacing))) + 1)
+            pts = through(np.interp(knots_arc, arc, fine_t))
+            curve = CubicSpline(knots_arc - knots_arc[0], pts, bc_type="not-a-knot")
+            knots = knots_arc
+        # scipy stores c[p, i, dim] for descending powers; we keep (i, dim, ascending power).
+        coef = np.ascontiguousarray(np.transpose(curve.c[::-1], (1, 2, 0)))
+        return cls(s0=float(knots[0]), h=float(knots[1] - knots[0]), coef=coef)
+
+    def position(self, s: float) -> np.ndarray:
+        """Point ``c(s)`` [m]."""
+        x, y, *_ = _eval(self.s0, self.h, self.coef, float(s))
+        return np.array([x, y])
+
+    def heading(self, s: float) -> float:
+        """Tangent heading at ``s`` [rad]."""
+        _, _, dx, dy, _, _ = _eval(self.s0, self.h, self.coef, float(s))
+        return float(np.arctan2(dy, dx))
+
+    def project(self, xy, s_guess: float = np.nan) -> tuple[float, float, float]:
+        """``(s, d, theta_r)``: arc length, signed lateral offset (left positive) and tangent heading."""
+        s, d, th, _, _ = project(self.s0, self.h, self.coef, float(xy[0]), float(xy[1]), float(s_guess))
+        return s, d, th
