@@ -82,8 +82,13 @@ def ellipse_constraint(x, offset, ox, oy, cos_h, sin_h, a, b, g):
 
 @njit
 def control_bound(u, i, u_min, u_max, upper):
-    """Scaled bound on control ``i``: ``(c, dc/du_i)``."""
+    """Scaled bound on control ``i``: ``(c, dc/du_i)``; ``(-inf, 0)`` for an infinite bound (none)."""
+    bound = u_max[i] if upper else u_min[i]
+    if not np.isfinite(bound):
+        return -np.inf, 0.0
     r = 0.5 * (u_max[i] - u_min[i])
+    if not np.isfinite(r):
+        r = 1.0  # one-sided bound: metres or radians as they are
     if upper:
         return (u[i] - u_max[i]) / r, 1.0 / r
     return (u_min[i] - u[i]) / r, -1.0 / r

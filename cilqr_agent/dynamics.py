@@ -13,6 +13,7 @@ Two models sit behind one interface (:class:`VehicleModel`):
   explicit Euler over ``substeps`` sub-steps of ``dt / substeps`` with the old heading and speed, and with
   the simulator's soft speed limits (acceleration clipped once the speed leaves ``[v_min, v_max]``).
   It reproduces the simulator's ego step to rounding error, so a plan's first step is what happens.
+* ``"linear"`` -- ``x' = A x + B u`` with given matrices: the linear-quadratic test bed of the solver.
 * ``"paper"`` -- the model of Chen et al. (ITSC 2017), ``u = [a, omega]``, discretised for a held control:
   ``px' = px + cos(theta) (v dt + a dt^2 / 2)``, likewise ``py``, ``v' = v + a dt``, ``theta' = theta + omega dt``.
 
@@ -35,11 +36,15 @@ ACC, STEER = 0, 1
 
 MODEL_BICYCLE = 0
 MODEL_PAPER = 1
-MODEL_IDS = {"bicycle": MODEL_BICYCLE, "paper": MODEL_PAPER}
+MODEL_LINEAR = 2
+MODEL_IDS = {"bicycle": MODEL_BICYCLE, "paper": MODEL_PAPER, "linear": MODEL_LINEAR}
 
-# Layout of the float64 parameter vector the kernels read.
+# Layout of the float64 parameter vector the kernels read: five scalars, then (linear model only)
+# the matrices A (4x4) and B (4x2), row-major.
 P_DT, P_SUBSTEPS, P_HALF_LENGTH, P_V_MIN, P_V_MAX = 0, 1, 2, 3, 4
-N_MODEL_PARAMS = 5
+P_A = 5
+P_B = P_A + 16
+N_MODEL_PARAMS = P_B + 8
 
 
 @njit
@@ -64,6 +69,15 @@ def step_state(model_id, params, px, py, v, th, acc, u2):
         dt = params[P_DT]
         dist = v * dt + 0.5 * acc * dt * dt
         return px + np.cos(th) * dist, py + np.sin(th) * dist, v + acc * dt, th + u2 * dt
+    if model_id == MODEL_LINEAR:
+        x = (px, py, v, th)
+        y = [0.0, 0.0, 0.0, 0.0]
+        for i in range(4):
+            acc_i = params[P_B + 2 * i] * acc + params[P_B + 2 * i + 1] * u2
+            for j in range(4):
+                acc_i += params[P_A + 4 * i + j] * x[j]
+            y[i] = acc_i
+        return y[0], y[1], y[2], y[3]
     substeps = int(params[P_SUBSTEPS])
     h = params[P_DT] / substeps
     half_length = params[P_HALF_LENGTH]
@@ -87,6 +101,13 @@ def step_jacobians(model_id, params, x, u, A, B):
         B[i, 1] = 0.0
     px, py, v, th = x[0], x[1], x[2], x[3]
     acc, u2 = u[0], u[1]
+    if model_id == MODEL_LINEAR:
+        for i in range(4):
+            for j in range(4):
+                A[i, j] = params[P_A + 4 * i + j]
+            B[i, 0] = params[P_B + 2 * i]
+            B[i, 1] = params[P_B + 2 * i + 1]
+        return
     if model_id == MODEL_PAPER:
         dt = params[P_DT]
         c = np.cos(th)
@@ -160,7 +181,8 @@ class VehicleModel:
     """A discrete-time vehicle model ``x_{k+1} = f(x_k, u_k)`` over one planner step of ``dt`` [s].
 
     Attributes:
-        kind: ``"bicycle"`` (highway-env's ego, ``u = [a, delta]``) or ``"paper"`` (``u = [a, omega]``).
+        kind: ``"bicycle"`` (highway-env's ego, ``u = [a, delta]``), ``"paper"`` (``u = [a, omega]``) or
+            ``"linear"`` (``x' = A x + B u`` with the matrices ``A: (4, 4)`` and ``B: (4, 2)`` given).
         dt: planner step [s].
         substeps: explicit-Euler sub-steps per planner step (bicycle only; highway-env's ``frames``).
         length: vehicle length [m]; the bicycle's wheelbase term is ``length / 2`` as in highway-env.
@@ -173,8 +195,18 @@ class VehicleModel:
     length: float = 5.0
     v_min: float = -40.0
     v_max: float = 40.0
+    A: tuple | None = None
+    B: tuple | None = None
 
     def __post_init__(self) -> None:
+        if self.kind == "linear":
+            if self.A is None or np.shape(self.A) != (4, 4) or self.B is None or np.shape(self.B) != (4, 2):
+                raise ConfigError(f"a linear model needs A of shape (4, 4) and B of shape (4, 2); got "
+                                  f"{None if self.A is None else np.shape(self.A)} and "
+                                  f"{None if self.B is None else np.shape(self.B)}")
+            # Stored as nested tuples so that the frozen model stays hashable and immutable.
+            object.__setattr__(self, "A", tuple(map(tuple, np.asarray(self.A, dtype=float))))
+            object.__setattr__(self, "B", tuple(map(tuple, np.asarray(self.B, dtype=float))))
         if self.kind not in MODEL_IDS:
             raise ConfigError(f"model kind {self.kind!r} is unknown; allowed: {sorted(MODEL_IDS)}")
         if not (np.isfinite(self.dt) and self.dt > 0):
@@ -198,6 +230,11 @@ class VehicleModel:
         p[P_HALF_LENGTH] = self.length / 2.0
         p[P_V_MIN] = self.v_min
         p[P_V_MAX] = self.v_max
+        if self.kind == "linear":
+            p[P_A:P_B] = np.ravel(self.A)
+            p[P_B:] = np.ravel(self.B)
+        else:
+            p[P_A:] = 0.0
         return p
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -224,7 +261,7 @@ class VehicleModel:
 
     def yaw_rate(self, x: np.ndarray, u: np.ndarray) -> float:
         """Yaw rate [rad/s] that control ``u`` gives at state ``x`` (at the start of the step)."""
-        if self.kind == "paper":
+        if self.kind != "bicycle":
             return float(u[1])
         beta = np.arctan(0.5 * np.tan(u[1]))
         return float(x[V] * np.sin(beta) / (self.length / 2.0))
