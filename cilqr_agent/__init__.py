@@ -11,8 +11,10 @@ from .config import (BarrierConfig, BoundsConfig, CostWeights, PlannerConfig, Sa
 from .dynamics import VehicleModel
 from .errors import (CilqrError, ConfigError, EnvError, ObservationError, ProblemError,
                      SnapshotError)
+from .planner import Plan, Planner, plan_snapshot
 from .problem import Obstacles, Problem
 from .reference import ReferenceCurve
+from .snapshot import Scene, parse_snapshot
 from .solver import CILQRSolver, IterationRecord, SolveResult, Status, solve
 
 try:
@@ -22,7 +24,8 @@ except PackageNotFoundError:  # running from a source tree that is not installed
 
 __all__ = [
     "BarrierConfig", "BoundsConfig", "CILQRSolver", "CilqrError", "ConfigError", "CostWeights",
-    "EnvError", "IterationRecord", "ObservationError", "Obstacles", "PlannerConfig", "Problem",
+    "EnvError", "IterationRecord", "ObservationError", "Obstacles", "Plan", "Planner", "PlannerConfig",
+    "Problem", "Scene", "parse_snapshot", "plan_snapshot",
     "ProblemError", "ReferenceCurve", "SafetyConfig", "SnapshotError", "SolveResult", "SolverOptions",
     "Status", "VehicleModel", "__version__", "solve",
 ]

@@ -184,3 +184,20 @@ class ReferenceCurve:
         """``(s, d, theta_r)``: arc length, signed lateral offset (left positive) and tangent heading."""
         s, d, th, _, _ = project(self.s0, self.h, self.coef, float(xy[0]), float(xy[1]), float(s_guess))
         return s, d, th
+
+
+def locate_on_polyline(polyline, xy) -> tuple[float, float]:
+    """``(s, d)``: arc length along a polyline ``(M, 2)`` of the point closest to ``xy``, and the signed
+    lateral offset (left positive) of ``xy`` from it [m]. Used to place windows, not inside the solver."""
+    P = np.asarray(polyline, dtype=np.float64)
+    p = np.asarray(xy, dtype=np.float64)
+    a, b = P[:-1], P[1:]
+    ab = b - a
+    length2 = np.einsum("ij,ij->i", ab, ab)
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.where(length2 > 0, length2, 1.0), 0.0, 1.0)
+    foot = a + t[:, None] * ab
+    i = int(np.argmin(np.einsum("ij,ij->i", p - foot, p - foot)))
+    cum = np.concatenate([[0.0], np.cumsum(np.sqrt(length2))])
+    seg_len = np.sqrt(length2[i])
+    cross = (ab[i, 0] * (p[1] - a[i, 1]) - ab[i, 1] * (p[0] - a[i, 0])) / (seg_len if seg_len > 0 else 1.0)
+    return float(cum[i] + t[i] * seg_len), float(cross)

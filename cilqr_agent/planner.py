@@ -1,0 +1,194 @@
+"""One planning step: a CILQR solve per candidate lane, and the best plan.
+
+Candidates are the ego's lane and its neighbours across the road (where they exist). Each one's
+centre is fitted as the reference curve over the horizon's reach; the road edges are the outermost
+lanes' edges measured from that reference; obstacles are predicted over the horizon and turned into
+ellipses. The plans whose true constraints all hold are kept, and the lowest cost wins, with a
+``lane_change_cost`` added to plans that leave the ego's lane. When none holds, the least violating
+plan is returned and marked infeasible (the closed-loop layer decides what to do with it).
+
+    >>> import cilqr_agent as ca
+    >>> plan = ca.plan_snapshot({
+    ...     "ego": {"x": 0.0, "y": 0.0, "heading": 0.0, "speed": 25.0},
+    ...     "obstacles": [{"x": 30.0, "y": 0.0, "vx": 15.0, "vy": 0.0}],
+    ...     "lanes": [{"id": 0, "center": [[-50, 0], [500, 0]], "width": 4.0},
+    ...               {"id": 1, "center": [[-50, 4], [500, 4]], "width": 4.0}],
+    ...     "ego_lane": 0, "desired_speed": 25.0})
+    >>> plan.lane, plan.feasible
+    (1, True)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .config import PlannerConfig, as_config
+from .geometry import ego_circles
+from .prediction import predict_obstacles
+from .problem import Obstacles, Problem
+from .reference import ReferenceCurve, locate_on_polyline
+from .snapshot import Scene, parse_snapshot
+from .solver import CILQRSolver, SolveResult, Status
+
+REFERENCE_BEHIND = 20.0  # the reference starts this far behind the ego [m]
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """The outcome of one candidate lane's solve."""
+
+    lane: int
+    score: float          # cost used to rank candidates (with the lane-change cost)
+    result: SolveResult
+
+
+@dataclass(frozen=True)
+class Plan:
+    """One planned trajectory, world frame, SI units.
+
+    Attributes:
+        t: ``(N+1,)`` times [s]; xy: ``(N+1, 2)`` [m]; heading: ``(N+1,)`` [rad]; speed: ``(N+1,)`` [m/s].
+        acceleration, steering, yaw_rate: ``(N,)`` per step [m/s^2], [rad], [rad/s].
+        controls: ``(N, 2)`` the solver's controls (``[a, delta]`` or ``[a, omega]`` by model).
+        cost: the chosen solve's barrier-augmented cost; iterations; status; solve_time_s: the whole
+            planning step's solve time (all candidates) [s]; lane: the target lane id.
+        max_violation: ``max(0, c)`` over the plan's scaled constraints (0: all hold).
+        candidates: every candidate's outcome.
+    """
+
+    t: np.ndarray
+    xy: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+    acceleration: np.ndarray
+    steering: np.ndarray
+    yaw_rate: np.ndarray
+    controls: np.ndarray
+    cost: float
+    iterations: int
+    status: Status
+    solve_time_s: float
+    lane: int
+    max_violation: float
+    model: str
+    candidates: tuple[Candidate, ...] = ()
+
+    @property
+    def feasible(self) -> bool:
+        return self.max_violation <= 0.0
+
+    @property
+    def states(self) -> np.ndarray:
+        """``(N+1, 4)`` states ``[px, py, v, theta]``."""
+        return np.column_stack([self.xy, self.speed, self.heading])
+
+
+class Planner:
+    """Plans on scenes; keeps one solver (and its workspace) across calls."""
+
+    def __init__(self, config: PlannerConfig | dict | str | None = None) -> None:
+        self.config = as_config(config)
+        self.solver = CILQRSolver(self.config.solver, self.config.barrier)
+
+    def plan(self, scene: Scene, warm_starts: dict[int, np.ndarray] | None = None) -> Plan:
+        """Solve every candidate lane of ``scene`` and return the best plan.
+
+        ``warm_starts`` maps a lane id to initial controls ``(N, 2)``; the scene's
+        ``previous_controls`` serve lanes without one; the rest start cold (zero controls).
+        """
+        cfg = self._scene_config(scene)
+        N, dt = cfg.horizon, cfg.dt
+        x0 = scene.ego.state
+        _, radius = ego_circles(cfg.ego_length, cfg.ego_width, cfg.safety.ego_circles)
+        centers, headings = predict_obstacles(scene.obstacles, N, dt)
+        obstacles = Obstacles.from_predictions(
+            centers, headings, [o.length for o in scene.obstacles], [o.width for o in scene.obstacles],
+            [o.speed for o in scene.obstacles], ego_radius=radius, t_safe=cfg.safety.t_safe,
+            s_safe=cfg.safety.s_safe, lateral_factor=cfg.safety.lateral_factor)
+        u_prev = scene.previous_action if scene.previous_action is not None else np.zeros(2)
+        reach = max(scene.ego.speed, scene.desired_speed, 5.0) * N * dt * 1.2 + 20.0
+
+        candidates = []
+        for lane in self.candidate_lanes(scene):
+            s_ego, _ = locate_on_polyline(lane.center, x0[:2])
+            reference = ReferenceCurve.fit(lane.center, s_ego - REFERENCE_BEHIND, s_ego + reach,
+                                           spacing=cfg.reference_spacing)
+            problem = Problem.build(x0, reference, cfg, desired_speed=scene.desired_speed,
+                                    road=road_edges(scene, reference, x0[:2]), obstacles=obstacles,
+                                    u_prev=u_prev)
+            U0 = (warm_starts or {}).get(lane.id, scene.previous_controls)
+            if U0 is not None and np.shape(U0) != (N, 2):
+                U0 = None  # a warm start of another horizon is no use: start cold
+            result = self.solver.solve(problem, U0)
+            score = result.cost + (cfg.lane_change_cost if lane.id != scene.ego_lane else 0.0)
+            candidates.append(Candidate(lane.id, score, result))
+        return _best_plan(candidates, cfg)
+
+    @staticmethod
+    def candidate_lanes(scene: Scene):
+        """The ego's lane and its neighbours across the road, in that order."""
+        i = scene.lane_position(scene.ego_lane)
+        order = [i] + [j for j in (i - 1, i + 1) if 0 <= j < len(scene.lanes)]
+        return [scene.lanes[j] for j in order]
+
+    def _scene_config(self, scene: Scene) -> PlannerConfig:
+        changes = {}
+        if scene.dt is not None and scene.dt != self.config.dt:
+            changes["dt"] = scene.dt
+        if scene.horizon is not None and scene.horizon != self.config.horizon:
+            changes["horizon"] = scene.horizon
+        if scene.ego.length != self.config.ego_length:
+            changes["ego_length"] = scene.ego.length
+        if scene.ego.width != self.config.ego_width:
+            changes["ego_width"] = scene.ego.width
+        return self.config.replace(**changes) if changes else self.config
+
+
+def road_edges(scene: Scene, reference: ReferenceCurve, xy) -> tuple[float, float]:
+    """``(d_right, d_left)``: the outermost lanes' edges as offsets from ``reference`` near ``xy`` [m]."""
+    lows, highs = [], []
+    for lane in scene.lanes:
+        s, _ = locate_on_polyline(lane.center, xy)
+        point = _point_on_polyline(lane.center, s)
+        _, d, _ = reference.project(point)
+        lows.append(d - lane.width / 2)
+        highs.append(d + lane.width / 2)
+    return min(lows), max(highs)
+
+
+def plan_snapshot(snapshot: dict, config: PlannerConfig | dict | str | None = None) -> Plan:
+    """One headless planning step on a snapshot dict (see :mod:`cilqr_agent.snapshot`)."""
+    return Planner(config).plan(parse_snapshot(snapshot))
+
+
+def _best_plan(candidates: list[Candidate], cfg: PlannerConfig) -> Plan:
+    feasible = [c for c in candidates if c.result.feasible]
+    if feasible:
+        best = min(feasible, key=lambda c: c.score)
+    else:
+        best = min(candidates, key=lambda c: (c.result.max_violation, c.score))
+    r = best.result
+    X, U = r.states, r.controls
+    half_length = cfg.ego_length / 2
+    if cfg.model == "bicycle":
+        steering = U[:, 1].copy()
+        yaw_rate = X[:-1, 2] * np.sin(np.arctan(0.5 * np.tan(steering))) / half_length
+    else:
+        yaw_rate = U[:, 1].copy()
+        speed = X[:-1, 2]
+        sin_beta = np.clip(yaw_rate * half_length / np.where(speed > 0.1, speed, np.inf), -1.0, 1.0)
+        steering = np.arctan(2.0 * np.tan(np.arcsin(sin_beta)))
+    return Plan(
+        t=cfg.dt * np.arange(X.shape[0]), xy=X[:, :2].copy(), heading=X[:, 3].copy(), speed=X[:, 2].copy(),
+        acceleration=U[:, 0].copy(), steering=steering, yaw_rate=yaw_rate, controls=U.copy(), cost=r.cost,
+        iterations=r.iterations, status=r.status,
+        solve_time_s=sum(c.result.solve_time_s for c in candidates), lane=best.lane,
+        max_violation=r.max_violation, model=cfg.model, candidates=tuple(candidates))
+
+
+def _point_on_polyline(P: np.ndarray, s: float) -> np.ndarray:
+    seg = np.hypot(*np.diff(P, axis=0).T)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    return np.array([np.interp(s, cum, P[:, 0]), np.interp(s, cum, P[:, 1])])

@@ -1,0 +1,260 @@
+"""Planning snapshots: everything one planning step sees, as a plain JSON-able dict.
+
+Format (world frame, SI units, angles in radians)::
+
+    {"ego": {"x": 0.0, "y": 4.0, "heading": 0.0, "speed": 25.0, "length": 5.0, "width": 2.0},
+     "obstacles": [{"x": 30.0, "y": 4.0, "vx": 20.0, "vy": 0.0, "heading": 0.0,
+                    "length": 5.0, "width": 2.0}],
+     "lanes": [{"id": 0, "center": [[-50, 0], [500, 0]], "width": 4.0},
+               {"id": 1, "center": [[-50, 4], [500, 4]], "width": 4.0}],
+     "ego_lane": 1, "desired_speed": 30.0, "dt": 0.2, "horizon": 30}
+
+* ``lanes`` are listed in order across the road; ``center`` is a polyline with as many points as the
+  geometry needs (straight or curved).
+* ``ego.length``, ``ego.width``, an obstacle's ``heading``, ``length`` and ``width`` are optional
+  (highway-env's 5 m x 2 m; heading from the velocity). ``dt`` and ``horizon`` are optional (config).
+* An obstacle may carry ``"trajectory": [[x, y, heading], ...]`` with ``horizon + 1`` rows, its
+  predicted poses at ``k dt``; otherwise it is predicted at constant velocity.
+* Optional ``"previous_controls"`` (``(horizon, 2)``) warm-starts the solver and
+  ``"previous_action"`` (``[a, u2]``) is the control applied last (for the rate terms).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .errors import SnapshotError
+
+DEFAULT_LENGTH = 5.0  # highway-env's Vehicle.LENGTH [m]
+DEFAULT_WIDTH = 2.0   # highway-env's Vehicle.WIDTH [m]
+
+_EGO_KEYS = {"x", "y", "heading", "speed", "length", "width"}
+_OBSTACLE_KEYS = {"x", "y", "vx", "vy", "heading", "length", "width", "trajectory", "id"}
+_LANE_KEYS = {"id", "center", "width", "speed_limit"}
+_TOP_KEYS = {"ego", "obstacles", "lanes", "ego_lane", "desired_speed", "dt", "horizon",
+             "previous_controls", "previous_action", "config", "time", "meta"}
+
+
+@dataclass(frozen=True)
+class EgoState:
+    x: float        # [m]
+    y: float        # [m]
+    heading: float  # [rad]
+    speed: float    # [m/s]
+    length: float = DEFAULT_LENGTH  # [m]
+    width: float = DEFAULT_WIDTH    # [m]
+
+    @property
+    def state(self) -> np.ndarray:
+        """The solver's state ``[px, py, v, theta]``."""
+        return np.array([self.x, self.y, self.speed, self.heading])
+
+
+@dataclass(frozen=True)
+class ObstacleState:
+    x: float        # [m]
+    y: float        # [m]
+    vx: float       # [m/s]
+    vy: float       # [m/s]
+    heading: float  # [rad]
+    length: float = DEFAULT_LENGTH  # [m]
+    width: float = DEFAULT_WIDTH    # [m]
+    trajectory: np.ndarray | None = None  # (N+1, 3) predicted [x, y, heading], or None
+
+    @property
+    def speed(self) -> float:
+        return math.hypot(self.vx, self.vy)
+
+
+@dataclass(frozen=True)
+class Lane:
+    id: int
+    center: np.ndarray  # (M, 2) centre polyline [m]
+    width: float        # [m]
+    speed_limit: float | None = None  # [m/s]
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A parsed, validated snapshot."""
+
+    ego: EgoState
+    obstacles: tuple[ObstacleState, ...]
+    lanes: tuple[Lane, ...]
+    ego_lane: int
+    desired_speed: float
+    dt: float | None = None
+    horizon: int | None = None
+    previous_controls: np.ndarray | None = None
+    previous_action: np.ndarray | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def lane_position(self, lane_id: int) -> int:
+        """Index of lane ``lane_id`` in ``lanes`` (the order across the road)."""
+        for i, lane in enumerate(self.lanes):
+            if lane.id == lane_id:
+                return i
+        raise SnapshotError(f"lane id {lane_id!r} is not among the snapshot's lanes {[l.id for l in self.lanes]}")
+
+    def to_snapshot(self) -> dict[str, Any]:
+        """Back to the JSON-able dict format."""
+        snap: dict[str, Any] = {
+            "ego": {k: float(getattr(self.ego, k)) for k in ("x", "y", "heading", "speed", "length", "width")},
+            "obstacles": [],
+            "lanes": [{"id": lane.id, "center": lane.center.tolist(), "width": lane.width}
+                      | ({"speed_limit": lane.speed_limit} if lane.speed_limit is not None else {})
+                      for lane in self.lanes],
+            "ego_lane": self.ego_lane,
+            "desired_speed": self.desired_speed,
+        }
+        for ob in self.obstacles:
+            entry = {k: float(getattr(ob, k)) for k in ("x", "y", "vx", "vy", "heading", "length", "width")}
+            if ob.trajectory is not None:
+                entry["trajectory"] = ob.trajectory.tolist()
+            snap["obstacles"].append(entry)
+        if self.dt is not None:
+            snap["dt"] = self.dt
+        if self.horizon is not None:
+            snap["horizon"] = self.horizon
+        if self.previous_controls is not None:
+            snap["previous_controls"] = self.previous_controls.tolist()
+        if self.previous_action is not None:
+            snap["previous_action"] = self.previous_action.tolist()
+        snap.update(self.extra)
+        return snap
+
+
+def parse_snapshot(snapshot: dict[str, Any]) -> Scene:
+    """Validate a snapshot dict and return a :class:`Scene`; malformed input raises :class:`SnapshotError`."""
+    if not isinstance(snapshot, dict):
+        raise SnapshotError(f"a snapshot must be a dict; got {type(snapshot).__name__}")
+    _no_unknown(snapshot, _TOP_KEYS, "snapshot")
+    for key in ("ego", "lanes", "ego_lane", "desired_speed"):
+        if key not in snapshot:
+            raise SnapshotError(f"snapshot is missing the key {key!r}; required: ego, lanes, ego_lane, desired_speed")
+    ego_d = _table(snapshot["ego"], "ego")
+    _no_unknown(ego_d, _EGO_KEYS, "ego")
+    ego = EgoState(
+        x=_number(ego_d, "x", "ego"), y=_number(ego_d, "y", "ego"),
+        heading=_number(ego_d, "heading", "ego"), speed=_number(ego_d, "speed", "ego"),
+        length=_number(ego_d, "length", "ego", DEFAULT_LENGTH, positive=True),
+        width=_number(ego_d, "width", "ego", DEFAULT_WIDTH, positive=True))
+    horizon = snapshot.get("horizon")
+    if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 2):
+        raise SnapshotError(f"snapshot horizon={horizon!r} must be an integer >= 2")
+    dt = snapshot.get("dt")
+    if dt is not None:
+        dt = _number(snapshot, "dt", "snapshot", positive=True)
+
+    lanes_raw = snapshot["lanes"]
+    if not isinstance(lanes_raw, list) or not lanes_raw:
+        raise SnapshotError(f"snapshot 'lanes' must be a non-empty list; got {lanes_raw!r:.80}")
+    lanes = []
+    for i, lane_d in enumerate(lanes_raw):
+        where = f"lanes[{i}]"
+        lane_d = _table(lane_d, where)
+        _no_unknown(lane_d, _LANE_KEYS, where)
+        if "id" not in lane_d or "center" not in lane_d:
+            raise SnapshotError(f"{where} needs 'id' and 'center'")
+        center = _array(lane_d["center"], f"{where}.center")
+        if center.ndim != 2 or center.shape[1] != 2 or center.shape[0] < 2:
+            raise SnapshotError(f"{where}.center has shape {center.shape}; expected (M >= 2, 2) [m]")
+        speed_limit = lane_d.get("speed_limit")
+        lanes.append(Lane(id=_lane_id(lane_d["id"], f"{where}.id"), center=center,
+                          width=_number(lane_d, "width", where, 4.0, positive=True),
+                          speed_limit=None if speed_limit is None else _number(lane_d, "speed_limit", where)))
+    ids = [lane.id for lane in lanes]
+    if len(set(ids)) != len(ids):
+        raise SnapshotError(f"lane ids must be unique; got {ids}")
+    ego_lane = _lane_id(snapshot["ego_lane"], "ego_lane")
+    if ego_lane not in ids:
+        raise SnapshotError(f"ego_lane={ego_lane!r} is not a lane id; lane ids: {ids}")
+
+    obstacles = []
+    obs_raw = snapshot.get("obstacles", [])
+    if not isinstance(obs_raw, list):
+        raise SnapshotError(f"snapshot 'obstacles' must be a list; got {type(obs_raw).__name__}")
+    for i, ob_d in enumerate(obs_raw):
+        where = f"obstacles[{i}]"
+        ob_d = _table(ob_d, where)
+        _no_unknown(ob_d, _OBSTACLE_KEYS, where)
+        vx, vy = _number(ob_d, "vx", where, 0.0), _number(ob_d, "vy", where, 0.0)
+        default_heading = math.atan2(vy, vx) if math.hypot(vx, vy) > 1e-6 else None
+        if "heading" not in ob_d and default_heading is None:
+            raise SnapshotError(f"{where} has neither a heading nor a non-zero velocity to take it from")
+        trajectory = None
+        if "trajectory" in ob_d:
+            trajectory = _array(ob_d["trajectory"], f"{where}.trajectory")
+            if trajectory.ndim != 2 or trajectory.shape[1] != 3:
+                raise SnapshotError(f"{where}.trajectory has shape {trajectory.shape}; expected (horizon+1, 3) "
+                                    "rows of [x, y, heading]")
+            if horizon is not None and trajectory.shape[0] != horizon + 1:
+                raise SnapshotError(f"{where}.trajectory has {trajectory.shape[0]} rows; expected horizon+1 = {horizon + 1}")
+        obstacles.append(ObstacleState(
+            x=_number(ob_d, "x", where), y=_number(ob_d, "y", where), vx=vx, vy=vy,
+            heading=_number(ob_d, "heading", where, default_heading),
+            length=_number(ob_d, "length", where, DEFAULT_LENGTH, positive=True),
+            width=_number(ob_d, "width", where, DEFAULT_WIDTH, positive=True), trajectory=trajectory))
+
+    prev_u = snapshot.get("previous_controls")
+    if prev_u is not None:
+        prev_u = _array(prev_u, "previous_controls")
+        if prev_u.ndim != 2 or prev_u.shape[1] != 2:
+            raise SnapshotError(f"previous_controls has shape {prev_u.shape}; expected (horizon, 2)")
+    prev_a = snapshot.get("previous_action")
+    if prev_a is not None:
+        prev_a = _array(prev_a, "previous_action")
+        if prev_a.shape != (2,):
+            raise SnapshotError(f"previous_action has shape {prev_a.shape}; expected (2,) = [a, u2]")
+    extra = {k: snapshot[k] for k in ("config", "time", "meta") if k in snapshot}
+    return Scene(ego=ego, obstacles=tuple(obstacles), lanes=tuple(lanes), ego_lane=ego_lane,
+                 desired_speed=_number(snapshot, "desired_speed", "snapshot"), dt=dt, horizon=horizon,
+                 previous_controls=prev_u, previous_action=prev_a, extra=extra)
+
+
+def _table(value: Any, where: str) -> dict:
+    if not isinstance(value, dict):
+        raise SnapshotError(f"{where} must be a dict; got {type(value).__name__}")
+    return value
+
+
+def _no_unknown(d: dict, allowed: set[str], where: str) -> None:
+    unknown = sorted(set(d) - allowed)
+    if unknown:
+        raise SnapshotError(f"unknown key(s) {unknown} in {where}; allowed: {sorted(allowed)}")
+
+
+def _number(d: dict, key: str, where: str, default: float | None = None, positive: bool = False) -> float:
+    if key not in d or d[key] is None:
+        if default is None:
+            raise SnapshotError(f"{where} is missing the number {key!r}")
+        return float(default)
+    value = d[key]
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise SnapshotError(f"{where}.{key} must be a number; got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise SnapshotError(f"{where}.{key}={value!r} must be finite")
+    if positive and value <= 0:
+        raise SnapshotError(f"{where}.{key}={value!r} must be positive")
+    return value
+
+
+def _array(value: Any, where: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise SnapshotError(f"{where} must be a numeric array; got {value!r:.80}") from None
+    if not np.all(np.isfinite(arr)):
+        raise SnapshotError(f"{where} has non-finite values; all entries must be finite")
+    return arr
+
+
+def _lane_id(value: Any, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise SnapshotError(f"{where}={value!r} must be an integer lane id")
+    return int(value)
