@@ -1,0 +1,161 @@
+"""Reference curves: geometry of the fitted spline, and the projection's derivatives
+(``dd/dp = n`` and the returned ``dtheta_r/dp``) against finite differences."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cilqr_agent.errors import ProblemError
+from cilqr_agent.reference import ReferenceCurve, project
+
+R_ARC = 50.0
+CENTRE = np.array([0.0, R_ARC])
+
+
+def straight_polyline():
+    return np.array([[-20.0, -5.0], [180.0, 45.0]])  # heading atan2(50, 200)
+
+
+def arc_polyline():
+    """Counter-clockwise half circle of radius 50 m from the origin, heading 0 at the start."""
+    t = np.linspace(0.0, np.pi, 181)
+    return np.column_stack([R_ARC * np.sin(t), R_ARC - R_ARC * np.cos(t)])
+
+
+def sine_polyline():
+    x = np.linspace(0.0, 200.0, 101)
+    return np.column_stack([x, 3.0 * np.sin(2 * np.pi * x / 100.0)])
+
+
+POLYLINES = {"straight": straight_polyline, "arc": arc_polyline, "sine": sine_polyline}
+
+
+def _proj(curve, p, s_guess=np.nan):
+    return project(curve.s0, curve.h, curve.coef, float(p[0]), float(p[1]), float(s_guess))
+
+
+def _points_near(curve, rng, n, max_offset):
+    """Points within ``max_offset`` of the curve, away from its two ends (where the curvature jumps
+    to the straight extensions)."""
+    pts = []
+    for _ in range(n):
+        s = rng.uniform(curve.s0 + 5.0, curve.s_end - 5.0)
+        th = curve.heading(s)
+        normal = np.array([-np.sin(th), np.cos(th)])
+        pts.append(curve.position(s) + rng.uniform(-max_offset, max_offset) * normal)
+    return pts
+
+
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+@pytest.mark.parametrize("name", sorted(POLYLINES))
+def test_projection_derivatives_match_finite_differences(name):
+    """``dd/dp`` is the unit normal ``(-sin theta_r, cos theta_r)`` and ``dtheta_r/dp`` is what
+    :func:`project` returns, both by central differences of the projection itself."""
+    curve = ReferenceCurve.fit(POLYLINES[name]())
+    rng = np.random.default_rng(11)
+    eps = 1e-5
+    for p in _points_near(curve, rng, 40, 6.0):
+        s, d, th, gx, gy = _proj(curve, p)
+        normal = np.array([-np.sin(th), np.cos(th)])
+        dd_fd = np.empty(2)
+        dth_fd = np.empty(2)
+        for j in range(2):
+            e = np.zeros(2)
+            e[j] = eps
+            plus, minus = _proj(curve, p + e, s), _proj(curve, p - e, s)
+            dd_fd[j] = (plus[1] - minus[1]) / (2 * eps)
+            dth_fd[j] = _wrap(plus[2] - minus[2]) / (2 * eps)
+        np.testing.assert_allclose(normal, dd_fd, rtol=1e-6, atol=1e-7)
+        scale = max(np.abs(dth_fd).max(), 1e-3)  # curvature-sized quantities
+        np.testing.assert_allclose([gx, gy], dth_fd, rtol=1e-6, atol=1e-6 * scale)
+        if name == "straight":
+            assert gx == 0.0 and gy == 0.0
+
+
+@pytest.mark.parametrize("name", sorted(POLYLINES))
+def test_projection_is_the_closest_point(name):
+    """``s*`` is stationary: the offset vector is normal to the tangent, ``|d|`` is the distance to
+    ``c(s*)`` and no point of the curve sampled around ``s*`` is closer; a warm guess finds the same point."""
+    curve = ReferenceCurve.fit(POLYLINES[name]())
+    rng = np.random.default_rng(12)
+    for p in _points_near(curve, rng, 30, 6.0):
+        s, d, th, _, _ = _proj(curve, p)
+        c = curve.position(s)
+        tangent = np.array([np.cos(th), np.sin(th)])
+        assert abs((p - c) @ tangent) < 1e-8
+        assert abs(d) == pytest.approx(np.hypot(*(p - c)), abs=1e-9)
+        grid = np.linspace(s - 3.0, s + 3.0, 601)
+        dist = [np.hypot(*(p - curve.position(g))) for g in grid]
+        assert min(dist) >= abs(d) - 1e-9
+        s2, d2, th2, _, _ = _proj(curve, p, s + rng.uniform(-1.5, 1.5))
+        assert s2 == pytest.approx(s, abs=1e-7) and d2 == pytest.approx(d, abs=1e-9)
+
+
+def test_straight_reference_is_exact():
+    """On a two-point polyline: ``s`` is the arc length from its first point, ``d`` the signed
+    distance (left positive), ``theta_r`` its heading, and the curve continues straight beyond the ends."""
+    P = straight_polyline()
+    direction = (P[1] - P[0]) / np.hypot(*(P[1] - P[0]))
+    normal = np.array([-direction[1], direction[0]])
+    curve = ReferenceCurve.fit(P)
+    rng = np.random.default_rng(13)
+    for _ in range(50):
+        s_true = rng.uniform(-50.0, 300.0)  # includes both straight extensions
+        d_true = rng.uniform(-10.0, 10.0)
+        p = P[0] + s_true * direction + d_true * normal
+        s, d, th = curve.project(p)
+        assert s == pytest.approx(s_true, abs=1e-9)
+        assert d == pytest.approx(d_true, abs=1e-9)
+        assert th == pytest.approx(np.arctan2(direction[1], direction[0]), abs=1e-12)
+
+
+def test_arc_reference_matches_the_circle():
+    """The fitted spline of a sampled circle: offset ``R - |p - centre|``, tangent heading and its
+    derivative ``dtheta_r/dp = (-(y - cy), x - cx) / |p - centre|^2`` of the true circle."""
+    curve = ReferenceCurve.fit(arc_polyline())
+    assert curve.s_end - curve.s0 == pytest.approx(np.pi * R_ARC, rel=1e-5)
+    rng = np.random.default_rng(14)
+    for _ in range(50):
+        phi = rng.uniform(0.2, np.pi - 0.2)
+        r = R_ARC + rng.uniform(-8.0, 8.0)
+        p = CENTRE + r * np.array([np.sin(phi), -np.cos(phi)])
+        s, d, th, gx, gy = _proj(curve, p)
+        assert d == pytest.approx(R_ARC - r, abs=1e-4)
+        assert s == pytest.approx(R_ARC * phi, abs=1e-3)
+        assert _wrap(th - phi) == pytest.approx(0.0, abs=1e-5)
+        q = p - CENTRE
+        np.testing.assert_allclose([gx, gy], np.array([-q[1], q[0]]) / (q @ q), rtol=1e-3, atol=1e-6)
+
+
+def test_window_and_spacing():
+    """``s_from, s_to`` cut the fitted window, measured along the polyline; ``spacing`` sets the knots."""
+    curve = ReferenceCurve.fit([[0.0, 0.0], [100.0, 0.0]], s_from=20.0, s_to=60.0, spacing=2.0)
+    assert curve.s0 == pytest.approx(20.0) and curve.s_end == pytest.approx(60.0)
+    assert curve.h == pytest.approx(2.0)
+    np.testing.assert_allclose(curve.position(35.0), [35.0, 0.0], atol=1e-12)
+    fine = ReferenceCurve.fit(sine_polyline(), spacing=0.5)
+    assert fine.h == pytest.approx(0.5, rel=0.01)
+
+
+def test_duplicate_points_are_ignored():
+    P = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 0.0], [20.0, 1.0], [30.0, 3.0]])
+    curve = ReferenceCurve.fit(P)
+    assert np.all(np.isfinite(curve.coef))
+    s, d, _ = curve.project([10.0, 0.0])
+    assert abs(d) < 1e-2
+
+
+@pytest.mark.parametrize("bad,pattern", [
+    (np.zeros(3), r"polyline.*\(3,\)"),
+    (np.zeros((1, 2)), r"polyline.*\(1, 2\)"),
+    (np.zeros((4, 3)), r"polyline.*\(4, 3\)"),
+    (np.array([[0.0, 0.0], [np.nan, 1.0], [2.0, 2.0]]), r"polyline.*non-finite"),
+    (np.array([[1.0, 1.0], [1.0, 1.0]]), r"polyline.*distinct"),
+])
+def test_bad_polylines_raise_problem_error(bad, pattern):
+    with pytest.raises(ProblemError, match=pattern):
+        ReferenceCurve.fit(bad)
