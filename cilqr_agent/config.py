@@ -82,6 +82,22 @@ class SolverOptions:
 
 
 @dataclass(frozen=True)
+class BehaviourConfig:
+    """Closed-loop behaviour around the solver: targets, prediction, lane changes, fallbacks."""
+
+    desired_speed: float | None = None   # [m/s]; None: the ego lane's speed limit
+    speed_limit_factor: float = 1.0      # desired speed = factor * lane speed limit (when not set)
+    default_speed_limit: float = 30.0    # [m/s] where a lane has no speed limit
+    prediction: str = "lane_following"   # "lane_following" or "constant_velocity"
+    lateral_prediction_time: float = 1.0 # [s] a vehicle's current lateral speed lasts this long
+    lane_hold_time: float = 2.0          # [s] after a lane change ends, no new one starts
+    min_lane_length: float = 40.0        # [m] a target lane must go on this far ahead of the ego
+    perception_range: float = 150.0      # [m] obstacles farther away are left out of planning
+    fallback_deceleration: float = 5.0   # [m/s^2] braking in lane when no plan is acceptable
+    strict: bool = False                 # raise instead of falling back (debugging)
+
+
+@dataclass(frozen=True)
 class PlannerConfig:
     """Everything one planning step needs besides the scene."""
 
@@ -98,6 +114,7 @@ class PlannerConfig:
     bounds: BoundsConfig = field(default_factory=BoundsConfig)
     barrier: BarrierConfig = field(default_factory=BarrierConfig)
     solver: SolverOptions = field(default_factory=SolverOptions)
+    behaviour: BehaviourConfig = field(default_factory=BehaviourConfig)
 
     def __post_init__(self) -> None:
         _validate(self)
@@ -172,6 +189,10 @@ def _coerce(value: Any, hint: Any, key: str) -> Any:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ConfigError(f"config key {key!r} must be an integer; got {value!r}")
         return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"config key {key!r} must be true or false; got {value!r}")
+        return value
     if hint is str:
         if not isinstance(value, str):
             raise ConfigError(f"config key {key!r} must be a string; got {value!r}")
@@ -238,3 +259,16 @@ def _validate(cfg: PlannerConfig) -> None:
     _check(0 < o.armijo < 1, "solver.armijo", o.armijo, "0 < armijo < 1")
     _check(o.time_budget_s is None or _positive(o.time_budget_s), "solver.time_budget_s", o.time_budget_s,
            "None or > 0 [s]")
+    h = cfg.behaviour
+    _check(h.desired_speed is None or (math.isfinite(h.desired_speed) and h.desired_speed >= 0),
+           "behaviour.desired_speed", h.desired_speed, "None (lane speed limit) or >= 0 [m/s]")
+    _check(_positive(h.speed_limit_factor), "behaviour.speed_limit_factor", h.speed_limit_factor, "> 0")
+    _check(_positive(h.default_speed_limit), "behaviour.default_speed_limit", h.default_speed_limit, "> 0 [m/s]")
+    _check(h.prediction in ("lane_following", "constant_velocity"), "behaviour.prediction", h.prediction,
+           "'lane_following' or 'constant_velocity'")
+    for name in ("lateral_prediction_time", "lane_hold_time", "min_lane_length"):
+        value = getattr(h, name)
+        _check(math.isfinite(value) and value >= 0, f"behaviour.{name}", value, ">= 0")
+    _check(_positive(h.perception_range), "behaviour.perception_range", h.perception_range, "> 0 [m]")
+    _check(_positive(h.fallback_deceleration), "behaviour.fallback_deceleration", h.fallback_deceleration,
+           "> 0 [m/s^2]")

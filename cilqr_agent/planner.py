@@ -42,6 +42,7 @@ class Candidate:
     lane: int
     score: float          # cost used to rank candidates (with the lane-change cost)
     result: SolveResult
+    problem: Problem
 
 
 @dataclass(frozen=True)
@@ -93,47 +94,59 @@ class Planner:
         self.solver = CILQRSolver(self.config.solver, self.config.barrier)
 
     def plan(self, scene: Scene, warm_starts: dict[int, np.ndarray] | None = None) -> Plan:
-        """Solve every candidate lane of ``scene`` and return the best plan.
+        """Solve every candidate lane of ``scene`` and return the best plan (headless planning).
 
         ``warm_starts`` maps a lane id to initial controls ``(N, 2)``; the scene's
         ``previous_controls`` serve lanes without one; the rest start cold (zero controls).
         """
-        cfg = self._scene_config(scene)
-        N, dt = cfg.horizon, cfg.dt
-        x0 = scene.ego.state
-        _, radius = ego_circles(cfg.ego_length, cfg.ego_width, cfg.safety.ego_circles)
-        centers, headings = predict_obstacles(scene.obstacles, N, dt)
-        obstacles = Obstacles.from_predictions(
-            centers, headings, [o.length for o in scene.obstacles], [o.width for o in scene.obstacles],
-            [o.speed for o in scene.obstacles], ego_radius=radius, t_safe=cfg.safety.t_safe,
-            s_safe=cfg.safety.s_safe, lateral_factor=cfg.safety.lateral_factor)
-        u_prev = scene.previous_action if scene.previous_action is not None else np.zeros(2)
-        reach = max(scene.ego.speed, scene.desired_speed, 5.0) * N * dt * 1.2 + 20.0
+        candidates = self.solve_candidates(scene, self.candidate_lanes(scene), warm_starts)
+        return self.make_plan(best_candidate(candidates), candidates, scene)
 
+    def solve_candidates(self, scene: Scene, lanes, warm_starts: dict[int, np.ndarray] | None = None
+                         ) -> list[Candidate]:
+        """One CILQR solve per lane in ``lanes``; ranked by cost plus the lane-change cost."""
+        cfg = self.scene_config(scene)
+        obstacles = self._obstacles(scene, cfg)
         candidates = []
-        for lane in self.candidate_lanes(scene):
-            s_ego, _ = locate_on_polyline(lane.center, x0[:2])
-            reference = ReferenceCurve.fit(lane.center, s_ego - REFERENCE_BEHIND, s_ego + reach,
-                                           spacing=cfg.reference_spacing)
-            problem = Problem.build(x0, reference, cfg, desired_speed=scene.desired_speed,
-                                    road=road_edges(scene, reference, x0[:2]), obstacles=obstacles,
-                                    u_prev=u_prev)
+        for lane in lanes:
+            problem = self.problem(scene, lane, cfg, obstacles)
             U0 = (warm_starts or {}).get(lane.id, scene.previous_controls)
-            if U0 is not None and np.shape(U0) != (N, 2):
+            if U0 is not None and np.shape(U0) != (cfg.horizon, 2):
                 U0 = None  # a warm start of another horizon is no use: start cold
             result = self.solver.solve(problem, U0)
             score = result.cost + (cfg.lane_change_cost if lane.id != scene.ego_lane else 0.0)
-            candidates.append(Candidate(lane.id, score, result))
-        return _best_plan(candidates, cfg)
+            candidates.append(Candidate(lane.id, score, result, problem))
+        return candidates
 
-    @staticmethod
-    def candidate_lanes(scene: Scene):
-        """The ego's lane and its neighbours across the road, in that order."""
+    def evaluate(self, scene: Scene, lane_id: int, controls: np.ndarray) -> Candidate:
+        """The outcome of fixed ``controls`` on lane ``lane_id``'s problem, without optimising."""
+        cfg = self.scene_config(scene)
+        lane = scene.lanes[scene.lane_position(lane_id)]
+        problem = self.problem(scene, lane, cfg, self._obstacles(scene, cfg))
+        result = self.solver.evaluate(problem, controls)
+        return Candidate(lane_id, result.cost, result, problem)
+
+    def problem(self, scene: Scene, lane, cfg: PlannerConfig, obstacles: Obstacles) -> Problem:
+        """The CILQR problem of following ``lane``: its fitted centre, the road edges, the obstacles."""
+        x0 = scene.ego.state
+        s_ego, _ = locate_on_polyline(lane.center, x0[:2])
+        reach = reference_reach(scene.ego.speed, scene.desired_speed, cfg)
+        reference = ReferenceCurve.fit(lane.center, s_ego - REFERENCE_BEHIND, s_ego + reach,
+                                       spacing=cfg.reference_spacing)
+        u_prev = scene.previous_action if scene.previous_action is not None else np.zeros(2)
+        return Problem.build(x0, reference, cfg, desired_speed=scene.desired_speed,
+                             road=road_edges(scene, reference, x0[:2]), obstacles=obstacles, u_prev=u_prev)
+
+    def candidate_lanes(self, scene: Scene):
+        """The ego's lane and its neighbours across the road that do not end soon, in that order."""
         i = scene.lane_position(scene.ego_lane)
-        order = [i] + [j for j in (i - 1, i + 1) if 0 <= j < len(scene.lanes)]
+        min_length = self.config.behaviour.min_lane_length
+        order = [i] + [j for j in (i - 1, i + 1) if 0 <= j < len(scene.lanes)
+                       and (scene.lanes[j].ends_after is None or scene.lanes[j].ends_after >= min_length)]
         return [scene.lanes[j] for j in order]
 
-    def _scene_config(self, scene: Scene) -> PlannerConfig:
+    def scene_config(self, scene: Scene) -> PlannerConfig:
+        """The config with the scene's own ``dt``, ``horizon`` and ego size."""
         changes = {}
         if scene.dt is not None and scene.dt != self.config.dt:
             changes["dt"] = scene.dt
@@ -144,6 +157,35 @@ class Planner:
         if scene.ego.width != self.config.ego_width:
             changes["ego_width"] = scene.ego.width
         return self.config.replace(**changes) if changes else self.config
+
+    def make_plan(self, chosen: Candidate, candidates, scene: Scene) -> Plan:
+        """The :class:`Plan` of a candidate, with the step's total solve time."""
+        cfg = self.scene_config(scene)
+        return plan_from_result(chosen.result, chosen.lane, cfg,
+                                solve_time_s=sum(c.result.solve_time_s for c in candidates),
+                                candidates=tuple(candidates))
+
+    @staticmethod
+    def _obstacles(scene: Scene, cfg: PlannerConfig) -> Obstacles:
+        _, radius = ego_circles(cfg.ego_length, cfg.ego_width, cfg.safety.ego_circles)
+        centers, headings = predict_obstacles(scene.obstacles, cfg.horizon, cfg.dt)
+        return Obstacles.from_predictions(
+            centers, headings, [o.length for o in scene.obstacles], [o.width for o in scene.obstacles],
+            [o.speed for o in scene.obstacles], ego_radius=radius, t_safe=cfg.safety.t_safe,
+            s_safe=cfg.safety.s_safe, lateral_factor=cfg.safety.lateral_factor)
+
+
+def reference_reach(speed: float, desired_speed: float, cfg: PlannerConfig) -> float:
+    """How far ahead of the ego the reference curve must reach [m]."""
+    return max(speed, desired_speed, 5.0) * cfg.horizon * cfg.dt * 1.2 + 20.0
+
+
+def best_candidate(candidates: list[Candidate]) -> Candidate:
+    """The lowest score among the feasible candidates; the least violating one when none is."""
+    feasible = [c for c in candidates if c.result.feasible]
+    if feasible:
+        return min(feasible, key=lambda c: c.score)
+    return min(candidates, key=lambda c: (c.result.max_violation, c.score))
 
 
 def road_edges(scene: Scene, reference: ReferenceCurve, xy) -> tuple[float, float]:
@@ -160,16 +202,15 @@ def road_edges(scene: Scene, reference: ReferenceCurve, xy) -> tuple[float, floa
 
 def plan_snapshot(snapshot: dict, config: PlannerConfig | dict | str | None = None) -> Plan:
     """One headless planning step on a snapshot dict (see :mod:`cilqr_agent.snapshot`)."""
-    return Planner(config).plan(parse_snapshot(snapshot))
+    scene = parse_snapshot(snapshot)
+    if config is None and "config" in snapshot:
+        config = snapshot["config"]  # a snapshot saved by the agent carries its planner config
+    return Planner(config).plan(scene)
 
 
-def _best_plan(candidates: list[Candidate], cfg: PlannerConfig) -> Plan:
-    feasible = [c for c in candidates if c.result.feasible]
-    if feasible:
-        best = min(feasible, key=lambda c: c.score)
-    else:
-        best = min(candidates, key=lambda c: (c.result.max_violation, c.score))
-    r = best.result
+def plan_from_result(r: SolveResult, lane: int, cfg: PlannerConfig, *, solve_time_s: float,
+                     candidates: tuple[Candidate, ...] = ()) -> Plan:
+    """A :class:`Plan` in world-frame quantities from a solver result."""
     X, U = r.states, r.controls
     half_length = cfg.ego_length / 2
     if cfg.model == "bicycle":
@@ -183,9 +224,8 @@ def _best_plan(candidates: list[Candidate], cfg: PlannerConfig) -> Plan:
     return Plan(
         t=cfg.dt * np.arange(X.shape[0]), xy=X[:, :2].copy(), heading=X[:, 3].copy(), speed=X[:, 2].copy(),
         acceleration=U[:, 0].copy(), steering=steering, yaw_rate=yaw_rate, controls=U.copy(), cost=r.cost,
-        iterations=r.iterations, status=r.status,
-        solve_time_s=sum(c.result.solve_time_s for c in candidates), lane=best.lane,
-        max_violation=r.max_violation, model=cfg.model, candidates=tuple(candidates))
+        iterations=r.iterations, status=r.status, solve_time_s=solve_time_s, lane=lane,
+        max_violation=r.max_violation, model=cfg.model, candidates=candidates)
 
 
 def _point_on_polyline(P: np.ndarray, s: float) -> np.ndarray:

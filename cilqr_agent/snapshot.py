@@ -10,7 +10,8 @@ Format (world frame, SI units, angles in radians)::
      "ego_lane": 1, "desired_speed": 30.0, "dt": 0.2, "horizon": 30}
 
 * ``lanes`` are listed in order across the road; ``center`` is a polyline with as many points as the
-  geometry needs (straight or curved).
+  geometry needs (straight or curved). Optional per lane: ``speed_limit`` [m/s] and ``ends_after``
+  [m], how far ahead of the ego the lane ends (a merge lane; such a lane is no target).
 * ``ego.length``, ``ego.width``, an obstacle's ``heading``, ``length`` and ``width`` are optional
   (highway-env's 5 m x 2 m; heading from the velocity). ``dt`` and ``horizon`` are optional (config).
 * An obstacle may carry ``"trajectory": [[x, y, heading], ...]`` with ``horizon + 1`` rows, its
@@ -34,7 +35,7 @@ DEFAULT_WIDTH = 2.0   # highway-env's Vehicle.WIDTH [m]
 
 _EGO_KEYS = {"x", "y", "heading", "speed", "length", "width"}
 _OBSTACLE_KEYS = {"x", "y", "vx", "vy", "heading", "length", "width", "trajectory", "id"}
-_LANE_KEYS = {"id", "center", "width", "speed_limit"}
+_LANE_KEYS = {"id", "center", "width", "speed_limit", "ends_after"}
 _TOP_KEYS = {"ego", "obstacles", "lanes", "ego_lane", "desired_speed", "dt", "horizon",
              "previous_controls", "previous_action", "config", "time", "meta"}
 
@@ -76,6 +77,7 @@ class Lane:
     center: np.ndarray  # (M, 2) centre polyline [m]
     width: float        # [m]
     speed_limit: float | None = None  # [m/s]
+    ends_after: float | None = None   # the lane ends this far ahead of the ego [m]; None: it goes on
 
 
 @dataclass(frozen=True)
@@ -105,9 +107,7 @@ class Scene:
         snap: dict[str, Any] = {
             "ego": {k: float(getattr(self.ego, k)) for k in ("x", "y", "heading", "speed", "length", "width")},
             "obstacles": [],
-            "lanes": [{"id": lane.id, "center": lane.center.tolist(), "width": lane.width}
-                      | ({"speed_limit": lane.speed_limit} if lane.speed_limit is not None else {})
-                      for lane in self.lanes],
+            "lanes": [_lane_dict(lane) for lane in self.lanes],
             "ego_lane": self.ego_lane,
             "desired_speed": self.desired_speed,
         }
@@ -164,9 +164,11 @@ def parse_snapshot(snapshot: dict[str, Any]) -> Scene:
         if center.ndim != 2 or center.shape[1] != 2 or center.shape[0] < 2:
             raise SnapshotError(f"{where}.center has shape {center.shape}; expected (M >= 2, 2) [m]")
         speed_limit = lane_d.get("speed_limit")
+        ends_after = lane_d.get("ends_after")
         lanes.append(Lane(id=_lane_id(lane_d["id"], f"{where}.id"), center=center,
                           width=_number(lane_d, "width", where, 4.0, positive=True),
-                          speed_limit=None if speed_limit is None else _number(lane_d, "speed_limit", where)))
+                          speed_limit=None if speed_limit is None else _number(lane_d, "speed_limit", where),
+                          ends_after=None if ends_after is None else _number(lane_d, "ends_after", where)))
     ids = [lane.id for lane in lanes]
     if len(set(ids)) != len(ids):
         raise SnapshotError(f"lane ids must be unique; got {ids}")
@@ -214,6 +216,15 @@ def parse_snapshot(snapshot: dict[str, Any]) -> Scene:
     return Scene(ego=ego, obstacles=tuple(obstacles), lanes=tuple(lanes), ego_lane=ego_lane,
                  desired_speed=_number(snapshot, "desired_speed", "snapshot"), dt=dt, horizon=horizon,
                  previous_controls=prev_u, previous_action=prev_a, extra=extra)
+
+
+def _lane_dict(lane: Lane) -> dict[str, Any]:
+    d: dict[str, Any] = {"id": lane.id, "center": lane.center.tolist(), "width": lane.width}
+    if lane.speed_limit is not None:
+        d["speed_limit"] = lane.speed_limit
+    if lane.ends_after is not None:
+        d["ends_after"] = lane.ends_after
+    return d
 
 
 def _table(value: Any, where: str) -> dict:

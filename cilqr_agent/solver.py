@@ -45,6 +45,7 @@ class Status(enum.Enum):
     LINE_SEARCH_FAILED = "line_search_failed"    # no step decreased the cost even at mu_max
     NOT_POSITIVE_DEFINITE = "not_positive_definite"  # Q_uu stayed indefinite up to mu_max
     NON_FINITE = "non_finite"                    # the initial rollout or its cost is not finite
+    EVALUATED = "evaluated"                      # evaluate(): the given controls, not optimised
 
 
 @dataclass(frozen=True)
@@ -362,14 +363,8 @@ class CILQRSolver:
             self._ws = _Workspace(N)
         ws = self._ws
         mid, mpar = problem.model.model_id, problem.model.params
-        ref = problem.reference
-        obs = problem.obstacles
-        ohead = np.ascontiguousarray(np.stack([np.cos(obs.headings), np.sin(obs.headings)], axis=-1))
-        road = np.array(problem.road, dtype=np.float64)
-        half = np.array(problem.ego_half_size, dtype=np.float64)
         q1, q2 = problem.q1, problem.q2
-        data = (ref.s0, ref.h, ref.coef, problem.weights, problem.u_prev, problem.u_min, problem.u_max,
-                road, half, obs.centers, ohead, obs.half_axes, problem.circle_offsets)
+        data = self._data(problem)
 
         def evaluate(X, Uc, proj, viol, q1_):
             return _evaluate(X, Uc, proj, *data, q1_, q2, viol)
@@ -444,6 +439,29 @@ class CILQRSolver:
                 break
         ws.X = X
         return self._result(X, U, cost, objective, ws.viol, iterations, status, history, t_start)
+
+    def evaluate(self, problem: Problem, U: np.ndarray) -> SolveResult:
+        """Roll out ``U: (N, 2)`` and report its cost and constraint violations, without optimising."""
+        t_start = time.perf_counter()
+        N = problem.horizon
+        U = np.array(U, dtype=np.float64)
+        if U.shape != (N, 2):
+            raise ProblemError(f"U has shape {U.shape}; expected ({N}, 2) for horizon N={N}")
+        X = np.empty((N + 1, 4))
+        rollout(problem.model.model_id, problem.model.params, problem.x0, U, X)
+        proj, viol = np.empty((N + 1, 5)), np.empty(3)
+        cost, objective = _evaluate(X, U, proj, *self._data(problem), problem.q1, problem.q2, viol)
+        status = Status.EVALUATED if np.isfinite(cost) else Status.NON_FINITE
+        return self._result(X, U, cost, objective, viol, 0, status, [], t_start)
+
+    @staticmethod
+    def _data(problem: Problem) -> tuple:
+        """The problem's arrays in the order the kernels take them."""
+        ref, obs = problem.reference, problem.obstacles
+        ohead = np.ascontiguousarray(np.stack([np.cos(obs.headings), np.sin(obs.headings)], axis=-1))
+        return (ref.s0, ref.h, ref.coef, problem.weights, problem.u_prev, problem.u_min, problem.u_max,
+                np.array(problem.road, dtype=np.float64), np.array(problem.ego_half_size, dtype=np.float64),
+                obs.centers, ohead, obs.half_axes, problem.circle_offsets)
 
     @staticmethod
     def _result(X, U, cost, objective, viol, iterations, status, history, t_start) -> SolveResult:

@@ -1,0 +1,610 @@
+"""Solve-time benchmark of the CILQR solver, with IPOPT on the identical problem (``cilqr-agent bench``).
+
+Scenario (:func:`make_scenario`): a straight road along +x with ``4`` lanes of ``4`` m (lane ``i`` centred
+at ``y = 4 i`` [m]); the ego starts in lane 1 at ``x = 0`` with 25 m/s, its reference is that lane's
+centre (or ``target_lane``'s). The obstacles are 5 m x 2 m cars at 15-25 m/s driving straight at
+constant velocity (that is also their prediction), drawn from a seeded generator: obstacle 0 is a
+slower car ahead in the ego's lane, the others go anywhere on the road except behind the ego in its
+own lane (a constant-velocity car there would drive into an ego that brakes), never overlapping the
+ego or each other at the start.
+
+One benchmark cell = one horizon ``N`` x one obstacle count, along one receding-horizon run of
+``steps`` planning steps:
+
+* step 0 builds the problem at the start; steps ``s >= 1`` apply the first control of the previous
+  *warm* CILQR plan through ``problem.model.step``, advance the obstacles by ``dt`` and rebuild the
+  problem at the new state (``u_prev`` = the applied control);
+* **cold**: every step's problem solved from zero controls (``U0 = None``): ``steps + 1`` samples;
+* **warm**: steps ``1..steps`` solved from the previous warm plan shifted by one step (the last control
+  repeated); step 0's cold plan seeds it: ``steps`` samples;
+* **IPOPT** solves the *same* problems (along the CILQR run's states): cold from zero controls and
+  their rollout, warm from the previous warm IPOPT solution shifted by one step (primal only, unless
+  ``ipopt_warm_duals`` also shifts the multipliers and sets ``warm_start_init_point``).
+
+One :class:`~cilqr_agent.solver.CILQRSolver` is reused throughout (it keeps its workspace), and each
+cell starts with one untimed solve of each solver. The very first CILQR solve of the run (numba
+compilation or on-disk cache load included) is timed on its own and reported as ``first_call_s``.
+
+Costs and violations of both solvers are evaluated by the same function, :func:`evaluate_plan`: the
+controls are rolled out through the model and the package's own kernels (``costs.tracking_cost``,
+``costs.control_cost``, ``constraints.control_bound / road_constraints / ellipse_constraint``) give the
+objective without barrier terms and ``max(0, c)`` per constraint kind, exactly as the solver's
+``SolveResult.objective`` and ``SolveResult.violations`` define them.
+
+Example:
+    >>> from cilqr_agent.bench import run_bench
+    >>> results = run_bench(horizons=(10,), obstacle_counts=(1,), steps=2, ipopt=False)
+    >>> sorted(results["cells"][0])
+    ['cold', 'horizon', 'ipopt_build_s', 'obstacles', 'samples', 'warm']
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from . import ipopt_baseline
+from .config import PlannerConfig
+from .constraints import control_bound, ellipse_constraint, road_constraints
+from .costs import W_TERMINAL, control_cost, tracking_cost
+from .geometry import ego_circles, rectangles_overlap, footprint
+from .problem import Obstacles, Problem
+from .reference import ReferenceCurve, project
+from .solver import CILQRSolver
+
+N_LANES = 4
+LANE_WIDTH = 4.0            # [m]
+EGO_LANE = 1
+EGO_SPEED = 25.0            # [m/s]
+OBSTACLE_SPEEDS = (15.0, 25.0)    # [m/s]
+OBSTACLE_SIZE = (5.0, 2.0)        # length, width [m]
+OBSTACLE_X_RANGE = (-50.0, 150.0)  # initial x of the obstacles, relative to the ego [m]
+LEAD_X_RANGE = (45.0, 70.0)        # initial x of obstacle 0, the slower car ahead in the ego's lane [m]
+LEAD_SPEEDS = (15.0, 20.0)         # [m/s]
+MIN_AHEAD_IN_EGO_LANE = 45.0       # other obstacles in the ego's lane start at least this far ahead [m]
+MIN_GAP = 15.0                     # centre distance between two obstacles in one lane at the start [m]
+MODES = ("cold", "warm")
+
+
+# ---------------------------------------------------------------------------------------------
+# Scenario
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A straight multi-lane road along +x with obstacles at constant velocity.
+
+    Attributes:
+        lane_y: ``(L,)`` lane centres [m], in order across the road (lane 0 lowest ``y``).
+        lane_width: [m].
+        ego: ``(4,)`` start state ``[px, py, v, theta]``.
+        target_lane: index of the lane whose centre is the reference.
+        desired_speed: ``v_des`` [m/s].
+        obstacle_xy: ``(J, 2)`` obstacle centres at ``t = 0`` [m].
+        obstacle_velocity: ``(J, 2)`` obstacle velocities [m/s].
+        obstacle_size: ``(J, 2)`` obstacle lengths and widths [m].
+    """
+
+    lane_y: np.ndarray
+    lane_width: float
+    ego: np.ndarray
+    target_lane: int
+    desired_speed: float
+    obstacle_xy: np.ndarray
+    obstacle_velocity: np.ndarray
+    obstacle_size: np.ndarray
+
+    @property
+    def edges(self) -> tuple[float, float]:
+        """``y`` of the right (low) and left (high) road edges [m]."""
+        return float(self.lane_y[0] - self.lane_width / 2), float(self.lane_y[-1] + self.lane_width / 2)
+
+    def to_dict(self) -> dict:
+        """A JSON-able description."""
+        return {"lane_y": self.lane_y.tolist(), "lane_width": self.lane_width, "ego": self.ego.tolist(),
+                "target_lane": self.target_lane, "desired_speed": self.desired_speed,
+                "obstacle_xy": self.obstacle_xy.tolist(),
+                "obstacle_velocity": self.obstacle_velocity.tolist(),
+                "obstacle_size": self.obstacle_size.tolist()}
+
+
+def make_scenario(n_obstacles: int, seed: int = 0, *, ego_speed: float = EGO_SPEED,
+                  desired_speed: float | None = None, target_lane: int | None = None,
+                  ego_length: float = 5.0, ego_width: float = 2.0, max_draws: int = 100_000) -> Scenario:
+    """The benchmark road with ``n_obstacles`` cars placed by a generator seeded with ``seed``.
+
+    Args:
+        n_obstacles: number of obstacles ``J >= 0``.
+        seed: seed of ``numpy.random.default_rng``; equal seeds give equal scenarios.
+        ego_speed: ego's start speed [m/s].
+        desired_speed: ``v_des`` [m/s]; the ego's start speed if None.
+        target_lane: lane of the reference; the ego's lane (1) if None.
+        ego_length, ego_width: ego size [m] (for the no-overlap check).
+        max_draws: give up after this many rejected draws.
+
+    Raises:
+        ValueError: if the obstacles cannot be placed (too many for the road) or a lane is unknown.
+    """
+    lane_y = LANE_WIDTH * np.arange(N_LANES, dtype=float)
+    target = EGO_LANE if target_lane is None else int(target_lane)
+    if not 0 <= target < N_LANES:
+        raise ValueError(f"target_lane={target_lane!r} is not a lane; allowed: 0..{N_LANES - 1}")
+    ego = np.array([0.0, lane_y[EGO_LANE], float(ego_speed), 0.0])
+    ego_box = footprint(ego[0], ego[1], 0.0, ego_length, ego_width)
+    rng = np.random.default_rng(seed)
+    lanes: list[int] = []
+    xs: list[float] = []
+    speeds: list[float] = []
+    draws = 0
+    while len(xs) < n_obstacles:
+        draws += 1
+        if draws > max_draws:
+            raise ValueError(f"could not place {n_obstacles} obstacles on the {N_LANES}-lane road after "
+                             f"{max_draws} draws; use fewer obstacles")
+        if not xs:  # the lead car: slower, ahead in the ego's lane
+            lane, x, v = EGO_LANE, rng.uniform(*LEAD_X_RANGE), rng.uniform(*LEAD_SPEEDS)
+        else:
+            lane, x, v = int(rng.integers(N_LANES)), rng.uniform(*OBSTACLE_X_RANGE), rng.uniform(*OBSTACLE_SPEEDS)
+        if lane == EGO_LANE and x < MIN_AHEAD_IN_EGO_LANE:
+            continue
+        if any(l == lane and abs(x - xo) < MIN_GAP for l, xo in zip(lanes, xs)):
+            continue
+        if rectangles_overlap(ego_box, footprint(x, lane_y[lane], 0.0, *OBSTACLE_SIZE)):
+            continue
+        lanes.append(lane)
+        xs.append(float(x))
+        speeds.append(float(v))
+    J = n_obstacles
+    return Scenario(
+        lane_y=lane_y, lane_width=LANE_WIDTH, ego=ego, target_lane=target,
+        desired_speed=float(ego_speed if desired_speed is None else desired_speed),
+        obstacle_xy=np.column_stack([xs, lane_y[lanes]]) if J else np.zeros((0, 2)),
+        obstacle_velocity=np.column_stack([speeds, np.zeros(J)]) if J else np.zeros((0, 2)),
+        obstacle_size=np.tile(OBSTACLE_SIZE, (J, 1)).astype(float))
+
+
+def predict_obstacles(scenario: Scenario, t: float, config: PlannerConfig) -> Obstacles:
+    """Constant-velocity ellipses at times ``t + k dt``, ``k = 0..N`` (``t`` [s] since the start)."""
+    N, dt = config.horizon, config.dt
+    times = t + dt * np.arange(N + 1)
+    centers = scenario.obstacle_xy[None, :, :] + times[:, None, None] * scenario.obstacle_velocity[None, :, :]
+    heading = np.arctan2(scenario.obstacle_velocity[:, 1], scenario.obstacle_velocity[:, 0])
+    headings = np.broadcast_to(heading, (N + 1, len(heading))).copy()
+    _, radius = ego_circles(config.ego_length, config.ego_width, config.safety.ego_circles)
+    s = config.safety
+    return Obstacles.from_predictions(
+        centers, headings, scenario.obstacle_size[:, 0], scenario.obstacle_size[:, 1],
+        np.hypot(*scenario.obstacle_velocity.T), ego_radius=radius, t_safe=s.t_safe, s_safe=s.s_safe,
+        lateral_factor=s.lateral_factor)
+
+
+def build_problem(scenario: Scenario, config: PlannerConfig, x0: np.ndarray, t: float,
+                  u_prev: np.ndarray) -> Problem:
+    """The planning problem at ego state ``x0: (4,)`` and time ``t`` [s], after control ``u_prev: (2,)``.
+
+    The reference is the target lane's centre, fitted over the stretch the horizon can reach.
+    """
+    y_ref = float(scenario.lane_y[scenario.target_lane])
+    reach = config.horizon * config.dt * (abs(float(x0[2])) + 15.0) + 50.0
+    line = [[float(x0[0]) - 30.0, y_ref], [float(x0[0]) + reach, y_ref]]
+    reference = ReferenceCurve.fit(line, spacing=config.reference_spacing)
+    right, left = scenario.edges
+    return Problem.build(x0, reference, config, desired_speed=scenario.desired_speed,
+                         road=(right - y_ref, left - y_ref), obstacles=predict_obstacles(scenario, t, config),
+                         u_prev=u_prev)
+
+
+def shift_controls(U: np.ndarray) -> np.ndarray:
+    """The receding-horizon warm start: ``U: (N, 2)`` shifted by one step, the last control repeated."""
+    return np.vstack([U[1:], U[-1:]])
+
+
+# ---------------------------------------------------------------------------------------------
+# Evaluation (the same for both solvers)
+
+
+@dataclass(frozen=True)
+class PlanEvaluation:
+    """Objective and constraint violations of a control sequence, on its rollout.
+
+    Attributes:
+        objective: tracking and control terms without barrier terms (``SolveResult.objective``'s definition).
+        max_violation: ``max(0, c)`` over every constraint (scaled as in :mod:`cilqr_agent.constraints`).
+        violations: the same per kind: ``control``, ``road``, ``obstacle``.
+        states: ``(N+1, 4)`` the rollout.
+    """
+
+    objective: float
+    max_violation: float
+    violations: dict[str, float]
+    states: np.ndarray
+
+
+def evaluate_plan(problem: Problem, U: np.ndarray) -> PlanEvaluation:
+    """Roll ``U: (N, 2)`` out through the problem's model and evaluate it with the package's kernels.
+
+    Constraints are counted as the solver counts them: control bounds at ``k = 0..N-1``, road corners
+    and ellipses (every ego circle, every obstacle) at ``k = 1..N``.
+    """
+    U = np.ascontiguousarray(U, dtype=np.float64)
+    N = problem.horizon
+    X = problem.model.rollout(problem.x0, U)
+    ref, w = problem.reference, problem.weights
+    obs = problem.obstacles
+    cos_h, sin_h = np.cos(obs.headings), np.sin(obs.headings)
+    d_right, d_left = problem.road
+    has_road = bool(np.isfinite(d_right) or np.isfinite(d_left))
+    half_length, half_width = problem.ego_half_size
+    lx, lxx, lu, luu = np.zeros(4), np.zeros((4, 4)), np.zeros(2), np.zeros((2, 2))
+    c_road, g_road, g = np.empty(4), np.empty((4, 4)), np.empty(4)
+    worst = {"control": 0.0, "road": 0.0, "obstacle": 0.0}
+    objective = 0.0
+    s_guess = np.nan
+    for k in range(N + 1):
+        x = X[k]
+        s_guess, d, th_r, dth_px, dth_py = project(ref.s0, ref.h, ref.coef, x[0], x[1], s_guess)
+        scale = w[W_TERMINAL] if k == N else 1.0
+        objective += tracking_cost(x, d, th_r, dth_px, dth_py, w, scale, lx, lxx, False)
+        if k < N:
+            objective += control_cost(U[k], problem.u_prev, w, k == 0, lu, luu, False)
+            for i in range(2):
+                for upper in (True, False):
+                    c, _ = control_bound(U[k], i, problem.u_min, problem.u_max, upper)
+                    worst["control"] = max(worst["control"], float(c))
+        if k == 0:
+            continue  # the start state is given
+        if has_road:
+            road_constraints(x, d, th_r, dth_px, dth_py, d_right, d_left, half_length, half_width, c_road, g_road)
+            worst["road"] = max(worst["road"], float(c_road.max()))
+        for j in range(obs.count):
+            for offset in problem.circle_offsets:
+                c = ellipse_constraint(x, offset, obs.centers[k, j, 0], obs.centers[k, j, 1], cos_h[k, j],
+                                       sin_h[k, j], obs.half_axes[k, j, 0], obs.half_axes[k, j, 1], g)
+                worst["obstacle"] = max(worst["obstacle"], float(c))
+    return PlanEvaluation(float(objective), max(worst.values()), worst, X)
+
+
+# ---------------------------------------------------------------------------------------------
+# One cell
+
+
+def _cilqr_sample(solver: CILQRSolver, problem: Problem, U0: np.ndarray | None):
+    """Solve once; ``(result, sample dict)`` with the wall time measured around the call."""
+    t0 = time.perf_counter()
+    result = solver.solve(problem, U0)
+    elapsed = time.perf_counter() - t0
+    ev = evaluate_plan(problem, result.controls)
+    return result, {"time_ms": 1e3 * elapsed, "iterations": result.iterations, "status": result.status.value,
+                    "objective": ev.objective, "max_violation": ev.max_violation, "violations": ev.violations,
+                    "solver_objective": result.objective, "solver_max_violation": result.max_violation}
+
+
+def _ipopt_sample(baseline, problem: Problem, guess):
+    """Solve once with IPOPT; ``(result, sample dict)``, evaluated on the rollout of its controls."""
+    result = baseline.solve(problem, guess)
+    ev = evaluate_plan(problem, result.controls)
+    return result, {"time_ms": 1e3 * result.solve_time_s, "iterations": result.iterations,
+                    "status": result.status, "success": result.success, "objective": ev.objective,
+                    "max_violation": ev.max_violation, "violations": ev.violations,
+                    "ipopt_objective": result.objective,
+                    "dynamics_defect": float(np.max(np.abs(ev.states - result.states)))}
+
+
+def _ipopt_options(tol: float, max_iter: int, warm_duals: bool) -> tuple[dict, dict]:
+    """CasADi options of the cold and the warm IPOPT solvers."""
+    cold = {"ipopt.tol": tol, "ipopt.max_iter": max_iter}
+    warm = dict(cold)
+    if warm_duals:
+        warm.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-6,
+                     "ipopt.warm_start_mult_bound_push": 1e-6, "ipopt.mu_init": 1e-4})
+    return cold, warm
+
+
+def run_cell(scenario: Scenario, config: PlannerConfig, solver: CILQRSolver, steps: int, *,
+             ipopt: bool = True, ipopt_tol: float = 1e-6, ipopt_max_iter: int = 500,
+             ipopt_warm_duals: bool = False) -> dict:
+    """One receding-horizon run of ``steps`` steps: per-step samples of both solvers, cold and warm.
+
+    Returns a dict with ``horizon``, ``obstacles``, ``ipopt_build_s`` and ``samples``: a list, one entry
+    per step, with keys ``step``, ``state`` and, per solver and mode, e.g. ``cilqr_cold`` (sample dicts;
+    ``cilqr_warm`` / ``ipopt_warm`` are missing at step 0).
+    """
+    x, t, u_prev = scenario.ego.copy(), 0.0, np.zeros(2)
+    problem = build_problem(scenario, config, x, t, u_prev)
+    solver.solve(problem)  # untimed warm-up: workspace of this horizon, caches
+    cold_ipopt = warm_ipopt = None
+    build_s = None
+    if ipopt:
+        cold_opts, warm_opts = _ipopt_options(ipopt_tol, ipopt_max_iter, ipopt_warm_duals)
+        cold_ipopt = ipopt_baseline.IpoptBaseline(problem, cold_opts)
+        warm_ipopt = ipopt_baseline.IpoptBaseline(problem, warm_opts) if ipopt_warm_duals else cold_ipopt
+        build_s = cold_ipopt.build_time_s + (warm_ipopt.build_time_s if ipopt_warm_duals else 0.0)
+        cold_ipopt.solve(problem)  # untimed warm-up
+    samples = []
+    prev_cilqr = prev_ipopt = None
+    for step in range(steps + 1):
+        if step > 0:
+            problem = build_problem(scenario, config, x, t, u_prev)
+        entry: dict = {"step": step, "state": x.tolist()}
+        cold, entry["cilqr_cold"] = _cilqr_sample(solver, problem, None)
+        if step == 0:
+            warm = cold
+        else:
+            warm, entry["cilqr_warm"] = _cilqr_sample(solver, problem, shift_controls(prev_cilqr.controls))
+        if ipopt:
+            icold, entry["ipopt_cold"] = _ipopt_sample(cold_ipopt, problem, None)
+            if step == 0:
+                iwarm = icold
+            else:
+                guess = warm_ipopt.shifted_guess(prev_ipopt, problem.model, with_multipliers=ipopt_warm_duals)
+                iwarm, entry["ipopt_warm"] = _ipopt_sample(warm_ipopt, problem, guess)
+            prev_ipopt = iwarm
+        samples.append(entry)
+        prev_cilqr = warm
+        u_prev = warm.controls[0].copy()
+        x = problem.model.step(x, u_prev)
+        t += config.dt
+    return {"horizon": config.horizon, "obstacles": int(scenario.obstacle_xy.shape[0]),
+            "ipopt_build_s": build_s, "samples": samples}
+
+
+# ---------------------------------------------------------------------------------------------
+# Summaries
+
+
+def time_stats(times_ms: list[float]) -> dict:
+    """Median, 95th percentile, mean, min and max of solve times [ms]."""
+    a = np.asarray(times_ms, dtype=float)
+    return {"median_ms": float(np.median(a)), "p95_ms": float(np.percentile(a, 95)), "mean_ms": float(a.mean()),
+            "min_ms": float(a.min()), "max_ms": float(a.max())}
+
+
+def _solver_summary(samples: list[dict]) -> dict:
+    """Times, iterations, statuses, objectives and worst violations of one solver in one mode."""
+    out = time_stats([s["time_ms"] for s in samples])
+    out["samples"] = len(samples)
+    out["mean_iterations"] = float(np.mean([s["iterations"] for s in samples]))
+    out["status_counts"] = dict(Counter(s["status"] for s in samples))
+    out["mean_objective"] = float(np.mean([s["objective"] for s in samples]))
+    out["max_violation"] = max(s["max_violation"] for s in samples)
+    out["max_violation_by_kind"] = {kind: max(s["violations"][kind] for s in samples)
+                                    for kind in ("control", "road", "obstacle")}
+    out["violating_samples"] = sum(s["max_violation"] > 0.0 for s in samples)
+    if "dynamics_defect" in samples[0]:
+        out["max_dynamics_defect"] = max(s["dynamics_defect"] for s in samples)
+    return out
+
+
+def _comparison(cilqr: list[dict], ipopt: list[dict]) -> dict:
+    """Time ratio of the medians, and the per-problem cost ratios where IPOPT succeeded."""
+    ratios = [c["objective"] / i["objective"] for c, i in zip(cilqr, ipopt) if i["success"] and i["objective"] > 0]
+    t_ratio = float(np.median([i["time_ms"] for i in ipopt]) / np.median([c["time_ms"] for c in cilqr]))
+    out = {"time_ratio": t_ratio, "compared": len(ratios)}
+    if ratios:
+        out.update(cost_ratio_median=float(np.median(ratios)), cost_ratio_mean=float(np.mean(ratios)),
+                   cost_ratio_min=float(np.min(ratios)), cost_ratio_max=float(np.max(ratios)))
+    return out
+
+
+def summarise_cell(cell: dict) -> dict:
+    """Per mode (``cold``, ``warm``): the ``cilqr`` and ``ipopt`` summaries and their ``comparison``."""
+    for mode in MODES:
+        cilqr = [s[f"cilqr_{mode}"] for s in cell["samples"] if f"cilqr_{mode}" in s]
+        ipopt = [s[f"ipopt_{mode}"] for s in cell["samples"] if f"ipopt_{mode}" in s]
+        cell[mode] = {"cilqr": _solver_summary(cilqr)}
+        if ipopt:
+            cell[mode]["ipopt"] = _solver_summary(ipopt)
+            cell[mode]["comparison"] = _comparison(cilqr, ipopt)
+    return cell
+
+
+# ---------------------------------------------------------------------------------------------
+# Machine facts, table
+
+
+def machine_facts() -> dict:
+    """Platform, CPU and library versions of this run."""
+    import numba
+    import scipy
+
+    from . import __version__
+
+    cpu_model = None
+    try:
+        with open("/proc/cpuinfo") as fh:
+            cpu_model = next((line.split(":", 1)[1].strip() for line in fh if line.startswith("model name")), None)
+    except OSError:
+        pass
+    affinity = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
+    return {"platform": platform.platform(), "machine": platform.machine(), "processor": platform.processor(),
+            "cpu_model": cpu_model, "cpu_count": os.cpu_count(), "cpu_affinity": affinity,
+            "python": platform.python_version(), "numpy": np.__version__, "numba": numba.__version__,
+            "scipy": scipy.__version__, "casadi": ipopt_baseline.casadi_version(), "cilqr_agent": __version__}
+
+
+def _fmt(value, spec: str, width: int) -> str:
+    return f"{'-':>{width}}" if value is None else f"{value:{width}{spec}}"
+
+
+def format_table(results: dict) -> str:
+    """A fixed-width table: one row per horizon x obstacles x mode."""
+    head = (f"{'N':>4} {'obst':>4} {'mode':>4} | {'cilqr ms':>8} {'p95 ms':>7} {'iters':>5} | "
+            f"{'ipopt ms':>8} {'p95 ms':>7} {'iters':>5} {'ok':>5} | {'t ratio':>7} {'cost r':>6} {'max r':>6} | "
+            f"{'cilqr viol':>10} {'ipopt viol':>10}")
+    lines = [head, "-" * len(head)]
+    for cell in results["cells"]:
+        for mode in MODES:
+            c = cell[mode]["cilqr"]
+            i = cell[mode].get("ipopt")
+            cmp_ = cell[mode].get("comparison", {})
+            ok = None if i is None else f"{sum(n for s, n in i['status_counts'].items() if s in ipopt_baseline.SUCCESS_STATUSES)}/{i['samples']}"
+            lines.append(
+                f"{cell['horizon']:>4} {cell['obstacles']:>4} {mode:>4} | {c['median_ms']:8.3f} {c['p95_ms']:7.3f} "
+                f"{c['mean_iterations']:5.1f} | {_fmt(i and i['median_ms'], '.2f', 8)} {_fmt(i and i['p95_ms'], '.2f', 7)} "
+                f"{_fmt(i and i['mean_iterations'], '.1f', 5)} {ok or '-':>5} | {_fmt(cmp_.get('time_ratio'), '.1f', 7)} "
+                f"{_fmt(cmp_.get('cost_ratio_median'), '.4f', 6)} {_fmt(cmp_.get('cost_ratio_max'), '.3f', 6)} | "
+                f"{c['max_violation']:10.2e} {_fmt(i and i['max_violation'], '.2e', 10)}")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Entry points
+
+
+def run_bench(horizons=(25, 50, 100), obstacle_counts=(1, 5, 20), *, steps: int = 30, seed: int = 0,
+              config: PlannerConfig | None = None, dt: float | None = None, ipopt: bool = True,
+              ipopt_tol: float = 1e-6, ipopt_max_iter: int = 500, ipopt_warm_duals: bool = False,
+              ego_speed: float = EGO_SPEED, desired_speed: float | None = None, target_lane: int | None = None,
+              progress: Callable[[str], None] | None = None) -> dict:
+    """Run the benchmark grid; returns a JSON-able dict (see the module docstring).
+
+    Args:
+        horizons: planner horizons ``N``.
+        obstacle_counts: obstacle counts ``J``.
+        steps: receding-horizon steps per cell (cold samples: ``steps + 1``, warm: ``steps``).
+        seed: scenario seed.
+        config: planner config (defaults if None); ``horizon`` is replaced per cell, ``dt`` by ``dt``.
+        dt: planner step [s], overriding the config's.
+        ipopt: also solve with IPOPT (skipped with a note when casadi is missing).
+        ipopt_tol, ipopt_max_iter: IPOPT's ``tol`` and ``max_iter``.
+        ipopt_warm_duals: warm IPOPT also from the shifted multipliers (``warm_start_init_point``).
+        ego_speed: ego's start speed [m/s]; desired_speed: ``v_des`` [m/s] (the start speed if None).
+        target_lane: lane of the reference (the ego's lane if None).
+        progress: called with a line of text after each cell (e.g. ``print``).
+
+    Returns:
+        ``{"machine", "config", "scenario", "settings", "ipopt", "first_call_s", "cells", "wall_time_s"}``;
+        each cell has ``horizon``, ``obstacles``, ``ipopt_build_s``, ``samples`` and per mode a summary.
+    """
+    t_start = time.perf_counter()
+    base = config or PlannerConfig()
+    if dt is not None:
+        base = base.replace(dt=float(dt))
+    if steps < 1:
+        raise ValueError(f"steps={steps!r} must be at least 1 (warm samples need a previous step)")
+    ipopt_note = None
+    if ipopt and not ipopt_baseline.casadi_available():
+        ipopt, ipopt_note = False, "casadi is not installed: IPOPT skipped (pip install casadi)"
+    elif not ipopt:
+        ipopt_note = "IPOPT not requested"
+    scenarios = {J: make_scenario(J, seed, ego_speed=ego_speed, desired_speed=desired_speed,
+                                  target_lane=target_lane, ego_length=base.ego_length, ego_width=base.ego_width)
+                 for J in obstacle_counts}
+    solver = CILQRSolver(base.solver, base.barrier)
+    first_call_s = _first_call(solver, scenarios[obstacle_counts[0]], base.replace(horizon=horizons[0]))
+    cells = []
+    for N in horizons:
+        cfg = base.replace(horizon=int(N))
+        for J in obstacle_counts:
+            cell = summarise_cell(run_cell(scenarios[J], cfg, solver, steps, ipopt=ipopt, ipopt_tol=ipopt_tol,
+                                           ipopt_max_iter=ipopt_max_iter, ipopt_warm_duals=ipopt_warm_duals))
+            cells.append(cell)
+            if progress is not None:
+                progress(f"  done N={N} obstacles={J}: warm cilqr median {cell['warm']['cilqr']['median_ms']:.3f} ms "
+                         f"({time.perf_counter() - t_start:.1f} s elapsed)")
+    return {
+        "machine": machine_facts(),
+        "config": base.to_dict(),
+        "scenario": {"seed": seed, "steps": steps, "horizons": list(map(int, horizons)),
+                     "obstacle_counts": list(map(int, obstacle_counts)),
+                     "start": {str(J): s.to_dict() for J, s in scenarios.items()}},
+        "settings": {"timing": "wall clock around each solve call (time.perf_counter)",
+                     "cold": "zero controls (IPOPT: zero controls and their rollout as states)",
+                     "warm": "previous warm solution of the same solver shifted by one step, last step repeated; "
+                             "IPOPT solves the problems along the CILQR warm run's states",
+                     "cost": "objective without barrier terms, evaluated by bench.evaluate_plan on the rollout "
+                             "of each solver's controls; cost ratio = CILQR / IPOPT per problem, over problems "
+                             "where IPOPT reported success",
+                     "violation": "max(0, c) over control bounds, road corners and ellipses (scaled as in "
+                                  "cilqr_agent.constraints), on the rollout"},
+        "ipopt": {"enabled": ipopt, "note": ipopt_note, "tol": ipopt_tol, "max_iter": ipopt_max_iter,
+                  "warm_duals": ipopt_warm_duals},
+        "first_call_s": first_call_s,
+        "cells": cells,
+        "wall_time_s": time.perf_counter() - t_start,
+    }
+
+
+def _first_call(solver: CILQRSolver, scenario: Scenario, config: PlannerConfig) -> float:
+    """Time of one cold solve [s]; the first in the process includes numba compilation or cache load."""
+    problem = build_problem(scenario, config, scenario.ego, 0.0, np.zeros(2))
+    t0 = time.perf_counter()
+    solver.solve(problem)
+    return time.perf_counter() - t0
+
+
+def _int_list(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers like 25,50,100; got {text!r}") from None
+    if not values:
+        raise argparse.ArgumentTypeError(f"expected at least one integer; got {text!r}")
+    return values
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``bench`` sub-command's options."""
+    parser.add_argument("--horizons", type=_int_list, default=(25, 50, 100), help="horizons N (default 25,50,100)")
+    parser.add_argument("--obstacles", type=_int_list, default=(1, 5, 20), help="obstacle counts (default 1,5,20)")
+    parser.add_argument("--steps", type=int, default=30, help="receding-horizon steps per cell (default 30)")
+    parser.add_argument("--seed", type=int, default=0, help="scenario seed (default 0)")
+    parser.add_argument("--dt", type=float, default=None, help="planner step [s] (default: the config's, 0.2)")
+    parser.add_argument("--config", type=Path, default=None, help="planner config TOML file")
+    parser.add_argument("--no-ipopt", action="store_true", help="skip the IPOPT baseline")
+    parser.add_argument("--ipopt-tol", type=float, default=1e-6, help="IPOPT tol (default 1e-6)")
+    parser.add_argument("--ipopt-max-iter", type=int, default=500, help="IPOPT max_iter (default 500)")
+    parser.add_argument("--ipopt-warm-duals", action="store_true",
+                        help="warm IPOPT from the shifted multipliers too (warm_start_init_point)")
+    parser.add_argument("--ego-speed", type=float, default=EGO_SPEED, help="ego start speed [m/s] (default 25)")
+    parser.add_argument("--desired-speed", type=float, default=None, help="v_des [m/s] (default: ego speed)")
+    parser.add_argument("--target-lane", type=int, default=None, help="reference lane 0..3 (default: ego's, 1)")
+    parser.add_argument("--out", type=Path, default=Path("results/bench.json"), help="JSON output file")
+
+
+def run(args: argparse.Namespace) -> int:
+    """``cilqr-agent bench``: run the grid, print the table, write the JSON."""
+    config = PlannerConfig.from_toml(args.config) if args.config is not None else None
+    want_ipopt = not args.no_ipopt
+    if want_ipopt and not ipopt_baseline.casadi_available():
+        print("note: casadi is not installed; IPOPT baseline skipped (pip install casadi)")
+    results = run_bench(args.horizons, args.obstacles, steps=args.steps, seed=args.seed, config=config, dt=args.dt,
+                        ipopt=want_ipopt, ipopt_tol=args.ipopt_tol, ipopt_max_iter=args.ipopt_max_iter,
+                        ipopt_warm_duals=args.ipopt_warm_duals, ego_speed=args.ego_speed,
+                        desired_speed=args.desired_speed, target_lane=args.target_lane,
+                        progress=lambda line: print(line, file=sys.stderr, flush=True))
+    m = results["machine"]
+    print(f"cilqr-agent bench: {m['cpu_model'] or m['processor']} ({m['cpu_count']} CPUs), numpy {m['numpy']}, "
+          f"numba {m['numba']}, casadi {m['casadi']}")
+    cfg = results["config"]
+    print(f"dt {cfg['dt']} s, model {cfg['model']} ({cfg['substeps']} substeps), q1 {cfg['barrier']['q1']}, "
+          f"q2 {cfg['barrier']['q2']}, {args.steps} steps per cell, seed {args.seed}")
+    print(f"first CILQR solve in this process (JIT compile or cache load included): "
+          f"{1e3 * results['first_call_s']:.1f} ms")
+    print(format_table(results))
+    print("columns: medians over the run; 'ok' = IPOPT successes; 't ratio' = IPOPT/CILQR median time; "
+          "'cost r' / 'max r' = median / max of CILQR/IPOPT objective per problem; viol = max(0, c)")
+    print(f"wall time {results['wall_time_s']:.1f} s")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    with open(args.out, "w") as fh:
+        json.dump(results, fh, indent=1, default=_json_default)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
