@@ -9,9 +9,12 @@ from importlib.metadata import PackageNotFoundError, version as _version
 from .config import (BarrierConfig, BoundsConfig, CostWeights, PlannerConfig, SafetyConfig,
                      SolverOptions)
 from .dynamics import VehicleModel
+from .environment import make_env
+from .episode import EpisodeResult, run_episode
 from .errors import (CilqrError, ConfigError, EnvError, ObservationError, ProblemError,
                      SnapshotError)
 from .planner import Plan, Planner, plan_snapshot
+from .policy import CILQRPolicy
 from .problem import Obstacles, Problem
 from .reference import ReferenceCurve
 from .snapshot import Scene, parse_snapshot
@@ -23,6 +26,7 @@ except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0+unknown"
 
 __all__ = [
+    "CILQRPolicy", "EpisodeResult", "make_env", "run_episode",
     "BarrierConfig", "BoundsConfig", "CILQRSolver", "CilqrError", "ConfigError", "CostWeights",
     "EnvError", "IterationRecord", "ObservationError", "Obstacles", "Plan", "Planner", "PlannerConfig",
     "Problem", "Scene", "parse_snapshot", "plan_snapshot",

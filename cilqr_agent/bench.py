@@ -74,6 +74,7 @@ LEAD_SPEEDS = (15.0, 20.0)         # [m/s]
 MIN_AHEAD_IN_EGO_LANE = 45.0       # other obstacles in the ego's lane start at least this far ahead [m]
 MIN_GAP = 15.0                     # centre distance between two obstacles in one lane at the start [m]
 MODES = ("cold", "warm")
+KINDS = ("control", "road", "obstacle")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -221,12 +222,15 @@ class PlanEvaluation:
         objective: tracking and control terms without barrier terms (``SolveResult.objective``'s definition).
         max_violation: ``max(0, c)`` over every constraint (scaled as in :mod:`cilqr_agent.constraints`).
         violations: the same per kind: ``control``, ``road``, ``obstacle``.
+        closest: the largest ``c`` per kind, signed: negative is the margin kept to the nearest
+            constraint (``-inf`` when there is none of that kind).
         states: ``(N+1, 4)`` the rollout.
     """
 
     objective: float
     max_violation: float
     violations: dict[str, float]
+    closest: dict[str, float]
     states: np.ndarray
 
 
@@ -247,7 +251,7 @@ def evaluate_plan(problem: Problem, U: np.ndarray) -> PlanEvaluation:
     half_length, half_width = problem.ego_half_size
     lx, lxx, lu, luu = np.zeros(4), np.zeros((4, 4)), np.zeros(2), np.zeros((2, 2))
     c_road, g_road, g = np.empty(4), np.empty((4, 4)), np.empty(4)
-    worst = {"control": 0.0, "road": 0.0, "obstacle": 0.0}
+    worst = {"control": -np.inf, "road": -np.inf, "obstacle": -np.inf}
     objective = 0.0
     s_guess = np.nan
     for k in range(N + 1):
@@ -271,11 +275,57 @@ def evaluate_plan(problem: Problem, U: np.ndarray) -> PlanEvaluation:
                 c = ellipse_constraint(x, offset, obs.centers[k, j, 0], obs.centers[k, j, 1], cos_h[k, j],
                                        sin_h[k, j], obs.half_axes[k, j, 0], obs.half_axes[k, j, 1], g)
                 worst["obstacle"] = max(worst["obstacle"], float(c))
-    return PlanEvaluation(float(objective), max(worst.values()), worst, X)
+    violations = {kind: max(0.0, c) for kind, c in worst.items()}
+    return PlanEvaluation(float(objective), max(violations.values()), violations, worst, X)
 
 
 # ---------------------------------------------------------------------------------------------
 # One cell
+
+
+@dataclass(frozen=True)
+class IpoptSettings:
+    """How the IPOPT baseline runs.
+
+    Attributes:
+        enabled: solve with IPOPT at all.
+        tol: IPOPT's ``tol``; max_iter: its ``max_iter``.
+        warm_duals: warm solves also start from the shifted multipliers, with IPOPT's
+            ``warm_start_init_point`` (and small bound pushes, ``mu_init = 1e-4``); primal only if False.
+        polish: also run IPOPT started at each CILQR plan (untimed comparison): the local optimum of
+            CILQR's own basin, which separates the barrier's margin from a different local optimum.
+        options: extra CasADi ``nlpsol`` options for every IPOPT solve, e.g. ``(("ipopt.mu_strategy", "adaptive"),)``.
+    """
+
+    enabled: bool = True
+    tol: float = 1e-6
+    max_iter: int = 500
+    warm_duals: bool = True
+    polish: bool = True
+    options: tuple[tuple[str, object], ...] = ()
+
+    def cold_options(self) -> dict:
+        return {"ipopt.tol": self.tol, "ipopt.max_iter": self.max_iter, **dict(self.options)}
+
+    def warm_options(self) -> dict:
+        opts = self.cold_options()
+        if self.warm_duals:
+            opts.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-6,
+                         "ipopt.warm_start_mult_bound_push": 1e-6, "ipopt.mu_init": 1e-4})
+        return opts
+
+    def to_dict(self) -> dict:
+        return {"enabled": self.enabled, "tol": self.tol, "max_iter": self.max_iter, "warm_duals": self.warm_duals,
+                "polish": self.polish, "options": dict(self.options),
+                "cold_options": self.cold_options(), "warm_options": self.warm_options()}
+
+
+def _evaluation_dict(problem: Problem, U: np.ndarray) -> tuple[dict, np.ndarray]:
+    """The JSON-able part of :func:`evaluate_plan` (``closest``: None where a kind is absent), and the rollout."""
+    ev = evaluate_plan(problem, U)
+    closest = {kind: (float(c) if np.isfinite(c) else None) for kind, c in ev.closest.items()}
+    return {"objective": ev.objective, "max_violation": ev.max_violation, "violations": ev.violations,
+            "closest": closest}, ev.states
 
 
 def _cilqr_sample(solver: CILQRSolver, problem: Problem, U0: np.ndarray | None):
@@ -283,52 +333,40 @@ def _cilqr_sample(solver: CILQRSolver, problem: Problem, U0: np.ndarray | None):
     t0 = time.perf_counter()
     result = solver.solve(problem, U0)
     elapsed = time.perf_counter() - t0
-    ev = evaluate_plan(problem, result.controls)
-    return result, {"time_ms": 1e3 * elapsed, "iterations": result.iterations, "status": result.status.value,
-                    "objective": ev.objective, "max_violation": ev.max_violation, "violations": ev.violations,
-                    "solver_objective": result.objective, "solver_max_violation": result.max_violation}
+    sample, _ = _evaluation_dict(problem, result.controls)
+    sample.update(time_ms=1e3 * elapsed, iterations=result.iterations, status=result.status.value,
+                  solver_objective=result.objective, solver_max_violation=result.max_violation)
+    return result, sample
 
 
 def _ipopt_sample(baseline, problem: Problem, guess):
     """Solve once with IPOPT; ``(result, sample dict)``, evaluated on the rollout of its controls."""
     result = baseline.solve(problem, guess)
-    ev = evaluate_plan(problem, result.controls)
-    return result, {"time_ms": 1e3 * result.solve_time_s, "iterations": result.iterations,
-                    "status": result.status, "success": result.success, "objective": ev.objective,
-                    "max_violation": ev.max_violation, "violations": ev.violations,
-                    "ipopt_objective": result.objective,
-                    "dynamics_defect": float(np.max(np.abs(ev.states - result.states)))}
+    sample, X = _evaluation_dict(problem, result.controls)
+    sample.update(time_ms=1e3 * result.solve_time_s, iterations=result.iterations, status=result.status,
+                  success=result.success, ipopt_objective=result.objective,
+                  dynamics_defect=float(np.max(np.abs(X - result.states))))
+    return result, sample
 
 
-def _ipopt_options(tol: float, max_iter: int, warm_duals: bool) -> tuple[dict, dict]:
-    """CasADi options of the cold and the warm IPOPT solvers."""
-    cold = {"ipopt.tol": tol, "ipopt.max_iter": max_iter}
-    warm = dict(cold)
-    if warm_duals:
-        warm.update({"ipopt.warm_start_init_point": "yes", "ipopt.warm_start_bound_push": 1e-6,
-                     "ipopt.warm_start_mult_bound_push": 1e-6, "ipopt.mu_init": 1e-4})
-    return cold, warm
-
-
-def run_cell(scenario: Scenario, config: PlannerConfig, solver: CILQRSolver, steps: int, *,
-             ipopt: bool = True, ipopt_tol: float = 1e-6, ipopt_max_iter: int = 500,
-             ipopt_warm_duals: bool = False) -> dict:
+def run_cell(scenario: Scenario, config: PlannerConfig, solver: CILQRSolver, steps: int,
+             ipopt: IpoptSettings | None = None) -> dict:
     """One receding-horizon run of ``steps`` steps: per-step samples of both solvers, cold and warm.
 
     Returns a dict with ``horizon``, ``obstacles``, ``ipopt_build_s`` and ``samples``: a list, one entry
-    per step, with keys ``step``, ``state`` and, per solver and mode, e.g. ``cilqr_cold`` (sample dicts;
-    ``cilqr_warm`` / ``ipopt_warm`` are missing at step 0).
+    per step, with keys ``step``, ``state`` and sample dicts ``cilqr_cold``, ``cilqr_warm``,
+    ``ipopt_cold``, ``ipopt_warm``, ``polish_cold``, ``polish_warm`` (IPOPT started at the CILQR plan of
+    that mode); the warm ones are missing at step 0, the IPOPT ones when IPOPT is off.
     """
+    ipopt = ipopt or IpoptSettings(enabled=False)
     x, t, u_prev = scenario.ego.copy(), 0.0, np.zeros(2)
     problem = build_problem(scenario, config, x, t, u_prev)
     solver.solve(problem)  # untimed warm-up: workspace of this horizon, caches
-    cold_ipopt = warm_ipopt = None
     build_s = None
-    if ipopt:
-        cold_opts, warm_opts = _ipopt_options(ipopt_tol, ipopt_max_iter, ipopt_warm_duals)
-        cold_ipopt = ipopt_baseline.IpoptBaseline(problem, cold_opts)
-        warm_ipopt = ipopt_baseline.IpoptBaseline(problem, warm_opts) if ipopt_warm_duals else cold_ipopt
-        build_s = cold_ipopt.build_time_s + (warm_ipopt.build_time_s if ipopt_warm_duals else 0.0)
+    if ipopt.enabled:
+        cold_ipopt = ipopt_baseline.IpoptBaseline(problem, ipopt.cold_options())
+        warm_ipopt = ipopt_baseline.IpoptBaseline(problem, ipopt.warm_options()) if ipopt.warm_duals else cold_ipopt
+        build_s = cold_ipopt.build_time_s + (warm_ipopt.build_time_s if ipopt.warm_duals else 0.0)
         cold_ipopt.solve(problem)  # untimed warm-up
     samples = []
     prev_cilqr = prev_ipopt = None
@@ -336,22 +374,24 @@ def run_cell(scenario: Scenario, config: PlannerConfig, solver: CILQRSolver, ste
         if step > 0:
             problem = build_problem(scenario, config, x, t, u_prev)
         entry: dict = {"step": step, "state": x.tolist()}
-        cold, entry["cilqr_cold"] = _cilqr_sample(solver, problem, None)
-        if step == 0:
-            warm = cold
-        else:
-            warm, entry["cilqr_warm"] = _cilqr_sample(solver, problem, shift_controls(prev_cilqr.controls))
-        if ipopt:
+        plans = {}
+        plans["cold"], entry["cilqr_cold"] = _cilqr_sample(solver, problem, None)
+        if step > 0:
+            plans["warm"], entry["cilqr_warm"] = _cilqr_sample(solver, problem, shift_controls(prev_cilqr.controls))
+        if ipopt.enabled:
             icold, entry["ipopt_cold"] = _ipopt_sample(cold_ipopt, problem, None)
-            if step == 0:
-                iwarm = icold
-            else:
-                guess = warm_ipopt.shifted_guess(prev_ipopt, problem.model, with_multipliers=ipopt_warm_duals)
+            iwarm = icold
+            if step > 0:
+                guess = warm_ipopt.shifted_guess(prev_ipopt, problem.model, with_multipliers=ipopt.warm_duals)
                 iwarm, entry["ipopt_warm"] = _ipopt_sample(warm_ipopt, problem, guess)
             prev_ipopt = iwarm
+            if ipopt.polish:
+                for mode, plan in plans.items():
+                    guess = ipopt_baseline.IpoptGuess(plan.controls, plan.states)
+                    entry[f"polish_{mode}"] = _ipopt_sample(cold_ipopt, problem, guess)[1]
         samples.append(entry)
-        prev_cilqr = warm
-        u_prev = warm.controls[0].copy()
+        prev_cilqr = plans.get("warm", plans["cold"])
+        u_prev = prev_cilqr.controls[0].copy()
         x = problem.model.step(x, u_prev)
         t += config.dt
     return {"horizon": config.horizon, "obstacles": int(scenario.obstacle_xy.shape[0]),
@@ -369,6 +409,11 @@ def time_stats(times_ms: list[float]) -> dict:
             "min_ms": float(a.min()), "max_ms": float(a.max())}
 
 
+def _closest(samples: list[dict], kind: str) -> float | None:
+    values = [s["closest"][kind] for s in samples if s["closest"][kind] is not None]
+    return max(values) if values else None
+
+
 def _solver_summary(samples: list[dict]) -> dict:
     """Times, iterations, statuses, objectives and worst violations of one solver in one mode."""
     out = time_stats([s["time_ms"] for s in samples])
@@ -377,39 +422,48 @@ def _solver_summary(samples: list[dict]) -> dict:
     out["status_counts"] = dict(Counter(s["status"] for s in samples))
     out["mean_objective"] = float(np.mean([s["objective"] for s in samples]))
     out["max_violation"] = max(s["max_violation"] for s in samples)
-    out["max_violation_by_kind"] = {kind: max(s["violations"][kind] for s in samples)
-                                    for kind in ("control", "road", "obstacle")}
+    out["max_violation_by_kind"] = {kind: max(s["violations"][kind] for s in samples) for kind in KINDS}
+    out["closest_by_kind"] = {kind: _closest(samples, kind) for kind in KINDS}
     out["violating_samples"] = sum(s["max_violation"] > 0.0 for s in samples)
-    if "dynamics_defect" in samples[0]:
+    if "success" in samples[0]:  # IPOPT: also the margins of its successful solves alone
+        out["successes"] = sum(s["success"] for s in samples)
+        ok = [s for s in samples if s["success"]]
+        out["closest_by_kind_successful"] = {kind: _closest(ok, kind) for kind in KINDS}
         out["max_dynamics_defect"] = max(s["dynamics_defect"] for s in samples)
     return out
 
 
-def _comparison(cilqr: list[dict], ipopt: list[dict]) -> dict:
-    """Time ratio of the medians, and the per-problem cost ratios where IPOPT succeeded."""
-    ratios = [c["objective"] / i["objective"] for c, i in zip(cilqr, ipopt) if i["success"] and i["objective"] > 0]
-    t_ratio = float(np.median([i["time_ms"] for i in ipopt]) / np.median([c["time_ms"] for c in cilqr]))
-    out = {"time_ratio": t_ratio, "compared": len(ratios)}
-    if ratios:
-        out.update(cost_ratio_median=float(np.median(ratios)), cost_ratio_mean=float(np.mean(ratios)),
-                   cost_ratio_min=float(np.min(ratios)), cost_ratio_max=float(np.max(ratios)))
+def _ratios(cilqr: list[dict], other: list[dict], prefix: str) -> dict:
+    """CILQR / other objective per problem, over the problems where the other (IPOPT) succeeded."""
+    r = [c["objective"] / o["objective"] for c, o in zip(cilqr, other) if o["success"] and o["objective"] > 0]
+    out = {f"{prefix}compared": len(r)}
+    if r:
+        out.update({f"{prefix}cost_ratio_median": float(np.median(r)), f"{prefix}cost_ratio_mean": float(np.mean(r)),
+                    f"{prefix}cost_ratio_min": float(np.min(r)), f"{prefix}cost_ratio_max": float(np.max(r))})
     return out
 
 
 def summarise_cell(cell: dict) -> dict:
-    """Per mode (``cold``, ``warm``): the ``cilqr`` and ``ipopt`` summaries and their ``comparison``."""
+    """Adds per mode (``cold``, ``warm``) the summaries ``cilqr``, ``ipopt``, ``polish`` and ``comparison``.
+
+    ``comparison``: ``time_ratio`` = IPOPT median time / CILQR median time; ``cost_ratio_*`` = CILQR /
+    IPOPT objective per problem; ``local_cost_ratio_*`` = CILQR / (IPOPT started at the CILQR plan).
+    """
     for mode in MODES:
-        cilqr = [s[f"cilqr_{mode}"] for s in cell["samples"] if f"cilqr_{mode}" in s]
-        ipopt = [s[f"ipopt_{mode}"] for s in cell["samples"] if f"ipopt_{mode}" in s]
-        cell[mode] = {"cilqr": _solver_summary(cilqr)}
-        if ipopt:
-            cell[mode]["ipopt"] = _solver_summary(ipopt)
-            cell[mode]["comparison"] = _comparison(cilqr, ipopt)
+        picked = {solver: [s[f"{solver}_{mode}"] for s in cell["samples"] if f"{solver}_{mode}" in s]
+                  for solver in ("cilqr", "ipopt", "polish")}
+        cell[mode] = {solver: _solver_summary(samples) for solver, samples in picked.items() if samples}
+        if picked["ipopt"]:
+            cmp_ = {"time_ratio": cell[mode]["ipopt"]["median_ms"] / cell[mode]["cilqr"]["median_ms"]}
+            cmp_.update(_ratios(picked["cilqr"], picked["ipopt"], ""))
+            if picked["polish"]:
+                cmp_.update(_ratios(picked["cilqr"], picked["polish"], "local_"))
+            cell[mode]["comparison"] = cmp_
     return cell
 
 
 # ---------------------------------------------------------------------------------------------
-# Machine facts, table
+# Machine facts, tables
 
 
 def machine_facts() -> dict:
@@ -436,24 +490,47 @@ def _fmt(value, spec: str, width: int) -> str:
     return f"{'-':>{width}}" if value is None else f"{value:{width}{spec}}"
 
 
-def format_table(results: dict) -> str:
-    """A fixed-width table: one row per horizon x obstacles x mode."""
-    head = (f"{'N':>4} {'obst':>4} {'mode':>4} | {'cilqr ms':>8} {'p95 ms':>7} {'iters':>5} | "
-            f"{'ipopt ms':>8} {'p95 ms':>7} {'iters':>5} {'ok':>5} | {'t ratio':>7} {'cost r':>6} {'max r':>6} | "
-            f"{'cilqr viol':>10} {'ipopt viol':>10}")
-    lines = [head, "-" * len(head)]
+def _rows(results: dict):
     for cell in results["cells"]:
         for mode in MODES:
-            c = cell[mode]["cilqr"]
-            i = cell[mode].get("ipopt")
-            cmp_ = cell[mode].get("comparison", {})
-            ok = None if i is None else f"{sum(n for s, n in i['status_counts'].items() if s in ipopt_baseline.SUCCESS_STATUSES)}/{i['samples']}"
-            lines.append(
-                f"{cell['horizon']:>4} {cell['obstacles']:>4} {mode:>4} | {c['median_ms']:8.3f} {c['p95_ms']:7.3f} "
-                f"{c['mean_iterations']:5.1f} | {_fmt(i and i['median_ms'], '.2f', 8)} {_fmt(i and i['p95_ms'], '.2f', 7)} "
-                f"{_fmt(i and i['mean_iterations'], '.1f', 5)} {ok or '-':>5} | {_fmt(cmp_.get('time_ratio'), '.1f', 7)} "
-                f"{_fmt(cmp_.get('cost_ratio_median'), '.4f', 6)} {_fmt(cmp_.get('cost_ratio_max'), '.3f', 6)} | "
-                f"{c['max_violation']:10.2e} {_fmt(i and i['max_violation'], '.2e', 10)}")
+            part = cell[mode]
+            yield cell, mode, part["cilqr"], part.get("ipopt"), part.get("polish"), part.get("comparison", {})
+
+
+def format_table(results: dict) -> str:
+    """The main table: one row per horizon x obstacles x mode (times, iterations, ratios, violations)."""
+    head = (f"{'N':>4} {'obst':>4} {'mode':>4} | {'cilqr ms':>8} {'p95 ms':>7} {'iters':>5} | "
+            f"{'ipopt ms':>8} {'p95 ms':>7} {'iters':>5} {'ok':>5} | {'t ratio':>7} {'cost r':>6} | "
+            f"{'cilqr viol':>10} {'ipopt viol':>10}")
+    lines = [head, "-" * len(head)]
+    for cell, mode, c, i, _, cmp_ in _rows(results):
+        ok = None if i is None else f"{i['successes']}/{i['samples']}"
+        lines.append(
+            f"{cell['horizon']:>4} {cell['obstacles']:>4} {mode:>4} | {c['median_ms']:8.3f} {c['p95_ms']:7.3f} "
+            f"{c['mean_iterations']:5.1f} | {_fmt(i and i['median_ms'], '.2f', 8)} {_fmt(i and i['p95_ms'], '.2f', 7)} "
+            f"{_fmt(i and i['mean_iterations'], '.1f', 5)} {ok or '-':>5} | {_fmt(cmp_.get('time_ratio'), '.1f', 7)} "
+            f"{_fmt(cmp_.get('cost_ratio_median'), '.4f', 6)} | "
+            f"{c['max_violation']:10.2e} {_fmt(i and i['max_violation'], '.2e', 10)}")
+    return "\n".join(lines)
+
+
+def format_diagnostics(results: dict) -> str:
+    """Where the costs differ: cost-ratio spread, IPOPT from CILQR's plan, and the margins kept."""
+    head = (f"{'N':>4} {'obst':>4} {'mode':>4} | {'cost r min':>10} {'max':>6} | {'local r':>7} {'max':>6} | "
+            f"{'cilqr obst c':>12} {'ipopt obst c':>12} {'cilqr road':>10} {'ipopt road':>10} | ipopt failures")
+    lines = [head, "-" * len(head)]
+    for cell, mode, c, i, _, cmp_ in _rows(results):
+        fails = "-" if i is None else ", ".join(f"{s} x{n}" for s, n in i["status_counts"].items()
+                                                 if s not in ipopt_baseline.SUCCESS_STATUSES) or "none"
+        ok_closest = {} if i is None else i["closest_by_kind_successful"]
+        lines.append(
+            f"{cell['horizon']:>4} {cell['obstacles']:>4} {mode:>4} | {_fmt(cmp_.get('cost_ratio_min'), '.4f', 10)} "
+            f"{_fmt(cmp_.get('cost_ratio_max'), '.3f', 6)} | {_fmt(cmp_.get('local_cost_ratio_median'), '.4f', 7)} "
+            f"{_fmt(cmp_.get('local_cost_ratio_max'), '.3f', 6)} | "
+            f"{_fmt(c['closest_by_kind']['obstacle'], '.4f', 12)} "
+            f"{_fmt(ok_closest.get('obstacle'), '.1e', 12)} "
+            f"{_fmt(c['closest_by_kind']['road'], '.3f', 10)} {_fmt(ok_closest.get('road'), '.3f', 10)} | "
+            f"{fails}")
     return "\n".join(lines)
 
 
@@ -463,8 +540,9 @@ def format_table(results: dict) -> str:
 
 def run_bench(horizons=(25, 50, 100), obstacle_counts=(1, 5, 20), *, steps: int = 30, seed: int = 0,
               config: PlannerConfig | None = None, dt: float | None = None, ipopt: bool = True,
-              ipopt_tol: float = 1e-6, ipopt_max_iter: int = 500, ipopt_warm_duals: bool = False,
-              ego_speed: float = EGO_SPEED, desired_speed: float | None = None, target_lane: int | None = None,
+              ipopt_tol: float = 1e-6, ipopt_max_iter: int = 500, ipopt_warm_duals: bool = True,
+              ipopt_polish: bool = True, ipopt_options: dict | None = None, ego_speed: float = EGO_SPEED,
+              desired_speed: float | None = None, target_lane: int | None = None,
               progress: Callable[[str], None] | None = None) -> dict:
     """Run the benchmark grid; returns a JSON-able dict (see the module docstring).
 
@@ -477,14 +555,17 @@ def run_bench(horizons=(25, 50, 100), obstacle_counts=(1, 5, 20), *, steps: int 
         dt: planner step [s], overriding the config's.
         ipopt: also solve with IPOPT (skipped with a note when casadi is missing).
         ipopt_tol, ipopt_max_iter: IPOPT's ``tol`` and ``max_iter``.
-        ipopt_warm_duals: warm IPOPT also from the shifted multipliers (``warm_start_init_point``).
+        ipopt_warm_duals: warm IPOPT from the shifted multipliers too (see :class:`IpoptSettings`).
+        ipopt_polish: also run IPOPT from each CILQR plan (untimed diagnostics).
+        ipopt_options: extra CasADi ``nlpsol`` options, e.g. ``{"ipopt.mu_strategy": "adaptive"}``.
         ego_speed: ego's start speed [m/s]; desired_speed: ``v_des`` [m/s] (the start speed if None).
         target_lane: lane of the reference (the ego's lane if None).
         progress: called with a line of text after each cell (e.g. ``print``).
 
     Returns:
         ``{"machine", "config", "scenario", "settings", "ipopt", "first_call_s", "cells", "wall_time_s"}``;
-        each cell has ``horizon``, ``obstacles``, ``ipopt_build_s``, ``samples`` and per mode a summary.
+        each cell has ``horizon``, ``obstacles``, ``ipopt_build_s``, ``samples`` and per mode
+        (``cold``, ``warm``) the summaries of :func:`summarise_cell`.
     """
     t_start = time.perf_counter()
     base = config or PlannerConfig()
@@ -492,47 +573,56 @@ def run_bench(horizons=(25, 50, 100), obstacle_counts=(1, 5, 20), *, steps: int 
         base = base.replace(dt=float(dt))
     if steps < 1:
         raise ValueError(f"steps={steps!r} must be at least 1 (warm samples need a previous step)")
-    ipopt_note = None
+    if not horizons or not obstacle_counts:
+        raise ValueError(f"need at least one horizon and one obstacle count; got {horizons!r}, {obstacle_counts!r}")
+    note = None
     if ipopt and not ipopt_baseline.casadi_available():
-        ipopt, ipopt_note = False, "casadi is not installed: IPOPT skipped (pip install casadi)"
+        ipopt, note = False, "casadi is not installed: IPOPT skipped (pip install casadi)"
     elif not ipopt:
-        ipopt_note = "IPOPT not requested"
+        note = "IPOPT not requested"
+    settings = IpoptSettings(enabled=ipopt, tol=ipopt_tol, max_iter=ipopt_max_iter, warm_duals=ipopt_warm_duals,
+                             polish=ipopt_polish, options=tuple(sorted((ipopt_options or {}).items())))
     scenarios = {J: make_scenario(J, seed, ego_speed=ego_speed, desired_speed=desired_speed,
                                   target_lane=target_lane, ego_length=base.ego_length, ego_width=base.ego_width)
                  for J in obstacle_counts}
     solver = CILQRSolver(base.solver, base.barrier)
-    first_call_s = _first_call(solver, scenarios[obstacle_counts[0]], base.replace(horizon=horizons[0]))
+    first_call_s = _first_call(solver, scenarios[obstacle_counts[0]], base.replace(horizon=int(horizons[0])))
     cells = []
     for N in horizons:
         cfg = base.replace(horizon=int(N))
         for J in obstacle_counts:
-            cell = summarise_cell(run_cell(scenarios[J], cfg, solver, steps, ipopt=ipopt, ipopt_tol=ipopt_tol,
-                                           ipopt_max_iter=ipopt_max_iter, ipopt_warm_duals=ipopt_warm_duals))
+            t_cell = time.perf_counter()
+            cell = summarise_cell(run_cell(scenarios[J], cfg, solver, steps, settings))
+            cell["wall_time_s"] = time.perf_counter() - t_cell
             cells.append(cell)
             if progress is not None:
-                progress(f"  done N={N} obstacles={J}: warm cilqr median {cell['warm']['cilqr']['median_ms']:.3f} ms "
+                progress(f"  done N={N} obstacles={J} in {cell['wall_time_s']:.1f} s "
                          f"({time.perf_counter() - t_start:.1f} s elapsed)")
     return {
         "machine": machine_facts(),
         "config": base.to_dict(),
-        "scenario": {"seed": seed, "steps": steps, "horizons": list(map(int, horizons)),
-                     "obstacle_counts": list(map(int, obstacle_counts)),
+        "scenario": {"seed": seed, "steps": steps, "horizons": [int(n) for n in horizons],
+                     "obstacle_counts": [int(j) for j in obstacle_counts],
                      "start": {str(J): s.to_dict() for J, s in scenarios.items()}},
-        "settings": {"timing": "wall clock around each solve call (time.perf_counter)",
-                     "cold": "zero controls (IPOPT: zero controls and their rollout as states)",
-                     "warm": "previous warm solution of the same solver shifted by one step, last step repeated; "
-                             "IPOPT solves the problems along the CILQR warm run's states",
-                     "cost": "objective without barrier terms, evaluated by bench.evaluate_plan on the rollout "
-                             "of each solver's controls; cost ratio = CILQR / IPOPT per problem, over problems "
-                             "where IPOPT reported success",
-                     "violation": "max(0, c) over control bounds, road corners and ellipses (scaled as in "
-                                  "cilqr_agent.constraints), on the rollout"},
-        "ipopt": {"enabled": ipopt, "note": ipopt_note, "tol": ipopt_tol, "max_iter": ipopt_max_iter,
-                  "warm_duals": ipopt_warm_duals},
+        "settings": SETTINGS_NOTES,
+        "ipopt": {**settings.to_dict(), "note": note},
         "first_call_s": first_call_s,
         "cells": cells,
         "wall_time_s": time.perf_counter() - t_start,
     }
+
+
+SETTINGS_NOTES = {
+    "timing": "wall clock around each solve call (time.perf_counter); IPOPT graphs built once per cell, untimed",
+    "cold": "zero controls (IPOPT: zero controls and their rollout as states)",
+    "warm": "the same solver's previous warm solution shifted by one step, last step repeated (IPOPT: primal "
+            "and, with warm_duals, multipliers); IPOPT solves the problems along the CILQR warm run's states",
+    "cost": "objective without barrier terms, by bench.evaluate_plan on the rollout of each solver's controls; "
+            "cost ratio = CILQR / IPOPT per problem, over the problems where IPOPT reported success",
+    "local cost ratio": "CILQR / IPOPT started at that CILQR plan (the optimum of CILQR's own basin)",
+    "violation": "max(0, c) over control bounds, road corners and ellipses (scaled as in "
+                 "cilqr_agent.constraints), on the rollout; closest = the largest signed c",
+}
 
 
 def _first_call(solver: CILQRSolver, scenario: Scenario, config: PlannerConfig) -> float:
@@ -553,6 +643,22 @@ def _int_list(text: str) -> tuple[int, ...]:
     return values
 
 
+def _option(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` -> ``("ipopt.KEY", value)``, the value as int or float when it reads as one."""
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE like mu_strategy=adaptive; got {text!r}")
+    key = key.strip()
+    if "." not in key:
+        key = f"ipopt.{key}"
+    for cast in (int, float):
+        try:
+            return key, cast(value)
+        except ValueError:
+            pass
+    return key, value.strip()
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``bench`` sub-command's options."""
     parser.add_argument("--horizons", type=_int_list, default=(25, 50, 100), help="horizons N (default 25,50,100)")
@@ -564,8 +670,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-ipopt", action="store_true", help="skip the IPOPT baseline")
     parser.add_argument("--ipopt-tol", type=float, default=1e-6, help="IPOPT tol (default 1e-6)")
     parser.add_argument("--ipopt-max-iter", type=int, default=500, help="IPOPT max_iter (default 500)")
-    parser.add_argument("--ipopt-warm-duals", action="store_true",
-                        help="warm IPOPT from the shifted multipliers too (warm_start_init_point)")
+    parser.add_argument("--ipopt-primal-warm", action="store_true",
+                        help="warm IPOPT from the shifted primal solution only (default: multipliers too)")
+    parser.add_argument("--no-polish", action="store_true",
+                        help="skip the untimed IPOPT runs started at each CILQR plan")
+    parser.add_argument("--ipopt-option", type=_option, action="append", default=[], metavar="KEY=VALUE",
+                        help="extra IPOPT option, repeatable (e.g. mu_strategy=adaptive)")
     parser.add_argument("--ego-speed", type=float, default=EGO_SPEED, help="ego start speed [m/s] (default 25)")
     parser.add_argument("--desired-speed", type=float, default=None, help="v_des [m/s] (default: ego speed)")
     parser.add_argument("--target-lane", type=int, default=None, help="reference lane 0..3 (default: ego's, 1)")
@@ -573,33 +683,50 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """``cilqr-agent bench``: run the grid, print the table, write the JSON."""
+    """``cilqr-agent bench``: run the grid, print the tables, write the JSON."""
     config = PlannerConfig.from_toml(args.config) if args.config is not None else None
     want_ipopt = not args.no_ipopt
     if want_ipopt and not ipopt_baseline.casadi_available():
         print("note: casadi is not installed; IPOPT baseline skipped (pip install casadi)")
     results = run_bench(args.horizons, args.obstacles, steps=args.steps, seed=args.seed, config=config, dt=args.dt,
                         ipopt=want_ipopt, ipopt_tol=args.ipopt_tol, ipopt_max_iter=args.ipopt_max_iter,
-                        ipopt_warm_duals=args.ipopt_warm_duals, ego_speed=args.ego_speed,
+                        ipopt_warm_duals=not args.ipopt_primal_warm, ipopt_polish=not args.no_polish,
+                        ipopt_options=dict(args.ipopt_option), ego_speed=args.ego_speed,
                         desired_speed=args.desired_speed, target_lane=args.target_lane,
                         progress=lambda line: print(line, file=sys.stderr, flush=True))
-    m = results["machine"]
-    print(f"cilqr-agent bench: {m['cpu_model'] or m['processor']} ({m['cpu_count']} CPUs), numpy {m['numpy']}, "
-          f"numba {m['numba']}, casadi {m['casadi']}")
-    cfg = results["config"]
-    print(f"dt {cfg['dt']} s, model {cfg['model']} ({cfg['substeps']} substeps), q1 {cfg['barrier']['q1']}, "
-          f"q2 {cfg['barrier']['q2']}, {args.steps} steps per cell, seed {args.seed}")
-    print(f"first CILQR solve in this process (JIT compile or cache load included): "
-          f"{1e3 * results['first_call_s']:.1f} ms")
-    print(format_table(results))
-    print("columns: medians over the run; 'ok' = IPOPT successes; 't ratio' = IPOPT/CILQR median time; "
-          "'cost r' / 'max r' = median / max of CILQR/IPOPT objective per problem; viol = max(0, c)")
-    print(f"wall time {results['wall_time_s']:.1f} s")
+    print(format_report(results))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     with open(args.out, "w") as fh:
         json.dump(results, fh, indent=1, default=_json_default)
     print(f"wrote {args.out}")
     return 0
+
+
+def format_report(results: dict) -> str:
+    """The printed report: header lines, the main table, the diagnostics table, the wall time."""
+    m, cfg, ip = results["machine"], results["config"], results["ipopt"]
+    sc = results["scenario"]
+    warm = "primal + multipliers" if ip["warm_duals"] else "primal only"
+    detail = f"tol {ip['tol']}, max_iter {ip['max_iter']}, warm start {warm}, extra options {ip['options'] or 'none'}"
+    lines = [
+        f"cilqr-agent bench: {m['cpu_model'] or m['processor']} ({m['cpu_count']} CPUs), numpy {m['numpy']}, "
+        f"numba {m['numba']}, casadi {m['casadi']}",
+        f"dt {cfg['dt']} s, model {cfg['model']} ({cfg['substeps']} substeps), barrier q1 {cfg['barrier']['q1']} "
+        f"q2 {cfg['barrier']['q2']}, {sc['steps']} steps per cell, seed {sc['seed']}",
+        f"IPOPT: {'on' if ip['enabled'] else 'off'} ({ip['note'] or detail})",
+        f"first CILQR solve in this process (JIT compile or cache load included): {1e3 * results['first_call_s']:.1f} ms",
+        "",
+        format_table(results),
+        "  medians over the run; ok = IPOPT successes; t ratio = IPOPT / CILQR median time; "
+        "cost r = median CILQR / IPOPT objective; viol = max over the run of max(0, c)",
+    ]
+    if ip["enabled"]:
+        lines += ["", format_diagnostics(results),
+                  "  cost r min/max over the run; local r = CILQR / IPOPT started at the CILQR plan (same basin); "
+                  "obst c, road = largest signed c over the run (IPOPT: successful solves only; negative: margin kept; "
+                  "ellipse c unitless, road m)"]
+    lines.append(f"wall time {results['wall_time_s']:.1f} s")
+    return "\n".join(lines)
 
 
 def _json_default(value):

@@ -63,7 +63,7 @@ class BarrierConfig:
     q2: float = 20.0                   # range: > 0
     growth: float = 10.0               # q1 *= growth while a converged plan still violates
     max_updates: int = 2               # how many times q1 may grow in one solve
-    violation_tolerance: float = 0.0   # largest scaled c accepted as feasible
+    violation_tolerance: float = 1e-3  # largest scaled c accepted as feasible (1e-3 of an ellipse's q)
 
 
 @dataclass(frozen=True)

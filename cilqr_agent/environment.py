@@ -51,13 +51,13 @@ AGENT_ACTION = {
     "clip": True,
     "dynamical": False,
 }
-AGENT_TIMING = {"simulation_frequency": 15, "policy_frequency": 5}  # [Hz]
+AGENT_POLICY_FREQUENCY = 5  # [Hz] the env keeps its own simulation frequency (15 Hz, or 5 Hz in *-fast)
 
 
 def agent_env_config(user: dict[str, Any] | None = None) -> dict[str, Any]:
     """Our settings with the user's on top: the ``observation`` and ``action`` tables are merged key by key."""
     config: dict[str, Any] = {"observation": dict(AGENT_OBSERVATION), "action": dict(AGENT_ACTION),
-                              **AGENT_TIMING}
+                              "policy_frequency": AGENT_POLICY_FREQUENCY}
     for key, value in (user or {}).items():
         if key in ("observation", "action") and isinstance(value, dict):
             if value.get("type", config[key]["type"]) != config[key]["type"]:
@@ -70,11 +70,15 @@ def agent_env_config(user: dict[str, Any] | None = None) -> dict[str, Any]:
 
 
 def validate_env_config(config: dict[str, Any], defaults: dict[str, Any], env_id: str) -> None:
-    """Raise :class:`EnvError` for unknown keys, a bad frequency pair, or settings the agent cannot read."""
+    """Raise :class:`EnvError` for unknown keys, a bad frequency pair, or settings the agent cannot read.
+
+    ``config`` is the merged config that goes on top of the env's ``defaults``.
+    """
     unknown = sorted(set(config) - set(defaults))
     if unknown:
         raise EnvError(f"unknown env config key(s) {unknown} for {env_id!r}; known keys: {sorted(defaults)}")
-    sim, pol = config.get("simulation_frequency"), config.get("policy_frequency")
+    sim = config.get("simulation_frequency", defaults.get("simulation_frequency"))
+    pol = config.get("policy_frequency", defaults.get("policy_frequency"))
     for name, value in (("simulation_frequency", sim), ("policy_frequency", pol)):
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
             raise EnvError(f"env config {name}={value!r} must be a positive number [Hz]")

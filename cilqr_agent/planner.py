@@ -57,6 +57,7 @@ class Plan:
             planning step's solve time (all candidates) [s]; lane: the target lane id.
         max_violation: ``max(0, c)`` over the plan's scaled constraints (0: all hold).
         candidates: every candidate's outcome.
+        feasible: the violation is within the barrier's ``violation_tolerance``.
     """
 
     t: np.ndarray
@@ -76,9 +77,8 @@ class Plan:
     model: str
     candidates: tuple[Candidate, ...] = ()
 
-    @property
-    def feasible(self) -> bool:
-        return self.max_violation <= 0.0
+    feasible: bool = True
+
 
     @property
     def states(self) -> np.ndarray:
@@ -225,7 +225,7 @@ def plan_from_result(r: SolveResult, lane: int, cfg: PlannerConfig, *, solve_tim
         t=cfg.dt * np.arange(X.shape[0]), xy=X[:, :2].copy(), heading=X[:, 3].copy(), speed=X[:, 2].copy(),
         acceleration=U[:, 0].copy(), steering=steering, yaw_rate=yaw_rate, controls=U.copy(), cost=r.cost,
         iterations=r.iterations, status=r.status, solve_time_s=solve_time_s, lane=lane,
-        max_violation=r.max_violation, model=cfg.model, candidates=candidates)
+        max_violation=r.max_violation, model=cfg.model, candidates=candidates, feasible=r.feasible)
 
 
 def _point_on_polyline(P: np.ndarray, s: float) -> np.ndarray:

@@ -114,7 +114,9 @@ def follow_lane(network, index: LaneIndex, position, heading: float, speed: floa
     """Lane-following prediction: advance along the lane (and its successors) at constant speed.
 
     The lateral offset from the lane centre drifts with the vehicle's current lateral speed for
-    ``lateral_time`` seconds (a lane change in progress goes on), then stays.
+    ``lateral_time`` seconds (a lane change in progress goes on), then stays. The predicted heading
+    is the lane's: a lane change shows as the ellipse's centre moving across, not as a long
+    speed-grown ellipse swung round into the neighbouring lanes.
     Returns centres ``(N+1, 2)`` [m] and headings ``(N+1,)`` [rad].
     """
     lane = network.get_lane(index)
@@ -138,7 +140,7 @@ def follow_lane(network, index: LaneIndex, position, heading: float, speed: floa
             current_index, current = nxt, network.get_lane(nxt)
         r_k = r + lateral_speed * min(t, lateral_time)
         centers[k] = current.position(s, r_k)
-        headings[k] = current.heading_at(s) + (relative if t < lateral_time else 0.0)
+        headings[k] = current.heading_at(s)
     return centers, headings
 
 

@@ -73,6 +73,7 @@ class SolveResult:
             ``violations`` splits it into ``control``, ``road`` and ``obstacle``.
         iterations: accepted iterations; status: why it stopped; history: per-iteration records.
         solve_time_s: wall-clock time of the solve [s].
+        tolerance: largest violation still called feasible.
     """
 
     states: np.ndarray
@@ -85,10 +86,12 @@ class SolveResult:
     status: Status
     history: tuple[IterationRecord, ...]
     solve_time_s: float
+    tolerance: float = 0.0
 
     @property
     def feasible(self) -> bool:
-        return bool(self.max_violation <= 0.0)
+        """Every constraint holds to within ``tolerance`` (the barrier's ``violation_tolerance``)."""
+        return bool(self.max_violation <= self.tolerance)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -463,14 +466,14 @@ class CILQRSolver:
                 np.array(problem.road, dtype=np.float64), np.array(problem.ego_half_size, dtype=np.float64),
                 obs.centers, ohead, obs.half_axes, problem.circle_offsets)
 
-    @staticmethod
-    def _result(X, U, cost, objective, viol, iterations, status, history, t_start) -> SolveResult:
+    def _result(self, X, U, cost, objective, viol, iterations, status, history, t_start) -> SolveResult:
         # A violation is how far a scaled constraint exceeds zero; 0 where every one holds.
         v = {name: max(0.0, float(viol[i])) for i, name in enumerate(("control", "road", "obstacle"))}
         return SolveResult(
             states=X.copy(), controls=U.copy(), cost=float(cost), objective=float(objective),
             max_violation=float(max(v.values())), violations=v, iterations=iterations, status=status,
-            history=tuple(history), solve_time_s=time.perf_counter() - t_start)
+            history=tuple(history), solve_time_s=time.perf_counter() - t_start,
+            tolerance=self.barrier.violation_tolerance)
 
 
 def solve(problem: Problem, U0: np.ndarray | None = None, options: SolverOptions | None = None,

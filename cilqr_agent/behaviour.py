@@ -1,0 +1,142 @@
+"""Closed-loop behaviour around the planner: lane choice with commitment, warm starts, fallbacks.
+
+Each step:
+
+1. solve one CILQR per candidate lane (the ego's lane and its neighbours), each warm-started from
+   that lane's previous solution shifted by one step (cold when there is none);
+2. keep the collision-free plans (every scaled constraint satisfied), then choose:
+   a lane change in progress is kept while its plan stays acceptable (commitment); a new lane
+   change needs its plan to beat staying by ``lane_change_cost`` (hysteresis) and may start only
+   ``lane_hold_time`` seconds after the last one ended;
+3. when no plan is acceptable, the fallback ladder: the previous plan shifted by one step if it is
+   still collision-free; else the least violating candidate if its violation stays below
+   ``SOFT_VIOLATION`` (the margins of the ellipses still keep the footprints apart: the planner's
+   best effort to get out of the way); else braking in lane (``fallback_deceleration``, with a
+   lane-keeping steering law).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import PlannerConfig
+from .planner import Candidate, Plan, Planner, plan_from_result
+from .snapshot import Scene
+
+PLANNED = "planned"
+FALLBACK_SHIFTED = "fallback_shifted"
+FALLBACK_BEST_EFFORT = "fallback_best_effort"
+FALLBACK_BRAKE = "fallback_brake"
+
+SOFT_VIOLATION = 0.2  # scaled: an ego circle at sqrt(0.8) = 89 % of an ellipse's size from its centre
+LANE_KEEPING_GAINS = (0.1, 0.8)  # steering per metre of offset [rad/m] and per radian of heading error
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What one behaviour step decided."""
+
+    plan: Plan
+    mode: str                    # PLANNED, FALLBACK_SHIFTED or FALLBACK_BRAKE
+    target_lane: int
+    lane_change: bool            # the plan leaves the ego's lane
+
+
+@dataclass
+class _State:
+    time: float = 0.0
+    target_lane: int | None = None         # lane of a lane change in progress
+    last_change_end: float = -np.inf       # when the last lane change ended [s]
+    warm: dict[int, np.ndarray] = field(default_factory=dict)  # lane id -> controls to warm-start
+    previous: Plan | None = None
+
+
+class DrivingBehaviour:
+    """Chooses the plan to drive at each step; keeps what a step needs from the one before."""
+
+    def __init__(self, config: PlannerConfig) -> None:
+        self.config = config
+        self.planner = Planner(config)
+        self._state = _State()
+
+    def reset(self) -> None:
+        self._state = _State()
+
+    def step(self, scene: Scene) -> Decision:
+        st = self._state
+        cfg = self.planner.scene_config(scene)
+        if st.target_lane is not None and st.target_lane == scene.ego_lane:
+            st.target_lane = None  # the lane change is done
+            st.last_change_end = st.time
+        lanes = self.planner.candidate_lanes(scene)
+        if st.time - st.last_change_end < cfg.behaviour.lane_hold_time:
+            lanes = [lane for lane in lanes if lane.id in (scene.ego_lane, st.target_lane)]
+        candidates = self.planner.solve_candidates(scene, lanes, st.warm)
+        st.warm = {c.lane: _shift(c.result.controls) for c in candidates if np.all(np.isfinite(c.result.controls))}
+        chosen = self._choose(candidates, scene)
+        if chosen is not None:
+            plan = self.planner.make_plan(chosen, candidates, scene)
+            mode = PLANNED
+        else:
+            plan, mode = self._fallback(scene, candidates, cfg)
+        if plan.lane != scene.ego_lane and mode == PLANNED:
+            st.target_lane = plan.lane
+        elif mode != PLANNED:
+            st.target_lane = None
+        st.previous = plan
+        st.time += cfg.dt
+        return Decision(plan=plan, mode=mode, target_lane=plan.lane, lane_change=plan.lane != scene.ego_lane)
+
+    def _choose(self, candidates: list[Candidate], scene: Scene) -> Candidate | None:
+        feasible = {c.lane: c for c in candidates if c.result.feasible}
+        if not feasible:
+            return None
+        target = self._state.target_lane
+        if target is not None and target in feasible:
+            return feasible[target]  # commitment: finish the lane change
+        return min(feasible.values(), key=lambda c: c.score)
+
+    def _fallback(self, scene: Scene, candidates: list[Candidate], cfg: PlannerConfig) -> tuple[Plan, str]:
+        previous = self._state.previous
+        if previous is not None and previous.controls.shape == (cfg.horizon, 2):
+            try:
+                lane = previous.lane if previous.lane in [l.id for l in scene.lanes] else scene.ego_lane
+                shifted = self.planner.evaluate(scene, lane, _shift(previous.controls))
+            except Exception:  # noqa: BLE001 - the ladder goes on to braking
+                shifted = None
+            if shifted is not None and shifted.result.feasible:
+                return plan_from_result(shifted.result, shifted.lane, cfg, solve_time_s=_time(candidates),
+                                        candidates=tuple(candidates)), FALLBACK_SHIFTED
+        finite = [c for c in candidates if np.all(np.isfinite(c.result.controls))]
+        if finite:
+            least = min(finite, key=lambda c: (c.result.max_violation, c.score))
+            if least.result.max_violation <= SOFT_VIOLATION:
+                return self.planner.make_plan(least, candidates, scene), FALLBACK_BEST_EFFORT
+        return self._brake_in_lane(scene, candidates, cfg), FALLBACK_BRAKE
+
+    def _brake_in_lane(self, scene: Scene, candidates: list[Candidate], cfg: PlannerConfig) -> Plan:
+        """Full braking while a proportional law steers back to the ego lane's centre."""
+        own = next((c for c in candidates if c.lane == scene.ego_lane), None)
+        if own is None:
+            own = self.planner.evaluate(scene, scene.ego_lane, np.zeros((cfg.horizon, 2)))
+        _, offset, lane_heading = own.problem.reference.project(scene.ego.state[:2])
+        heading_error = np.arctan2(np.sin(scene.ego.heading - lane_heading), np.cos(scene.ego.heading - lane_heading))
+        k_offset, k_heading = LANE_KEEPING_GAINS
+        lo, hi = cfg.bounds.steering
+        controls = np.zeros((cfg.horizon, 2))
+        controls[:, 0] = -cfg.behaviour.fallback_deceleration
+        controls[0, 1] = np.clip(-k_offset * offset - k_heading * heading_error, lo, hi)
+        braking = self.planner.evaluate(scene, own.lane, controls)
+        return plan_from_result(braking.result, own.lane, cfg, solve_time_s=_time(candidates),
+                                candidates=tuple(candidates))
+
+
+def _shift(U: np.ndarray) -> np.ndarray:
+    """Receding horizon: drop the first control, repeat the last."""
+    return np.concatenate([U[1:], U[-1:]], axis=0)
+
+
+def _time(candidates) -> float:
+    return sum(c.result.solve_time_s for c in candidates)

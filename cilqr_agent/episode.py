@@ -1,0 +1,185 @@
+"""One closed-loop episode: make the env, drive it with the CILQR policy, record a trace, summarise.
+
+    >>> from cilqr_agent import run_episode
+    >>> result = run_episode("highway-fast-v0", seed=0, env_config={"vehicles_count": 5, "duration": 5})
+    >>> sorted(result.summary)[:3]
+    ['crashed', 'distance_m', 'duration_s']
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import PlannerConfig, as_config
+from .environment import make_env
+from .policy import CILQRPolicy
+
+DEFAULT_MAX_DURATION = 40.0  # [s] for envs that never truncate by themselves (merge, two-way)
+
+
+@dataclass
+class Trace:
+    """Per-step records of an episode (time ``t`` after each ``env.step``; index 0 is the reset)."""
+
+    t: list[float] = field(default_factory=list)              # [s]
+    ego: list[np.ndarray] = field(default_factory=list)       # [x, y, speed, heading]
+    action: list[np.ndarray] = field(default_factory=list)    # the action sent, in [-1, 1]^2
+    controls: list[np.ndarray] = field(default_factory=list)  # [a, delta] the simulator applied
+    mode: list[str] = field(default_factory=list)
+    status: list[str] = field(default_factory=list)
+    lane: list[tuple] = field(default_factory=list)           # ego lane index after the step
+    step_time_s: list[float] = field(default_factory=list)    # policy call wall time [s]
+    solve_time_s: list[float] = field(default_factory=list)   # solver time of the step [s]
+    iterations: list[int] = field(default_factory=list)
+    others: list[np.ndarray] = field(default_factory=list)    # (V, 3) other vehicles [x, y, heading]
+    plans: list[Any] = field(default_factory=list)            # the Plan behind each action (or None)
+    on_road: list[bool] = field(default_factory=list)
+    reward: list[float] = field(default_factory=list)
+
+
+@dataclass
+class EpisodeResult:
+    env_id: str
+    seed: int
+    config: PlannerConfig
+    trace: Trace
+    summary: dict[str, Any]
+
+
+def run_episode(env_id: str = "highway-fast-v0", seed: int = 0, config: PlannerConfig | dict | str | None = None,
+                env_config: dict | None = None, *, video: str | Path | None = None, plot: str | Path | None = None,
+                max_duration: float | None = None, progress: bool = False) -> EpisodeResult:
+    """Drive one episode with the CILQR policy.
+
+    Args:
+        env_id: a highway-env id (or one registered by others).
+        seed: the env's reset seed (reproduces the traffic).
+        config: planner config (object, dict, TOML path or None).
+        env_config: highway-env config on top of the agent's settings (see :func:`make_env`).
+        video: write an MP4 of the episode to this path (gymnasium's ``RecordVideo``, needs moviepy).
+        plot: write a trajectory plot (PNG) to this path.
+        max_duration: stop after this much simulated time [s]; default: the env's ``duration`` when it
+            has one, else 40 s.
+        progress: print a line every simulated second.
+    """
+    cfg = as_config(config)
+    env = make_env(env_id, env_config, render_mode="rgb_array" if video else None)
+    if video:
+        env = _record_video(env, Path(video))
+    try:
+        return _drive(env, env_id, seed, cfg, max_duration, plot, progress)
+    finally:
+        env.close()
+
+
+def _drive(env, env_id, seed, cfg, max_duration, plot, progress) -> EpisodeResult:
+    policy = CILQRPolicy(env, cfg)
+    obs, _ = env.reset(seed=seed)
+    base = env.unwrapped
+    duration = max_duration or base.config.get("duration") or DEFAULT_MAX_DURATION
+    dt = 1.0 / base.config["policy_frequency"]
+    trace = Trace()
+    _record(trace, base, 0.0, None, None, policy)
+    wall0 = time.perf_counter()
+    terminated = truncated = False
+    t = 0.0
+    while not (terminated or truncated) and t < duration - 1e-9:
+        action = policy(obs)
+        obs, reward, terminated, truncated, info = env.step(action)
+        t += dt
+        _record(trace, base, t, action, reward, policy)
+        if progress and abs(t - round(t)) < dt / 2:
+            print(f"  t={t:5.1f}s  x={trace.ego[-1][0]:8.1f}  v={trace.ego[-1][2]:5.2f}  mode={policy.last_mode}")
+    wall = time.perf_counter() - wall0
+    summary = summarise(trace, policy, crashed=bool(base.vehicle.crashed), wall_time_s=wall)
+    summary.update(env_id=env_id, seed=seed, terminated=bool(terminated), truncated=bool(truncated))
+    result = EpisodeResult(env_id=env_id, seed=seed, config=policy.config, trace=trace, summary=summary)
+    if plot:
+        from .plots import plot_episode
+
+        plot_episode(result, base.road, Path(plot))
+    return result
+
+
+def _record(trace: Trace, base, t: float, action, reward, policy: CILQRPolicy) -> None:
+    ego = base.vehicle
+    trace.t.append(t)
+    trace.ego.append(np.array([ego.position[0], ego.position[1], ego.speed, ego.heading]))
+    trace.lane.append(tuple(ego.lane_index) if ego.lane_index is not None else None)
+    trace.on_road.append(bool(ego.on_road))
+    trace.others.append(np.array([[v.position[0], v.position[1], v.heading] for v in base.road.vehicles
+                                  if v is not ego]).reshape(-1, 3))
+    if action is None:
+        return
+    plan = policy.last_plan
+    trace.action.append(np.asarray(action, dtype=float))
+    trace.controls.append(policy.action_map.to_controls(action))
+    trace.mode.append(policy.last_mode)
+    trace.status.append(plan.status.value if plan is not None else "none")
+    trace.step_time_s.append(policy.diagnostics.step_times_s[-1])
+    trace.solve_time_s.append(plan.solve_time_s if plan is not None else 0.0)
+    trace.iterations.append(sum(c.result.iterations for c in plan.candidates) if plan is not None else 0)
+    trace.plans.append(plan)
+    trace.reward.append(float(reward))
+
+
+def summarise(trace: Trace, policy: CILQRPolicy, *, crashed: bool, wall_time_s: float) -> dict[str, Any]:
+    """The printed summary of an episode."""
+    ego = np.array(trace.ego)
+    path = float(np.sum(np.hypot(*np.diff(ego[:, :2], axis=0).T))) if len(ego) > 1 else 0.0
+    step_ms = 1e3 * np.array(trace.step_time_s) if trace.step_time_s else np.zeros(1)
+    solve_ms = 1e3 * np.array(trace.solve_time_s) if trace.solve_time_s else np.zeros(1)
+    diag = policy.diagnostics
+    return {
+        "crashed": crashed,
+        "steps": len(trace.action),
+        "duration_s": float(trace.t[-1]),
+        "distance_m": path,
+        "mean_speed": float(np.mean(ego[1:, 2])) if len(ego) > 1 else float(ego[0, 2]),
+        "off_road_steps": int(np.sum(~np.array(trace.on_road))),
+        "lane_changes": int(sum(1 for a, b in zip(trace.lane, trace.lane[1:])
+                                if a is not None and b is not None and a[:2] == b[:2] and a[2] != b[2])),
+        "planning_ms_p50": float(np.percentile(step_ms, 50)),
+        "planning_ms_p95": float(np.percentile(step_ms, 95)),
+        "solve_ms_p50": float(np.percentile(solve_ms, 50)),
+        "solve_ms_p95": float(np.percentile(solve_ms, 95)),
+        "fallbacks": int(diag.fallbacks),
+        "modes": dict(diag.modes),
+        "errors": list(diag.errors),
+        "wall_time_s": wall_time_s,
+    }
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """A few readable lines."""
+    lines = [
+        f"env {summary.get('env_id')}  seed {summary.get('seed')}  "
+        f"{'CRASHED' if summary['crashed'] else 'no collision'}  "
+        f"{summary['duration_s']:.1f} s simulated in {summary['wall_time_s']:.1f} s",
+        f"distance {summary['distance_m']:.1f} m  mean speed {summary['mean_speed']:.2f} m/s  "
+        f"lane changes {summary['lane_changes']}  off-road steps {summary['off_road_steps']}",
+        f"planning step p50 {summary['planning_ms_p50']:.2f} ms  p95 {summary['planning_ms_p95']:.2f} ms  "
+        f"(solver p50 {summary['solve_ms_p50']:.2f} ms  p95 {summary['solve_ms_p95']:.2f} ms)",
+        f"fallbacks {summary['fallbacks']}  modes {summary['modes']}",
+    ]
+    if summary.get("errors"):
+        lines.append(f"errors caught: {summary['errors'][:3]}")
+    return "\n".join(lines)
+
+
+def _record_video(env, path: Path):
+    from gymnasium.wrappers import RecordVideo
+
+    try:
+        import moviepy  # noqa: F401  (RecordVideo writes with moviepy)
+    except ImportError:
+        raise RuntimeError("--video needs moviepy: pip install 'cilqr-agent[video]'") from None
+    path.parent.mkdir(parents=True, exist_ok=True)
+    name = path.stem
+    return RecordVideo(env, video_folder=str(path.parent), name_prefix=name, episode_trigger=lambda e: True,
+                       disable_logger=True)
