@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .config import PlannerConfig
-from .planner import Candidate, Plan, Planner, plan_from_result
+from .planner import Candidate, Plan, Planner, WarmStart, plan_from_result
 from .snapshot import Scene
 
 PLANNED = "planned"
@@ -31,6 +31,7 @@ FALLBACK_BEST_EFFORT = "fallback_best_effort"
 FALLBACK_BRAKE = "fallback_brake"
 
 SOFT_VIOLATION = 0.2  # scaled: an ego circle at sqrt(0.8) = 89 % of an ellipse's size from its centre
+RELAX_MARGIN = 0.05  # scaled constraint margin above which the warm-started barrier may relax
 LANE_KEEPING_GAINS = (0.1, 0.8)  # steering per metre of offset [rad/m] and per radian of heading error
 
 
@@ -49,7 +50,7 @@ class _State:
     time: float = 0.0
     target_lane: int | None = None         # lane of a lane change in progress
     last_change_end: float = -np.inf       # when the last lane change ended [s]
-    warm: dict[int, np.ndarray] = field(default_factory=dict)  # lane id -> controls to warm-start
+    warm: dict[int, WarmStart] = field(default_factory=dict)  # lane id -> the next solve's start
     previous: Plan | None = None
 
 
@@ -74,7 +75,7 @@ class DrivingBehaviour:
         if st.time - st.last_change_end < cfg.behaviour.lane_hold_time:
             lanes = [lane for lane in lanes if lane.id in (scene.ego_lane, st.target_lane)]
         candidates = self.planner.solve_candidates(scene, lanes, st.warm)
-        st.warm = {c.lane: _shift(c.result.controls) for c in candidates if np.all(np.isfinite(c.result.controls))}
+        st.warm = {c.lane: self._warm_start(c, cfg) for c in candidates if np.all(np.isfinite(c.result.controls))}
         chosen = self._choose(candidates, scene)
         if chosen is not None:
             plan = self.planner.make_plan(chosen, candidates, scene)
@@ -88,6 +89,16 @@ class DrivingBehaviour:
         st.previous = plan
         st.time += cfg.dt
         return Decision(plan=plan, mode=mode, target_lane=plan.lane, lane_change=plan.lane != scene.ego_lane)
+
+    @staticmethod
+    def _warm_start(candidate: Candidate, cfg: PlannerConfig) -> WarmStart:
+        """The shifted controls and the final barrier scale; the scale relaxes one level once the
+        plan keeps a clear margin (``max c < -RELAX_MARGIN``), so it does not stay stiff for ever."""
+        r = candidate.result
+        q1 = r.q1
+        if r.max_constraint < -RELAX_MARGIN:
+            q1 = max(cfg.barrier.q1, q1 / cfg.barrier.growth)
+        return WarmStart(_shift(r.controls), q1)
 
     def _choose(self, candidates: list[Candidate], scene: Scene) -> Candidate | None:
         feasible = {c.lane: c for c in candidates if c.result.feasible}

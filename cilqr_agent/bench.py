@@ -12,14 +12,21 @@ One benchmark cell = one horizon ``N`` x one obstacle count, along one receding-
 ``steps`` planning steps:
 
 * step 0 builds the problem at the start; steps ``s >= 1`` apply the first control of the previous
-  *warm* CILQR plan through ``problem.model.step``, advance the obstacles by ``dt`` and rebuild the
-  problem at the new state (``u_prev`` = the applied control);
+  step's *chain* plan (below) through ``problem.model.step``, advance the obstacles by ``dt`` and
+  rebuild the problem at the new state (``u_prev`` = the applied control);
 * **cold**: every step's problem solved from zero controls (``U0 = None``): ``steps + 1`` samples;
-* **warm**: steps ``1..steps`` solved from the previous warm plan shifted by one step (the last control
-  repeated); step 0's cold plan seeds it: ``steps`` samples;
+* **warm**: steps ``1..steps`` solved from the previous chain plan shifted by one step (the last
+  control repeated): ``steps`` samples. The chain plan is step 0's cold plan, then each step's warm
+  plan, except that a warm plan that violates a constraint while that step's cold plan does not is
+  replaced by the cold plan (a planner's fallback to a cold start; counted as ``reseeds``), so that
+  one poor start does not poison the rest of the run;
 * **IPOPT** solves the *same* problems (along the CILQR run's states): cold from zero controls and
-  their rollout, warm from the previous warm IPOPT solution shifted by one step (primal only, unless
-  ``ipopt_warm_duals`` also shifts the multipliers and sets ``warm_start_init_point``).
+  their rollout, warm from its own previous chain solution shifted by one step (multipliers too with
+  ``warm_start_init_point``, unless ``ipopt_warm_duals=False``; the chain falls back to the cold
+  solution when the warm solve fails and the cold one succeeds);
+* **polish** (untimed diagnostics): IPOPT started at each feasible CILQR plan. It finds the constrained
+  optimum of CILQR's own basin, so ``CILQR / polish`` is the cost of the barrier's margin (and of
+  CILQR's stopping rule) alone, while ``CILQR / IPOPT`` also contains different local optima.
 
 One :class:`~cilqr_agent.solver.CILQRSolver` is reused throughout (it keeps its workspace), and each
 cell starts with one untimed solve of each solver. The very first CILQR solve of the run (numba
@@ -35,7 +42,7 @@ Example:
     >>> from cilqr_agent.bench import run_bench
     >>> results = run_bench(horizons=(10,), obstacle_counts=(1,), steps=2, ipopt=False)
     >>> sorted(results["cells"][0])
-    ['cold', 'horizon', 'ipopt_build_s', 'obstacles', 'samples', 'warm']
+    ['cold', 'horizon', 'ipopt_build_s', 'obstacles', 'reseeds', 'samples', 'wall_time_s', 'warm']
 """
 
 from __future__ import annotations
@@ -353,10 +360,11 @@ def run_cell(scenario: Scenario, config: PlannerConfig, solver: CILQRSolver, ste
              ipopt: IpoptSettings | None = None) -> dict:
     """One receding-horizon run of ``steps`` steps: per-step samples of both solvers, cold and warm.
 
-    Returns a dict with ``horizon``, ``obstacles``, ``ipopt_build_s`` and ``samples``: a list, one entry
-    per step, with keys ``step``, ``state`` and sample dicts ``cilqr_cold``, ``cilqr_warm``,
-    ``ipopt_cold``, ``ipopt_warm``, ``polish_cold``, ``polish_warm`` (IPOPT started at the CILQR plan of
-    that mode); the warm ones are missing at step 0, the IPOPT ones when IPOPT is off.
+    Returns a dict with ``horizon``, ``obstacles``, ``ipopt_build_s``, ``reseeds`` (how often each warm
+    chain fell back to the cold plan) and ``samples``: a list, one entry per step, with keys ``step``,
+    ``state`` and sample dicts ``cilqr_cold``, ``cilqr_warm``, ``ipopt_cold``, ``ipopt_warm``,
+    ``polish_cold``, ``polish_warm`` (IPOPT started at the CILQR plan of that mode). Warm samples are
+    missing at step 0, IPOPT samples when IPOPT is off, polish samples where the CILQR plan violates.
     """
     ipopt = ipopt or IpoptSettings(enabled=False)
     x, t, u_prev = scenario.ego.copy(), 0.0, np.zeros(2)
@@ -369,33 +377,44 @@ def run_cell(scenario: Scenario, config: PlannerConfig, solver: CILQRSolver, ste
         build_s = cold_ipopt.build_time_s + (warm_ipopt.build_time_s if ipopt.warm_duals else 0.0)
         cold_ipopt.solve(problem)  # untimed warm-up
     samples = []
-    prev_cilqr = prev_ipopt = None
+    reseeds = {"cilqr": 0, "ipopt": 0}
+    chain_prev = chain_ipopt = None
     for step in range(steps + 1):
         if step > 0:
             problem = build_problem(scenario, config, x, t, u_prev)
         entry: dict = {"step": step, "state": x.tolist()}
         plans = {}
         plans["cold"], entry["cilqr_cold"] = _cilqr_sample(solver, problem, None)
+        chain = plans["cold"]
         if step > 0:
-            plans["warm"], entry["cilqr_warm"] = _cilqr_sample(solver, problem, shift_controls(prev_cilqr.controls))
+            plans["warm"], entry["cilqr_warm"] = _cilqr_sample(solver, problem, shift_controls(chain_prev.controls))
+            chain = plans["warm"]
+            if entry["cilqr_warm"]["max_violation"] > 0.0 and entry["cilqr_cold"]["max_violation"] == 0.0:
+                chain = plans["cold"]  # a poor warm plan: the next warm start comes from the cold one
+                reseeds["cilqr"] += 1
         if ipopt.enabled:
             icold, entry["ipopt_cold"] = _ipopt_sample(cold_ipopt, problem, None)
-            iwarm = icold
+            ichain = icold
             if step > 0:
-                guess = warm_ipopt.shifted_guess(prev_ipopt, problem.model, with_multipliers=ipopt.warm_duals)
+                guess = warm_ipopt.shifted_guess(chain_ipopt, problem.model, with_multipliers=ipopt.warm_duals)
                 iwarm, entry["ipopt_warm"] = _ipopt_sample(warm_ipopt, problem, guess)
-            prev_ipopt = iwarm
+                ichain = iwarm
+                if not iwarm.success and icold.success:
+                    ichain = icold
+                    reseeds["ipopt"] += 1
+            chain_ipopt = ichain
             if ipopt.polish:
                 for mode, plan in plans.items():
-                    guess = ipopt_baseline.IpoptGuess(plan.controls, plan.states)
-                    entry[f"polish_{mode}"] = _ipopt_sample(cold_ipopt, problem, guess)[1]
+                    if entry[f"cilqr_{mode}"]["max_violation"] == 0.0:  # polishing an infeasible plan says nothing
+                        guess = ipopt_baseline.IpoptGuess(plan.controls, plan.states)
+                        entry[f"polish_{mode}"] = _ipopt_sample(cold_ipopt, problem, guess)[1]
         samples.append(entry)
-        prev_cilqr = plans.get("warm", plans["cold"])
-        u_prev = prev_cilqr.controls[0].copy()
+        chain_prev = chain
+        u_prev = chain.controls[0].copy()
         x = problem.model.step(x, u_prev)
         t += config.dt
     return {"horizon": config.horizon, "obstacles": int(scenario.obstacle_xy.shape[0]),
-            "ipopt_build_s": build_s, "samples": samples}
+            "ipopt_build_s": build_s, "reseeds": reseeds, "samples": samples}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -433,9 +452,13 @@ def _solver_summary(samples: list[dict]) -> dict:
     return out
 
 
-def _ratios(cilqr: list[dict], other: list[dict], prefix: str) -> dict:
-    """CILQR / other objective per problem, over the problems where the other (IPOPT) succeeded."""
-    r = [c["objective"] / o["objective"] for c, o in zip(cilqr, other) if o["success"] and o["objective"] > 0]
+def _ratios(entries: list[dict], mode: str, other: str, prefix: str) -> dict:
+    """CILQR / ``other`` objective per step, over the steps where ``other`` (an IPOPT run) succeeded."""
+    r = []
+    for e in entries:
+        c, o = e.get(f"cilqr_{mode}"), e.get(f"{other}_{mode}")
+        if c is not None and o is not None and o["success"] and o["objective"] > 0:
+            r.append(c["objective"] / o["objective"])
     out = {f"{prefix}compared": len(r)}
     if r:
         out.update({f"{prefix}cost_ratio_median": float(np.median(r)), f"{prefix}cost_ratio_mean": float(np.mean(r)),
@@ -455,9 +478,8 @@ def summarise_cell(cell: dict) -> dict:
         cell[mode] = {solver: _solver_summary(samples) for solver, samples in picked.items() if samples}
         if picked["ipopt"]:
             cmp_ = {"time_ratio": cell[mode]["ipopt"]["median_ms"] / cell[mode]["cilqr"]["median_ms"]}
-            cmp_.update(_ratios(picked["cilqr"], picked["ipopt"], ""))
-            if picked["polish"]:
-                cmp_.update(_ratios(picked["cilqr"], picked["polish"], "local_"))
+            cmp_.update(_ratios(cell["samples"], mode, "ipopt", ""))
+            cmp_.update(_ratios(cell["samples"], mode, "polish", "local_"))
             cell[mode]["comparison"] = cmp_
     return cell
 

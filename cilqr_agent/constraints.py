@@ -14,6 +14,8 @@ Each constraint is scaled to a comparable size so that one pair of barrier param
 
 The barrier is the paper's exponential ``b(c) = q1 exp(q2 c)``, continued as a quadratic in ``z = q2 c``
 beyond ``z = Z_MAX`` so that deep violations (an infeasible start) cannot overflow; it stays C2.
+Below ``z = Z_NEGLIGIBLE`` it is taken as exactly zero (it is below ``4e-18 q1`` there), which lets the
+solver skip constraints that are far from active.
 """
 
 from __future__ import annotations
@@ -23,13 +25,16 @@ import numpy as np
 from ._jit import njit
 
 Z_MAX = 5.0
+Z_NEGLIGIBLE = -40.0  # below this q2 c the barrier (q1 e^-40 ~ 4e-18 q1) is skipped altogether
 N_ROAD = 4
 
 
 @njit
 def barrier(c, q1, q2):
-    """``(b, db/dc, d2b/dc2)`` of the exponential barrier, overflow-safe."""
+    """``(b, db/dc, d2b/dc2)`` of the exponential barrier, overflow-safe; exactly 0 where negligible."""
     z = q2 * c
+    if z <= Z_NEGLIGIBLE:
+        return 0.0, 0.0, 0.0
     if z <= Z_MAX:
         b = q1 * np.exp(z)
         return b, q2 * b, q2 * q2 * b
@@ -58,6 +63,16 @@ def road_constraints(x, d, theta_r, dth_px, dth_py, d_right, d_left, half_length
         for j in range(4):
             g[i + 1, j] = -(dd[j] + (d_along + half_width * se) * de[j])
         i += 2
+
+
+@njit
+def ellipse_value(x, ct, st, offset, ox, oy, cos_h, sin_h, a, b):
+    """``1 - q`` alone, for the ego circle ``offset`` metres ahead (``ct, st``: cos and sin of the ego heading)."""
+    dx = x[0] + offset * ct - ox
+    dy = x[1] + offset * st - oy
+    dl = (cos_h * dx + sin_h * dy) / a
+    dt = (-sin_h * dx + cos_h * dy) / b
+    return 1.0 - (dl * dl + dt * dt)
 
 
 @njit

@@ -36,6 +36,14 @@ REFERENCE_BEHIND = 20.0  # the reference starts this far behind the ego [m]
 
 
 @dataclass(frozen=True)
+class WarmStart:
+    """What a lane's solve starts from: controls ``(N, 2)`` and the barrier scale ``q1`` (None: the config's)."""
+
+    controls: np.ndarray
+    q1: float | None = None
+
+
+@dataclass(frozen=True)
 class Candidate:
     """The outcome of one candidate lane's solve."""
 
@@ -93,16 +101,16 @@ class Planner:
         self.config = as_config(config)
         self.solver = CILQRSolver(self.config.solver, self.config.barrier)
 
-    def plan(self, scene: Scene, warm_starts: dict[int, np.ndarray] | None = None) -> Plan:
+    def plan(self, scene: Scene, warm_starts: dict[int, WarmStart] | None = None) -> Plan:
         """Solve every candidate lane of ``scene`` and return the best plan (headless planning).
 
-        ``warm_starts`` maps a lane id to initial controls ``(N, 2)``; the scene's
-        ``previous_controls`` serve lanes without one; the rest start cold (zero controls).
+        ``warm_starts`` maps a lane id to a :class:`WarmStart`; the scene's ``previous_controls``
+        serve lanes without one; the rest start cold (zero controls).
         """
         candidates = self.solve_candidates(scene, self.candidate_lanes(scene), warm_starts)
         return self.make_plan(best_candidate(candidates), candidates, scene)
 
-    def solve_candidates(self, scene: Scene, lanes, warm_starts: dict[int, np.ndarray] | None = None
+    def solve_candidates(self, scene: Scene, lanes, warm_starts: dict[int, WarmStart] | None = None
                          ) -> list[Candidate]:
         """One CILQR solve per lane in ``lanes``; ranked by cost plus the lane-change cost."""
         cfg = self.scene_config(scene)
@@ -110,10 +118,11 @@ class Planner:
         candidates = []
         for lane in lanes:
             problem = self.problem(scene, lane, cfg, obstacles)
-            U0 = (warm_starts or {}).get(lane.id, scene.previous_controls)
+            warm = (warm_starts or {}).get(lane.id)
+            U0, q1 = (warm.controls, warm.q1) if warm is not None else (scene.previous_controls, None)
             if U0 is not None and np.shape(U0) != (cfg.horizon, 2):
-                U0 = None  # a warm start of another horizon is no use: start cold
-            result = self.solver.solve(problem, U0)
+                U0, q1 = None, None  # a warm start of another horizon is no use: start cold
+            result = self.solver.solve(problem, U0, q1=q1)
             score = result.cost + (cfg.lane_change_cost if lane.id != scene.ego_lane else 0.0)
             candidates.append(Candidate(lane.id, score, result, problem))
         return candidates

@@ -28,7 +28,8 @@ import numpy as np
 
 from ._jit import njit
 from .config import BarrierConfig, SolverOptions
-from .constraints import N_ROAD, barrier, control_bound, ellipse_constraint, road_constraints
+from .constraints import (N_ROAD, Z_NEGLIGIBLE, barrier, control_bound, ellipse_constraint, ellipse_value,
+                          road_constraints)
 from .costs import W_TERMINAL, control_cost, tracking_cost
 from .dynamics import rollout, step_jacobians, step_state
 from .errors import ProblemError
@@ -74,6 +75,8 @@ class SolveResult:
         iterations: accepted iterations; status: why it stopped; history: per-iteration records.
         solve_time_s: wall-clock time of the solve [s].
         tolerance: largest violation still called feasible.
+        max_constraint: the largest scaled constraint value itself (negative: the margin left).
+        q1: the barrier scale at the end (after any continuation steps).
     """
 
     states: np.ndarray
@@ -87,6 +90,8 @@ class SolveResult:
     history: tuple[IterationRecord, ...]
     solve_time_s: float
     tolerance: float = 0.0
+    max_constraint: float = -np.inf
+    q1: float = 1.0
 
     @property
     def feasible(self) -> bool:
@@ -112,6 +117,7 @@ def _evaluate(X, U, proj, s0, h, coef, w, u_prev, u_min, u_max, road, half_size,
               ocent, ohead, oaxes, offsets, q1, q2, viol):
     """Barrier-augmented cost and objective of ``(X, U)``; fills ``proj`` and ``viol`` (control, road, obstacle)."""
     N = U.shape[0]
+    reach = np.max(np.abs(offsets)) if offsets.shape[0] else 0.0
     _project_all(X, s0, h, coef, proj)
     dummy4 = np.empty(4)
     dummy44 = np.empty((4, 4))
@@ -119,7 +125,6 @@ def _evaluate(X, U, proj, s0, h, coef, w, u_prev, u_min, u_max, road, half_size,
     dummy22 = np.empty((2, 2))
     croad = np.empty(N_ROAD)
     groad = np.empty((N_ROAD, 4))
-    g = np.empty(4)
     objective = 0.0
     bar = 0.0
     viol[0] = viol[1] = viol[2] = -np.inf
@@ -142,12 +147,16 @@ def _evaluate(X, U, proj, s0, h, coef, w, u_prev, u_min, u_max, road, half_size,
             for i in range(N_ROAD):
                 bar += barrier(croad[i], q1, q2)[0]
                 viol[1] = max(viol[1], croad[i])
+        ct, st = np.cos(X[k, 3]), np.sin(X[k, 3])
         for j in range(ocent.shape[1]):
+            if _far(X[k], ocent[k, j], oaxes[k, j], reach, q2):
+                continue
             for m in range(offsets.shape[0]):
-                c = ellipse_constraint(X[k], offsets[m], ocent[k, j, 0], ocent[k, j, 1], ohead[k, j, 0],
-                                       ohead[k, j, 1], oaxes[k, j, 0], oaxes[k, j, 1], g)
-                bar += barrier(c, q1, q2)[0]
+                c = ellipse_value(X[k], ct, st, offsets[m], ocent[k, j, 0], ocent[k, j, 1], ohead[k, j, 0],
+                                  ohead[k, j, 1], oaxes[k, j, 0], oaxes[k, j, 1])
                 viol[2] = max(viol[2], c)
+                if q2 * c > Z_NEGLIGIBLE:
+                    bar += barrier(c, q1, q2)[0]
     return objective + bar, objective
 
 
@@ -156,6 +165,7 @@ def _quadratize(model_id, mparams, X, U, proj, s0, h, coef, w, u_prev, u_min, u_
                 ocent, ohead, oaxes, offsets, q1, q2, A, B, lx, lu, lxx, luu):
     """Dynamics Jacobians and the barrier-augmented cost's gradient and Hessian along ``(X, U)``."""
     N = U.shape[0]
+    reach = np.max(np.abs(offsets)) if offsets.shape[0] else 0.0
     croad = np.empty(N_ROAD)
     groad = np.empty((N_ROAD, 4))
     g = np.empty(4)
@@ -183,13 +193,30 @@ def _quadratize(model_id, mparams, X, U, proj, s0, h, coef, w, u_prev, u_min, u_
             for i in range(N_ROAD):
                 _, db, d2b = barrier(croad[i], q1, q2)
                 _add_outer(lx[k], lxx[k], groad[i], db, d2b)
+        ct, st = np.cos(X[k, 3]), np.sin(X[k, 3])
         for j in range(ocent.shape[1]):
+            if _far(X[k], ocent[k, j], oaxes[k, j], reach, q2):
+                continue
             for m in range(offsets.shape[0]):
-                c = ellipse_constraint(X[k], offsets[m], ocent[k, j, 0], ocent[k, j, 1], ohead[k, j, 0],
-                                       ohead[k, j, 1], oaxes[k, j, 0], oaxes[k, j, 1], g)
+                c = ellipse_value(X[k], ct, st, offsets[m], ocent[k, j, 0], ocent[k, j, 1], ohead[k, j, 0],
+                                  ohead[k, j, 1], oaxes[k, j, 0], oaxes[k, j, 1])
+                if q2 * c <= Z_NEGLIGIBLE:
+                    continue  # far outside: the barrier and its derivatives vanish
+                ellipse_constraint(X[k], offsets[m], ocent[k, j, 0], ocent[k, j, 1], ohead[k, j, 0],
+                                   ohead[k, j, 1], oaxes[k, j, 0], oaxes[k, j, 1], g)
                 _, db, d2b = barrier(c, q1, q2)
-                if d2b > 1e-300:
-                    _add_outer(lx[k], lxx[k], g, db, d2b)
+                _add_outer(lx[k], lxx[k], g, db, d2b)
+
+
+@njit
+def _far(x, center, axes, reach, q2):
+    """Broad phase: every ego circle (within ``reach`` of the ego's centre) is so far outside the
+    ellipse that its barrier is negligible. Outside the circle of radius ``r = sqrt(1 + 40/q2) a``
+    (``a`` the larger half axis) every point has ``q >= 1 + 40/q2``, i.e. ``q2 c <= -40``."""
+    dx = x[0] - center[0]
+    dy = x[1] - center[1]
+    r = np.sqrt(1.0 - Z_NEGLIGIBLE / q2) * max(axes[0], axes[1]) + reach
+    return dx * dx + dy * dy > r * r
 
 
 @njit
@@ -347,10 +374,12 @@ class CILQRSolver:
         self._ws: _Workspace | None = None
 
     def solve(self, problem: Problem, U0: np.ndarray | None = None, *,
-              time_budget_s: float | None = None) -> SolveResult:
+              time_budget_s: float | None = None, q1: float | None = None) -> SolveResult:
         """Solve ``problem`` from the initial controls ``U0: (N, 2)`` (zeros if None: a cold start).
 
-        ``time_budget_s`` overrides the options' budget for this call.
+        ``time_budget_s`` overrides the options' budget for this call. ``q1`` starts the barrier at
+        another scale than the problem's (a receding-horizon warm start passes the previous solve's
+        final ``q1``, so that it need not climb the barrier continuation again).
         """
         t_start = time.perf_counter()
         opt, bar = self.options, self.barrier
@@ -366,7 +395,8 @@ class CILQRSolver:
             self._ws = _Workspace(N)
         ws = self._ws
         mid, mpar = problem.model.model_id, problem.model.params
-        q1, q2 = problem.q1, problem.q2
+        q1 = problem.q1 if q1 is None else float(q1)
+        q2 = problem.q2
         data = self._data(problem)
 
         def evaluate(X, Uc, proj, viol, q1_):
@@ -377,7 +407,7 @@ class CILQRSolver:
         cost, objective = evaluate(X, U, ws.proj, ws.viol, q1)
         history: list[IterationRecord] = []
         if not (np.isfinite(cost) and np.all(np.isfinite(X))):
-            return self._result(X, U, cost, objective, ws.viol, 0, Status.NON_FINITE, history, t_start)
+            return self._result(X, U, cost, objective, ws.viol, 0, Status.NON_FINITE, history, t_start, q1)
 
         mu = opt.mu_init
         updates = 0
@@ -441,7 +471,7 @@ class CILQRSolver:
                 status = Status.CONVERGED
                 break
         ws.X = X
-        return self._result(X, U, cost, objective, ws.viol, iterations, status, history, t_start)
+        return self._result(X, U, cost, objective, ws.viol, iterations, status, history, t_start, q1)
 
     def evaluate(self, problem: Problem, U: np.ndarray) -> SolveResult:
         """Roll out ``U: (N, 2)`` and report its cost and constraint violations, without optimising."""
@@ -455,7 +485,7 @@ class CILQRSolver:
         proj, viol = np.empty((N + 1, 5)), np.empty(3)
         cost, objective = _evaluate(X, U, proj, *self._data(problem), problem.q1, problem.q2, viol)
         status = Status.EVALUATED if np.isfinite(cost) else Status.NON_FINITE
-        return self._result(X, U, cost, objective, viol, 0, status, [], t_start)
+        return self._result(X, U, cost, objective, viol, 0, status, [], t_start, problem.q1)
 
     @staticmethod
     def _data(problem: Problem) -> tuple:
@@ -466,14 +496,14 @@ class CILQRSolver:
                 np.array(problem.road, dtype=np.float64), np.array(problem.ego_half_size, dtype=np.float64),
                 obs.centers, ohead, obs.half_axes, problem.circle_offsets)
 
-    def _result(self, X, U, cost, objective, viol, iterations, status, history, t_start) -> SolveResult:
+    def _result(self, X, U, cost, objective, viol, iterations, status, history, t_start, q1) -> SolveResult:
         # A violation is how far a scaled constraint exceeds zero; 0 where every one holds.
         v = {name: max(0.0, float(viol[i])) for i, name in enumerate(("control", "road", "obstacle"))}
         return SolveResult(
             states=X.copy(), controls=U.copy(), cost=float(cost), objective=float(objective),
             max_violation=float(max(v.values())), violations=v, iterations=iterations, status=status,
             history=tuple(history), solve_time_s=time.perf_counter() - t_start,
-            tolerance=self.barrier.violation_tolerance)
+            tolerance=self.barrier.violation_tolerance, max_constraint=float(np.max(viol)), q1=float(q1))
 
 
 def solve(problem: Problem, U0: np.ndarray | None = None, options: SolverOptions | None = None,
