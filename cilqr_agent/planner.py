@@ -123,7 +123,8 @@ class Planner:
             if U0 is not None and np.shape(U0) != (cfg.horizon, 2):
                 U0, q1 = None, None  # a warm start of another horizon is no use: start cold
             result = self.solver.solve(problem, U0, q1=q1)
-            score = result.cost + (cfg.lane_change_cost if lane.id != scene.ego_lane else 0.0)
+            lanes_across = abs(scene.lane_position(lane.id) - scene.lane_position(scene.ego_lane))
+            score = result.cost + cfg.lane_change_cost * lanes_across
             candidates.append(Candidate(lane.id, score, result, problem))
         return candidates
 
@@ -147,11 +148,16 @@ class Planner:
                              road=road_edges(scene, reference, x0[:2]), obstacles=obstacles, u_prev=u_prev)
 
     def candidate_lanes(self, scene: Scene):
-        """The ego's lane and its neighbours across the road that do not end soon, in that order."""
+        """The ego's lane, then the lanes up to ``behaviour.lane_span`` across on either side that do
+        not end soon (nearest first)."""
         i = scene.lane_position(scene.ego_lane)
-        min_length = self.config.behaviour.min_lane_length
-        order = [i] + [j for j in (i - 1, i + 1) if 0 <= j < len(scene.lanes)
-                       and (scene.lanes[j].ends_after is None or scene.lanes[j].ends_after >= min_length)]
+        beh = self.config.behaviour
+        order = [i]
+        for offset in range(1, beh.lane_span + 1):
+            for j in (i - offset, i + offset):
+                lane = scene.lanes[j] if 0 <= j < len(scene.lanes) else None
+                if lane is not None and (lane.ends_after is None or lane.ends_after >= beh.min_lane_length):
+                    order.append(j)
         return [scene.lanes[j] for j in order]
 
     def scene_config(self, scene: Scene) -> PlannerConfig:
