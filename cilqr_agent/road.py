@@ -9,6 +9,7 @@ without a route (the closest continuation; the same lane id where the lane count
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,12 +18,94 @@ from .reference import locate_on_polyline
 
 LaneIndex = tuple[str, str, int]
 
+SAMPLE_SPACING = 2.0  # [m] lanes are sampled at this arc-length spacing
+CHUNK = 128           # samples computed at once, on demand
+
+
+class LaneSampler:
+    """Centre points and headings of a road network's lanes at ``SAMPLE_SPACING``, computed lazily in
+    chunks and kept for the network's life (highway-env builds a new network at every reset), so
+    that a planning step reads arrays instead of calling ``lane.position`` hundreds of times."""
+
+    _by_network: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+
+    def __init__(self, network) -> None:
+        self.network = network
+        self._lanes: dict[tuple, tuple[list, list]] = {}
+        self._next: dict[tuple, LaneIndex | None] = {}
+
+    @classmethod
+    def of(cls, network) -> "LaneSampler":
+        try:
+            return cls._by_network[network]
+        except KeyError:
+            sampler = cls._by_network[network] = cls(network)
+            return sampler
+        except TypeError:  # not weak-referenceable: no cache
+            return cls(network)
+
+    def next_lane(self, index: LaneIndex) -> LaneIndex | None:
+        index = tuple(index)
+        if index not in self._next:
+            self._next[index] = next_lane_index(self.network, index)
+        return self._next[index]
+
+    def samples(self, index: LaneIndex, s_from: float, s_to: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(s, points, headings)`` of the samples of lane ``index`` with ``s_from <= s <= s_to`` (clipped
+        to the lane), plus the lane's end point when ``s_to`` reaches it."""
+        index = tuple(index)
+        lane = self.network.get_lane(index)
+        length = lane.length
+        lo = max(0, int(np.floor(max(s_from, 0.0) / SAMPLE_SPACING)))
+        hi = int(np.floor(min(s_to, length) / SAMPLE_SPACING))
+        points, headings = self._lanes.setdefault(index, ([], []))
+        while len(points) * CHUNK * SAMPLE_SPACING <= min(s_to, length):
+            start = len(points) * CHUNK
+            s = SAMPLE_SPACING * np.arange(start, start + CHUNK)
+            s = s[s <= length]
+            points.append(np.array([lane.position(si, 0.0) for si in s]).reshape(-1, 2))
+            headings.append(np.array([lane.heading_at(si) for si in s]))
+        s_all = SAMPLE_SPACING * np.arange(lo, hi + 1)
+        pts = np.concatenate(points)[lo:hi + 1] if points else np.zeros((0, 2))
+        hdg = np.concatenate(headings)[lo:hi + 1] if headings else np.zeros(0)
+        if s_to >= length and (len(s_all) == 0 or length - s_all[-1] > 1e-6):
+            s_all = np.append(s_all, length)
+            pts = np.vstack([pts, lane.position(length, 0.0)])
+            hdg = np.append(hdg, lane.heading_at(length))
+        return s_all, pts, hdg
+
+    def poses(self, index: LaneIndex, s: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points ``(K, 2)`` at arc lengths ``s`` and lateral offsets ``r`` on lane ``index`` (linear
+        interpolation of the samples; a few cm on the sharpest bends), and the lane headings ``(K,)``."""
+        s = np.asarray(s, dtype=float)
+        knots, pts, hdg = self.samples(index, float(s.min()) - SAMPLE_SPACING, float(s.max()) + SAMPLE_SPACING)
+        if len(knots) < 2:
+            lane = self.network.get_lane(tuple(index))
+            return (np.array([lane.position(si, ri) for si, ri in zip(s, r)]),
+                    np.array([lane.heading_at(si) for si in s]))
+        heading = np.interp(s, knots, np.unwrap(hdg))
+        x = np.interp(s, knots, pts[:, 0])
+        y = np.interp(s, knots, pts[:, 1])
+        return np.column_stack([x - r * np.sin(heading), y + r * np.cos(heading)]), heading
+
+
+JOIN_TOLERANCE = 0.5  # [m] a successor must start this close to the lane's end to continue it
+
 
 def next_lane_index(network, index: LaneIndex) -> LaneIndex | None:
-    """The lane that continues ``index``, or None where the road ends."""
+    """The lane that continues ``index``, or None where it ends.
+
+    highway-env links a lane that ends (merge-v0's acceleration lane) to the closest lane of the next
+    road, one lane across: that is a lane change, not a continuation, so it counts as the end.
+    """
     lane = network.get_lane(index)
-    nxt = network.next_lane(index, position=lane.position(lane.length, 0.0))
-    return None if tuple(nxt) == tuple(index) else tuple(nxt)
+    end = lane.position(lane.length, 0.0)
+    nxt = tuple(network.next_lane(index, position=end))
+    if nxt == tuple(index):
+        return None
+    if np.linalg.norm(network.get_lane(nxt).position(0.0, 0.0) - end) > JOIN_TOLERANCE:
+        return None
+    return nxt
 
 
 def previous_lane_index(network, index: LaneIndex) -> LaneIndex | None:
@@ -63,48 +146,36 @@ class LaneGeometry:
     ends: bool
 
 
-def lane_geometry(network, index: LaneIndex, position, behind: float, ahead: float,
-                  spacing: float = 2.0) -> LaneGeometry:
+def lane_geometry(network, index: LaneIndex, position, behind: float, ahead: float) -> LaneGeometry:
     """Centre polyline of lane ``index`` from ``behind`` metres before ``position``'s projection to
-    ``ahead`` metres after it, through predecessors and successors."""
+    ``ahead`` metres after it, through its predecessor and successors."""
+    sampler = LaneSampler.of(network)
+    index = tuple(index)
     lane = network.get_lane(index)
     s0, _ = lane.local_coordinates(np.asarray(position, dtype=float))
     s0 = float(np.clip(s0, 0.0, lane.length))
-    points = []
-    # Behind: back along this lane, then (once) into its predecessor.
-    s_back = s0 - behind
-    if s_back < 0.0:
+    pieces = []
+    if s0 - behind < 0.0:
         prev = previous_lane_index(network, index)
         if prev is not None:
-            prev_lane = network.get_lane(prev)
-            for s in np.arange(max(0.0, prev_lane.length + s_back), prev_lane.length, spacing):
-                points.append(prev_lane.position(s, 0.0))
-        s_back = 0.0
-    for s in np.arange(s_back, s0, spacing):
-        points.append(lane.position(s, 0.0))
-    # Ahead: along this lane and its successors.
-    current_index, current, s, travelled, ends = tuple(index), lane, s0, 0.0, False
-    while True:
-        points.append(current.position(s, 0.0))
-        if travelled >= ahead - 1e-9:
+            prev_length = network.get_lane(prev).length
+            pieces.append(sampler.samples(prev, prev_length + s0 - behind, prev_length)[1])
+    pieces.append(sampler.samples(index, s0 - behind, s0 + ahead)[1])
+    # Ahead: through the successors until the window is covered or the road ends.
+    remaining = s0 + ahead - lane.length
+    current, ends = index, False
+    while remaining > 0.0:
+        nxt = sampler.next_lane(current)
+        if nxt is None:
+            ends = True
             break
-        step = min(spacing, ahead - travelled)
-        s_next = s + step
-        while s_next > current.length:
-            nxt = next_lane_index(network, current_index)
-            if nxt is None:
-                ends = True
-                break
-            s_next -= current.length
-            current_index, current = nxt, network.get_lane(nxt)
-        if ends:  # the road ends: finish at the last lane's end
-            points.append(current.position(current.length, 0.0))
-            break
-        s, travelled = s_next, travelled + step
-    center = _dedupe(np.asarray(points, dtype=float))
+        current = nxt
+        pieces.append(sampler.samples(current, 0.0, remaining)[1])
+        remaining -= network.get_lane(current).length
+    center = _dedupe(np.concatenate(pieces))
     cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(center, axis=0).T))])
     s_anchor, _ = locate_on_polyline(center, lane.position(s0, 0.0))
-    return LaneGeometry(index=tuple(index), center=center, width=float(lane.width_at(s0)),
+    return LaneGeometry(index=index, center=center, width=float(lane.width_at(s0)),
                         speed_limit=getattr(lane, "speed_limit", None), s_anchor=s_anchor,
                         length_ahead=float(cum[-1] - s_anchor), ends=ends)
 
@@ -119,28 +190,27 @@ def follow_lane(network, index: LaneIndex, position, heading: float, speed: floa
     speed-grown ellipse swung round into the neighbouring lanes.
     Returns centres ``(N+1, 2)`` [m] and headings ``(N+1,)`` [rad].
     """
+    sampler = LaneSampler.of(network)
     lane = network.get_lane(index)
-    s, r = lane.local_coordinates(np.asarray(position, dtype=float))
-    relative = heading - lane.heading_at(s)
-    lateral_speed = speed * np.sin(relative)
-    longitudinal_speed = speed * np.cos(relative)
+    s0, r0 = lane.local_coordinates(np.asarray(position, dtype=float))
+    relative = heading - lane.heading_at(s0)
+    t = dt * np.arange(horizon + 1)
+    s = s0 + speed * np.cos(relative) * t
+    r = r0 + speed * np.sin(relative) * np.minimum(t, lateral_time)
     centers = np.empty((horizon + 1, 2))
     headings = np.empty(horizon + 1)
-    current_index, current = tuple(index), lane
-    t_prev = 0.0
-    for k in range(horizon + 1):
-        t = k * dt
-        s += longitudinal_speed * (t - t_prev)
-        t_prev = t
-        while s > current.length:
-            nxt = next_lane_index(network, current_index)
-            if nxt is None:
-                break  # the road ends: extrapolate along the last lane
-            s -= current.length
-            current_index, current = nxt, network.get_lane(nxt)
-        r_k = r + lateral_speed * min(t, lateral_time)
-        centers[k] = current.position(s, r_k)
-        headings[k] = current.heading_at(s)
+    current, offset, k = tuple(index), 0.0, 0
+    while k <= horizon:
+        length = network.get_lane(current).length
+        nxt = sampler.next_lane(current) if s[-1] - offset > length else None
+        # The steps on this lane: all remaining where the road ends, else those before its end.
+        stop = horizon + 1 if nxt is None else k + int(np.searchsorted(s[k:] - offset, length, side="right"))
+        if stop > k:
+            centers[k:stop], headings[k:stop] = sampler.poses(current, s[k:stop] - offset, r[k:stop])
+        k = stop
+        if nxt is not None:
+            offset += length
+            current = nxt
     return centers, headings
 
 
