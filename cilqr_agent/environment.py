@@ -59,7 +59,12 @@ def agent_env_config(user: dict[str, Any] | None = None) -> dict[str, Any]:
     config: dict[str, Any] = {"observation": dict(AGENT_OBSERVATION), "action": dict(AGENT_ACTION),
                               "policy_frequency": AGENT_POLICY_FREQUENCY}
     for key, value in (user or {}).items():
-        if key in ("observation", "action") and isinstance(value, dict):
+        if key in ("observation", "action"):
+            if not isinstance(value, dict):
+                raise EnvError(f"env config {key}={value!r} must be a dict of {config[key]['type']} settings, "
+                               f"e.g. {{'vehicles_count': 15}}" if key == "observation" else
+                               f"env config {key}={value!r} must be a dict of {config[key]['type']} settings, "
+                               "e.g. {'speed_range': [0, 30]}")
             if value.get("type", config[key]["type"]) != config[key]["type"]:
                 raise EnvError(f"env config {key}.type={value['type']!r} cannot be driven by the agent; "
                                f"allowed: {config[key]['type']!r}")
@@ -87,6 +92,7 @@ def validate_env_config(config: dict[str, Any], defaults: dict[str, Any], env_id
         raise EnvError(f"simulation_frequency={sim} must be an integer multiple of policy_frequency={pol} "
                        f"(ratio {ratio:.3g}); highway-env would run int(sim // policy) sub-steps with the "
                        "action held. Choose e.g. simulation 15 Hz with policy 5 or 15 Hz")
+    _check_table_keys(config)
     obs = config["observation"]
     missing = [f for f in REQUIRED_FEATURES if f not in obs.get("features", [])]
     if missing:
@@ -107,6 +113,21 @@ def validate_env_config(config: dict[str, Any], defaults: dict[str, Any], env_id
     speed_range = act.get("speed_range")
     if speed_range is not None and not (len(speed_range) == 2 and speed_range[0] < speed_range[1]):
         raise EnvError(f"env config action.speed_range={speed_range!r} must be [low, high] with low < high [m/s]")
+
+
+def _check_table_keys(config: dict[str, Any]) -> None:
+    """Misspelt keys inside the observation / action tables: highway-env would drop them silently."""
+    import inspect
+
+    from highway_env.envs.common.action import ContinuousAction
+    from highway_env.envs.common.observation import KinematicObservation
+
+    for key, cls in (("observation", KinematicObservation), ("action", ContinuousAction)):
+        params = set(inspect.signature(cls.__init__).parameters) - {"self", "env", "kwargs"}
+        unknown = sorted(set(config[key]) - params - {"type"})
+        if unknown:
+            raise EnvError(f"unknown key(s) {unknown} in env config {key!r} ({cls.__name__}); allowed: "
+                           f"{sorted(params | {'type'})}")
 
 
 def make_env(env_id: str, config: dict[str, Any] | None = None, render_mode: str | None = None,

@@ -94,8 +94,12 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
 
     obstacles = []
     for row in rows[1:]:
-        if not row[col["presence"]] > 0.5:
+        presence = row[col["presence"]]
+        if not np.isfinite(presence):
+            info.dropped += 1
             continue
+        if presence < 0.5:
+            continue  # padding
         values = row[[col["x"], col["y"], col["vx"], col["vy"]]]
         if not np.all(np.isfinite(values)) or not _sane(row, col):
             info.dropped += 1

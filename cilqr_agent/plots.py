@@ -52,8 +52,7 @@ def plot_episode(result, road, path: Path, n_plans: int = 4) -> Path:
     ego = np.array(trace.ego)
     xlim = (ego[:, 0].min() - 30, ego[:, 0].max() + 60)
     ylim = (ego[:, 1].min() - 15, ego[:, 1].max() + 15)
-    width = min(24.0, max(8.0, (xlim[1] - xlim[0]) / 40))
-    fig, (ax, ax_speed) = plt.subplots(2, 1, figsize=(width, 7), gridspec_kw={"height_ratios": [3, 1]})
+    fig, (ax, ax_speed) = plt.subplots(2, 1, figsize=(16, 8), gridspec_kw={"height_ratios": [3, 1]})
     draw_road(ax, road, xlim, ylim)
     for others in trace.others[:: max(1, len(trace.others) // 40)]:
         if len(others):
@@ -71,14 +70,16 @@ def plot_episode(result, road, path: Path, n_plans: int = 4) -> Path:
             ax.scatter(others[near, 0], others[near, 1], marker="s", s=12, color="tab:blue", zorder=5)
     ax.set_xlim(*xlim)
     ax.set_ylim(*ylim)
-    ax.set_aspect("equal", adjustable="datalim")
+    stretched = (xlim[1] - xlim[0]) > 6 * (ylim[1] - ylim[0])
+    if not stretched:
+        ax.set_aspect("equal")
     ax.invert_yaxis()  # highway-env draws +y downwards
     s = result.summary
     ax.set_title(f"{result.env_id} seed {result.seed}: {'CRASHED' if s['crashed'] else 'no collision'}, "
                  f"{s['distance_m']:.0f} m, mean {s['mean_speed']:.1f} m/s; orange: planned horizons, "
                  "red: their obstacle ellipses at the planning time")
     ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
+    ax.set_ylabel("y [m]" + (" (stretched)" if stretched else ""))
     ax_speed.plot(trace.t, ego[:, 2], label="speed [m/s]")
     if trace.controls:
         controls = np.array(trace.controls)

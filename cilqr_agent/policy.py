@@ -29,7 +29,7 @@ import numpy as np
 from .behaviour import FALLBACK_BRAKE, PLANNED, DrivingBehaviour
 from .config import PlannerConfig, as_config
 from .environment import env_timing
-from .errors import EnvError
+from .errors import EnvError, ObservationError
 from .observation import scene_from_observation
 from .planner import Plan
 
@@ -71,9 +71,11 @@ class ActionMap:
         return cls(action_type.acceleration_range, action_type.steering_range)
 
     def to_action(self, acceleration: float, steering: float) -> np.ndarray:
-        """``[a, delta]`` [m/s^2, rad] -> action in ``[-1, 1]^2`` (float32), clipped; NaN becomes 0 (a no-op)."""
-        raw = np.array([_normalise(acceleration, self.acc), _normalise(steering, self.steer)])
-        raw = np.where(np.isfinite(raw), raw, 0.0)
+        """``[a, delta]`` [m/s^2, rad] -> action in ``[-1, 1]^2`` (float32), clipped; a non-finite value
+        becomes a zero control (or the nearest value of its range when 0 is outside it)."""
+        physical = np.array([acceleration, steering], dtype=np.float64)
+        physical = np.where(np.isfinite(physical), physical, 0.0)
+        raw = np.array([_normalise(physical[0], self.acc), _normalise(physical[1], self.steer)])
         return np.clip(raw, -1.0, 1.0).astype(np.float32)
 
     def to_controls(self, action) -> np.ndarray:
@@ -142,10 +144,20 @@ class CILQRPolicy:
         return action
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
-        """Stable-Baselines3's protocol: ``(action, state)``; a true ``episode_start`` resets the policy."""
+        """Stable-Baselines3's protocol: ``(action, state)``; a true ``episode_start`` resets the policy.
+
+        A batch of one observation ``(1, V, F)`` (a vectorised env with one env) gives a ``(1, 2)``
+        action; the policy drives one env, so larger batches are an error.
+        """
         if episode_start is not None and np.any(episode_start):
             self.reset()
-        return self(observation), state
+        obs = np.asarray(observation)
+        if obs.ndim == 3:
+            if obs.shape[0] != 1:
+                raise ObservationError(f"predict got a batch of {obs.shape[0]} observations; a CILQRPolicy drives "
+                                       "one env: make one policy per env")
+            return self(obs[0])[None, :], state
+        return self(obs), state
 
     def reset(self) -> None:
         """Forget the previous episode (warm starts, lane-change commitment, diagnostics)."""

@@ -89,21 +89,22 @@ class LaneSampler:
         return np.column_stack([x - r * np.sin(heading), y + r * np.cos(heading)]), heading
 
 
-JOIN_TOLERANCE = 0.5  # [m] a successor must start this close to the lane's end to continue it
+JOIN_FRACTION = 0.75  # a successor must start within this fraction of a lane width of the lane's end
 
 
 def next_lane_index(network, index: LaneIndex) -> LaneIndex | None:
     """The lane that continues ``index``, or None where it ends.
 
     highway-env links a lane that ends (merge-v0's acceleration lane) to the closest lane of the next
-    road, one lane across: that is a lane change, not a continuation, so it counts as the end.
+    road, one lane across: that is a lane change, not a continuation, so it counts as the end. Joints
+    of a few tenths of a metre to 2.6 m occur between the racetrack's segments and do continue.
     """
     lane = network.get_lane(index)
     end = lane.position(lane.length, 0.0)
     nxt = tuple(network.next_lane(index, position=end))
     if nxt == tuple(index):
         return None
-    if np.linalg.norm(network.get_lane(nxt).position(0.0, 0.0) - end) > JOIN_TOLERANCE:
+    if np.linalg.norm(network.get_lane(nxt).position(0.0, 0.0) - end) > JOIN_FRACTION * lane.width_at(lane.length):
         return None
     return nxt
 
