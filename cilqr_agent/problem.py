@@ -120,8 +120,11 @@ class Problem:
         _shape(self.obstacles.centers, (N + 1, J, 2), "obstacles.centers")
         _shape(self.obstacles.headings, (N + 1, J), "obstacles.headings")
         _shape(self.obstacles.half_axes, (N + 1, J, 2), "obstacles.half_axes")
-        if J and not (np.all(np.isfinite(self.obstacles.centers)) and np.all(self.obstacles.half_axes > 0)):
-            raise ProblemError("obstacle centres must be finite and their half axes positive")
+        if J and not (np.all(np.isfinite(self.obstacles.centers)) and np.all(np.isfinite(self.obstacles.headings))):
+            raise ProblemError("obstacle centers and headings must be finite (a static obstacle's heading: use "
+                               "its cos_h / sin_h, or 0)")
+        if J and not (np.all(np.isfinite(self.obstacles.half_axes)) and np.all(self.obstacles.half_axes > 0)):
+            raise ProblemError("obstacle half_axes must be finite and positive [m]")
 
     @classmethod
     def build(cls, x0, reference: ReferenceCurve, config: PlannerConfig | None = None, *,

@@ -36,6 +36,8 @@ def _eval(s0, h, coef, s):
     """Point, first and second derivative of the curve at ``s``; straight extensions beyond the ends."""
     K = coef.shape[0]
     s_end = s0 + K * h
+    if not np.isfinite(s):
+        s = s0  # never index with a NaN (a non-finite rollout): its cost is NaN anyway
     if s < s0:
         i, t, ext = 0, 0.0, s - s0
     elif s >= s_end:
@@ -84,10 +86,11 @@ def project(s0, h, coef, px, py, s_guess):
         if gp < 1e-6:  # past a centre of curvature: fall back to the Gauss-Newton step
             gp = dx * dx + dy * dy
         step = -g / gp
-        if step > h:
-            step = h
-        elif step < -h:
-            step = -h
+        if s0 <= s <= s0 + K * h:  # on the spline, steps of at most one knot; beyond, the line is exact
+            if step > h:
+                step = h
+            elif step < -h:
+                step = -h
         s += step
         x, y, dx, dy, ddx, ddy = _eval(s0, h, coef, s)
         if abs(step) < 1e-10:

@@ -37,6 +37,9 @@ from .problem import Problem
 from .reference import project
 
 
+COLD_START_ACCELERATIONS = (0.0, -1.0, -3.0, 1.0)  # [m/s^2] constant controls tried for a cold start
+
+
 class Status(enum.Enum):
     """Why a solve ended."""
 
@@ -375,7 +378,8 @@ class CILQRSolver:
 
     def solve(self, problem: Problem, U0: np.ndarray | None = None, *,
               time_budget_s: float | None = None, q1: float | None = None) -> SolveResult:
-        """Solve ``problem`` from the initial controls ``U0: (N, 2)`` (zeros if None: a cold start).
+        """Solve ``problem`` from the initial controls ``U0: (N, 2)``; None is a cold start from the best of
+        a few constant-acceleration rollouts (``COLD_START_ACCELERATIONS``).
 
         ``time_budget_s`` overrides the options' budget for this call. ``q1`` starts the barrier at
         another scale than the problem's (a receding-horizon warm start passes the previous solve's
@@ -385,9 +389,7 @@ class CILQRSolver:
         opt, bar = self.options, self.barrier
         budget = opt.time_budget_s if time_budget_s is None else time_budget_s
         N = problem.horizon
-        if U0 is None:
-            U = np.zeros((N, 2))
-        else:
+        if U0 is not None:
             U = np.array(U0, dtype=np.float64)
             if U.shape != (N, 2):
                 raise ProblemError(f"U0 has shape {U.shape}; expected ({N}, 2) for horizon N={N}")
@@ -395,7 +397,9 @@ class CILQRSolver:
             self._ws = _Workspace(N)
         ws = self._ws
         mid, mpar = problem.model.model_id, problem.model.params
-        q1 = problem.q1 if q1 is None else float(q1)
+        # The barrier scale stays within [q1, q1 growth^max_updates] of the problem, warm start or not.
+        q1_max = problem.q1 * bar.growth ** bar.max_updates
+        q1 = problem.q1 if q1 is None else float(np.clip(q1, problem.q1, q1_max))
         q2 = problem.q2
         data = self._data(problem)
 
@@ -403,14 +407,18 @@ class CILQRSolver:
             return _evaluate(X, Uc, proj, *data, q1_, q2, viol)
 
         X = ws.X
-        rollout(mid, mpar, problem.x0, U, X)
-        cost, objective = evaluate(X, U, ws.proj, ws.viol, q1)
         history: list[IterationRecord] = []
-        if not (np.isfinite(cost) and np.all(np.isfinite(X))):
+        if U0 is None:
+            U = self._cold_start(problem, data, q1, q2)
+        rollout(mid, mpar, problem.x0, U, X)
+        if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U))):
+            ws.viol[:] = np.nan
+            return self._result(X, U, np.nan, np.nan, ws.viol, 0, Status.NON_FINITE, history, t_start, q1)
+        cost, objective = evaluate(X, U, ws.proj, ws.viol, q1)
+        if not np.isfinite(cost):
             return self._result(X, U, cost, objective, ws.viol, 0, Status.NON_FINITE, history, t_start, q1)
 
         mu = opt.mu_init
-        updates = 0
         iterations = 0
         status = Status.MAX_ITERATIONS
         for _ in range(opt.max_iterations):
@@ -461,9 +469,8 @@ class CILQRSolver:
                     break
                 continue
             if converged:
-                if ws.viol.max() > bar.violation_tolerance and updates < bar.max_updates:
+                if ws.viol.max() > bar.violation_tolerance and q1 * bar.growth <= q1_max * (1 + 1e-12):
                     # Still inside a constraint: steepen the barrier and keep going.
-                    updates += 1
                     q1 *= bar.growth
                     cost, objective = evaluate(X, U, ws.proj, ws.viol, q1)
                     mu = opt.mu_init
@@ -472,6 +479,24 @@ class CILQRSolver:
                 break
         ws.X = X
         return self._result(X, U, cost, objective, ws.viol, iterations, status, history, t_start, q1)
+
+    def _cold_start(self, problem: Problem, data: tuple, q1: float, q2: float) -> np.ndarray:
+        """The best of a few constant-acceleration rollouts (coasting, gentle and firm braking, mild
+        acceleration), so that a cold start does not begin driving through a slower car ahead."""
+        N = problem.horizon
+        lo, hi = problem.u_min[0], problem.u_max[0]
+        X, proj, viol = np.empty((N + 1, 4)), np.empty((N + 1, 5)), np.empty(3)
+        best, best_cost = np.zeros((N, 2)), np.inf
+        for acc in COLD_START_ACCELERATIONS:
+            U = np.zeros((N, 2))
+            U[:, 0] = min(max(acc, lo), hi) if np.isfinite(lo) and np.isfinite(hi) else acc
+            rollout(problem.model.model_id, problem.model.params, problem.x0, U, X)
+            if not np.all(np.isfinite(X)):
+                continue
+            cost, _ = _evaluate(X, U, proj, *data, q1, q2, viol)
+            if cost < best_cost:
+                best, best_cost = U, cost
+        return best
 
     def evaluate(self, problem: Problem, U: np.ndarray) -> SolveResult:
         """Roll out ``U: (N, 2)`` and report its cost and constraint violations, without optimising."""

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cilqr_agent import geometry
-from cilqr_agent.constraints import Z_MAX, barrier, control_bound, ellipse_constraint, road_constraints
+from cilqr_agent.constraints import Z_MAX, Z_NEGLIGIBLE, barrier, control_bound, ellipse_constraint, road_constraints
 from cilqr_agent.costs import (N_WEIGHTS, V_DES, W_ACC, W_DACC, W_DSTEER, W_OFF, W_STEER, W_TERMINAL,
                                W_VEL, control_cost, tracking_cost)
 from cilqr_agent.reference import ReferenceCurve, project
@@ -286,8 +286,13 @@ def test_barrier_is_finite_increasing_and_convex(c1, c2, q1, q2):
     assert d2_lo >= 0.0 and d2_hi >= 0.0
 
 
-def test_barrier_of_an_absent_constraint_is_zero():
+def test_barrier_of_an_absent_or_far_inactive_constraint_is_zero():
     assert barrier(-np.inf, 1.0, 20.0) == (0.0, 0.0, 0.0)
+    q1, q2 = 2.0, 20.0
+    assert barrier((Z_NEGLIGIBLE - 0.5) / q2, q1, q2) == (0.0, 0.0, 0.0)
+    b, db, d2b = barrier((Z_NEGLIGIBLE + 0.5) / q2, q1, q2)
+    assert b == pytest.approx(q1 * np.exp(Z_NEGLIGIBLE + 0.5), rel=1e-12) and b < 1e-15
+    assert (db, d2b) == (pytest.approx(q2 * b), pytest.approx(q2 * q2 * b))
 
 
 # --- geometry: the promise the ellipses make -----------------------------------------------------

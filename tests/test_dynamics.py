@@ -52,34 +52,39 @@ def test_bicycle_jacobians_match_finite_differences(substeps):
 
 
 @pytest.mark.parametrize("substeps", [1, 3])
-@pytest.mark.parametrize("side", ["above", "below"])
+@pytest.mark.parametrize("side", ["above", "below", "crossing"])
 def test_bicycle_jacobians_in_the_speed_clipping_branch(substeps, side):
     """Beyond v_max (or below v_min) the held acceleration becomes ``v_limit - v``: its derivative by
-    the speed must enter A (and the control's must leave B)."""
+    the speed must enter A (and the control's must leave B). "crossing": the speed passes v_max during
+    the step, so the clip starts at a later sub-step."""
     model = VehicleModel("bicycle", dt=0.2, substeps=substeps, v_min=-40.0, v_max=40.0)
-    rng = np.random.default_rng(2 if side == "above" else 3)
+    h = 0.2 / substeps
+    rng = np.random.default_rng({"above": 2, "below": 3, "crossing": 10}[side])
     n_clipped = 0
     for _ in range(40):
+        a = rng.uniform(-5, 5)
         if side == "above":
             x = random_state(rng, (41.0, 60.0))
-            # Keep away from the kink a = v_max - v so that the central difference stays on one side.
-            a = rng.uniform(-5, 5)
-            if abs(a - (40.0 - x[2])) < 1e-2:
-                continue
-            clipped = a > 40.0 - x[2]
-        else:
+            kink = a - (40.0 - x[2])  # keep the central difference on one side of a = v_max - v
+            clipped = kink > 0
+        elif side == "below":
             x = random_state(rng, (-60.0, -41.0))
-            a = rng.uniform(-5, 5)
-            if abs(a - (-40.0 - x[2])) < 1e-2:
-                continue
-            clipped = a < -40.0 - x[2]
+            kink = a - (-40.0 - x[2])
+            clipped = kink < 0
+        else:
+            x = random_state(rng, (38.6, 39.99))
+            a = rng.uniform(4.0, 6.0)
+            kink = x[2] + a * h - 40.0  # above v_max after the first sub-step?
+            clipped = substeps > 1 and kink > 0
+        if abs(kink) < 1e-2:
+            continue
         n_clipped += clipped
         u = np.array([a, rng.uniform(-0.7, 0.7)])
         assert_jacobians_match(model, x, u)
-        if clipped:
+        if clipped and side != "crossing":
             _, B = model.jacobians(x, u)
             assert B[2, 0] == 0.0  # the clipped acceleration does not depend on the command
-    assert n_clipped >= 10  # the branch was exercised
+    assert n_clipped >= 10 or (side == "crossing" and substeps == 1)  # the branch was exercised
 
 
 def test_paper_model_jacobians_match_finite_differences():
@@ -157,10 +162,13 @@ def test_bicycle_reproduces_highway_env_ego_step(dt, substeps):
     model = VehicleModel("bicycle", dt=dt, substeps=substeps, length=5.0, v_min=-40.0, v_max=40.0)
     rng = np.random.default_rng(7)
     n_out = 0
-    for _ in range(200):
+    for i in range(200):
         x = random_state(rng, (-55.0, 55.0))
-        n_out += abs(x[2]) > 40.0
         u = np.array([rng.uniform(-6, 6), rng.uniform(-np.pi / 4, np.pi / 4)])
+        if i < 40:  # at a limit, pushing across it during the step
+            x[2] = rng.choice([-1.0, 1.0]) * rng.uniform(39.0, 40.0)
+            u[0] = np.sign(x[2]) * rng.uniform(3.0, 6.0)
+        n_out += abs(x[2]) > 40.0
         vehicle = _highway_vehicle(x)
         vehicle.act({"acceleration": float(u[0]), "steering": float(u[1])})
         for _ in range(substeps):

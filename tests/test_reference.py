@@ -113,9 +113,6 @@ def test_straight_reference_is_exact():
         assert th == pytest.approx(np.arctan2(direction[1], direction[0]), abs=1e-12)
 
 
-@pytest.mark.xfail(reason="project() moves s by at most h per Newton step and stops after 20 steps, so s "
-                          "saturates at s_end + 20 h for points farther out on the straight extension "
-                          "(d and theta_r stay right there)", strict=False)
 def test_arc_length_far_beyond_the_end_of_the_curve():
     curve = ReferenceCurve.fit([[0.0, 0.0], [100.0, 0.0]])  # h = 2 m
     s, d, th = curve.project([150.0, 2.0])
