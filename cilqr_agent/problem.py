@@ -151,6 +151,8 @@ class Problem:
         if not np.isfinite(desired_speed):
             raise ProblemError(f"desired_speed={desired_speed!r} must be finite [m/s]")
         second = cfg.bounds.steering if cfg.model == "bicycle" else cfg.bounds.yaw_rate
+        if cfg.model == "bicycle":
+            second = _steering_bounds_for_curvature(second, reference, x0, cfg)
         offsets, _ = ego_circles(cfg.ego_length, cfg.ego_width, cfg.safety.ego_circles)
         margin = cfg.safety.road_margin
         d_right, d_left = float(road[0]) + margin, float(road[1]) - margin
@@ -172,6 +174,27 @@ class Problem:
             q2=cfg.barrier.q2,
             u_prev=np.zeros(N_CONTROL) if u_prev is None else np.asarray(u_prev, dtype=np.float64),
         )
+
+
+CURVE_STEERING_MARGIN = 1.5   # steering bound >= this times what the sharpest bend ahead needs
+MAX_CURVE_STEERING = 0.7      # [rad] and never more than this (highway-env allows pi/4)
+
+
+def _steering_bounds_for_curvature(bounds, reference: ReferenceCurve, x0, cfg: PlannerConfig):
+    """Widen the steering bounds where the reference bends more sharply than they allow.
+
+    The kinematic bicycle follows curvature ``kappa`` with ``sin(beta) = kappa L / 2`` and
+    ``delta = atan(2 tan(beta))``; a comfortable highway bound (0.25 rad: radius 20 m) cannot take a
+    racetrack hairpin, so the bound grows to ``CURVE_STEERING_MARGIN`` times the need there.
+    """
+    lo, hi = bounds
+    s_ego, _, _ = reference.project(np.asarray(x0, dtype=float)[:2])
+    reach = max(float(x0[2]), 5.0) * cfg.horizon * cfg.dt + cfg.ego_length
+    kappa = reference.max_curvature(s_ego, s_ego + reach)
+    sin_beta = min(1.0, kappa * cfg.ego_length / 2)
+    need = CURVE_STEERING_MARGIN * float(np.arctan(2.0 * np.tan(np.arcsin(sin_beta))))
+    need = min(need, MAX_CURVE_STEERING)
+    return (min(lo, -need), max(hi, need))
 
 
 def _shape(a, shape, name: str) -> None:

@@ -183,6 +183,19 @@ class ReferenceCurve:
         _, _, dx, dy, _, _ = _eval(self.s0, self.h, self.coef, float(s))
         return float(np.arctan2(dy, dx))
 
+    def max_curvature(self, s_from: float | None = None, s_to: float | None = None) -> float:
+        """Largest ``|kappa|`` [1/m] of the curve between two arc lengths (the whole curve by default)."""
+        i0 = 0 if s_from is None else int(np.clip((s_from - self.s0) // self.h, 0, self.coef.shape[0] - 1))
+        i1 = self.coef.shape[0] if s_to is None else int(np.clip((s_to - self.s0) // self.h + 1, i0 + 1,
+                                                                   self.coef.shape[0]))
+        c = self.coef[i0:i1]  # (K', 2, 4)
+        t = np.linspace(0.0, self.h, 5)[None, :]
+        d1 = c[:, :, 1:2] + 2 * c[:, :, 2:3] * t + 3 * c[:, :, 3:4] * t**2   # (K', 2, 5)
+        d2 = 2 * c[:, :, 2:3] + 6 * c[:, :, 3:4] * t
+        cross = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+        speed = np.hypot(d1[:, 0], d1[:, 1])
+        return float(np.max(np.abs(cross) / np.maximum(speed, 1e-9) ** 3))
+
     def project(self, xy, s_guess: float = np.nan) -> tuple[float, float, float]:
         """``(s, d, theta_r)``: arc length, signed lateral offset (left positive) and tangent heading."""
         s, d, th, _, _ = project(self.s0, self.h, self.coef, float(xy[0]), float(xy[1]), float(s_guess))

@@ -173,7 +173,7 @@ def lane_geometry(network, index: LaneIndex, position, behind: float, ahead: flo
         current = nxt
         pieces.append(sampler.samples(current, 0.0, remaining)[1])
         remaining -= network.get_lane(current).length
-    center = _dedupe(np.concatenate(pieces))
+    center = _join(pieces)
     cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(center, axis=0).T))])
     s_anchor, _ = locate_on_polyline(center, lane.position(s0, 0.0))
     return LaneGeometry(index=index, center=center, width=float(lane.width_at(s0)),
@@ -215,8 +215,25 @@ def follow_lane(network, index: LaneIndex, position, heading: float, speed: floa
     return centers, headings
 
 
-def _dedupe(P: np.ndarray) -> np.ndarray:
-    if len(P) < 2:
-        return P
-    keep = np.concatenate([[True], np.hypot(*np.diff(P, axis=0).T) > 1e-6])
+def _join(pieces: list[np.ndarray]) -> np.ndarray:
+    """Concatenate lane pieces into one polyline that always moves on.
+
+    Successive lanes of highway-env do not always meet exactly (up to 2.6 m apart on the racetrack):
+    the first points of a piece that are closer than half a sample to the last kept point, or behind
+    it along the direction of travel, are dropped, so that the fitted spline does not zig-zag.
+    """
+    kept = [np.asarray(pieces[0], dtype=float).reshape(-1, 2)]
+    for piece in pieces[1:]:
+        joined = np.concatenate(kept)
+        start = 0
+        if len(joined) >= 2:
+            last, direction = joined[-1], joined[-1] - joined[-2]
+            while start < len(piece):
+                step = piece[start] - last
+                if np.dot(step, direction) > 0.0 and np.hypot(*step) >= 0.5 * SAMPLE_SPACING:
+                    break
+                start += 1
+        kept.append(np.asarray(piece[start:], dtype=float).reshape(-1, 2))
+    P = np.concatenate(kept)
+    keep = np.concatenate([[True], np.hypot(*np.diff(P, axis=0).T) > 1e-6]) if len(P) > 1 else np.ones(len(P), bool)
     return P[keep]
