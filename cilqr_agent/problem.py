@@ -188,7 +188,10 @@ def _steering_bounds_for_curvature(bounds, reference: ReferenceCurve, x0, cfg: P
     racetrack hairpin, so the bound grows to ``CURVE_STEERING_MARGIN`` times the need there.
     """
     lo, hi = bounds
-    s_ego, _, _ = reference.project(np.asarray(x0, dtype=float)[:2])
+    x0 = np.asarray(x0, dtype=float)
+    if x0.shape != (N_STATE,) or not np.all(np.isfinite(x0)):
+        return bounds  # Problem's own checks report the bad start state
+    s_ego, _, _ = reference.project(x0[:2])
     reach = max(float(x0[2]), 5.0) * cfg.horizon * cfg.dt + cfg.ego_length
     kappa = reference.max_curvature(s_ego, s_ego + reach)
     sin_beta = min(1.0, kappa * cfg.ego_length / 2)
