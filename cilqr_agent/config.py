@@ -59,10 +59,10 @@ class BoundsConfig:
 class BarrierConfig:
     """The exponential barrier ``q1 exp(q2 c)`` on the scaled constraints."""
 
-    q1: float = 1.0                    # range: > 0
-    q2: float = 20.0                   # range: > 0
+    q1: float = 100.0                  # range: > 0
+    q2: float = 10.0                   # range: > 0; Newton recovers about 1/q2 of scaled c per iteration
     growth: float = 10.0               # q1 *= growth while a converged plan still violates
-    max_updates: int = 2               # how many times q1 may grow in one solve
+    max_updates: int = 1               # how many times q1 may grow in one solve
     violation_tolerance: float = 1e-3  # largest scaled c accepted as feasible (1e-3 of an ellipse's q)
 
 

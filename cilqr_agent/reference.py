@@ -108,6 +108,45 @@ def project(s0, h, coef, px, py, s_guess):
     return s, d, theta_r, dth_ds * dx / gp, dth_ds * dy / gp
 
 
+@njit
+def _natural_spline(points, h):
+    """Coefficients ``(K, 2, 4)`` (ascending powers) of the natural cubic spline through ``points``
+    ``(K+1, 2)`` at uniform knot spacing ``h`` (tridiagonal solve for the second derivatives)."""
+    n = points.shape[0] - 1
+    coef = np.zeros((n, 2, 4))
+    M = np.zeros(n + 1)
+    cp = np.zeros(n + 1)
+    dp = np.zeros(n + 1)
+    for dim in range(2):
+        y = points[:, dim]
+        # M[i-1] + 4 M[i] + M[i+1] = 6 (y[i+1] - 2 y[i] + y[i-1]) / h^2, M[0] = M[n] = 0 (Thomas algorithm)
+        for i in range(1, n):
+            rhs = 6.0 * (y[i + 1] - 2.0 * y[i] + y[i - 1]) / (h * h)
+            denom = 4.0 - (cp[i - 1] if i > 1 else 0.0)
+            cp[i] = 1.0 / denom
+            dp[i] = (rhs - (dp[i - 1] if i > 1 else 0.0)) / denom
+        M[n] = 0.0
+        for i in range(n - 1, 0, -1):
+            M[i] = dp[i] - cp[i] * M[i + 1]
+        M[0] = 0.0
+        for i in range(n):
+            coef[i, dim, 0] = y[i]
+            coef[i, dim, 1] = (y[i + 1] - y[i]) / h - h * (2.0 * M[i] + M[i + 1]) / 6.0
+            coef[i, dim, 2] = 0.5 * M[i]
+            coef[i, dim, 3] = (M[i + 1] - M[i]) / (6.0 * h)
+    return coef
+
+
+def _uniformly_sampled(P: np.ndarray, seg: np.ndarray, spacing: float) -> bool:
+    """Equal segments no longer than ``spacing``, on a polyline gentle enough that a chord is its arc
+    to 1e-5 (relative chord error (h kappa)^2 / 24, with the turning angle per segment as h kappa)."""
+    if len(seg) < 2 or seg.max() > 1.02 * seg.min() or seg.max() > 1.05 * spacing:
+        return False
+    d = np.diff(P, axis=0)
+    turn = np.abs(np.arctan2(d[:-1, 0] * d[1:, 1] - d[:-1, 1] * d[1:, 0], np.einsum("ij,ij->i", d[:-1], d[1:])))
+    return bool(turn.max() ** 2 / 24.0 < 1e-5)
+
+
 @dataclass(frozen=True)
 class ReferenceCurve:
     """A C2 cubic spline ``c(s)`` in arc length with uniform knots ``s0 + i h``.
@@ -147,18 +186,25 @@ class ReferenceCurve:
         if len(P) < 2:
             raise ProblemError("a centre polyline has fewer than two distinct points")
         t = np.concatenate([[0.0], np.cumsum(seg)])
-        # Chord-length spline through the vertices; a two-point polyline gives the straight line.
-        through = CubicSpline(t, P, bc_type="not-a-knot") if len(P) > 2 else None
         lo = 0.0 if s_from is None else float(np.clip(s_from, 0.0, t[-1]))
         hi = t[-1] if s_to is None else float(np.clip(s_to, 0.0, t[-1]))
         if hi - lo < spacing:
             lo, hi = max(0.0, min(lo, t[-1] - spacing)), min(t[-1], max(hi, lo + spacing))
-        if through is None:
+        if len(P) == 2:  # a straight line
             direction = (P[1] - P[0]) / seg[0]
             knots = np.linspace(lo, hi, max(1, int(np.ceil((hi - lo) / spacing))) + 1)
             pts = P[0] + knots[:, None] * direction
-            curve = CubicSpline(knots - knots[0], pts, bc_type="natural")
-        else:
+            return cls(s0=float(knots[0]), h=float(knots[1] - knots[0]), coef=_natural_spline(pts, knots[1] - knots[0]))
+        inside = (t >= lo - spacing) & (t <= hi + spacing)
+        if _uniformly_sampled(P, seg, spacing) and inside.sum() >= 3:
+            # Fast path: a polyline sampled at uniform arc length (cilqr_agent.road's lanes) whose
+            # chords match the arc to 1e-5 already gives the knots.
+            pts = P[inside]
+            h = float(np.mean(seg[inside[1:] & inside[:-1]]))
+            return cls(s0=float(t[inside][0]), h=h, coef=_natural_spline(pts, h))
+        # Chord-length spline through the vertices.
+        through = CubicSpline(t, P, bc_type="not-a-knot")
+        if True:  # noqa: SIM108 (kept as a block for the comment)
             # Arc length of the interpolating spline, measured on a fine grid, then uniform resampling.
             fine_t = np.linspace(0.0, t[-1], max(200, 20 * len(P)))
             fine_p = through(fine_t)
@@ -167,11 +213,8 @@ class ReferenceCurve:
             a_lo, a_hi = np.interp([lo, hi], fine_t, arc)
             knots_arc = np.linspace(a_lo, a_hi, max(1, int(np.ceil((a_hi - a_lo) / spacing))) + 1)
             pts = through(np.interp(knots_arc, arc, fine_t))
-            curve = CubicSpline(knots_arc - knots_arc[0], pts, bc_type="not-a-knot")
-            knots = knots_arc
-        # scipy stores c[p, i, dim] for descending powers; we keep (i, dim, ascending power).
-        coef = np.ascontiguousarray(np.transpose(curve.c[::-1], (1, 2, 0)))
-        return cls(s0=float(knots[0]), h=float(knots[1] - knots[0]), coef=coef)
+            h = float(knots_arc[1] - knots_arc[0])
+            return cls(s0=float(knots_arc[0]), h=h, coef=_natural_spline(pts, h))
 
     def position(self, s: float) -> np.ndarray:
         """Point ``c(s)`` [m]."""

@@ -332,6 +332,25 @@ def _forward(model_id, mparams, X, U, K, kff, alpha, Xn, Un):
             model_id, mparams, Xn[k, 0], Xn[k, 1], Xn[k, 2], Xn[k, 3], Un[k, 0], Un[k, 1])
 
 
+@njit
+def _line_search(model_id, mparams, X, U, K, kff, dV1, dV2, cost, armijo, steps, Xn, Un, proj_n,
+                 s0, h, coef, w, u_prev, u_min, u_max, road, half_size, ocent, ohead, oaxes, offsets, q1, q2,
+                 viol_n):
+    """Backtracking on ``alpha = 1, 1/2, ...``: the first step whose true barrier-augmented cost of the
+    new trajectory decreases by ``armijo`` times the expected reduction. Returns
+    ``(accepted, alpha, cost, objective, expected)``; the new trajectory is left in ``Xn, Un``."""
+    alpha = 1.0
+    for _ in range(steps):
+        _forward(model_id, mparams, X, U, K, kff, alpha, Xn, Un)
+        new_cost, new_obj = _evaluate(Xn, Un, proj_n, s0, h, coef, w, u_prev, u_min, u_max, road, half_size,
+                                      ocent, ohead, oaxes, offsets, q1, q2, viol_n)
+        expected = -(alpha * dV1 + alpha * alpha * dV2)
+        if np.isfinite(new_cost) and cost - new_cost > armijo * expected:
+            return True, alpha, new_cost, new_obj, expected
+        alpha *= 0.5
+    return False, 0.0, cost, 0.0, 0.0
+
+
 # ----------------------------------------------------------------------------------------------
 
 
@@ -439,16 +458,9 @@ class CILQRSolver:
                 accepted = False
             else:
                 converged = False
-                accepted = False
-                alpha = 1.0
-                for _ls in range(opt.line_search_steps):
-                    _forward(mid, mpar, X, U, ws.K, ws.kff, alpha, ws.Xn, ws.Un)
-                    new_cost, new_obj = evaluate(ws.Xn, ws.Un, ws.proj_n, ws.viol_n, q1)
-                    expected = -(alpha * dV1 + alpha * alpha * dV2)
-                    if np.isfinite(new_cost) and cost - new_cost > opt.armijo * expected:
-                        accepted = True
-                        break
-                    alpha *= 0.5
+                accepted, alpha, new_cost, new_obj, expected = _line_search(
+                    mid, mpar, X, U, ws.K, ws.kff, dV1, dV2, cost, opt.armijo, opt.line_search_steps,
+                    ws.Xn, ws.Un, ws.proj_n, *data, q1, q2, ws.viol_n)
             if accepted:
                 relative = (cost - new_cost) / max(abs(cost), 1e-12)
                 # Swap buffers: the accepted trajectory becomes the current one.
