@@ -24,7 +24,7 @@ def _run(args) -> int:
     if args.plot:
         print(f"trajectory plot: {args.plot}")
     if args.video:
-        print(f"video: {args.video} (folder of RecordVideo's files)")
+        print(f"video: {args.video}/{args.env}-seed{args.seed}-episode-0.mp4")
     return 0
 
 
@@ -54,7 +54,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--config", default=None, help="planner config TOML (default: built-in defaults)")
     p.add_argument("--env-config", default=None, help='highway-env config as JSON, e.g. \'{"vehicles_count": 20}\'')
     p.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
-    p.add_argument("--video", default=None, help="write a video (needs moviepy) under this path")
+    p.add_argument("--video", default=None, metavar="DIR", help="write an MP4 of the episode into this folder "
+                   "(needs moviepy: pip install 'cilqr-agent[video]')")
     p.add_argument("--plot", default=None, help="write a trajectory plot (PNG) to this path")
     p.add_argument("--progress", action="store_true", help="print a line per simulated second")
     p.add_argument("--json", action="store_true", help="also print the summary as JSON")

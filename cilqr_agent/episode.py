@@ -61,7 +61,7 @@ def run_episode(env_id: str = "highway-fast-v0", seed: int = 0, config: PlannerC
         seed: the env's reset seed (reproduces the traffic).
         config: planner config (object, dict, TOML path or None).
         env_config: highway-env config on top of the agent's settings (see :func:`make_env`).
-        video: write an MP4 of the episode to this path (gymnasium's ``RecordVideo``, needs moviepy).
+        video: a folder to write an MP4 of the episode into (gymnasium's ``RecordVideo``, needs moviepy).
         plot: write a trajectory plot (PNG) to this path.
         max_duration: stop after this much simulated time [s]; default: the env's ``duration`` when it
             has one, else 40 s.
@@ -70,7 +70,7 @@ def run_episode(env_id: str = "highway-fast-v0", seed: int = 0, config: PlannerC
     cfg = as_config(config)
     env = make_env(env_id, env_config, render_mode="rgb_array" if video else None)
     if video:
-        env = _record_video(env, Path(video))
+        env = _record_video(env, Path(video), f"{env_id}-seed{seed}", fps=env.unwrapped.config["policy_frequency"])
     try:
         return _drive(env, env_id, seed, cfg, max_duration, plot, progress)
     finally:
@@ -172,14 +172,14 @@ def format_summary(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def _record_video(env, path: Path):
+def _record_video(env, folder: Path, name: str, fps: float):
+    """gymnasium's RecordVideo into ``folder`` (``<name>-episode-0.mp4``), one frame per step, real time."""
     from gymnasium.wrappers import RecordVideo
 
     try:
         import moviepy  # noqa: F401  (RecordVideo writes with moviepy)
     except ImportError:
-        raise RuntimeError("--video needs moviepy: pip install 'cilqr-agent[video]'") from None
-    path.parent.mkdir(parents=True, exist_ok=True)
-    name = path.stem
-    return RecordVideo(env, video_folder=str(path.parent), name_prefix=name, episode_trigger=lambda e: True,
-                       disable_logger=True)
+        raise RuntimeError("a video needs moviepy: pip install 'cilqr-agent[video]'") from None
+    folder.mkdir(parents=True, exist_ok=True)
+    return RecordVideo(env, video_folder=str(folder), name_prefix=name, episode_trigger=lambda e: True,
+                       disable_logger=True, fps=int(round(fps)))
