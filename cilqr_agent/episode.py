@@ -17,6 +17,7 @@ import numpy as np
 
 from .config import PlannerConfig, as_config
 from .environment import make_env
+from .geometry import footprint
 from .policy import CILQRPolicy
 
 DEFAULT_MAX_DURATION = 40.0  # [s] for envs that never truncate by themselves (merge, two-way)
@@ -38,7 +39,7 @@ class Trace:
     iterations: list[int] = field(default_factory=list)
     others: list[np.ndarray] = field(default_factory=list)    # (V, 3) other vehicles [x, y, heading]
     plans: list[Any] = field(default_factory=list)            # the Plan behind each action (or None)
-    on_road: list[bool] = field(default_factory=list)
+    on_road: list[bool] = field(default_factory=list)         # all four corners of the ego on a lane
     reward: list[float] = field(default_factory=list)
 
 
@@ -111,7 +112,7 @@ def _record(trace: Trace, base, t: float, action, reward, policy: CILQRPolicy) -
     trace.t.append(t)
     trace.ego.append(np.array([ego.position[0], ego.position[1], ego.speed, ego.heading]))
     trace.lane.append(tuple(ego.lane_index) if ego.lane_index is not None else None)
-    trace.on_road.append(bool(ego.on_road))
+    trace.on_road.append(footprint_on_road(base.road, ego))
     trace.others.append(np.array([[v.position[0], v.position[1], v.heading] for v in base.road.vehicles
                                   if v is not ego]).reshape(-1, 3))
     if action is None:
@@ -126,6 +127,16 @@ def _record(trace: Trace, base, t: float, action, reward, policy: CILQRPolicy) -
     trace.iterations.append(sum(c.result.iterations for c in plan.candidates) if plan is not None else 0)
     trace.plans.append(plan)
     trace.reward.append(float(reward))
+
+
+def footprint_on_road(road, vehicle) -> bool:
+    """Whether every corner of the vehicle's footprint lies on some lane of the road.
+
+    highway-env's own ``vehicle.on_road`` tests the centre point only.
+    """
+    corners = footprint(vehicle.position[0], vehicle.position[1], vehicle.heading, vehicle.LENGTH, vehicle.WIDTH)
+    lanes = road.network.lanes_list()
+    return all(any(lane.on_lane(corner) for lane in lanes) for corner in corners)
 
 
 def summarise(trace: Trace, policy: CILQRPolicy, *, crashed: bool, wall_time_s: float) -> dict[str, Any]:
