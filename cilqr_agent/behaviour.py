@@ -98,7 +98,7 @@ class DrivingBehaviour:
         q1 = r.q1
         if r.max_constraint < -RELAX_MARGIN:
             q1 = max(cfg.barrier.q1, q1 / cfg.barrier.growth)
-        return WarmStart(_shift(r.controls), q1)
+        return WarmStart(_shift(r.controls), q1, r.q2)
 
     def _choose(self, candidates: list[Candidate], scene: Scene) -> Candidate | None:
         feasible = {c.lane: c for c in candidates if c.result.feasible}

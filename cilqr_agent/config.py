@@ -64,6 +64,8 @@ class BarrierConfig:
     growth: float = 10.0               # q1 *= growth while a converged plan still violates
     max_updates: int = 1               # how many times q1 may grow in one solve
     violation_tolerance: float = 1e-3  # largest scaled c accepted as feasible (1e-3 of an ellipse's q)
+    q2_final: float | None = None      # after convergence q2 doubles up to this: the plan rides closer to
+                                       # the constraints (lower cost, more iterations); None: off
 
 
 @dataclass(frozen=True)
@@ -248,6 +250,8 @@ def _validate(cfg: PlannerConfig) -> None:
     _check(isinstance(b.max_updates, int) and b.max_updates >= 0, "barrier.max_updates", b.max_updates, ">= 0")
     _check(math.isfinite(b.violation_tolerance) and b.violation_tolerance >= 0, "barrier.violation_tolerance",
            b.violation_tolerance, ">= 0")
+    _check(b.q2_final is None or (math.isfinite(b.q2_final) and b.q2_final >= b.q2), "barrier.q2_final",
+           b.q2_final, "None or a number >= q2")
     o = cfg.solver
     _check(isinstance(o.max_iterations, int) and o.max_iterations >= 1, "solver.max_iterations",
            o.max_iterations, "integer >= 1")

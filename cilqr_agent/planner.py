@@ -37,10 +37,11 @@ REFERENCE_BEHIND = 20.0  # the reference starts this far behind the ego [m]
 
 @dataclass(frozen=True)
 class WarmStart:
-    """What a lane's solve starts from: controls ``(N, 2)`` and the barrier scale ``q1`` (None: the config's)."""
+    """What a lane's solve starts from: controls ``(N, 2)`` and the barrier's ``q1`` and ``q2`` (None: the config's)."""
 
     controls: np.ndarray
     q1: float | None = None
+    q2: float | None = None
 
 
 @dataclass(frozen=True)
@@ -119,10 +120,10 @@ class Planner:
         for lane in lanes:
             problem = self.problem(scene, lane, cfg, obstacles)
             warm = (warm_starts or {}).get(lane.id)
-            U0, q1 = (warm.controls, warm.q1) if warm is not None else (scene.previous_controls, None)
+            U0, q1, q2 = (warm.controls, warm.q1, warm.q2) if warm is not None else (scene.previous_controls, None, None)
             if U0 is not None and np.shape(U0) != (cfg.horizon, 2):
-                U0, q1 = None, None  # a warm start of another horizon is no use: start cold
-            result = self.solver.solve(problem, U0, q1=q1)
+                U0, q1, q2 = None, None, None  # a warm start of another horizon is no use: start cold
+            result = self.solver.solve(problem, U0, q1=q1, q2=q2)
             lanes_across = abs(scene.lane_position(lane.id) - scene.lane_position(scene.ego_lane))
             score = result.cost + cfg.lane_change_cost * lanes_across
             candidates.append(Candidate(lane.id, score, result, problem))

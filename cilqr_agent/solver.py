@@ -63,6 +63,7 @@ class IterationRecord:
     expected_reduction: float   # -(alpha dV1 + alpha^2 dV2) of the accepted step
     max_violation: float        # largest scaled constraint value (<= 0 is feasible)
     q1: float                   # barrier scale in force
+    q2: float = 10.0            # barrier sharpness in force
 
 
 @dataclass(frozen=True)
@@ -79,7 +80,7 @@ class SolveResult:
         solve_time_s: wall-clock time of the solve [s].
         tolerance: largest violation still called feasible.
         max_constraint: the largest scaled constraint value itself (negative: the margin left).
-        q1: the barrier scale at the end (after any continuation steps).
+        q1, q2: the barrier scale and sharpness at the end (after any continuation steps).
     """
 
     states: np.ndarray
@@ -95,6 +96,7 @@ class SolveResult:
     tolerance: float = 0.0
     max_constraint: float = -np.inf
     q1: float = 1.0
+    q2: float = 10.0
 
     @property
     def feasible(self) -> bool:
@@ -396,13 +398,14 @@ class CILQRSolver:
         self._ws: _Workspace | None = None
 
     def solve(self, problem: Problem, U0: np.ndarray | None = None, *,
-              time_budget_s: float | None = None, q1: float | None = None) -> SolveResult:
+              time_budget_s: float | None = None, q1: float | None = None, q2: float | None = None) -> SolveResult:
         """Solve ``problem`` from the initial controls ``U0: (N, 2)``; None is a cold start from the best of
         a few constant-acceleration rollouts (``COLD_START_ACCELERATIONS``).
 
         ``time_budget_s`` overrides the options' budget for this call. ``q1`` starts the barrier at
         another scale than the problem's (a receding-horizon warm start passes the previous solve's
-        final ``q1``, so that it need not climb the barrier continuation again).
+        final ``q1``, so that it need not climb the barrier continuation again); ``q2`` likewise starts
+        the sharpness within ``[problem.q2, q2_final]``.
         """
         t_start = time.perf_counter()
         opt, bar = self.options, self.barrier
@@ -419,7 +422,8 @@ class CILQRSolver:
         # The barrier scale stays within [q1, q1 growth^max_updates] of the problem, warm start or not.
         q1_max = problem.q1 * bar.growth ** bar.max_updates
         q1 = problem.q1 if q1 is None else float(np.clip(q1, problem.q1, q1_max))
-        q2 = problem.q2
+        q2_max = problem.q2 if bar.q2_final is None else max(problem.q2, bar.q2_final)
+        q2 = problem.q2 if q2 is None else float(np.clip(q2, problem.q2, q2_max))
         data = self._data(problem)
 
         def evaluate(X, Uc, proj, viol, q1_):
@@ -432,10 +436,10 @@ class CILQRSolver:
         rollout(mid, mpar, problem.x0, U, X)
         if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U))):
             ws.viol[:] = np.nan
-            return self._result(X, U, np.nan, np.nan, ws.viol, 0, Status.NON_FINITE, history, t_start, q1)
+            return self._result(X, U, np.nan, np.nan, ws.viol, 0, Status.NON_FINITE, history, t_start, q1, q2)
         cost, objective = evaluate(X, U, ws.proj, ws.viol, q1)
         if not np.isfinite(cost):
-            return self._result(X, U, cost, objective, ws.viol, 0, Status.NON_FINITE, history, t_start, q1)
+            return self._result(X, U, cost, objective, ws.viol, 0, Status.NON_FINITE, history, t_start, q1, q2)
 
         mu = opt.mu_init
         iterations = 0
@@ -471,7 +475,7 @@ class CILQRSolver:
                 cost, objective = new_cost, new_obj
                 iterations += 1
                 history.append(IterationRecord(iterations, float(cost), alpha, mu, float(expected),
-                                               float(ws.viol.max()), q1))
+                                               float(ws.viol.max()), q1, q2))
                 mu = max(mu / opt.mu_factor, opt.mu_min)
                 converged = relative < opt.tolerance
             elif not converged:
@@ -487,10 +491,16 @@ class CILQRSolver:
                     cost, objective = evaluate(X, U, ws.proj, ws.viol, q1)
                     mu = opt.mu_init
                     continue
+                if q2 < q2_max and ws.viol.max() <= bar.violation_tolerance:
+                    # Feasible: sharpen the barrier so that the plan may ride closer to the constraints.
+                    q2 = min(2.0 * q2, q2_max)
+                    cost, objective = evaluate(X, U, ws.proj, ws.viol, q1)
+                    mu = opt.mu_init
+                    continue
                 status = Status.CONVERGED
                 break
         ws.X = X
-        return self._result(X, U, cost, objective, ws.viol, iterations, status, history, t_start, q1)
+        return self._result(X, U, cost, objective, ws.viol, iterations, status, history, t_start, q1, q2)
 
     def _cold_start(self, problem: Problem, data: tuple, q1: float, q2: float) -> np.ndarray:
         """The best of a few constant-acceleration rollouts (coasting, gentle and firm braking, mild
@@ -522,7 +532,7 @@ class CILQRSolver:
         proj, viol = np.empty((N + 1, 5)), np.empty(3)
         cost, objective = _evaluate(X, U, proj, *self._data(problem), problem.q1, problem.q2, viol)
         status = Status.EVALUATED if np.isfinite(cost) else Status.NON_FINITE
-        return self._result(X, U, cost, objective, viol, 0, status, [], t_start, problem.q1)
+        return self._result(X, U, cost, objective, viol, 0, status, [], t_start, problem.q1, problem.q2)
 
     @staticmethod
     def _data(problem: Problem) -> tuple:
@@ -533,14 +543,15 @@ class CILQRSolver:
                 np.array(problem.road, dtype=np.float64), np.array(problem.ego_half_size, dtype=np.float64),
                 obs.centers, ohead, obs.half_axes, problem.circle_offsets)
 
-    def _result(self, X, U, cost, objective, viol, iterations, status, history, t_start, q1) -> SolveResult:
+    def _result(self, X, U, cost, objective, viol, iterations, status, history, t_start, q1, q2) -> SolveResult:
         # A violation is how far a scaled constraint exceeds zero; 0 where every one holds.
         v = {name: max(0.0, float(viol[i])) for i, name in enumerate(("control", "road", "obstacle"))}
         return SolveResult(
             states=X.copy(), controls=U.copy(), cost=float(cost), objective=float(objective),
             max_violation=float(max(v.values())), violations=v, iterations=iterations, status=status,
             history=tuple(history), solve_time_s=time.perf_counter() - t_start,
-            tolerance=self.barrier.violation_tolerance, max_constraint=float(np.max(viol)), q1=float(q1))
+            tolerance=self.barrier.violation_tolerance, max_constraint=float(np.max(viol)), q1=float(q1),
+            q2=float(q2))
 
 
 def solve(problem: Problem, U0: np.ndarray | None = None, options: SolverOptions | None = None,
