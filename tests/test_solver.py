@@ -462,3 +462,21 @@ def test_non_finite_obstacle_headings_are_rejected():
     headings[:, 0] = np.nan  # e.g. highway-env's static obstacles observe heading = nan
     with pytest.raises(ProblemError, match="heading"):
         dataclasses.replace(problem, obstacles=dataclasses.replace(problem.obstacles, headings=headings))
+
+
+def test_sharpened_barrier_rides_closer_at_lower_cost_and_stays_clear():
+    """q2_final: after convergence the barrier sharpens; the plan keeps every true footprint clear
+    while its objective drops below the default plan's."""
+    precise = PlannerConfig.from_dict({"barrier": {"q1": 1.0, "q2": 20.0, "max_updates": 2, "q2_final": 640.0}})
+    problem = lane_problem(2, PASSING, precise)
+    sharp = CILQRSolver(precise.solver, precise.barrier).solve(problem)
+    default = CILQRSolver(CFG.solver, CFG.barrier).solve(lane_problem(2, PASSING))
+    assert sharp.status is Status.CONVERGED and sharp.feasible
+    assert sharp.q2 == 640.0
+    assert_true_footprints_clear(problem, sharp)
+    assert sharp.objective < default.objective
+    assert sharp.max_constraint > default.max_constraint  # closer to the constraints
+    for prev, cur in zip(sharp.history, sharp.history[1:]):
+        assert cur.q2 >= prev.q2
+        if (cur.q1, cur.q2) == (prev.q1, prev.q2):
+            assert cur.cost <= prev.cost
