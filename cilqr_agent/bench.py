@@ -6,7 +6,9 @@ centre (or ``target_lane``'s). The obstacles are 5 m x 2 m cars at 15-25 m/s dri
 constant velocity (that is also their prediction), drawn from a seeded generator: obstacle 0 is a
 slower car ahead in the ego's lane, the others go anywhere on the road except behind the ego in its
 own lane (a constant-velocity car there would drive into an ego that brakes), never overlapping the
-ego or each other at the start.
+ego or each other at the start. Each drives up to ``LATERAL_JITTER`` off its lane centre: an ego exactly
+behind a car is a symmetric saddle of the problem, and which way (if at all) a solver leaves it would
+otherwise be decided by rounding.
 
 One benchmark cell = one horizon ``N`` x one obstacle count, along one receding-horizon run of
 ``steps`` planning steps:
@@ -14,19 +16,22 @@ One benchmark cell = one horizon ``N`` x one obstacle count, along one receding-
 * step 0 builds the problem at the start; steps ``s >= 1`` apply the first control of the previous
   step's *chain* plan (below) through ``problem.model.step``, advance the obstacles by ``dt`` and
   rebuild the problem at the new state (``u_prev`` = the applied control);
-* **cold**: every step's problem solved from zero controls (``U0 = None``): ``steps + 1`` samples;
+* **cold**: every step's problem solved with ``U0 = None`` (the solver's cold start; it picks the best
+  of a few constant-acceleration rollouts), IPOPT from zero controls: ``steps + 1`` samples;
 * **warm**: steps ``1..steps`` solved from the previous chain plan shifted by one step (the last
-  control repeated): ``steps`` samples. The chain plan is step 0's cold plan, then each step's warm
-  plan, except that a warm plan that violates a constraint while that step's cold plan does not is
+  control repeated) and, unless ``barrier_warm=False``, from its final barrier ``q1`` and ``q2`` (as
+  the closed loop does): ``steps`` samples. The chain plan is step 0's cold plan, then each step's warm
+  plan, except that an infeasible warm plan (``SolveResult.feasible``) while that step's cold plan is feasible is
   replaced by the cold plan (a planner's fallback to a cold start; counted as ``reseeds``), so that
   one poor start does not poison the rest of the run;
 * **IPOPT** solves the *same* problems (along the CILQR run's states): cold from zero controls and
   their rollout, warm from its own previous chain solution shifted by one step (multipliers too with
   ``warm_start_init_point``, unless ``ipopt_warm_duals=False``; the chain falls back to the cold
   solution when the warm solve fails and the cold one succeeds);
-* **polish** (untimed diagnostics): IPOPT started at each feasible CILQR plan. It finds the constrained
-  optimum of CILQR's own basin, so ``CILQR / polish`` is the cost of the barrier's margin (and of
-  CILQR's stopping rule) alone, while ``CILQR / IPOPT`` also contains different local optima.
+* **polish** (untimed diagnostics): IPOPT started at each feasible CILQR plan. When it stays in CILQR's
+  basin, ``CILQR / polish`` is the cost of the barrier's margin (and of CILQR's stopping rule) alone,
+  while ``CILQR / IPOPT`` also contains different local optima; a polish far below CILQR means the
+  CILQR plan was no constrained local optimum (e.g. a saddle, such as following right behind a car).
 
 One :class:`~cilqr_agent.solver.CILQRSolver` is reused throughout (it keeps its workspace), and each
 cell starts with one untimed solve of each solver. The very first CILQR solve of the run (numba
@@ -64,7 +69,7 @@ from . import ipopt_baseline
 from .config import PlannerConfig
 from .constraints import control_bound, ellipse_constraint, road_constraints
 from .costs import W_TERMINAL, control_cost, tracking_cost
-from .geometry import ego_circles, rectangles_overlap, footprint
+from .geometry import ego_circles, footprint, rectangles_overlap
 from .problem import Obstacles, Problem
 from .reference import ReferenceCurve, project
 from .solver import CILQRSolver
@@ -80,8 +85,10 @@ LEAD_X_RANGE = (45.0, 70.0)        # initial x of obstacle 0, the slower car ahe
 LEAD_SPEEDS = (15.0, 20.0)         # [m/s]
 MIN_AHEAD_IN_EGO_LANE = 45.0       # other obstacles in the ego's lane start at least this far ahead [m]
 MIN_GAP = 15.0                     # centre distance between two obstacles in one lane at the start [m]
+LATERAL_JITTER = 0.25              # obstacles drive up to this far off their lane centre [m]
 MODES = ("cold", "warm")
 KINDS = ("control", "road", "obstacle")
+MIN_OBJECTIVE = 1e-6       # cost ratios only where the IPOPT objective exceeds this
 
 
 # ---------------------------------------------------------------------------------------------
@@ -152,6 +159,7 @@ def make_scenario(n_obstacles: int, seed: int = 0, *, ego_speed: float = EGO_SPE
     rng = np.random.default_rng(seed)
     lanes: list[int] = []
     xs: list[float] = []
+    ys: list[float] = []
     speeds: list[float] = []
     draws = 0
     while len(xs) < n_obstacles:
@@ -163,20 +171,22 @@ def make_scenario(n_obstacles: int, seed: int = 0, *, ego_speed: float = EGO_SPE
             lane, x, v = EGO_LANE, rng.uniform(*LEAD_X_RANGE), rng.uniform(*LEAD_SPEEDS)
         else:
             lane, x, v = int(rng.integers(N_LANES)), rng.uniform(*OBSTACLE_X_RANGE), rng.uniform(*OBSTACLE_SPEEDS)
+        y = lane_y[lane] + rng.uniform(-LATERAL_JITTER, LATERAL_JITTER)
         if lane == EGO_LANE and x < MIN_AHEAD_IN_EGO_LANE:
             continue
         if any(l == lane and abs(x - xo) < MIN_GAP for l, xo in zip(lanes, xs)):
             continue
-        if rectangles_overlap(ego_box, footprint(x, lane_y[lane], 0.0, *OBSTACLE_SIZE)):
+        if rectangles_overlap(ego_box, footprint(x, y, 0.0, *OBSTACLE_SIZE)):
             continue
         lanes.append(lane)
         xs.append(float(x))
+        ys.append(float(y))
         speeds.append(float(v))
     J = n_obstacles
     return Scenario(
         lane_y=lane_y, lane_width=LANE_WIDTH, ego=ego, target_lane=target,
         desired_speed=float(ego_speed if desired_speed is None else desired_speed),
-        obstacle_xy=np.column_stack([xs, lane_y[lanes]]) if J else np.zeros((0, 2)),
+        obstacle_xy=np.column_stack([xs, ys]) if J else np.zeros((0, 2)),
         obstacle_velocity=np.column_stack([speeds, np.zeros(J)]) if J else np.zeros((0, 2)),
         obstacle_size=np.tile(OBSTACLE_SIZE, (J, 1)).astype(float))
 
@@ -203,7 +213,7 @@ def build_problem(scenario: Scenario, config: PlannerConfig, x0: np.ndarray, t: 
     The reference is the target lane's centre, fitted over the stretch the horizon can reach.
     """
     y_ref = float(scenario.lane_y[scenario.target_lane])
-    reach = config.horizon * config.dt * (abs(float(x0[2])) + 15.0) + 50.0
+    reach = config.horizon * config.dt * config.bounds.speed[1] + 50.0  # the farthest the horizon can go [m]
     line = [[float(x0[0]) - 30.0, y_ref], [float(x0[0]) + reach, y_ref]]
     reference = ReferenceCurve.fit(line, spacing=config.reference_spacing)
     right, left = scenario.edges
@@ -299,8 +309,8 @@ class IpoptSettings:
         tol: IPOPT's ``tol``; max_iter: its ``max_iter``.
         warm_duals: warm solves also start from the shifted multipliers, with IPOPT's
             ``warm_start_init_point`` (and small bound pushes, ``mu_init = 1e-4``); primal only if False.
-        polish: also run IPOPT started at each CILQR plan (untimed comparison): the local optimum of
-            CILQR's own basin, which separates the barrier's margin from a different local optimum.
+        polish: also run IPOPT started at each feasible CILQR plan (untimed comparison), which
+            separates the barrier's margin from a different local optimum.
         options: extra CasADi ``nlpsol`` options for every IPOPT solve, e.g. ``(("ipopt.mu_strategy", "adaptive"),)``.
     """
 
@@ -335,14 +345,19 @@ def _evaluation_dict(problem: Problem, U: np.ndarray) -> tuple[dict, np.ndarray]
             "closest": closest}, ev.states
 
 
-def _cilqr_sample(solver: CILQRSolver, problem: Problem, U0: np.ndarray | None):
-    """Solve once; ``(result, sample dict)`` with the wall time measured around the call."""
+def _cilqr_sample(solver: CILQRSolver, problem: Problem, U0: np.ndarray | None, barrier=(None, None)):
+    """Solve once from ``U0`` and the barrier's ``(q1, q2)`` (None: the problem's); ``(result, sample dict)``
+    with the wall time measured around the call."""
+    q1, q2 = barrier
     t0 = time.perf_counter()
-    result = solver.solve(problem, U0)
+    result = solver.solve(problem, U0, q1=q1, q2=q2)
     elapsed = time.perf_counter() - t0
     sample, _ = _evaluation_dict(problem, result.controls)
     sample.update(time_ms=1e3 * elapsed, iterations=result.iterations, status=result.status.value,
-                  solver_objective=result.objective, solver_max_violation=result.max_violation)
+                  feasible=result.feasible, solver_objective=result.objective,
+                  solver_max_violation=result.max_violation, q1_start=problem.q1 if q1 is None else q1,
+                  q1_final=result.q1, q1_grown=bool(result.q1 > problem.q1),
+                  q2_start=problem.q2 if q2 is None else q2, q2_final=result.q2)
     return result, sample
 
 
@@ -357,64 +372,86 @@ def _ipopt_sample(baseline, problem: Problem, guess):
 
 
 def run_cell(scenario: Scenario, config: PlannerConfig, solver: CILQRSolver, steps: int,
-             ipopt: IpoptSettings | None = None) -> dict:
+             ipopt: IpoptSettings | None = None, barrier_warm: bool = True) -> dict:
     """One receding-horizon run of ``steps`` steps: per-step samples of both solvers, cold and warm.
 
     Returns a dict with ``horizon``, ``obstacles``, ``ipopt_build_s``, ``reseeds`` (how often each warm
     chain fell back to the cold plan) and ``samples``: a list, one entry per step, with keys ``step``,
     ``state`` and sample dicts ``cilqr_cold``, ``cilqr_warm``, ``ipopt_cold``, ``ipopt_warm``,
     ``polish_cold``, ``polish_warm`` (IPOPT started at the CILQR plan of that mode). Warm samples are
-    missing at step 0, IPOPT samples when IPOPT is off, polish samples where the CILQR plan violates.
+    missing at step 0, IPOPT samples when IPOPT is off, polish samples where the CILQR plan is infeasible.
+    ``barrier_warm``: warm CILQR solves start from the previous chain plan's final barrier ``q1`` and ``q2``.
     """
     ipopt = ipopt or IpoptSettings(enabled=False)
     x, t, u_prev = scenario.ego.copy(), 0.0, np.zeros(2)
     problem = build_problem(scenario, config, x, t, u_prev)
     solver.solve(problem)  # untimed warm-up: workspace of this horizon, caches
-    build_s = None
-    if ipopt.enabled:
-        cold_ipopt = ipopt_baseline.IpoptBaseline(problem, ipopt.cold_options())
-        warm_ipopt = ipopt_baseline.IpoptBaseline(problem, ipopt.warm_options()) if ipopt.warm_duals else cold_ipopt
-        build_s = cold_ipopt.build_time_s + (warm_ipopt.build_time_s if ipopt.warm_duals else 0.0)
-        cold_ipopt.solve(problem)  # untimed warm-up
+    baselines = _ipopt_baselines(problem, ipopt) if ipopt.enabled else None
     samples = []
     reseeds = {"cilqr": 0, "ipopt": 0}
-    chain_prev = chain_ipopt = None
+    chain = ipopt_chain = None
     for step in range(steps + 1):
         if step > 0:
             problem = build_problem(scenario, config, x, t, u_prev)
         entry: dict = {"step": step, "state": x.tolist()}
-        plans = {}
-        plans["cold"], entry["cilqr_cold"] = _cilqr_sample(solver, problem, None)
-        chain = plans["cold"]
-        if step > 0:
-            plans["warm"], entry["cilqr_warm"] = _cilqr_sample(solver, problem, shift_controls(chain_prev.controls))
-            chain = plans["warm"]
-            if entry["cilqr_warm"]["max_violation"] > 0.0 and entry["cilqr_cold"]["max_violation"] == 0.0:
-                chain = plans["cold"]  # a poor warm plan: the next warm start comes from the cold one
-                reseeds["cilqr"] += 1
-        if ipopt.enabled:
-            icold, entry["ipopt_cold"] = _ipopt_sample(cold_ipopt, problem, None)
-            ichain = icold
-            if step > 0:
-                guess = warm_ipopt.shifted_guess(chain_ipopt, problem.model, with_multipliers=ipopt.warm_duals)
-                iwarm, entry["ipopt_warm"] = _ipopt_sample(warm_ipopt, problem, guess)
-                ichain = iwarm
-                if not iwarm.success and icold.success:
-                    ichain = icold
-                    reseeds["ipopt"] += 1
-            chain_ipopt = ichain
-            if ipopt.polish:
-                for mode, plan in plans.items():
-                    if entry[f"cilqr_{mode}"]["max_violation"] == 0.0:  # polishing an infeasible plan says nothing
-                        guess = ipopt_baseline.IpoptGuess(plan.controls, plan.states)
-                        entry[f"polish_{mode}"] = _ipopt_sample(cold_ipopt, problem, guess)[1]
+        plans, chain = _cilqr_step(solver, problem, chain, entry, reseeds, barrier_warm)
+        if baselines is not None:
+            ipopt_chain = _ipopt_step(baselines, ipopt, problem, ipopt_chain, plans, entry, reseeds)
         samples.append(entry)
-        chain_prev = chain
         u_prev = chain.controls[0].copy()
         x = problem.model.step(x, u_prev)
         t += config.dt
+    build_s = None if baselines is None else sum({id(b): b.build_time_s for b in baselines}.values())
     return {"horizon": config.horizon, "obstacles": int(scenario.obstacle_xy.shape[0]),
             "ipopt_build_s": build_s, "reseeds": reseeds, "samples": samples}
+
+
+def _ipopt_baselines(problem: Problem, ipopt: IpoptSettings):
+    """The cold and the warm IPOPT solvers of one cell (one object when both use the same options)."""
+    cold = ipopt_baseline.IpoptBaseline(problem, ipopt.cold_options())
+    warm = ipopt_baseline.IpoptBaseline(problem, ipopt.warm_options()) if ipopt.warm_duals else cold
+    for baseline in {id(cold): cold, id(warm): warm}.values():
+        baseline.solve(problem)  # untimed warm-up
+    return cold, warm
+
+
+def _cilqr_step(solver: CILQRSolver, problem: Problem, chain, entry: dict, reseeds: dict, barrier_warm: bool):
+    """CILQR's cold and warm solves of one step into ``entry``; returns ``(plans by mode, chain plan)``.
+
+    ``chain`` is the previous step's chain plan (None at step 0, where there is no warm solve); the warm
+    solve starts from its shifted controls and, with ``barrier_warm``, from its final ``q1`` and ``q2``.
+    """
+    plans = {}
+    plans["cold"], entry["cilqr_cold"] = _cilqr_sample(solver, problem, None)
+    if chain is None:
+        return plans, plans["cold"]
+    barrier = (chain.q1, chain.q2) if barrier_warm else (None, None)
+    plans["warm"], entry["cilqr_warm"] = _cilqr_sample(solver, problem, shift_controls(chain.controls), barrier)
+    if not plans["warm"].feasible and plans["cold"].feasible:
+        reseeds["cilqr"] += 1  # a poor warm plan: the next warm start comes from the cold one
+        return plans, plans["cold"]
+    return plans, plans["warm"]
+
+
+def _ipopt_step(baselines, ipopt: IpoptSettings, problem: Problem, chain, plans: dict, entry: dict,
+                reseeds: dict):
+    """IPOPT's cold, warm and polish solves of one step into ``entry``; returns its chain solution."""
+    cold_ipopt, warm_ipopt = baselines
+    cold, entry["ipopt_cold"] = _ipopt_sample(cold_ipopt, problem, None)
+    new_chain = cold
+    if chain is not None:
+        guess = warm_ipopt.shifted_guess(chain, problem.model, with_multipliers=ipopt.warm_duals)
+        warm, entry["ipopt_warm"] = _ipopt_sample(warm_ipopt, problem, guess)
+        new_chain = warm
+        if not warm.success and cold.success:
+            reseeds["ipopt"] += 1
+            new_chain = cold
+    if ipopt.polish:
+        for mode, plan in plans.items():
+            if plan.feasible:  # polishing an infeasible plan says nothing
+                guess = ipopt_baseline.IpoptGuess(plan.controls, plan.states)
+                entry[f"polish_{mode}"] = _ipopt_sample(cold_ipopt, problem, guess)[1]
+    return new_chain
 
 
 # ---------------------------------------------------------------------------------------------
@@ -444,6 +481,10 @@ def _solver_summary(samples: list[dict]) -> dict:
     out["max_violation_by_kind"] = {kind: max(s["violations"][kind] for s in samples) for kind in KINDS}
     out["closest_by_kind"] = {kind: _closest(samples, kind) for kind in KINDS}
     out["violating_samples"] = sum(s["max_violation"] > 0.0 for s in samples)
+    if "q1_grown" in samples[0]:  # CILQR: infeasible plans (beyond its tolerance), barrier growth
+        out["infeasible_samples"] = sum(not s["feasible"] for s in samples)
+        out["q1_grown_samples"] = sum(s["q1_grown"] for s in samples)
+        out["mean_q1_final"] = float(np.mean([s["q1_final"] for s in samples]))
     if "success" in samples[0]:  # IPOPT: also the margins of its successful solves alone
         out["successes"] = sum(s["success"] for s in samples)
         ok = [s for s in samples if s["success"]]
@@ -453,24 +494,32 @@ def _solver_summary(samples: list[dict]) -> dict:
 
 
 def _ratios(entries: list[dict], mode: str, other: str, prefix: str) -> dict:
-    """CILQR / ``other`` objective per step, over the steps where ``other`` (an IPOPT run) succeeded."""
-    r = []
+    """CILQR / ``other`` objective per step, over the steps where ``other`` (an IPOPT run) succeeded.
+
+    Problems whose optimum is (nearly) zero, i.e. nothing to do, are left out: their ratio says nothing.
+    """
+    pairs = []
     for e in entries:
         c, o = e.get(f"cilqr_{mode}"), e.get(f"{other}_{mode}")
-        if c is not None and o is not None and o["success"] and o["objective"] > 0:
-            r.append(c["objective"] / o["objective"])
-    out = {f"{prefix}compared": len(r)}
-    if r:
-        out.update({f"{prefix}cost_ratio_median": float(np.median(r)), f"{prefix}cost_ratio_mean": float(np.mean(r)),
-                    f"{prefix}cost_ratio_min": float(np.min(r)), f"{prefix}cost_ratio_max": float(np.max(r))})
+        if c is not None and o is not None and o["success"] and o["objective"] > MIN_OBJECTIVE:
+            pairs.append((c["objective"], o["objective"]))
+    out = {f"{prefix}compared": len(pairs)}
+    if pairs:
+        c, o = np.array(pairs).T
+        r = c / o
+        out.update({f"{prefix}cost_ratio": float(c.sum() / o.sum()),
+                    f"{prefix}cost_ratio_median": float(np.median(r)), f"{prefix}cost_ratio_min": float(r.min()),
+                    f"{prefix}cost_ratio_max": float(r.max())})
     return out
 
 
 def summarise_cell(cell: dict) -> dict:
     """Adds per mode (``cold``, ``warm``) the summaries ``cilqr``, ``ipopt``, ``polish`` and ``comparison``.
 
-    ``comparison``: ``time_ratio`` = IPOPT median time / CILQR median time; ``cost_ratio_*`` = CILQR /
-    IPOPT objective per problem; ``local_cost_ratio_*`` = CILQR / (IPOPT started at the CILQR plan).
+    ``comparison``: ``time_ratio`` = IPOPT median time / CILQR median time; ``cost_ratio`` = the sum of
+    CILQR's objectives over the sum of IPOPT's (over the problems IPOPT solved), and ``cost_ratio_median /
+    min / max`` the spread of the per-problem ratios; ``local_cost_ratio*`` the same against IPOPT started
+    at the CILQR plan.
     """
     for mode in MODES:
         picked = {solver: [s[f"{solver}_{mode}"] for s in cell["samples"] if f"{solver}_{mode}" in s]
@@ -489,7 +538,7 @@ def summarise_cell(cell: dict) -> dict:
 
 
 def machine_facts() -> dict:
-    """Platform, CPU and library versions of this run."""
+    """Platform, CPU, load (1, 5, 15 min load averages), library versions and source revision of this run."""
     import numba
     import scipy
 
@@ -502,10 +551,27 @@ def machine_facts() -> dict:
     except OSError:
         pass
     affinity = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
-    return {"platform": platform.platform(), "machine": platform.machine(), "processor": platform.processor(),
+    load = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    return {"source_revision": _source_revision(), "load_average": load, "platform": platform.platform(),
+            "machine": platform.machine(), "processor": platform.processor(),
             "cpu_model": cpu_model, "cpu_count": os.cpu_count(), "cpu_affinity": affinity,
             "python": platform.python_version(), "numpy": np.__version__, "numba": numba.__version__,
             "scipy": scipy.__version__, "casadi": ipopt_baseline.casadi_version(), "cilqr_agent": __version__}
+
+
+def _source_revision() -> str | None:
+    """The git commit of the package's source tree (``+dirty`` with local changes), or None."""
+    import subprocess
+
+    here = Path(__file__).resolve().parent
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True,
+                             timeout=5, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "."], cwd=here, capture_output=True,
+                               text=True, timeout=5, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return f"{rev}+dirty" if dirty else rev
 
 
 def _fmt(value, spec: str, width: int) -> str:
@@ -522,37 +588,36 @@ def _rows(results: dict):
 def format_table(results: dict) -> str:
     """The main table: one row per horizon x obstacles x mode (times, iterations, ratios, violations)."""
     head = (f"{'N':>4} {'obst':>4} {'mode':>4} | {'cilqr ms':>8} {'p95 ms':>7} {'iters':>5} | "
-            f"{'ipopt ms':>8} {'p95 ms':>7} {'iters':>5} {'ok':>5} | {'t ratio':>7} {'cost r':>6} | "
+            f"{'ipopt ms':>8} {'p95 ms':>8} {'iters':>5} {'ok':>5} | {'t ratio':>7} {'cost r':>6} | "
             f"{'cilqr viol':>10} {'ipopt viol':>10}")
     lines = [head, "-" * len(head)]
     for cell, mode, c, i, _, cmp_ in _rows(results):
         ok = None if i is None else f"{i['successes']}/{i['samples']}"
         lines.append(
             f"{cell['horizon']:>4} {cell['obstacles']:>4} {mode:>4} | {c['median_ms']:8.3f} {c['p95_ms']:7.3f} "
-            f"{c['mean_iterations']:5.1f} | {_fmt(i and i['median_ms'], '.2f', 8)} {_fmt(i and i['p95_ms'], '.2f', 7)} "
+            f"{c['mean_iterations']:5.1f} | {_fmt(i and i['median_ms'], '.2f', 8)} {_fmt(i and i['p95_ms'], '.2f', 8)} "
             f"{_fmt(i and i['mean_iterations'], '.1f', 5)} {ok or '-':>5} | {_fmt(cmp_.get('time_ratio'), '.1f', 7)} "
-            f"{_fmt(cmp_.get('cost_ratio_median'), '.4f', 6)} | "
+            f"{_fmt(cmp_.get('cost_ratio'), '.4f', 6)} | "
             f"{c['max_violation']:10.2e} {_fmt(i and i['max_violation'], '.2e', 10)}")
     return "\n".join(lines)
 
 
 def format_diagnostics(results: dict) -> str:
-    """Where the costs differ: cost-ratio spread, IPOPT from CILQR's plan, and the margins kept."""
-    head = (f"{'N':>4} {'obst':>4} {'mode':>4} | {'cost r min':>10} {'max':>6} | {'local r':>7} {'max':>6} | "
-            f"{'cilqr obst c':>12} {'ipopt obst c':>12} {'cilqr road':>10} {'ipopt road':>10} | ipopt failures")
+    """Where the costs differ: per-problem ratio spread, IPOPT from CILQR's plan, margins, barrier growth."""
+    head = (f"{'N':>4} {'obst':>4} {'mode':>4} | {'r med':>6} {'r min':>6} {'r max':>6} | {'local r':>7} "
+            f"{'max':>6} | {'cilqr obst c':>12} {'ipopt obst c':>12} | {'viol n':>6} {'infeas':>6} {'q1 up':>5} | "
+            f"ipopt failures")
     lines = [head, "-" * len(head)]
     for cell, mode, c, i, _, cmp_ in _rows(results):
         fails = "-" if i is None else ", ".join(f"{s} x{n}" for s, n in i["status_counts"].items()
                                                  if s not in ipopt_baseline.SUCCESS_STATUSES) or "none"
         ok_closest = {} if i is None else i["closest_by_kind_successful"]
         lines.append(
-            f"{cell['horizon']:>4} {cell['obstacles']:>4} {mode:>4} | {_fmt(cmp_.get('cost_ratio_min'), '.4f', 10)} "
-            f"{_fmt(cmp_.get('cost_ratio_max'), '.3f', 6)} | {_fmt(cmp_.get('local_cost_ratio_median'), '.4f', 7)} "
-            f"{_fmt(cmp_.get('local_cost_ratio_max'), '.3f', 6)} | "
-            f"{_fmt(c['closest_by_kind']['obstacle'], '.4f', 12)} "
-            f"{_fmt(ok_closest.get('obstacle'), '.1e', 12)} "
-            f"{_fmt(c['closest_by_kind']['road'], '.3f', 10)} {_fmt(ok_closest.get('road'), '.3f', 10)} | "
-            f"{fails}")
+            f"{cell['horizon']:>4} {cell['obstacles']:>4} {mode:>4} | {_fmt(cmp_.get('cost_ratio_median'), '.3f', 6)} "
+            f"{_fmt(cmp_.get('cost_ratio_min'), '.3f', 6)} {_fmt(cmp_.get('cost_ratio_max'), '.3f', 6)} | "
+            f"{_fmt(cmp_.get('local_cost_ratio'), '.4f', 7)} {_fmt(cmp_.get('local_cost_ratio_max'), '.3f', 6)} | "
+            f"{_fmt(c['closest_by_kind']['obstacle'], '.4f', 12)} {_fmt(ok_closest.get('obstacle'), '.1e', 12)} | "
+            f"{c['violating_samples']:>6} {c['infeasible_samples']:>6} {c['q1_grown_samples']:>5} | {fails}")
     return "\n".join(lines)
 
 
@@ -560,10 +625,28 @@ def format_diagnostics(results: dict) -> str:
 # Entry points
 
 
+SETTINGS_NOTES = {
+    "timing": "wall clock around each solve call (time.perf_counter); IPOPT graphs built once per cell, untimed",
+    "warm": "the solver's previous chain solution shifted by one step, last step repeated (CILQR: and its final "
+            "q1, q2 when barrier_warm; IPOPT: primal and, with warm_duals, multipliers); IPOPT solves the problems along "
+            "the CILQR run's states; a chain falls back to that step's cold solution when the warm one is "
+            "infeasible/failed and the cold one not",
+    "cold": "CILQR: U0=None (the solver's own cold start); IPOPT: zero controls and their rollout as states",
+    "cost": "objective without barrier terms, by bench.evaluate_plan on the rollout of each solver's controls; "
+            "cost_ratio = sum of CILQR / sum of IPOPT objectives over the problems IPOPT solved (objective "
+            "> MIN_OBJECTIVE = 1e-6); cost_ratio_median/min/max = spread of the per-problem ratios",
+    "local cost ratio": "the same against IPOPT started at each feasible CILQR plan: equal to cost_ratio when "
+                        "the gap is the barrier's margin; lower when IPOPT leaves CILQR's basin (saddle)",
+    "violation": "max(0, c) over control bounds, road corners and ellipses (scaled as in "
+                 "cilqr_agent.constraints), on the rollout; closest = the largest signed c",
+}
+
+
 def run_bench(horizons=(25, 50, 100), obstacle_counts=(1, 5, 20), *, steps: int = 30, seed: int = 0,
               config: PlannerConfig | None = None, dt: float | None = None, ipopt: bool = True,
               ipopt_tol: float = 1e-6, ipopt_max_iter: int = 500, ipopt_warm_duals: bool = True,
-              ipopt_polish: bool = True, ipopt_options: dict | None = None, ego_speed: float = EGO_SPEED,
+              ipopt_polish: bool = True, ipopt_options: dict | None = None, barrier_warm: bool = True,
+              ego_speed: float = EGO_SPEED,
               desired_speed: float | None = None, target_lane: int | None = None,
               progress: Callable[[str], None] | None = None) -> dict:
     """Run the benchmark grid; returns a JSON-able dict (see the module docstring).
@@ -580,6 +663,8 @@ def run_bench(horizons=(25, 50, 100), obstacle_counts=(1, 5, 20), *, steps: int 
         ipopt_warm_duals: warm IPOPT from the shifted multipliers too (see :class:`IpoptSettings`).
         ipopt_polish: also run IPOPT from each CILQR plan (untimed diagnostics).
         ipopt_options: extra CasADi ``nlpsol`` options, e.g. ``{"ipopt.mu_strategy": "adaptive"}``.
+        barrier_warm: warm CILQR solves also start from the previous plan's final barrier ``q1`` and ``q2``
+            (``solve(q1=, q2=)``, as the closed loop does).
         ego_speed: ego's start speed [m/s]; desired_speed: ``v_des`` [m/s] (the start speed if None).
         target_lane: lane of the reference (the ego's lane if None).
         progress: called with a line of text after each cell (e.g. ``print``).
@@ -590,6 +675,7 @@ def run_bench(horizons=(25, 50, 100), obstacle_counts=(1, 5, 20), *, steps: int 
         (``cold``, ``warm``) the summaries of :func:`summarise_cell`.
     """
     t_start = time.perf_counter()
+    machine = machine_facts()  # at the start: the source revision imported, the load before the run
     base = config or PlannerConfig()
     if dt is not None:
         base = base.replace(dt=float(dt))
@@ -614,16 +700,17 @@ def run_bench(horizons=(25, 50, 100), obstacle_counts=(1, 5, 20), *, steps: int 
         cfg = base.replace(horizon=int(N))
         for J in obstacle_counts:
             t_cell = time.perf_counter()
-            cell = summarise_cell(run_cell(scenarios[J], cfg, solver, steps, settings))
+            cell = summarise_cell(run_cell(scenarios[J], cfg, solver, steps, settings, barrier_warm))
             cell["wall_time_s"] = time.perf_counter() - t_cell
             cells.append(cell)
             if progress is not None:
                 progress(f"  done N={N} obstacles={J} in {cell['wall_time_s']:.1f} s "
                          f"({time.perf_counter() - t_start:.1f} s elapsed)")
+    machine["load_average_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     return {
-        "machine": machine_facts(),
+        "machine": machine,
         "config": base.to_dict(),
-        "scenario": {"seed": seed, "steps": steps, "horizons": [int(n) for n in horizons],
+        "scenario": {"seed": seed, "steps": steps, "barrier_warm": barrier_warm, "horizons": [int(n) for n in horizons],
                      "obstacle_counts": [int(j) for j in obstacle_counts],
                      "start": {str(J): s.to_dict() for J, s in scenarios.items()}},
         "settings": SETTINGS_NOTES,
@@ -632,19 +719,6 @@ def run_bench(horizons=(25, 50, 100), obstacle_counts=(1, 5, 20), *, steps: int 
         "cells": cells,
         "wall_time_s": time.perf_counter() - t_start,
     }
-
-
-SETTINGS_NOTES = {
-    "timing": "wall clock around each solve call (time.perf_counter); IPOPT graphs built once per cell, untimed",
-    "cold": "zero controls (IPOPT: zero controls and their rollout as states)",
-    "warm": "the same solver's previous warm solution shifted by one step, last step repeated (IPOPT: primal "
-            "and, with warm_duals, multipliers); IPOPT solves the problems along the CILQR warm run's states",
-    "cost": "objective without barrier terms, by bench.evaluate_plan on the rollout of each solver's controls; "
-            "cost ratio = CILQR / IPOPT per problem, over the problems where IPOPT reported success",
-    "local cost ratio": "CILQR / IPOPT started at that CILQR plan (the optimum of CILQR's own basin)",
-    "violation": "max(0, c) over control bounds, road corners and ellipses (scaled as in "
-                 "cilqr_agent.constraints), on the rollout; closest = the largest signed c",
-}
 
 
 def _first_call(solver: CILQRSolver, scenario: Scenario, config: PlannerConfig) -> float:
@@ -698,6 +772,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="skip the untimed IPOPT runs started at each CILQR plan")
     parser.add_argument("--ipopt-option", type=_option, action="append", default=[], metavar="KEY=VALUE",
                         help="extra IPOPT option, repeatable (e.g. mu_strategy=adaptive)")
+    parser.add_argument("--no-barrier-warm", action="store_true",
+                        help="warm CILQR solves start from the config's q1, q2, not the previous final ones")
     parser.add_argument("--ego-speed", type=float, default=EGO_SPEED, help="ego start speed [m/s] (default 25)")
     parser.add_argument("--desired-speed", type=float, default=None, help="v_des [m/s] (default: ego speed)")
     parser.add_argument("--target-lane", type=int, default=None, help="reference lane 0..3 (default: ego's, 1)")
@@ -713,7 +789,7 @@ def run(args: argparse.Namespace) -> int:
     results = run_bench(args.horizons, args.obstacles, steps=args.steps, seed=args.seed, config=config, dt=args.dt,
                         ipopt=want_ipopt, ipopt_tol=args.ipopt_tol, ipopt_max_iter=args.ipopt_max_iter,
                         ipopt_warm_duals=not args.ipopt_primal_warm, ipopt_polish=not args.no_polish,
-                        ipopt_options=dict(args.ipopt_option), ego_speed=args.ego_speed,
+                        ipopt_options=dict(args.ipopt_option), barrier_warm=not args.no_barrier_warm, ego_speed=args.ego_speed,
                         desired_speed=args.desired_speed, target_lane=args.target_lane,
                         progress=lambda line: print(line, file=sys.stderr, flush=True))
     print(format_report(results))
@@ -729,24 +805,34 @@ def format_report(results: dict) -> str:
     m, cfg, ip = results["machine"], results["config"], results["ipopt"]
     sc = results["scenario"]
     warm = "primal + multipliers" if ip["warm_duals"] else "primal only"
+    model = f"bicycle ({cfg['substeps']} substeps)" if cfg["model"] == "bicycle" else cfg["model"]
+    loads = [m.get("load_average"), m.get("load_average_at_end")]
+    load = "/".join(f"{x[0]:.2f}" for x in loads if x)
     detail = f"tol {ip['tol']}, max_iter {ip['max_iter']}, warm start {warm}, extra options {ip['options'] or 'none'}"
     lines = [
         f"cilqr-agent bench: {m['cpu_model'] or m['processor']} ({m['cpu_count']} CPUs), numpy {m['numpy']}, "
-        f"numba {m['numba']}, casadi {m['casadi']}",
-        f"dt {cfg['dt']} s, model {cfg['model']} ({cfg['substeps']} substeps), barrier q1 {cfg['barrier']['q1']} "
-        f"q2 {cfg['barrier']['q2']}, {sc['steps']} steps per cell, seed {sc['seed']}",
-        f"IPOPT: {'on' if ip['enabled'] else 'off'} ({ip['note'] or detail})",
-        f"first CILQR solve in this process (JIT compile or cache load included): {1e3 * results['first_call_s']:.1f} ms",
+        f"numba {m['numba']}, casadi {m['casadi']}"
+        + (f", 1-min load average {load} (start/end; other processes share the CPUs)" if load else ""),
+        f"dt {cfg['dt']} s, model {model}, barrier q1 {cfg['barrier']['q1']} q2 {cfg['barrier']['q2']} "
+        f"(growth {cfg['barrier']['growth']}, max {cfg['barrier']['max_updates']} updates, q2_final "
+        f"{cfg['barrier'].get('q2_final')}), {sc['steps']} steps per cell, seed {sc['seed']}",
+        f"IPOPT: {'on' if ip['enabled'] else 'off'} ({ip['note'] or detail}); CILQR warm barrier: "
+        f"{'previous final q1, q2' if sc['barrier_warm'] else 'config q1, q2'}; source {m['source_revision']}",
+        f"first CILQR solve in this process (JIT compile or cache load included): "
+        f"{1e3 * results['first_call_s']:.1f} ms",
         "",
         format_table(results),
         "  medians over the run; ok = IPOPT successes; t ratio = IPOPT / CILQR median time; "
-        "cost r = median CILQR / IPOPT objective; viol = max over the run of max(0, c)",
+        "cost r = sum of CILQR / sum of IPOPT objectives (problems IPOPT solved); viol = max over the run of "
+        "max(0, c)",
     ]
     if ip["enabled"]:
         lines += ["", format_diagnostics(results),
-                  "  cost r min/max over the run; local r = CILQR / IPOPT started at the CILQR plan (same basin); "
-                  "obst c, road = largest signed c over the run (IPOPT: successful solves only; negative: margin kept; "
-                  "ellipse c unitless, road m)"]
+                  "  r med/min/max: per-problem CILQR / IPOPT objective; local r: CILQR / IPOPT started at the CILQR "
+                  "plan (sums);",
+                  "  obst c: largest ellipse c over the run (unitless, negative = margin kept; IPOPT: successful "
+                  "solves); viol n: CILQR plans with any c > 0; infeas: beyond the solver's violation_tolerance;",
+                  "  q1 up: CILQR solves ending above the config's q1"]
     lines.append(f"wall time {results['wall_time_s']:.1f} s")
     return "\n".join(lines)
 

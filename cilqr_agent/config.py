@@ -97,6 +97,7 @@ class BehaviourConfig:
     min_lane_length: float = 40.0        # [m] a target lane must go on this far ahead of the ego
     perception_range: float = 150.0      # [m] obstacles farther away are left out of planning
     fallback_deceleration: float = 5.0   # [m/s^2] braking in lane when no plan is acceptable
+    step_time_budget_s: float | None = None  # [s] wall-clock budget of a planning step's solves; None: none
     strict: bool = False                 # raise instead of falling back (debugging)
 
 
@@ -278,3 +279,5 @@ def _validate(cfg: PlannerConfig) -> None:
     _check(_positive(h.perception_range), "behaviour.perception_range", h.perception_range, "> 0 [m]")
     _check(_positive(h.fallback_deceleration), "behaviour.fallback_deceleration", h.fallback_deceleration,
            "> 0 [m/s^2]")
+    _check(h.step_time_budget_s is None or _positive(h.step_time_budget_s), "behaviour.step_time_budget_s",
+           h.step_time_budget_s, "None or > 0 [s]")

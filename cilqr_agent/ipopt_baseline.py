@@ -24,11 +24,12 @@ not the graph construction.
 
 ``casadi`` is imported lazily, so that the rest of the package does not need it.
 
-Example:
-    >>> baseline = IpoptBaseline(problem)          # doctest: +SKIP
-    >>> result = baseline.solve(problem)           # cold: zero controls, states rolled out
-    >>> guess = baseline.shifted_guess(result, problem.model)
-    >>> result2 = baseline.solve(next_problem, guess)   # warm
+Example (``problem`` and ``next_problem`` built with :meth:`Problem.build`, same structure)::
+
+    baseline = IpoptBaseline(problem)                    # builds the graph once
+    result = baseline.solve(problem)                     # cold: zero controls, states rolled out
+    guess = baseline.shifted_guess(result, problem.model)
+    result2 = baseline.solve(next_problem, guess)        # warm: the shifted solution
 """
 
 from __future__ import annotations

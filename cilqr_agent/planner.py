@@ -20,6 +20,7 @@ plan is returned and marked infeasible (the closed-loop layer decides what to do
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -113,17 +114,29 @@ class Planner:
 
     def solve_candidates(self, scene: Scene, lanes, warm_starts: dict[int, WarmStart] | None = None
                          ) -> list[Candidate]:
-        """One CILQR solve per lane in ``lanes``; ranked by cost plus the lane-change cost."""
+        """One CILQR solve per lane in ``lanes`` (in that order); ranked by cost plus the lane-change cost.
+
+        With ``behaviour.step_time_budget_s`` the solves share that budget: each gets what is left of
+        it (anytime: a solve cut short returns its best iterate with ``Status.TIME_BUDGET``), and lanes
+        not reached in time are not candidates. The first lane (the ego's) is always solved.
+        """
         cfg = self.scene_config(scene)
         obstacles = self._obstacles(scene, cfg)
         candidates = []
+        budget = cfg.behaviour.step_time_budget_s
+        deadline = None if budget is None else time.perf_counter() + budget
         for lane in lanes:
+            remaining = None if deadline is None else deadline - time.perf_counter()
+            if remaining is not None and remaining <= 0.0 and candidates:
+                break  # the step's budget is spent: the lanes solved so far are the candidates
             problem = self.problem(scene, lane, cfg, obstacles)
             warm = (warm_starts or {}).get(lane.id)
             U0, q1, q2 = (warm.controls, warm.q1, warm.q2) if warm is not None else (scene.previous_controls, None, None)
             if U0 is not None and np.shape(U0) != (cfg.horizon, 2):
                 U0, q1, q2 = None, None, None  # a warm start of another horizon is no use: start cold
-            result = self.solver.solve(problem, U0, q1=q1, q2=q2)
+            own = cfg.solver.time_budget_s
+            limit = own if remaining is None else (max(remaining, 0.0) if own is None else min(own, max(remaining, 0.0)))
+            result = self.solver.solve(problem, U0, q1=q1, q2=q2, time_budget_s=limit)
             lanes_across = abs(scene.lane_position(lane.id) - scene.lane_position(scene.ego_lane))
             score = result.cost + cfg.lane_change_cost * lanes_across
             candidates.append(Candidate(lane.id, score, result, problem))

@@ -31,6 +31,9 @@ from ._jit import njit
 from .errors import ProblemError
 
 
+MAX_KNOTS = 4096  # knots of one fitted curve at the most
+
+
 @njit
 def _eval(s0, h, coef, s):
     """Point, first and second derivative of the curve at ``s``; straight extensions beyond the ends."""
@@ -180,6 +183,8 @@ class ReferenceCurve:
             raise ProblemError("a centre polyline has non-finite points; give finite [x, y] pairs [m]")
         if not spacing > 0:
             raise ProblemError(f"spacing={spacing!r} must be positive [m]")
+        if s_from is not None and s_to is not None and s_to - s_from > MAX_KNOTS * spacing:
+            spacing = (s_to - s_from) / MAX_KNOTS  # a very long window: coarser knots, bounded memory
         seg = np.hypot(*np.diff(P, axis=0).T)
         keep = np.concatenate([[True], seg > 1e-9])
         P, seg = P[keep], seg[seg > 1e-9]

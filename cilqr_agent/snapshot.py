@@ -32,6 +32,9 @@ from .errors import SnapshotError
 
 DEFAULT_LENGTH = 5.0  # highway-env's Vehicle.LENGTH [m]
 DEFAULT_WIDTH = 2.0   # highway-env's Vehicle.WIDTH [m]
+MAX_COORDINATE = 1e6  # [m] positions beyond this are refused (absurd, and their windows unbounded)
+MAX_SPEED = 100.0     # [m/s] likewise for speeds
+MAX_SIZE = 100.0      # [m] lane widths and vehicle sizes
 
 _EGO_KEYS = {"x", "y", "heading", "speed", "length", "width"}
 _OBSTACLE_KEYS = {"x", "y", "vx", "vy", "heading", "length", "width", "trajectory", "id"}
@@ -139,16 +142,16 @@ def parse_snapshot(snapshot: dict[str, Any]) -> Scene:
     ego_d = _table(snapshot["ego"], "ego")
     _no_unknown(ego_d, _EGO_KEYS, "ego")
     ego = EgoState(
-        x=_number(ego_d, "x", "ego"), y=_number(ego_d, "y", "ego"),
-        heading=_number(ego_d, "heading", "ego"), speed=_number(ego_d, "speed", "ego"),
-        length=_number(ego_d, "length", "ego", DEFAULT_LENGTH, positive=True),
-        width=_number(ego_d, "width", "ego", DEFAULT_WIDTH, positive=True))
+        x=_bounded(ego_d, "x", "ego", MAX_COORDINATE), y=_bounded(ego_d, "y", "ego", MAX_COORDINATE),
+        heading=_bounded(ego_d, "heading", "ego", MAX_COORDINATE), speed=_bounded(ego_d, "speed", "ego", MAX_SPEED),
+        length=_bounded(ego_d, "length", "ego", MAX_SIZE, DEFAULT_LENGTH, positive=True),
+        width=_bounded(ego_d, "width", "ego", MAX_SIZE, DEFAULT_WIDTH, positive=True))
     horizon = snapshot.get("horizon")
-    if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 2):
-        raise SnapshotError(f"snapshot horizon={horizon!r} must be an integer >= 2")
+    if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, int) or not 2 <= horizon <= 1000):
+        raise SnapshotError(f"snapshot horizon={horizon!r} must be an integer in 2..1000 (planner steps)")
     dt = snapshot.get("dt")
     if dt is not None:
-        dt = _number(snapshot, "dt", "snapshot", positive=True)
+        dt = _bounded(snapshot, "dt", "snapshot", 5.0, positive=True)
 
     lanes_raw = snapshot["lanes"]
     if not isinstance(lanes_raw, list) or not lanes_raw:
@@ -163,10 +166,14 @@ def parse_snapshot(snapshot: dict[str, Any]) -> Scene:
         center = _array(lane_d["center"], f"{where}.center")
         if center.ndim != 2 or center.shape[1] != 2 or center.shape[0] < 2:
             raise SnapshotError(f"{where}.center has shape {center.shape}; expected (M >= 2, 2) [m]")
+        if np.abs(center).max() > MAX_COORDINATE:
+            raise SnapshotError(f"{where}.center has coordinates beyond {MAX_COORDINATE:g} m")
+        if not np.any(np.hypot(*np.diff(center, axis=0).T) > 1e-6):
+            raise SnapshotError(f"{where}.center has no two distinct points; a lane centre needs a length [m]")
         speed_limit = lane_d.get("speed_limit")
         ends_after = lane_d.get("ends_after")
         lanes.append(Lane(id=_lane_id(lane_d["id"], f"{where}.id"), center=center,
-                          width=_number(lane_d, "width", where, 4.0, positive=True),
+                          width=_bounded(lane_d, "width", where, MAX_SIZE, 4.0, positive=True),
                           speed_limit=None if speed_limit is None else _number(lane_d, "speed_limit", where),
                           ends_after=None if ends_after is None else _number(lane_d, "ends_after", where)))
     ids = [lane.id for lane in lanes]
@@ -184,7 +191,7 @@ def parse_snapshot(snapshot: dict[str, Any]) -> Scene:
         where = f"obstacles[{i}]"
         ob_d = _table(ob_d, where)
         _no_unknown(ob_d, _OBSTACLE_KEYS, where)
-        vx, vy = _number(ob_d, "vx", where, 0.0), _number(ob_d, "vy", where, 0.0)
+        vx, vy = _bounded(ob_d, "vx", where, MAX_SPEED, 0.0), _bounded(ob_d, "vy", where, MAX_SPEED, 0.0)
         default_heading = math.atan2(vy, vx) if math.hypot(vx, vy) > 1e-6 else None
         if "heading" not in ob_d and default_heading is None:
             raise SnapshotError(f"{where} has neither a heading nor a non-zero velocity to take it from")
@@ -197,10 +204,10 @@ def parse_snapshot(snapshot: dict[str, Any]) -> Scene:
             if horizon is not None and trajectory.shape[0] != horizon + 1:
                 raise SnapshotError(f"{where}.trajectory has {trajectory.shape[0]} rows; expected horizon+1 = {horizon + 1}")
         obstacles.append(ObstacleState(
-            x=_number(ob_d, "x", where), y=_number(ob_d, "y", where), vx=vx, vy=vy,
-            heading=_number(ob_d, "heading", where, default_heading),
-            length=_number(ob_d, "length", where, DEFAULT_LENGTH, positive=True),
-            width=_number(ob_d, "width", where, DEFAULT_WIDTH, positive=True), trajectory=trajectory))
+            x=_bounded(ob_d, "x", where, MAX_COORDINATE), y=_bounded(ob_d, "y", where, MAX_COORDINATE), vx=vx, vy=vy,
+            heading=_bounded(ob_d, "heading", where, MAX_COORDINATE, default_heading),
+            length=_bounded(ob_d, "length", where, MAX_SIZE, DEFAULT_LENGTH, positive=True),
+            width=_bounded(ob_d, "width", where, MAX_SIZE, DEFAULT_WIDTH, positive=True), trajectory=trajectory))
 
     prev_u = snapshot.get("previous_controls")
     if prev_u is not None:
@@ -214,7 +221,7 @@ def parse_snapshot(snapshot: dict[str, Any]) -> Scene:
             raise SnapshotError(f"previous_action has shape {prev_a.shape}; expected (2,) = [a, u2]")
     extra = {k: snapshot[k] for k in ("config", "time", "meta") if k in snapshot}
     return Scene(ego=ego, obstacles=tuple(obstacles), lanes=tuple(lanes), ego_lane=ego_lane,
-                 desired_speed=_number(snapshot, "desired_speed", "snapshot"), dt=dt, horizon=horizon,
+                 desired_speed=_bounded(snapshot, "desired_speed", "snapshot", MAX_SPEED), dt=dt, horizon=horizon,
                  previous_controls=prev_u, previous_action=prev_a, extra=extra)
 
 
@@ -237,6 +244,14 @@ def _no_unknown(d: dict, allowed: set[str], where: str) -> None:
     unknown = sorted(set(d) - allowed)
     if unknown:
         raise SnapshotError(f"unknown key(s) {unknown} in {where}; allowed: {sorted(allowed)}")
+
+
+def _bounded(d: dict, key: str, where: str, limit: float, default: float | None = None,
+             positive: bool = False) -> float:
+    value = _number(d, key, where, default, positive)
+    if abs(value) > limit:
+        raise SnapshotError(f"{where}.{key}={value!r} is out of range; allowed: |{key}| <= {limit:g}")
+    return value
 
 
 def _number(d: dict, key: str, where: str, default: float | None = None, positive: bool = False) -> float:
