@@ -3,6 +3,7 @@
     cilqr-agent run --env highway-fast-v0 --seed 0 [--config FILE] [--video PATH] [--plot PATH]
     cilqr-agent plan SNAPSHOT.json [--config FILE]
     cilqr-agent bench [--horizons 25,50,100] [--obstacles 1,5,20]
+    cilqr-agent soak --env highway-fast-v0:200 --env highway-v0:20
 """
 
 from __future__ import annotations
@@ -66,7 +67,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--config", default=None, help="planner config TOML")
     p.set_defaults(func=_plan)
 
-    from . import bench
+    from . import bench, soak
+
+    p = sub.add_parser("soak", help="many episodes across env ids and seeds: exceptions, NaN actions, fallbacks")
+    soak.add_arguments(p)
+    p.set_defaults(func=soak.run)
 
     p = sub.add_parser("bench", help="solve-time table of the CILQR solver (and IPOPT, with casadi)")
     bench.add_arguments(p)
