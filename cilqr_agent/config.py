@@ -112,7 +112,7 @@ class PlannerConfig:
     ego_length: float = 5.0            # [m]
     ego_width: float = 2.0             # [m]
     reference_spacing: float = 2.0     # knot spacing of the fitted reference curves [m]
-    lane_change_cost: float = 20.0     # added to a candidate plan that leaves the ego's lane
+    lane_change_cost: float = 20.0     # added to a candidate plan per lane it crosses (hysteresis)
     weights: CostWeights = field(default_factory=CostWeights)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     bounds: BoundsConfig = field(default_factory=BoundsConfig)

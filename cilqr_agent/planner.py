@@ -4,7 +4,7 @@ Candidates are the ego's lane and its neighbours across the road (where they exi
 centre is fitted as the reference curve over the horizon's reach; the road edges are the outermost
 lanes' edges measured from that reference; obstacles are predicted over the horizon and turned into
 ellipses. The plans whose true constraints all hold are kept, and the lowest cost wins, with a
-``lane_change_cost`` added to plans that leave the ego's lane. When none holds, the least violating
+``lane_change_cost`` added per lane a plan crosses. When none holds, the least violating
 plan is returned and marked infeasible (the closed-loop layer decides what to do with it).
 
     >>> import cilqr_agent as ca

@@ -166,3 +166,12 @@ def test_from_toml_partial_file_and_errors(tmp_path):
         PlannerConfig.from_toml(tmp_path / "missing.toml")
     with pytest.raises(ConfigError):
         as_config(42)  # type: ignore[arg-type]
+
+
+def test_shipped_configs_load_and_default_toml_is_the_defaults():
+    from pathlib import Path
+
+    configs = Path(__file__).resolve().parent.parent / "configs"
+    assert PlannerConfig.from_toml(configs / "default.toml") == PlannerConfig()
+    precise = PlannerConfig.from_toml(configs / "precise.toml")
+    assert precise.barrier.q2_final == 640.0 and precise.barrier.q1 == 1.0
