@@ -38,6 +38,8 @@ from .reference import project
 
 
 COLD_START_ACCELERATIONS = (0.0, -1.0, -3.0, 1.0)  # [m/s^2] constant controls tried for a cold start
+COLD_START_LANE_OFFSET = 4.0        # [m] sideways shift of the lane-change guesses (one lane)
+COLD_START_LANE_CHANGE_TIME = 3.0   # [s] their duration
 
 
 class Status(enum.Enum):
@@ -400,7 +402,7 @@ class CILQRSolver:
     def solve(self, problem: Problem, U0: np.ndarray | None = None, *,
               time_budget_s: float | None = None, q1: float | None = None, q2: float | None = None) -> SolveResult:
         """Solve ``problem`` from the initial controls ``U0: (N, 2)``; None is a cold start from the best of
-        a few constant-acceleration rollouts (``COLD_START_ACCELERATIONS``).
+        a few open-loop manoeuvres (constant accelerations, a lane change to either side).
 
         ``time_budget_s`` overrides the options' budget for this call. ``q1`` starts the barrier at
         another scale than the problem's (a receding-horizon warm start passes the previous solve's
@@ -503,15 +505,13 @@ class CILQRSolver:
         return self._result(X, U, cost, objective, ws.viol, iterations, status, history, t_start, q1, q2)
 
     def _cold_start(self, problem: Problem, data: tuple, q1: float, q2: float) -> np.ndarray:
-        """The best of a few constant-acceleration rollouts (coasting, gentle and firm braking, mild
-        acceleration), so that a cold start does not begin driving through a slower car ahead."""
+        """The best of a few open-loop manoeuvres: constant accelerations (coasting, gentle and firm
+        braking, mild acceleration) and a lane change to either side, so that a cold start neither
+        begins by driving through a slower car ahead nor only ever finds the basin of following it."""
         N = problem.horizon
-        lo, hi = problem.u_min[0], problem.u_max[0]
         X, proj, viol = np.empty((N + 1, 4)), np.empty((N + 1, 5)), np.empty(3)
         best, best_cost = np.zeros((N, 2)), np.inf
-        for acc in COLD_START_ACCELERATIONS:
-            U = np.zeros((N, 2))
-            U[:, 0] = min(max(acc, lo), hi) if np.isfinite(lo) and np.isfinite(hi) else acc
+        for U in self._cold_start_guesses(problem):
             rollout(problem.model.model_id, problem.model.params, problem.x0, U, X)
             if not np.all(np.isfinite(X)):
                 continue
@@ -519,6 +519,33 @@ class CILQRSolver:
             if cost < best_cost:
                 best, best_cost = U, cost
         return best
+
+    @staticmethod
+    def _cold_start_guesses(problem: Problem):
+        N, dt = problem.horizon, problem.model.dt
+        lo, hi = problem.u_min, problem.u_max
+
+        def clip(value, i):
+            return min(max(value, lo[i]), hi[i]) if np.isfinite(lo[i]) and np.isfinite(hi[i]) else value
+
+        for acc in COLD_START_ACCELERATIONS:
+            U = np.zeros((N, 2))
+            U[:, 0] = clip(acc, 0)
+            yield U
+        speed = problem.x0[2]
+        if problem.model.kind == "linear" or speed < 1.0:
+            return
+        # A steering (or yaw-rate) doublet over T moves the car sideways by y = v w0 T^2 / 4, with
+        # w0 the peak yaw rate; the bicycle needs delta0 = 2 (L/2) w0 / v for it (small angles).
+        steps = max(2, min(N, int(round(COLD_START_LANE_CHANGE_TIME / dt))))
+        T = steps * dt
+        for side in (1.0, -1.0):
+            yaw_rate = 4.0 * side * COLD_START_LANE_OFFSET / (speed * T * T)
+            u2 = yaw_rate if problem.model.kind == "paper" else 2.0 * (problem.model.length / 2) * yaw_rate / speed
+            U = np.zeros((N, 2))
+            U[: steps // 2, 1] = clip(u2, 1)
+            U[steps // 2: steps, 1] = clip(-u2, 1)
+            yield U
 
     def evaluate(self, problem: Problem, U: np.ndarray) -> SolveResult:
         """Roll out ``U: (N, 2)`` and report its cost and constraint violations, without optimising."""
