@@ -17,7 +17,8 @@ One benchmark cell = one horizon ``N`` x one obstacle count, along one receding-
   step's *chain* plan (below) through ``problem.model.step``, advance the obstacles by ``dt`` and
   rebuild the problem at the new state (``u_prev`` = the applied control);
 * **cold**: every step's problem solved with ``U0 = None`` (the solver's cold start; it picks the best
-  of a few constant-acceleration rollouts), IPOPT from zero controls: ``steps + 1`` samples;
+  of a few open-loop manoeuvres: constant accelerations, a lane change to either side), IPOPT from zero
+  controls: ``steps + 1`` samples;
 * **warm**: steps ``1..steps`` solved from the previous chain plan shifted by one step (the last
   control repeated) and, unless ``barrier_warm=False``, from its final barrier ``q1`` and ``q2`` (as
   the closed loop does): ``steps`` samples. The chain plan is step 0's cold plan, then each step's warm

@@ -39,7 +39,11 @@ class SceneInfo:
 
 def read_rows(obs, features) -> np.ndarray:
     """The observation as a float array ``(V, F)``, checked against the feature list."""
-    arr = np.asarray(obs, dtype=np.float64)
+    try:
+        arr = np.asarray(obs, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ObservationError(f"observation of type {type(obs).__name__} is not a numeric array; expected "
+                               f"(vehicles, {len(features)}) floats for features {list(features)}") from None
     if arr.ndim != 2 or arr.shape[1] != len(features) or arr.shape[0] < 1:
         raise ObservationError(f"observation has shape {arr.shape}; expected (vehicles, {len(features)}) for "
                                f"features {list(features)} (is the env made with cilqr_agent.make_env?)")

@@ -58,6 +58,14 @@ def test_any_observation_gives_a_finite_action_inside_the_space(env, data):
     assert np.all(np.isfinite(action)) and env.action_space.contains(action)
 
 
+def test_a_non_numeric_observation_is_an_observation_error_in_strict_mode(env):
+    strict = CILQRPolicy(env, {"behaviour": {"strict": True}})
+    with pytest.raises(ca.ObservationError, match="not a numeric array"):
+        strict([["a", "b"]])
+    lenient = CILQRPolicy(env)
+    assert env.action_space.contains(lenient([["a", "b"]])) and lenient.last_mode == "error_brake"
+
+
 def test_bad_rows_are_left_out_and_counted(env):
     policy = CILQRPolicy(env)
     obs, _ = env.reset(seed=0)
