@@ -7,7 +7,6 @@ from __future__ import annotations
 import dataclasses
 import warnings
 
-import numba
 import numpy as np
 import pytest
 
