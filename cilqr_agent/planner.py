@@ -29,7 +29,7 @@ from .config import PlannerConfig, as_config
 from .geometry import ego_circles
 from .prediction import predict_obstacles
 from .problem import Obstacles, Problem
-from .reference import ReferenceCurve, locate_on_polyline
+from .reference import ReferenceCurve, project_on_polyline
 from .snapshot import Scene, parse_snapshot
 from .solver import CILQRSolver, SolveResult, Status
 
@@ -122,6 +122,7 @@ class Planner:
         """
         cfg = self.scene_config(scene)
         obstacles = self._obstacles(scene, cfg)
+        anchors = lane_anchors(scene)
         candidates = []
         budget = cfg.behaviour.step_time_budget_s
         deadline = None if budget is None else time.perf_counter() + budget
@@ -129,7 +130,7 @@ class Planner:
             remaining = None if deadline is None else deadline - time.perf_counter()
             if remaining is not None and remaining <= 0.0 and candidates:
                 break  # the step's budget is spent: the lanes solved so far are the candidates
-            problem = self.problem(scene, lane, cfg, obstacles)
+            problem = self.problem(scene, lane, cfg, obstacles, anchors)
             warm = (warm_starts or {}).get(lane.id)
             U0, q1, q2 = (warm.controls, warm.q1, warm.q2) if warm is not None else (scene.previous_controls, None, None)
             if U0 is not None and np.shape(U0) != (cfg.horizon, 2):
@@ -146,20 +147,23 @@ class Planner:
         """The outcome of fixed ``controls`` on lane ``lane_id``'s problem, without optimising."""
         cfg = self.scene_config(scene)
         lane = scene.lanes[scene.lane_position(lane_id)]
-        problem = self.problem(scene, lane, cfg, self._obstacles(scene, cfg))
+        problem = self.problem(scene, lane, cfg, self._obstacles(scene, cfg), lane_anchors(scene))
         result = self.solver.evaluate(problem, controls)
         return Candidate(lane_id, result.cost, result, problem)
 
-    def problem(self, scene: Scene, lane, cfg: PlannerConfig, obstacles: Obstacles) -> Problem:
-        """The CILQR problem of following ``lane``: its fitted centre, the road edges, the obstacles."""
+    def problem(self, scene: Scene, lane, cfg: PlannerConfig, obstacles: Obstacles, anchors: dict) -> Problem:
+        """The CILQR problem of following ``lane``: its fitted centre, the road edges, the obstacles.
+
+        ``anchors`` are :func:`lane_anchors` of the scene (computed once per planning step).
+        """
         x0 = scene.ego.state
-        s_ego, _ = locate_on_polyline(lane.center, x0[:2])
+        s_ego = anchors[lane.id][0]
         reach = reference_reach(scene.ego.speed, scene.desired_speed, cfg)
         reference = ReferenceCurve.fit(lane.center, s_ego - REFERENCE_BEHIND, s_ego + reach,
                                        spacing=cfg.reference_spacing)
         u_prev = scene.previous_action if scene.previous_action is not None else np.zeros(2)
         return Problem.build(x0, reference, cfg, desired_speed=scene.desired_speed,
-                             road=road_edges(scene, reference, x0[:2]), obstacles=obstacles, u_prev=u_prev)
+                             road=road_edges(scene, reference, anchors), obstacles=obstacles, u_prev=u_prev)
 
     def candidate_lanes(self, scene: Scene):
         """The ego's lane, then the lanes up to ``behaviour.lane_span`` across on either side that do
@@ -217,13 +221,21 @@ def best_candidate(candidates: list[Candidate]) -> Candidate:
     return min(candidates, key=lambda c: (c.result.max_violation, c.score))
 
 
-def road_edges(scene: Scene, reference: ReferenceCurve, xy) -> tuple[float, float]:
-    """``(d_right, d_left)``: the outermost lanes' edges as offsets from ``reference`` near ``xy`` [m]."""
+def lane_anchors(scene: Scene) -> dict[int, tuple[float, np.ndarray]]:
+    """Per lane id: the arc length along its centre of the point nearest the ego, and that point."""
+    xy = scene.ego.state[:2]
+    anchors = {}
+    for lane in scene.lanes:
+        s, _, foot = project_on_polyline(lane.center, xy)
+        anchors[lane.id] = (s, foot)
+    return anchors
+
+
+def road_edges(scene: Scene, reference: ReferenceCurve, anchors: dict) -> tuple[float, float]:
+    """``(d_right, d_left)``: the outermost lanes' edges as offsets from ``reference`` beside the ego [m]."""
     lows, highs = [], []
     for lane in scene.lanes:
-        s, _ = locate_on_polyline(lane.center, xy)
-        point = _point_on_polyline(lane.center, s)
-        _, d, _ = reference.project(point)
+        _, d, _ = reference.project(anchors[lane.id][1])
         lows.append(d - lane.width / 2)
         highs.append(d + lane.width / 2)
     return min(lows), max(highs)
@@ -255,9 +267,3 @@ def plan_from_result(r: SolveResult, lane: int, cfg: PlannerConfig, *, solve_tim
         acceleration=U[:, 0].copy(), steering=steering, yaw_rate=yaw_rate, controls=U.copy(), cost=r.cost,
         iterations=r.iterations, status=r.status, solve_time_s=solve_time_s, lane=lane,
         max_violation=r.max_violation, model=cfg.model, candidates=candidates, feasible=r.feasible)
-
-
-def _point_on_polyline(P: np.ndarray, s: float) -> np.ndarray:
-    seg = np.hypot(*np.diff(P, axis=0).T)
-    cum = np.concatenate([[0.0], np.cumsum(seg)])
-    return np.array([np.interp(s, cum, P[:, 0]), np.interp(s, cum, P[:, 1])])

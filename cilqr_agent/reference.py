@@ -253,6 +253,12 @@ class ReferenceCurve:
 def locate_on_polyline(polyline, xy) -> tuple[float, float]:
     """``(s, d)``: arc length along a polyline ``(M, 2)`` of the point closest to ``xy``, and the signed
     lateral offset (left positive) of ``xy`` from it [m]. Used to place windows, not inside the solver."""
+    s, d, _ = project_on_polyline(polyline, xy)
+    return s, d
+
+
+def project_on_polyline(polyline, xy) -> tuple[float, float, np.ndarray]:
+    """``(s, d, foot)``: as :func:`locate_on_polyline`, with the closest point itself ``(2,)`` [m]."""
     P = np.asarray(polyline, dtype=np.float64)
     p = np.asarray(xy, dtype=np.float64)
     a, b = P[:-1], P[1:]
@@ -264,4 +270,4 @@ def locate_on_polyline(polyline, xy) -> tuple[float, float]:
     cum = np.concatenate([[0.0], np.cumsum(np.sqrt(length2))])
     seg_len = np.sqrt(length2[i])
     cross = (ab[i, 0] * (p[1] - a[i, 1]) - ab[i, 1] * (p[0] - a[i, 0])) / (seg_len if seg_len > 0 else 1.0)
-    return float(cum[i] + t[i] * seg_len), float(cross)
+    return float(cum[i] + t[i] * seg_len), float(cross), foot[i].copy()
