@@ -571,8 +571,10 @@ class CILQRSolver:
                 obs.centers, ohead, obs.half_axes, problem.circle_offsets)
 
     def _result(self, X, U, cost, objective, viol, iterations, status, history, t_start, q1, q2) -> SolveResult:
-        # A violation is how far a scaled constraint exceeds zero; 0 where every one holds.
-        v = {name: max(0.0, float(viol[i])) for i, name in enumerate(("control", "road", "obstacle"))}
+        # A violation is how far a scaled constraint exceeds zero; 0 where every one holds; infinite
+        # where it could not be evaluated (a non-finite trajectory is never feasible).
+        v = {name: (max(0.0, float(viol[i])) if not np.isnan(viol[i]) else np.inf)
+             for i, name in enumerate(("control", "road", "obstacle"))}
         return SolveResult(
             states=X.copy(), controls=U.copy(), cost=float(cost), objective=float(objective),
             max_violation=float(max(v.values())), violations=v, iterations=iterations, status=status,

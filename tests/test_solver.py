@@ -392,6 +392,7 @@ def test_non_finite_start_becomes_a_status():
     U0[3, 0] = np.nan
     result = CILQRSolver().solve(problem, U0)
     assert result.status is Status.NON_FINITE and result.iterations == 0
+    assert not result.feasible and result.max_violation == np.inf  # never mistaken for a usable plan
 
 
 @pytest.mark.parametrize("model", ["bicycle", "paper"])
