@@ -61,10 +61,9 @@ def agent_env_config(user: dict[str, Any] | None = None) -> dict[str, Any]:
     for key, value in (user or {}).items():
         if key in ("observation", "action"):
             if not isinstance(value, dict):
+                example = "{'vehicles_count': 15}" if key == "observation" else "{'speed_range': [0, 30]}"
                 raise EnvError(f"env config {key}={value!r} must be a dict of {config[key]['type']} settings, "
-                               f"e.g. {{'vehicles_count': 15}}" if key == "observation" else
-                               f"env config {key}={value!r} must be a dict of {config[key]['type']} settings, "
-                               "e.g. {'speed_range': [0, 30]}")
+                               f"e.g. {example}")
             if value.get("type", config[key]["type"]) != config[key]["type"]:
                 raise EnvError(f"env config {key}.type={value['type']!r} cannot be driven by the agent; "
                                f"allowed: {config[key]['type']!r}")
