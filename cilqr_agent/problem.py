@@ -145,7 +145,13 @@ class Problem:
         cfg = config or PlannerConfig()
         w = cfg.weights
         weights = np.zeros(N_WEIGHTS)
-        weights[W_ACC], weights[W_STEER] = w.acceleration, w.steering
+        # Lateral acceleration v^2 sin(beta) / (L/2) ~ v^2 delta / L (bicycle) or v omega (paper), with
+        # the start speed standing for the horizon's: a steering weight that grows with v^4 (or v^2).
+        v0 = float(np.asarray(x0, dtype=float)[2]) if np.size(x0) == N_STATE else 0.0
+        v0 = v0 if np.isfinite(v0) else 0.0
+        lateral_gain = v0 * v0 / cfg.ego_length if cfg.model == "bicycle" else abs(v0)
+        weights[W_ACC] = w.acceleration
+        weights[W_STEER] = w.steering + w.lateral_acceleration * lateral_gain**2
         weights[W_OFF], weights[W_VEL], weights[V_DES] = w.offset, w.velocity, float(desired_speed)
         weights[W_TERMINAL], weights[W_DACC], weights[W_DSTEER] = w.terminal, w.acceleration_change, w.steering_change
         if not np.isfinite(desired_speed):

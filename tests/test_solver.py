@@ -353,10 +353,13 @@ def test_history_cost_is_non_increasing_within_a_barrier_scale(scenario):
 def test_converged_plan_is_a_stationary_point_of_the_true_cost(scenario):
     """First-order optimality, by central differences of the solver's own cost of a trajectory: the
     derivatives the iterations used (dynamics, costs, every active barrier) were the right ones."""
+    # The lateral-acceleration weight only scales the steering weight (by v0^4 / L^2, ~1e4 at 25 m/s),
+    # which leaves the absolute gradient bound below out of scale; the relative bound holds with it too.
+    cfg = CFG.replace(weights=dataclasses.replace(CFG.weights, lateral_acceleration=0.0))
     if scenario == "overtake":
-        problem = lane_problem(2, PASSING)
+        problem = lane_problem(2, PASSING, cfg)
     else:
-        problem = lane_problem(1, [(60.0, 4.0, 15.0)], edges=(2.0, 6.0))
+        problem = lane_problem(1, [(60.0, 4.0, 15.0)], cfg, edges=(2.0, 6.0))
     solver = CILQRSolver(dataclasses.replace(CFG.solver, tolerance=1e-12, max_iterations=500), CFG.barrier)
     result = solver.solve(problem)
     assert result.status is Status.CONVERGED and result.feasible
@@ -374,6 +377,12 @@ def test_converged_plan_is_a_stationary_point_of_the_true_cost(scenario):
     g_start = np.abs(grad(np.zeros_like(result.controls))).max()
     g_end = np.abs(grad(result.controls)).max()
     assert g_end < 1e-4 and g_end < 1e-7 * g_start
+    # With the default weights (lateral-acceleration term on), the relative bound.
+    problem = dataclasses.replace(problem, weights=lane_problem(2, PASSING).weights)
+    result = solver.solve(problem)
+    final = dataclasses.replace(problem, q1=result.q1)
+    assert result.status is Status.CONVERGED and result.feasible
+    assert np.abs(grad(result.controls)).max() < 1e-7 * np.abs(grad(np.zeros_like(result.controls))).max()
 
 
 def test_indefinite_problem_becomes_a_status():
