@@ -409,13 +409,15 @@ def test_problem_build_maps_the_config(model):
     cfg = PlannerConfig.from_dict({"model": model, "dt": 0.1, "substeps": 2, "horizon": 12,
                                    "weights": {"acceleration": 1.5, "steering": 7.0, "offset": 0.25,
                                                "velocity": 3.0, "terminal": 4.0, "acceleration_change": 0.7,
-                                               "steering_change": 9.0},
+                                               "steering_change": 9.0, "lateral_acceleration": 0.5},
                                    "safety": {"road_margin": 0.3, "ego_circles": 2},
                                    "barrier": {"q1": 0.5, "q2": 12.0}})
     ref = ReferenceCurve.fit([[0.0, 0.0], [100.0, 0.0]])
     p = Problem.build(EGO, ref, cfg, desired_speed=22.0, road=(-2.0, 6.0), u_prev=[0.1, 0.02])
-    expected = {W_ACC: 1.5, W_STEER: 7.0, W_OFF: 0.25, W_VEL: 3.0, V_DES: 22.0, W_TERMINAL: 4.0,
-                W_DACC: 0.7, W_DSTEER: 9.0}
+    # a_lat ~ v0^2 delta / L (bicycle) or v0 omega (paper): its weight joins the steering weight.
+    lateral_gain = EGO[2] ** 2 / cfg.ego_length if model == "bicycle" else EGO[2]
+    expected = {W_ACC: 1.5, W_STEER: 7.0 + 0.5 * lateral_gain**2, W_OFF: 0.25, W_VEL: 3.0, V_DES: 22.0,
+                W_TERMINAL: 4.0, W_DACC: 0.7, W_DSTEER: 9.0}
     assert {i: p.weights[i] for i in expected} == expected
     assert p.road == pytest.approx((-1.7, 5.7))  # the margin shrinks the drivable band
     second = cfg.bounds.steering if model == "bicycle" else cfg.bounds.yaw_rate
