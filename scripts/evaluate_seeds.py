@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 import cilqr_agent as ca
+from cilqr_agent.metrics import episode_metrics
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -34,18 +35,26 @@ def main() -> None:
 
     rows, t0 = [], time.perf_counter()
     for seed in parse_seeds(args.seeds):
-        s = ca.run_episode(args.env, seed, config=args.config).summary
+        result = ca.run_episode(args.env, seed, config=args.config)
+        s = result.summary
+        m = episode_metrics(result.trace, dt=result.config.dt, crashed=s["crashed"])
+        s.update(comfort_share=m["share_comfort_all"], a_lat_max=m["a_lat_max_abs_mps2"],
+                 jerk_lon_max=m["jerk_lon_max_abs_mps3"], min_ttc_s=m["min_ttc_s"])
         rows.append(s)
         print(f"seed {seed:3d}  {'CRASH' if s['crashed'] else 'ok   '}  {s['duration_s']:5.1f} s  "
               f"{s['mean_speed']:5.2f} m/s  {s['distance_m']:6.0f} m  lane changes {s['lane_changes']:2d}  "
               f"off-road steps {s['off_road_steps']}  fallbacks {s['fallbacks']:3d}  "
-              f"step p50 {s['planning_ms_p50']:5.2f} ms  solve p50 {s['solve_ms_p50']:5.2f} ms", flush=True)
+              f"step p50 {s['planning_ms_p50']:5.2f} ms  solve p50 {s['solve_ms_p50']:5.2f} ms  "
+              f"comfort {100 * (s['comfort_share'] or 0):5.1f} %  max |a_lat| {s['a_lat_max'] or 0:5.1f} m/s^2",
+              flush=True)
     crashes = sum(s["crashed"] for s in rows)
     off_road = sum(s["off_road_steps"] > 0 for s in rows)
     print(f"\n{args.env}: {len(rows)} episodes, {crashes} collisions, {off_road} with off-road steps, "
           f"mean speed {np.mean([s['mean_speed'] for s in rows]):.2f} m/s, "
           f"mean distance {np.mean([s['distance_m'] for s in rows]):.0f} m, "
           f"fallbacks {sum(s['fallbacks'] for s in rows)}, "
+          f"steps inside nuPlan's comfort limits {100 * np.mean([s['comfort_share'] or 0 for s in rows]):.1f} %, "
+          f"median max |a_lat| {np.median([s['a_lat_max'] or 0 for s in rows]):.1f} m/s^2, "
           f"median step p50 {np.median([s['planning_ms_p50'] for s in rows]):.2f} ms, "
           f"median solve p50 {np.median([s['solve_ms_p50'] for s in rows]):.2f} ms "
           f"({time.perf_counter() - t0:.0f} s wall, {platform.node()}, {platform.processor() or platform.machine()})")
