@@ -32,7 +32,7 @@ class CostWeights:
     terminal: float = 1.0              # multiplies offset and velocity at the last state
     acceleration_change: float = 0.5   # on (a_0 - a_prev)^2, first stage only
     steering_change: float = 200.0     # on (u2_0 - u2_prev)^2, first stage only
-    lateral_acceleration: float = 1.0  # on a_lat^2 ~ (v0^2 delta / L)^2 or (v0 omega)^2 at the start speed
+    lateral_acceleration: float = 0.0  # on a_lat^2 ~ (v0^2 delta / L)^2 or (v0 omega)^2 at the start speed
                                        # v0 [1 / (m/s^2)^2]: comfort that tightens with speed
 
 
