@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .config import PlannerConfig
-from .planner import Candidate, Plan, Planner, WarmStart, plan_from_result
+from .planner import Candidate, Plan, Planner, WarmStart, plan_from_result, total_solve_time
 from .snapshot import Scene
 
 PLANNED = "planned"
@@ -118,7 +118,7 @@ class DrivingBehaviour:
             except Exception:  # noqa: BLE001 - the ladder goes on to braking
                 shifted = None
             if shifted is not None and shifted.result.feasible:
-                return plan_from_result(shifted.result, shifted.lane, cfg, solve_time_s=_time(candidates),
+                return plan_from_result(shifted.result, shifted.lane, cfg, solve_time_s=total_solve_time(candidates),
                                         candidates=tuple(candidates)), FALLBACK_SHIFTED
         finite = [c for c in candidates if np.all(np.isfinite(c.result.controls))]
         if finite:
@@ -140,14 +140,10 @@ class DrivingBehaviour:
         controls[:, 0] = -cfg.behaviour.fallback_deceleration
         controls[0, 1] = np.clip(-k_offset * offset - k_heading * heading_error, lo, hi)
         braking = self.planner.evaluate(scene, own.lane, controls)
-        return plan_from_result(braking.result, own.lane, cfg, solve_time_s=_time(candidates),
+        return plan_from_result(braking.result, own.lane, cfg, solve_time_s=total_solve_time(candidates),
                                 candidates=tuple(candidates))
 
 
 def _shift(U: np.ndarray) -> np.ndarray:
     """Receding horizon: drop the first control, repeat the last."""
     return np.concatenate([U[1:], U[-1:]], axis=0)
-
-
-def _time(candidates) -> float:
-    return sum(c.result.solve_time_s for c in candidates)

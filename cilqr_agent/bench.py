@@ -70,7 +70,7 @@ from . import ipopt_baseline
 from .config import PlannerConfig
 from .constraints import control_bound, ellipse_constraint, road_constraints
 from .costs import W_TERMINAL, control_cost, tracking_cost
-from .geometry import ego_circles, footprint, rectangles_overlap
+from .geometry import footprint, rectangles_overlap
 from .problem import Obstacles, Problem
 from .reference import ReferenceCurve, project
 from .solver import CILQRSolver
@@ -199,12 +199,8 @@ def predict_obstacles(scenario: Scenario, t: float, config: PlannerConfig) -> Ob
     centers = scenario.obstacle_xy[None, :, :] + times[:, None, None] * scenario.obstacle_velocity[None, :, :]
     heading = np.arctan2(scenario.obstacle_velocity[:, 1], scenario.obstacle_velocity[:, 0])
     headings = np.broadcast_to(heading, (N + 1, len(heading))).copy()
-    _, radius = ego_circles(config.ego_length, config.ego_width, config.safety.ego_circles)
-    s = config.safety
-    return Obstacles.from_predictions(
-        centers, headings, scenario.obstacle_size[:, 0], scenario.obstacle_size[:, 1],
-        np.hypot(*scenario.obstacle_velocity.T), ego_radius=radius, t_safe=s.t_safe, s_safe=s.s_safe,
-        lateral_factor=s.lateral_factor)
+    return Obstacles.for_config(centers, headings, scenario.obstacle_size[:, 0], scenario.obstacle_size[:, 1],
+                                np.hypot(*scenario.obstacle_velocity.T), config)
 
 
 def build_problem(scenario: Scenario, config: PlannerConfig, x0: np.ndarray, t: float,

@@ -86,11 +86,7 @@ def validate_env_config(config: dict[str, Any], defaults: dict[str, Any], env_id
     for name, value in (("simulation_frequency", sim), ("policy_frequency", pol)):
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
             raise EnvError(f"env config {name}={value!r} must be a positive number [Hz]")
-    ratio = sim / pol
-    if ratio < 1 or abs(ratio - round(ratio)) > 1e-9:
-        raise EnvError(f"simulation_frequency={sim} must be an integer multiple of policy_frequency={pol} "
-                       f"(ratio {ratio:.3g}); highway-env would run int(sim // policy) sub-steps with the "
-                       "action held. Choose e.g. simulation 15 Hz with policy 5 or 15 Hz")
+    substeps_per_step(sim, pol)
     _check_table_keys(config)
     obs = config["observation"]
     missing = [f for f in REQUIRED_FEATURES if f not in obs.get("features", [])]
@@ -202,14 +198,21 @@ def continuous_reward_class(env_class: type) -> type:
     return ContinuousRewards
 
 
+def substeps_per_step(sim: float, pol: float) -> int:
+    """Simulator sub-steps per ``env.step``; :class:`EnvError` unless ``sim`` is an integer multiple of ``pol``."""
+    ratio = sim / pol
+    if ratio < 1 or abs(ratio - round(ratio)) > 1e-9:
+        raise EnvError(f"simulation_frequency={sim} must be an integer multiple of policy_frequency={pol} "
+                       f"(ratio {ratio:.3g}); highway-env would run int(sim // policy) sub-steps with the "
+                       "action held. Choose e.g. simulation 15 Hz with policy 5 or 15 Hz")
+    return int(round(ratio))
+
+
 def env_timing(env) -> tuple[float, int]:
     """``(dt, substeps)``: the policy period [s] and the simulator sub-steps per ``env.step``."""
     config = env.unwrapped.config
     sim, pol = config["simulation_frequency"], config["policy_frequency"]
-    ratio = sim / pol
-    if ratio < 1 or abs(ratio - round(ratio)) > 1e-9:
-        raise EnvError(f"simulation_frequency={sim} is not an integer multiple of policy_frequency={pol}")
-    return 1.0 / pol, int(round(ratio))
+    return 1.0 / pol, substeps_per_step(sim, pol)
 
 
 def _entry_point_class(spec):

@@ -26,7 +26,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import PlannerConfig, as_config
-from .geometry import ego_circles
 from .prediction import predict_obstacles
 from .problem import Obstacles, Problem
 from .reference import ReferenceCurve, project_on_polyline
@@ -194,18 +193,19 @@ class Planner:
     def make_plan(self, chosen: Candidate, candidates, scene: Scene) -> Plan:
         """The :class:`Plan` of a candidate, with the step's total solve time."""
         cfg = self.scene_config(scene)
-        return plan_from_result(chosen.result, chosen.lane, cfg,
-                                solve_time_s=sum(c.result.solve_time_s for c in candidates),
+        return plan_from_result(chosen.result, chosen.lane, cfg, solve_time_s=total_solve_time(candidates),
                                 candidates=tuple(candidates))
 
     @staticmethod
     def _obstacles(scene: Scene, cfg: PlannerConfig) -> Obstacles:
-        _, radius = ego_circles(cfg.ego_length, cfg.ego_width, cfg.safety.ego_circles)
         centers, headings = predict_obstacles(scene.obstacles, cfg.horizon, cfg.dt)
-        return Obstacles.from_predictions(
-            centers, headings, [o.length for o in scene.obstacles], [o.width for o in scene.obstacles],
-            [o.speed for o in scene.obstacles], ego_radius=radius, t_safe=cfg.safety.t_safe,
-            s_safe=cfg.safety.s_safe, lateral_factor=cfg.safety.lateral_factor)
+        return Obstacles.for_config(centers, headings, [o.length for o in scene.obstacles],
+                                    [o.width for o in scene.obstacles], [o.speed for o in scene.obstacles], cfg)
+
+
+def total_solve_time(candidates) -> float:
+    """The planning step's solver time: all candidates' solves [s]."""
+    return sum(c.result.solve_time_s for c in candidates)
 
 
 def reference_reach(speed: float, desired_speed: float, cfg: PlannerConfig) -> float:

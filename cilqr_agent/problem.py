@@ -65,6 +65,14 @@ class Obstacles:
         axes = np.broadcast_to(np.stack([a, b], axis=-1), centers.shape).copy()
         return cls(centers, headings, axes)
 
+    @classmethod
+    def for_config(cls, centers, headings, lengths, widths, speeds, config: PlannerConfig) -> "Obstacles":
+        """:meth:`from_predictions` with the ego circles and safety margins of ``config``."""
+        _, radius = ego_circles(config.ego_length, config.ego_width, config.safety.ego_circles)
+        s = config.safety
+        return cls.from_predictions(centers, headings, lengths, widths, speeds, ego_radius=radius,
+                                    t_safe=s.t_safe, s_safe=s.s_safe, lateral_factor=s.lateral_factor)
+
 
 @dataclass(frozen=True)
 class Problem:
