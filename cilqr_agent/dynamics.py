@@ -263,20 +263,28 @@ class VehicleModel:
         """Yaw rate [rad/s] that control ``u`` gives at state ``x`` (at the start of the step)."""
         if self.kind != "bicycle":
             return float(u[1])
-        beta = np.arctan(0.5 * np.tan(u[1]))
-        return float(x[V] * np.sin(beta) / (self.length / 2.0))
+        return float(bicycle_yaw_rate(x[V], u[1], self.length))
+
+
+def bicycle_yaw_rate(speed, steering, length: float = 5.0):
+    """Yaw rate [rad/s] of highway-env's bicycle: ``v sin(beta) / (L/2)``, ``beta = atan(tan(delta) / 2)``
+    (scalars or arrays)."""
+    return speed * np.sin(np.arctan(0.5 * np.tan(steering))) / (length / 2.0)
+
+
+def bicycle_steering(yaw_rate, speed, length: float = 5.0):
+    """Steering [rad] that gives ``yaw_rate`` [rad/s] at ``speed`` [m/s] (scalars or arrays, speed > 0):
+    ``sin(beta) = yaw_rate (L/2) / v`` clipped to [-1, 1] (unreachable beyond), ``delta = atan(2 tan(beta))``."""
+    sin_beta = np.clip(yaw_rate * (length / 2.0) / speed, -1.0, 1.0)
+    return np.arctan(2.0 * np.tan(np.arcsin(sin_beta)))
 
 
 def steering_from_yaw_rate(yaw_rate: float, speed: float, length: float = 5.0) -> float:
-    """Steering angle [rad] that gives ``yaw_rate`` [rad/s] at ``speed`` [m/s] in highway-env's bicycle.
-
-    ``sin(beta) = yaw_rate * (length / 2) / speed`` and ``delta = atan(2 tan(beta))``; needs ``speed > 0``.
-    The sine is clipped to [-1, 1] (the yaw rate is unreachable beyond).
-    """
+    """Steering angle [rad] that gives ``yaw_rate`` [rad/s] at ``speed`` [m/s] in highway-env's bicycle;
+    needs ``speed > 0`` (see :func:`bicycle_steering`)."""
     if not speed > 0:
         raise ValueError(f"speed={speed!r} must be positive to convert a yaw rate into a steering angle")
-    sin_beta = float(np.clip(yaw_rate * (length / 2.0) / speed, -1.0, 1.0))
-    return float(np.arctan(2.0 * np.tan(np.arcsin(sin_beta))))
+    return float(bicycle_steering(yaw_rate, speed, length))
 
 
 def _vec(a, n: int, name: str) -> np.ndarray:

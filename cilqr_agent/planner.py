@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .config import PlannerConfig, as_config
+from .dynamics import bicycle_steering, bicycle_yaw_rate
 from .prediction import predict_obstacles
 from .problem import Obstacles, Problem
 from .reference import ReferenceCurve, project_on_polyline
@@ -253,15 +254,14 @@ def plan_from_result(r: SolveResult, lane: int, cfg: PlannerConfig, *, solve_tim
                      candidates: tuple[Candidate, ...] = ()) -> Plan:
     """A :class:`Plan` in world-frame quantities from a solver result."""
     X, U = r.states, r.controls
-    half_length = cfg.ego_length / 2
     if cfg.model == "bicycle":
         steering = U[:, 1].copy()
-        yaw_rate = X[:-1, 2] * np.sin(np.arctan(0.5 * np.tan(steering))) / half_length
+        yaw_rate = bicycle_yaw_rate(X[:-1, 2], steering, cfg.ego_length)
     else:
         yaw_rate = U[:, 1].copy()
         speed = X[:-1, 2]
-        sin_beta = np.clip(yaw_rate * half_length / np.where(speed > 0.1, speed, np.inf), -1.0, 1.0)
-        steering = np.arctan(2.0 * np.tan(np.arcsin(sin_beta)))
+        # Near standstill no steering gives a yaw rate: report straight wheels there.
+        steering = bicycle_steering(yaw_rate, np.where(speed > 0.1, speed, np.inf), cfg.ego_length)
     return Plan(
         t=cfg.dt * np.arange(X.shape[0]), xy=X[:, :2].copy(), heading=X[:, 3].copy(), speed=X[:, 2].copy(),
         acceleration=U[:, 0].copy(), steering=steering, yaw_rate=yaw_rate, controls=U.copy(), cost=r.cost,

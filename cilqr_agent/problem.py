@@ -15,7 +15,7 @@ import numpy as np
 
 from .config import PlannerConfig
 from .costs import N_WEIGHTS, V_DES, W_ACC, W_DACC, W_DSTEER, W_OFF, W_STEER, W_TERMINAL, W_VEL
-from .dynamics import N_CONTROL, N_STATE, VehicleModel
+from .dynamics import N_CONTROL, N_STATE, VehicleModel, bicycle_steering
 from .errors import ProblemError
 from .geometry import ego_circles, ellipse_half_axes
 from .reference import ReferenceCurve
@@ -208,9 +208,8 @@ def _steering_bounds_for_curvature(bounds, reference: ReferenceCurve, x0, cfg: P
     s_ego, _, _ = reference.project(x0[:2])
     reach = max(float(x0[2]), 5.0) * cfg.horizon * cfg.dt + cfg.ego_length
     kappa = reference.max_curvature(s_ego, s_ego + reach)
-    sin_beta = min(1.0, kappa * cfg.ego_length / 2)
-    need = CURVE_STEERING_MARGIN * float(np.arctan(2.0 * np.tan(np.arcsin(sin_beta))))
-    need = min(need, MAX_CURVE_STEERING)
+    # Following curvature kappa at any speed v is a yaw rate of v kappa: the steering for kappa at 1 m/s.
+    need = min(CURVE_STEERING_MARGIN * float(bicycle_steering(kappa, 1.0, cfg.ego_length)), MAX_CURVE_STEERING)
     return (min(lo, -need), max(hi, need))
 
 
