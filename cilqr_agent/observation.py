@@ -21,10 +21,8 @@ from .config import PlannerConfig
 from .errors import ObservationError
 from .planner import REFERENCE_BEHIND, reference_reach
 from .road import follow_lane, lane_geometry
-from .snapshot import EgoState, Lane, ObstacleState, Scene
+from .snapshot import MAX_COORDINATE, MAX_SPEED, EgoState, Lane, ObstacleState, Scene
 
-MAX_ABS_COORDINATE = 1e6  # [m] beyond this a position is absurd
-MAX_SPEED = 100.0         # [m/s] beyond this a speed is absurd
 
 
 @dataclass
@@ -137,5 +135,6 @@ def _heading(row, col) -> float:
 
 
 def _sane(row, col) -> bool:
-    return (abs(row[col["x"]]) < MAX_ABS_COORDINATE and abs(row[col["y"]]) < MAX_ABS_COORDINATE
+    # The snapshot format's ranges: a scene built here must be a valid snapshot too.
+    return (abs(row[col["x"]]) < MAX_COORDINATE and abs(row[col["y"]]) < MAX_COORDINATE
             and np.hypot(row[col["vx"]], row[col["vy"]]) < MAX_SPEED)
