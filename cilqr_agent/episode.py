@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from .config import PlannerConfig, as_config
+from . import metrics
 from .environment import make_env
 from .geometry import footprint
 from .policy import CILQRPolicy
@@ -142,7 +143,6 @@ def footprint_on_road(road, vehicle) -> bool:
 def summarise(trace: Trace, policy: CILQRPolicy, *, crashed: bool, wall_time_s: float) -> dict[str, Any]:
     """The printed summary of an episode."""
     ego = np.array(trace.ego)
-    path = float(np.sum(np.hypot(*np.diff(ego[:, :2], axis=0).T))) if len(ego) > 1 else 0.0
     step_ms = 1e3 * np.array(trace.step_time_s) if trace.step_time_s else np.zeros(1)
     solve_ms = 1e3 * np.array(trace.solve_time_s) if trace.solve_time_s else np.zeros(1)
     diag = policy.diagnostics
@@ -150,11 +150,10 @@ def summarise(trace: Trace, policy: CILQRPolicy, *, crashed: bool, wall_time_s: 
         "crashed": crashed,
         "steps": len(trace.action),
         "duration_s": float(trace.t[-1]),
-        "distance_m": path,
-        "mean_speed": float(np.mean(ego[1:, 2])) if len(ego) > 1 else float(ego[0, 2]),
+        "distance_m": metrics.path_length(ego[:, :2]),
+        "mean_speed": metrics.mean_speed(ego[:, 2]),
         "off_road_steps": int(np.sum(~np.array(trace.on_road))),
-        "lane_changes": int(sum(1 for a, b in zip(trace.lane, trace.lane[1:])
-                                if a is not None and b is not None and a[:2] == b[:2] and a[2] != b[2])),
+        "lane_changes": metrics.lane_changes(trace.lane),
         "planning_ms_p50": float(np.percentile(step_ms, 50)),
         "planning_ms_p95": float(np.percentile(step_ms, 95)),
         "solve_ms_p50": float(np.percentile(solve_ms, 50)),
