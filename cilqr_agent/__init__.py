@@ -11,6 +11,7 @@ from .config import (BarrierConfig, BoundsConfig, CostWeights, PlannerConfig, Sa
 from .dynamics import VehicleModel
 from .environment import make_env
 from .episode import EpisodeResult, run_episode
+from .evaluation import Evaluation, evaluate
 from .errors import (CilqrError, ConfigError, EnvError, ObservationError, ProblemError,
                      SnapshotError)
 from .planner import Plan, Planner, plan_snapshot
@@ -26,7 +27,7 @@ except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0+unknown"
 
 __all__ = [
-    "CILQRPolicy", "EpisodeResult", "make_env", "run_episode",
+    "CILQRPolicy", "EpisodeResult", "Evaluation", "evaluate", "make_env", "run_episode",
     "BarrierConfig", "BoundsConfig", "CILQRSolver", "CilqrError", "ConfigError", "CostWeights",
     "EnvError", "IterationRecord", "ObservationError", "Obstacles", "Plan", "Planner", "PlannerConfig",
     "Problem", "Scene", "parse_snapshot", "plan_snapshot",

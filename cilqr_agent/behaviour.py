@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .config import PlannerConfig
-from .planner import Candidate, Plan, Planner, WarmStart, plan_from_result, total_solve_time
-from .snapshot import Scene
+from .planner import Candidate, Plan, Planner, plan_from_result, total_solve_time
+from .snapshot import Scene, WarmStart
 
 PLANNED = "planned"
 FALLBACK_SHIFTED = "fallback_shifted"
@@ -43,6 +43,8 @@ class Decision:
     mode: str                    # PLANNED, FALLBACK_SHIFTED or FALLBACK_BRAKE
     target_lane: int
     lane_change: bool            # the plan leaves the ego's lane
+    lanes: tuple[int, ...] = ()  # the candidate lanes solved, in order
+    warm_starts: dict[int, WarmStart] = field(default_factory=dict)  # what their solves started from
 
 
 @dataclass
@@ -74,7 +76,8 @@ class DrivingBehaviour:
         lanes = self.planner.candidate_lanes(scene)
         if st.time - st.last_change_end < cfg.behaviour.lane_hold_time:
             lanes = [lane for lane in lanes if lane.id in (scene.ego_lane, st.target_lane)]
-        candidates = self.planner.solve_candidates(scene, lanes, st.warm)
+        warm_used = st.warm
+        candidates = self.planner.solve_candidates(scene, lanes, warm_used)
         st.warm = {c.lane: self._warm_start(c, cfg) for c in candidates if np.all(np.isfinite(c.result.controls))}
         chosen = self._choose(candidates, scene)
         if chosen is not None:
@@ -88,7 +91,9 @@ class DrivingBehaviour:
             st.target_lane = None
         st.previous = plan
         st.time += cfg.dt
-        return Decision(plan=plan, mode=mode, target_lane=plan.lane, lane_change=plan.lane != scene.ego_lane)
+        return Decision(plan=plan, mode=mode, target_lane=plan.lane, lane_change=plan.lane != scene.ego_lane,
+                        lanes=tuple(c.lane for c in candidates),
+                        warm_starts={c.lane: warm_used[c.lane] for c in candidates if c.lane in warm_used})
 
     @staticmethod
     def _warm_start(candidate: Candidate, cfg: PlannerConfig) -> WarmStart:

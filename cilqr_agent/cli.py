@@ -4,6 +4,9 @@
     cilqr-agent plan SNAPSHOT.json [--config FILE]
     cilqr-agent bench [--horizons 25,50,100] [--obstacles 1,5,20]
     cilqr-agent soak --env highway-fast-v0:200 --env highway-v0:20
+    cilqr-agent evaluate --env highway-v0 --seeds 0-49 --policy cilqr --policy idm --policy constant \
+        --workers 2 --out results/eval-highway [--config FILE]
+    cilqr-agent replay SNAPSHOT.json [--plot PATH]
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 
 def _run(args) -> int:
@@ -45,6 +49,54 @@ def _plan(args) -> int:
     return 0
 
 
+def _evaluate(args) -> int:
+    from .drivers import POLICIES
+    from .evaluation import evaluate
+
+    env_config = json.loads(args.env_config) if args.env_config else None
+    out = args.out or f"results/eval-{args.env}"
+    evaluation = evaluate(args.env, args.seeds, policies=args.policy or POLICIES,
+                          config=args.config, env_config=env_config, workers=args.workers, backend=args.backend,
+                          out=out, progress=not args.no_progress, constant_controls=tuple(args.constant_controls),
+                          max_duration=args.duration, capture_steps_before=None if args.capture_steps < 0 else args.capture_steps,
+                          plot_seeds=args.plot_seeds, argv=args.command_line)
+    print(evaluation.table())
+    timing = evaluation.summary["timing"]
+    print(f"\n{timing['episodes']} episodes in {timing['wall_time_s']:.1f} s ({timing['episodes_per_minute']:.1f} per "
+          f"minute, {timing['sim_seconds_per_wall_second']:.1f} simulated s per wall s, {timing['workers']} worker(s), "
+          f"{timing['backend']})")
+    print(f"written: {out}/episodes.csv, summary.json, table.md, plots/, failures/")
+    return 0
+
+
+def _replay(args) -> int:
+    from .plots import plot_replay
+    from .replay import format_replay, replay
+
+    result = replay(args.snapshot, args.config)
+    print(format_replay(result))
+    path = args.plot or str(Path(args.snapshot).with_suffix(".png"))
+    plot_replay(result, Path(path))
+    print(f"plot: {path}")
+    return 0
+
+
+def _seed_list(text: str) -> list[int]:
+    from .evaluation import parse_seeds
+
+    return parse_seeds(text)
+
+
+def _pair(text: str) -> tuple[float, float]:
+    parts = text.split(",")
+    if len(parts) != 2:
+        raise argparse.ArgumentTypeError(f"{text!r}: give two numbers 'a,delta' [m/s^2, rad], e.g. '0,0'")
+    try:
+        return float(parts[0]), float(parts[1])
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: give two numbers 'a,delta' [m/s^2, rad], e.g. '0,0'") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="cilqr-agent", description="A CILQR planner driving highway-env's ego car.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -67,6 +119,33 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--config", default=None, help="planner config TOML")
     p.set_defaults(func=_plan)
 
+    p = sub.add_parser("evaluate", help="several policies over the same seeds: metrics, CSV/JSON, table, plots")
+    p.add_argument("--env", default="highway-fast-v0", help="gymnasium env id (default: highway-fast-v0)")
+    p.add_argument("--seeds", default="0-9", help="e.g. 0-49 or 0,3,5-7 (default: 0-9)")
+    p.add_argument("--policy", action="append", choices=("cilqr", "idm", "constant"),
+                   help="repeat for several (default: all three)")
+    p.add_argument("--workers", type=int, default=1, help="parallel episodes (default: 1)")
+    p.add_argument("--backend", default="process", choices=("process", "ray"),
+                   help="local process pool, or Ray (pip install 'cilqr-agent[ray]')")
+    p.add_argument("--out", default=None, help="output folder (default: results/eval-ENV)")
+    p.add_argument("--config", default=None, help="planner config TOML")
+    p.add_argument("--env-config", default=None, help="highway-env config as JSON")
+    p.add_argument("--duration", type=float, default=None, help="cap on simulated seconds per episode")
+    p.add_argument("--constant-controls", type=_pair, default=(0.0, 0.0), metavar="A,DELTA",
+                   help="the constant policy's acceleration [m/s^2] and steering [rad] (default: 0,0)")
+    p.add_argument("--capture-steps", type=int, default=3,
+                   help="planning snapshots kept before each collision / fallback (default: 3; -1: none)")
+    p.add_argument("--plot-seeds", type=_seed_list, default=None,
+                   help="seeds to plot over time (default: the first and up to two failing ones)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_evaluate)
+
+    p = sub.add_parser("replay", help="re-solve a saved planning snapshot offline and plot it")
+    p.add_argument("snapshot", help="snapshot JSON (e.g. from an evaluation's failures/ folder)")
+    p.add_argument("--config", default=None, help="planner config TOML (default: the snapshot's own)")
+    p.add_argument("--plot", default=None, help="PNG path (default: the snapshot's path with .png)")
+    p.set_defaults(func=_replay)
+
     from . import bench, soak
 
     p = sub.add_parser("soak", help="many episodes across env ids and seeds: exceptions, NaN actions, fallbacks")
@@ -78,6 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=bench.run)
 
     args = parser.parse_args(argv)
+    args.command_line = ["cilqr-agent", *(sys.argv[1:] if argv is None else argv)]
     return int(args.func(args) or 0)
 
 

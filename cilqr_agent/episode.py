@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,18 +16,22 @@ from typing import Any
 
 import numpy as np
 
-from .config import PlannerConfig, as_config
 from . import metrics
+from .config import PlannerConfig, as_config
+from .drivers import make_driver
 from .environment import make_env
+from .failures import FailureCapture
 from .geometry import footprint
-from .policy import CILQRPolicy
 
 DEFAULT_MAX_DURATION = 40.0  # [s] for envs that never truncate by themselves (merge, two-way)
 
 
 @dataclass
 class Trace:
-    """Per-step records of an episode (time ``t`` after each ``env.step``; index 0 is the reset)."""
+    """Per-step records of an episode (time ``t`` after each ``env.step``; index 0 is the reset).
+
+    The planner's fields (``mode`` to ``plans``) are filled only when the driver plans (``cilqr``).
+    """
 
     t: list[float] = field(default_factory=list)              # [s]
     ego: list[np.ndarray] = field(default_factory=list)       # [x, y, speed, heading]
@@ -37,11 +42,15 @@ class Trace:
     lane: list[tuple] = field(default_factory=list)           # ego lane index after the step
     step_time_s: list[float] = field(default_factory=list)    # policy call wall time [s]
     solve_time_s: list[float] = field(default_factory=list)   # solver time of the step [s]
-    iterations: list[int] = field(default_factory=list)
+    iterations: list[int] = field(default_factory=list)       # solver iterations, all candidates of the step
     others: list[np.ndarray] = field(default_factory=list)    # (V, 3) other vehicles [x, y, heading]
     plans: list[Any] = field(default_factory=list)            # the Plan behind each action (or None)
     on_road: list[bool] = field(default_factory=list)         # all four corners of the ego on a lane
     reward: list[float] = field(default_factory=list)
+
+    def without_plans(self) -> "Trace":
+        """A copy without the plans (light: to send between processes or keep for many episodes)."""
+        return dataclasses.replace(self, plans=[])
 
 
 @dataclass
@@ -51,56 +60,81 @@ class EpisodeResult:
     config: PlannerConfig
     trace: Trace
     summary: dict[str, Any]
+    policy: str = "cilqr"
+    metrics: dict[str, Any] = field(default_factory=dict)   # cilqr_agent.metrics.episode_metrics
+    failures: list[dict] = field(default_factory=list)      # captured events (see cilqr_agent.failures)
 
 
 def run_episode(env_id: str = "highway-fast-v0", seed: int = 0, config: PlannerConfig | dict | str | None = None,
-                env_config: dict | None = None, *, video: str | Path | None = None, plot: str | Path | None = None,
-                max_duration: float | None = None, progress: bool = False) -> EpisodeResult:
-    """Drive one episode with the CILQR policy.
+                env_config: dict | None = None, *, policy: str = "cilqr",
+                constant_controls: tuple[float, float] = (0.0, 0.0), video: str | Path | None = None,
+                plot: str | Path | None = None, max_duration: float | None = None, progress: bool = False,
+                capture_steps_before: int | None = None, capture_max_events: int = 20) -> EpisodeResult:
+    """Drive one episode.
 
     Args:
         env_id: a highway-env id (or one registered by others).
         seed: the env's reset seed (reproduces the traffic).
         config: planner config (object, dict, TOML path or None).
         env_config: highway-env config on top of the agent's settings (see :func:`make_env`).
+        policy: ``"cilqr"``, ``"idm"`` (highway-env's IDM/MOBIL driver in the ego's place) or
+            ``"constant"`` (a fixed control, ``constant_controls`` = ``[a, delta]`` [m/s^2, rad]).
         video: a folder to write an MP4 of the episode into (gymnasium's ``RecordVideo``, needs moviepy).
         plot: write a trajectory plot (PNG) to this path.
         max_duration: stop after this much simulated time [s]; default: the env's ``duration`` when it
             has one, else 40 s.
         progress: print a line every simulated second.
+        capture_steps_before: with ``cilqr``, keep the planning snapshots of this many steps before
+            every collision and every fallback (and of that step itself) in ``result.failures``.
+        capture_max_events: at most this many captured events per episode (the count of all is kept).
     """
     cfg = as_config(config)
     env = make_env(env_id, env_config, render_mode="rgb_array" if video else None)
     if video:
         env = _record_video(env, Path(video), f"{env_id}-seed{seed}", fps=env.unwrapped.config["policy_frequency"])
     try:
-        return _drive(env, env_id, seed, cfg, max_duration, plot, progress)
+        driver = make_driver(policy, env, cfg, constant_controls)
+        capture = None
+        if capture_steps_before is not None and driver.plans:
+            capture = FailureCapture(capture_steps_before, capture_max_events, env_id=env_id, seed=seed)
+        return _drive(env, env_id, seed, driver, max_duration, plot, progress, capture)
     finally:
         env.close()
 
 
-def _drive(env, env_id, seed, cfg, max_duration, plot, progress) -> EpisodeResult:
-    policy = CILQRPolicy(env, cfg)
+def _drive(env, env_id, seed, driver, max_duration, plot, progress, capture) -> EpisodeResult:
     obs, _ = env.reset(seed=seed)
+    driver.start(env)
     base = env.unwrapped
     duration = max_duration or base.config.get("duration") or DEFAULT_MAX_DURATION
     dt = 1.0 / base.config["policy_frequency"]
     trace = Trace()
-    _record(trace, base, 0.0, None, None, policy)
+    _record(trace, base, 0.0)
     wall0 = time.perf_counter()
     terminated = truncated = False
-    t = 0.0
+    t, step = 0.0, 0
     while not (terminated or truncated) and t < duration - 1e-9:
-        action = policy(obs)
+        action = driver.act(obs)
         obs, reward, terminated, truncated, info = env.step(action)
         t += dt
-        _record(trace, base, t, action, reward, policy)
+        _record(trace, base, t, action, reward, driver)
+        if capture is not None:
+            capture.after_step(step, round(t, 9), driver.policy, crashed=bool(base.vehicle.crashed))
+        step += 1
         if progress and abs(t - round(t)) < dt / 2:
-            print(f"  t={t:5.1f}s  x={trace.ego[-1][0]:8.1f}  v={trace.ego[-1][2]:5.2f}  mode={policy.last_mode}")
+            print(f"  t={t:5.1f}s  x={trace.ego[-1][0]:8.1f}  v={trace.ego[-1][2]:5.2f}  "
+                  f"mode={trace.mode[-1] if trace.mode else driver.name}")
     wall = time.perf_counter() - wall0
-    summary = summarise(trace, policy, crashed=bool(base.vehicle.crashed), wall_time_s=wall)
-    summary.update(env_id=env_id, seed=seed, terminated=bool(terminated), truncated=bool(truncated))
-    result = EpisodeResult(env_id=env_id, seed=seed, config=policy.config, trace=trace, summary=summary)
+    crashed = bool(base.vehicle.crashed)
+    ego = base.vehicle
+    m = metrics.episode_metrics(trace, dt=dt, crashed=crashed, ego_length=ego.LENGTH, ego_width=ego.WIDTH)
+    summary = summarise(trace, driver, crashed=crashed, wall_time_s=wall)
+    summary.update(env_id=env_id, seed=seed, policy=driver.name, terminated=bool(terminated),
+                   truncated=bool(truncated))
+    result = EpisodeResult(env_id=env_id, seed=seed, config=driver.config, trace=trace, summary=summary,
+                           policy=driver.name, metrics=m, failures=capture.events if capture else [])
+    if capture is not None:
+        summary["failure_events"] = capture.event_count
     if plot:
         from .plots import plot_episode
 
@@ -108,7 +142,7 @@ def _drive(env, env_id, seed, cfg, max_duration, plot, progress) -> EpisodeResul
     return result
 
 
-def _record(trace: Trace, base, t: float, action, reward, policy: CILQRPolicy) -> None:
+def _record(trace: Trace, base, t: float, action=None, reward=None, driver=None) -> None:
     ego = base.vehicle
     trace.t.append(t)
     trace.ego.append(np.array([ego.position[0], ego.position[1], ego.speed, ego.heading]))
@@ -118,16 +152,19 @@ def _record(trace: Trace, base, t: float, action, reward, policy: CILQRPolicy) -
                                   if v is not ego]).reshape(-1, 3))
     if action is None:
         return
-    plan = policy.last_plan
     trace.action.append(np.asarray(action, dtype=float))
-    trace.controls.append(policy.action_map.to_controls(action))
+    trace.controls.append(driver.applied_controls(base, action))
+    trace.reward.append(float(reward))
+    if not driver.plans:
+        return
+    policy = driver.policy
+    plan = policy.last_plan
     trace.mode.append(policy.last_mode)
     trace.status.append(plan.status.value if plan is not None else "none")
     trace.step_time_s.append(policy.diagnostics.step_times_s[-1])
     trace.solve_time_s.append(plan.solve_time_s if plan is not None else 0.0)
     trace.iterations.append(sum(c.result.iterations for c in plan.candidates) if plan is not None else 0)
     trace.plans.append(plan)
-    trace.reward.append(float(reward))
 
 
 def footprint_on_road(road, vehicle) -> bool:
@@ -140,12 +177,19 @@ def footprint_on_road(road, vehicle) -> bool:
     return all(any(lane.on_lane(corner) for lane in lanes) for corner in corners)
 
 
-def summarise(trace: Trace, policy: CILQRPolicy, *, crashed: bool, wall_time_s: float) -> dict[str, Any]:
-    """The printed summary of an episode."""
+def summarise(trace: Trace, driver, *, crashed: bool, wall_time_s: float) -> dict[str, Any]:
+    """The printed summary of an episode (the planner's entries are None for a driver that does not plan)."""
     ego = np.array(trace.ego)
-    step_ms = 1e3 * np.array(trace.step_time_s) if trace.step_time_s else np.zeros(1)
-    solve_ms = 1e3 * np.array(trace.solve_time_s) if trace.solve_time_s else np.zeros(1)
-    diag = policy.diagnostics
+    planner = {
+        "planning_ms_p50": metrics.percentile_ms(trace.step_time_s, 50),
+        "planning_ms_p95": metrics.percentile_ms(trace.step_time_s, 95),
+        "solve_ms_p50": metrics.percentile_ms(trace.solve_time_s, 50),
+        "solve_ms_p95": metrics.percentile_ms(trace.solve_time_s, 95),
+        "fallbacks": None, "modes": None, "errors": [],
+    }
+    if driver.plans:
+        diag = driver.policy.diagnostics
+        planner.update(fallbacks=int(diag.fallbacks), modes=dict(diag.modes), errors=list(diag.errors))
     return {
         "crashed": crashed,
         "steps": len(trace.action),
@@ -154,13 +198,7 @@ def summarise(trace: Trace, policy: CILQRPolicy, *, crashed: bool, wall_time_s: 
         "mean_speed": metrics.mean_speed(ego[:, 2]),
         "off_road_steps": int(np.sum(~np.array(trace.on_road))),
         "lane_changes": metrics.lane_changes(trace.lane),
-        "planning_ms_p50": float(np.percentile(step_ms, 50)),
-        "planning_ms_p95": float(np.percentile(step_ms, 95)),
-        "solve_ms_p50": float(np.percentile(solve_ms, 50)),
-        "solve_ms_p95": float(np.percentile(solve_ms, 95)),
-        "fallbacks": int(diag.fallbacks),
-        "modes": dict(diag.modes),
-        "errors": list(diag.errors),
+        **planner,
         "wall_time_s": wall_time_s,
     }
 
@@ -168,15 +206,18 @@ def summarise(trace: Trace, policy: CILQRPolicy, *, crashed: bool, wall_time_s: 
 def format_summary(summary: dict[str, Any]) -> str:
     """A few readable lines."""
     lines = [
-        f"env {summary.get('env_id')}  seed {summary.get('seed')}  "
+        f"env {summary.get('env_id')}  seed {summary.get('seed')}  policy {summary.get('policy', 'cilqr')}  "
         f"{'CRASHED' if summary['crashed'] else 'no collision'}  "
         f"{summary['duration_s']:.1f} s simulated in {summary['wall_time_s']:.1f} s",
         f"distance {summary['distance_m']:.1f} m  mean speed {summary['mean_speed']:.2f} m/s  "
         f"lane changes {summary['lane_changes']}  off-road steps {summary['off_road_steps']}",
-        f"planning step p50 {summary['planning_ms_p50']:.2f} ms  p95 {summary['planning_ms_p95']:.2f} ms  "
-        f"(solver p50 {summary['solve_ms_p50']:.2f} ms  p95 {summary['solve_ms_p95']:.2f} ms)",
-        f"fallbacks {summary['fallbacks']}  modes {summary['modes']}",
     ]
+    if summary.get("planning_ms_p50") is not None:
+        lines += [
+            f"planning step p50 {summary['planning_ms_p50']:.2f} ms  p95 {summary['planning_ms_p95']:.2f} ms  "
+            f"(solver p50 {summary['solve_ms_p50']:.2f} ms  p95 {summary['solve_ms_p95']:.2f} ms)",
+            f"fallbacks {summary['fallbacks']}  modes {summary['modes']}",
+        ]
     if summary.get("errors"):
         lines.append(f"errors caught: {summary['errors'][:3]}")
     return "\n".join(lines)

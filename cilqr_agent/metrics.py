@@ -408,7 +408,7 @@ def episode_metrics(trace, *, dt: float, ego_length: float = 5.0, ego_width: flo
         "solve_ms_p95": percentile_ms(trace.solve_time_s, 95),
         "iterations_mean": float(np.mean(iterations)) if iterations.size else None,
         "iterations_max": int(np.max(iterations)) if iterations.size else None,
-        "fallbacks": fallbacks(trace.mode),
+        "fallbacks": fallbacks(trace.mode) if len(trace.mode) else None,  # None: the driver does not plan
         "modes": counts(trace.mode),
         "statuses": counts(trace.status),
     }

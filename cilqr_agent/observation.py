@@ -48,6 +48,14 @@ def read_rows(obs, features) -> np.ndarray:
     return arr
 
 
+def desired_speed(behaviour, speed_limit: float | None) -> float:
+    """The speed the agent aims for [m/s]: ``behaviour.desired_speed`` when set, else
+    ``speed_limit_factor`` times the ego lane's ``speed_limit`` (``default_speed_limit`` if it has none)."""
+    if behaviour.desired_speed is not None:
+        return float(behaviour.desired_speed)
+    return float(behaviour.speed_limit_factor * (speed_limit if speed_limit else behaviour.default_speed_limit))
+
+
 def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None) -> tuple[Scene, SceneInfo]:
     """Build the planning scene of one step.
 
@@ -89,10 +97,7 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
         info.lane_indices[lane_id] = tuple(index)
         if tuple(index) == ego_index:
             speed_limit = geo.speed_limit
-    if beh.desired_speed is not None:
-        desired = beh.desired_speed
-    else:
-        desired = beh.speed_limit_factor * (speed_limit if speed_limit else beh.default_speed_limit)
+    desired = desired_speed(beh, speed_limit)
 
     obstacles = []
     for row in rows[1:]:

@@ -30,19 +30,10 @@ from .dynamics import bicycle_steering, bicycle_yaw_rate
 from .prediction import predict_obstacles
 from .problem import Obstacles, Problem
 from .reference import ReferenceCurve, project_on_polyline
-from .snapshot import Scene, parse_snapshot
+from .snapshot import Scene, WarmStart, parse_snapshot
 from .solver import CILQRSolver, SolveResult, Status
 
 REFERENCE_BEHIND = 20.0  # the reference starts this far behind the ego [m]
-
-
-@dataclass(frozen=True)
-class WarmStart:
-    """What a lane's solve starts from: controls ``(N, 2)`` and the barrier's ``q1`` and ``q2`` (None: the config's)."""
-
-    controls: np.ndarray
-    q1: float | None = None
-    q2: float | None = None
 
 
 @dataclass(frozen=True)
@@ -106,10 +97,15 @@ class Planner:
     def plan(self, scene: Scene, warm_starts: dict[int, WarmStart] | None = None) -> Plan:
         """Solve every candidate lane of ``scene`` and return the best plan (headless planning).
 
-        ``warm_starts`` maps a lane id to a :class:`WarmStart`; the scene's ``previous_controls``
-        serve lanes without one; the rest start cold (zero controls).
+        ``warm_starts`` maps a lane id to a :class:`WarmStart` (default: the scene's own); the scene's
+        ``previous_controls`` serve lanes without one; the rest start cold. The lanes solved are the
+        scene's ``candidate_lanes`` when it lists them, else :meth:`candidate_lanes`.
         """
-        candidates = self.solve_candidates(scene, self.candidate_lanes(scene), warm_starts)
+        if scene.candidate_lanes is not None:
+            lanes = [scene.lanes[scene.lane_position(i)] for i in scene.candidate_lanes]
+        else:
+            lanes = self.candidate_lanes(scene)
+        candidates = self.solve_candidates(scene, lanes, scene.warm_starts if warm_starts is None else warm_starts)
         return self.make_plan(best_candidate(candidates), candidates, scene)
 
     def solve_candidates(self, scene: Scene, lanes, warm_starts: dict[int, WarmStart] | None = None

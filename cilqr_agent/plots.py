@@ -94,3 +94,174 @@ def plot_episode(result, road, path: Path, n_plans: int = 4) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+# --------------------------------------------------------------------------------------------------
+# Evaluation reports (records of cilqr_agent.evaluation)
+
+POLICY_COLORS = {"cilqr": "tab:blue", "idm": "tab:green", "constant": "tab:gray"}
+DISTRIBUTION_METRICS = (
+    ("mean_speed_mps", "mean speed [m/s]"), ("distance_m", "distance [m]"),
+    ("survived_time_s", "survived time [s]"), ("share_comfort_all", "steps inside comfort limits"),
+    ("a_lat_max_abs_mps2", "max |a_lat| [m/s^2]"), ("jerk_lon_max_abs_mps3", "max |jerk_lon| [m/s^3]"),
+    ("min_ttc_s", "min time-to-collision [s]"), ("min_gap_m", "min gap ahead [m]"),
+)
+
+
+def _save(fig, path: Path, caption: str | None) -> Path:
+    if caption:
+        fig.text(0.005, 0.005, caption, fontsize=7, color="0.4")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    _pyplot().close(fig)
+    return path
+
+
+def plot_distributions(records, policies, path: Path, caption: str | None = None) -> Path:
+    """Box plots (with every episode as a dot) of the main metrics, one box per policy."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 4, figsize=(16, 7))
+    rng = np.random.default_rng(0)  # jitter of the dots only
+    for ax, (key, label) in zip(axes.ravel(), DISTRIBUTION_METRICS):
+        data = [np.array([r.row[key] for r in records if r.policy == p and r.row[key] is not None], dtype=float)
+                for p in policies]
+        positions = np.arange(1, len(policies) + 1)
+        ax.boxplot([d if d.size else [np.nan] for d in data], positions=positions, widths=0.5, showfliers=False)
+        for x, d, p in zip(positions, data, policies):
+            ax.scatter(x + rng.uniform(-0.15, 0.15, d.size), d, s=8, alpha=0.6, color=POLICY_COLORS.get(p, "k"))
+        ax.set_xticks(positions, policies)
+        ax.set_title(label, fontsize=10)
+        ax.grid(alpha=0.3, axis="y")
+    fig.suptitle("per-episode metrics by policy (one dot per episode; TTC only where the ego closed in on a leader)")
+    fig.tight_layout(rect=(0, 0.02, 1, 1))
+    return _save(fig, path, caption)
+
+
+def plot_time_series(records, path: Path, caption: str | None = None) -> Path:
+    """Speed, longitudinal and lateral acceleration and longitudinal jerk over time, one line per policy."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(4, 1, figsize=(12, 10), sharex=True)
+    for r in records:
+        s, color = r.series, POLICY_COLORS.get(r.policy, "k")
+        t = np.asarray(s["t"])
+        label = f"{r.policy}{' (collision)' if r.row['collision'] else ''}"
+        axes[0].plot(t, s["speed"], color=color, label=label)
+        axes[1].step(t[:-1], s["a_lon"], where="post", color=color)
+        axes[2].step(t[:-1], s["a_lat"], where="post", color=color)
+        axes[3].step(t[1:-1], s["jerk_lon"], where="post", color=color)
+    from .metrics import NUPLAN_COMFORT as lim
+
+    for ax, bounds in ((axes[1], (lim.a_lon_min, lim.a_lon_max)), (axes[2], (-lim.a_lat_abs, lim.a_lat_abs)),
+                       (axes[3], (-lim.jerk_lon_abs, lim.jerk_lon_abs))):
+        for b in bounds:
+            ax.axhline(b, color="tab:red", lw=0.7, ls="--")
+    for ax, label in zip(axes, ("speed [m/s]", "a_lon [m/s^2]", "a_lat [m/s^2]", "jerk_lon [m/s^3]")):
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="lower right")
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle("time series (red dashed: nuPlan's comfort limits)")
+    fig.tight_layout(rect=(0, 0.02, 1, 1))
+    return _save(fig, path, caption)
+
+
+def plot_trajectories(records, env_id: str, env_config: dict | None, seed: int, path: Path,
+                      caption: str | None = None) -> Path:
+    """Top-down ego paths of each policy on one seed's road (a panel per policy), coloured by speed,
+    with the other vehicles every half second in grey."""
+    from .environment import make_env
+
+    env = make_env(env_id, env_config)
+    env.reset(seed=seed)  # the same road as the episodes had
+    road = env.unwrapped.road
+    plt = _pyplot()
+    xy_all = np.concatenate([np.asarray(r.series["xy"]) for r in records])
+    xlim = (xy_all[:, 0].min() - 30, xy_all[:, 0].max() + 60)
+    ylim = (xy_all[:, 1].min() - 15, xy_all[:, 1].max() + 15)
+    stretched = (xlim[1] - xlim[0]) > 6 * (ylim[1] - ylim[0])
+    fig, axes = plt.subplots(len(records), 1, figsize=(16, 2.6 * len(records) + 1 if stretched else 6 * len(records)),
+                             squeeze=False)
+    top_speed = max(float(np.max(r.series["speed"])) for r in records)
+    for ax, r in zip(axes[:, 0], records):
+        draw_road(ax, road, xlim, ylim)
+        for others in r.series["others"]:
+            if len(others):
+                ax.scatter(others[:, 0], others[:, 1], s=2, color="0.7", zorder=2)
+        xy = np.asarray(r.series["xy"])
+        sc = ax.scatter(xy[:, 0], xy[:, 1], c=r.series["speed"], s=5, cmap="viridis", vmin=0, vmax=top_speed, zorder=4)
+        if r.row["collision"]:
+            ax.scatter(*xy[-1], marker="x", s=80, color="tab:red", zorder=6, label="collision")
+            ax.legend(loc="upper right", fontsize=8)
+        fig.colorbar(sc, ax=ax, label="speed [m/s]")
+        ax.set_xlim(*xlim)
+        ax.set_ylim(*ylim)
+        if not stretched:
+            ax.set_aspect("equal")
+        ax.invert_yaxis()  # highway-env draws +y downwards
+        ax.set_title(f"{r.policy}: {r.row['distance_m']:.0f} m, mean {r.row['mean_speed_mps']:.1f} m/s"
+                     f"{', collision' if r.row['collision'] else ''}{', off-road' if r.row['off_road'] else ''}",
+                     fontsize=10)
+        ax.set_ylabel("y [m]" + (" (stretched)" if stretched else ""))
+    axes[-1, 0].set_xlabel("x [m]")
+    env.close()
+    fig.tight_layout(rect=(0, 0.02, 1, 1))
+    return _save(fig, path, caption)
+
+
+def plot_replay(replay, path: Path) -> Path:
+    """Top-down view of a replayed snapshot: lanes, the obstacles and their ellipses at a few horizon
+    steps, every candidate's planned path (the planner's choice thick) and the ego's footprint."""
+    from matplotlib.patches import Ellipse, Polygon
+
+    from .geometry import footprint
+    from .snapshot import parse_snapshot
+
+    plt = _pyplot()
+    scene = parse_snapshot(replay.snapshot)
+    plan = replay.plan
+    fig, (ax, ax_u) = plt.subplots(2, 1, figsize=(14, 8), gridspec_kw={"height_ratios": [2, 1]})
+    for lane in scene.lanes:
+        c = lane.center
+        ax.plot(c[:, 0], c[:, 1], color="0.8", lw=0.6, ls="--")
+        tangent = np.gradient(c, axis=0)
+        normal = np.column_stack([-tangent[:, 1], tangent[:, 0]]) / np.maximum(np.hypot(*tangent.T), 1e-9)[:, None]
+        for side in (-0.5, 0.5):
+            edge = c + side * lane.width * normal
+            ax.plot(edge[:, 0], edge[:, 1], color="0.5", lw=0.6)
+    chosen = next((c for c in plan.candidates if c.lane == plan.lane), None)
+    if chosen is not None:
+        obs = chosen.problem.obstacles
+        steps = sorted({0, obs.centers.shape[0] // 2, obs.centers.shape[0] - 1})
+        for j in range(obs.count):
+            for k in steps:
+                (cx, cy), (a, b) = obs.centers[k, j], obs.half_axes[k, j]
+                ax.add_patch(Ellipse((cx, cy), 2 * a, 2 * b, angle=np.degrees(obs.headings[k, j]), fill=False,
+                                     ec="tab:red", lw=0.7, alpha=1.0 if k == 0 else 0.4))
+    for ob in scene.obstacles:
+        ax.add_patch(Polygon(footprint(ob.x, ob.y, ob.heading, ob.length, ob.width), color="tab:red", alpha=0.5))
+    ego = scene.ego
+    ax.add_patch(Polygon(footprint(ego.x, ego.y, ego.heading, ego.length, ego.width), color="tab:blue", alpha=0.6))
+    for c in plan.candidates:
+        X = c.result.states
+        ax.plot(X[:, 0], X[:, 1], lw=2.5 if c.lane == plan.lane else 1.0,
+                label=f"lane {c.lane}: cost {c.result.cost:.2f}, violation {c.result.max_violation:.3f}")
+    xy = np.concatenate([c.result.states[:, :2] for c in plan.candidates])
+    ax.set_xlim(xy[:, 0].min() - 30, xy[:, 0].max() + 30)
+    ax.set_ylim(xy[:, 1].min() - 10, xy[:, 1].max() + 10)
+    ax.invert_yaxis()  # highway-env draws +y downwards
+    ax.legend(loc="upper right", fontsize=8)
+    rec = replay.recorded
+    ax.set_title(f"replay of {rec.get('env_id', 'a snapshot')} seed {rec.get('seed', '-')} step {rec.get('step', '-')}"
+                 f" (recorded mode {rec.get('mode', '-')}, lane {rec.get('lane', '-')}); red: obstacle ellipses at "
+                 "the start, middle and end of the horizon", fontsize=9)
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax_u.plot(plan.t[:-1], plan.acceleration, label="acceleration [m/s^2]")
+    ax_u.plot(plan.t[:-1], 10 * plan.steering, label="10 x steering [rad]")
+    ax_u.plot(plan.t, plan.speed, label="speed [m/s]")
+    ax_u.set_xlabel("horizon time [s]")
+    ax_u.legend(loc="upper right", fontsize=8)
+    ax_u.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, path, None)

@@ -126,7 +126,8 @@ class CILQRPolicy:
             if not np.all(np.isfinite(controls)):
                 raise FloatingPointError(f"the chosen plan's first control {controls} is not finite")
             mode = decision.mode
-            self.last_scene = scene
+            self.last_scene = dataclasses.replace(scene, warm_starts=decision.warm_starts,
+                                                  candidate_lanes=decision.lanes)
             diag.statuses[plan.status.value] += 1
             diag.solve_times_s.append(plan.solve_time_s)
         except Exception as exc:  # noqa: BLE001 - a driving agent must always answer
@@ -134,6 +135,7 @@ class CILQRPolicy:
                 raise
             diag.errors = (diag.errors + [f"{type(exc).__name__}: {exc}"])[-20:]
             plan, mode = None, ERROR_BRAKE
+            self.last_scene = None
             controls = np.array([-self.config.behaviour.fallback_deceleration, 0.0])
         diag.modes[mode] += 1
         self.last_plan, self.last_mode = plan, mode
@@ -142,6 +144,30 @@ class CILQRPolicy:
         self._previous_controls = self.action_map.to_controls(action)
         diag.step_times_s.append(time.perf_counter() - t0)
         return action
+
+    def last_snapshot(self, **meta) -> dict | None:
+        """The last planning step as a snapshot dict (JSON-able; see :mod:`cilqr_agent.snapshot`), or None
+        when the last step did not plan (an error before or inside planning).
+
+        It holds everything that step's solves saw: the scene, each lane's warm start, the lanes solved
+        and the full planner config, so :func:`cilqr_agent.plan_snapshot` (or ``cilqr-agent replay``)
+        re-solves it exactly. ``meta`` carries what the step decided (mode, lane, first control, status)
+        and any keywords given here (e.g. ``env_id``, ``seed``, ``step``).
+        """
+        if self.last_scene is None or self.last_plan is None:
+            return None
+        plan = self.last_plan
+        snap = self.last_scene.to_snapshot()
+        snap["config"] = self.config.to_dict()
+        snap["meta"] = {
+            "mode": self.last_mode, "lane": plan.lane, "status": plan.status.value,
+            "first_control": [float(plan.acceleration[0]), float(plan.steering[0])],
+            "candidates": [{"lane": c.lane, "score": float(c.score), "cost": float(c.result.cost),
+                            "status": c.result.status.value, "max_violation": float(c.result.max_violation),
+                            "first_control": c.result.controls[0].tolist()} for c in plan.candidates],
+            **meta,
+        }
+        return snap
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         """Stable-Baselines3's protocol: ``(action, state)``; a true ``episode_start`` resets the policy.

@@ -18,6 +18,11 @@ Format (world frame, SI units, angles in radians)::
   predicted poses at ``k dt``; otherwise it is predicted at constant velocity.
 * Optional ``"previous_controls"`` (``(horizon, 2)``) warm-starts the solver and
   ``"previous_action"`` (``[a, u2]``) is the control applied last (for the rate terms).
+* Optional ``"warm_starts"``: ``[{"lane": id, "controls": [[a, u2], ...], "q1": 100.0, "q2": 10.0}]``,
+  one lane's own start (``horizon`` rows; ``q1``/``q2`` optional), in place of ``previous_controls``
+  for that lane; and ``"candidate_lanes"``: the lane ids to solve, in that order (default: the ego's
+  lane and its neighbours). A closed-loop step saved by :meth:`CILQRPolicy.last_snapshot` carries
+  both, so that replaying it reproduces the step's solves exactly.
 """
 
 from __future__ import annotations
@@ -39,8 +44,9 @@ MAX_SIZE = 100.0      # [m] lane widths and vehicle sizes
 _EGO_KEYS = {"x", "y", "heading", "speed", "length", "width"}
 _OBSTACLE_KEYS = {"x", "y", "vx", "vy", "heading", "length", "width", "trajectory", "id"}
 _LANE_KEYS = {"id", "center", "width", "speed_limit", "ends_after"}
+_WARM_KEYS = {"lane", "controls", "q1", "q2"}
 _TOP_KEYS = {"ego", "obstacles", "lanes", "ego_lane", "desired_speed", "dt", "horizon",
-             "previous_controls", "previous_action", "config", "time", "meta"}
+             "previous_controls", "previous_action", "warm_starts", "candidate_lanes", "config", "time", "meta"}
 
 
 @dataclass(frozen=True)
@@ -84,6 +90,15 @@ class Lane:
 
 
 @dataclass(frozen=True)
+class WarmStart:
+    """What a lane's solve starts from: controls ``(N, 2)`` and the barrier's ``q1`` and ``q2`` (None: the config's)."""
+
+    controls: np.ndarray
+    q1: float | None = None
+    q2: float | None = None
+
+
+@dataclass(frozen=True)
 class Scene:
     """A parsed, validated snapshot."""
 
@@ -96,6 +111,8 @@ class Scene:
     horizon: int | None = None
     previous_controls: np.ndarray | None = None
     previous_action: np.ndarray | None = None
+    warm_starts: dict[int, WarmStart] = field(default_factory=dict)  # lane id -> its own start
+    candidate_lanes: tuple[int, ...] | None = None                   # lane ids to solve; None: the planner's
     extra: dict[str, Any] = field(default_factory=dict)
 
     def lane_position(self, lane_id: int) -> int:
@@ -127,6 +144,10 @@ class Scene:
             snap["previous_controls"] = self.previous_controls.tolist()
         if self.previous_action is not None:
             snap["previous_action"] = self.previous_action.tolist()
+        if self.warm_starts:
+            snap["warm_starts"] = [_warm_dict(lane, w) for lane, w in self.warm_starts.items()]
+        if self.candidate_lanes is not None:
+            snap["candidate_lanes"] = list(self.candidate_lanes)
         snap.update(self.extra)
         return snap
 
@@ -219,10 +240,46 @@ def parse_snapshot(snapshot: dict[str, Any]) -> Scene:
         prev_a = _array(prev_a, "previous_action")
         if prev_a.shape != (2,):
             raise SnapshotError(f"previous_action has shape {prev_a.shape}; expected (2,) = [a, u2]")
+    warm_starts = _warm_starts(snapshot.get("warm_starts", []), ids)
+    candidate_lanes = snapshot.get("candidate_lanes")
+    if candidate_lanes is not None:
+        if not isinstance(candidate_lanes, list) or not candidate_lanes:
+            raise SnapshotError(f"candidate_lanes must be a non-empty list of lane ids; got {candidate_lanes!r:.80}")
+        candidate_lanes = tuple(_lane_id(v, f"candidate_lanes[{i}]") for i, v in enumerate(candidate_lanes))
+        unknown = [v for v in candidate_lanes if v not in ids]
+        if unknown:
+            raise SnapshotError(f"candidate_lanes {unknown} are not lane ids; lane ids: {ids}")
     extra = {k: snapshot[k] for k in ("config", "time", "meta") if k in snapshot}
     return Scene(ego=ego, obstacles=tuple(obstacles), lanes=tuple(lanes), ego_lane=ego_lane,
                  desired_speed=_bounded(snapshot, "desired_speed", "snapshot", MAX_SPEED), dt=dt, horizon=horizon,
-                 previous_controls=prev_u, previous_action=prev_a, extra=extra)
+                 previous_controls=prev_u, previous_action=prev_a, warm_starts=warm_starts,
+                 candidate_lanes=candidate_lanes, extra=extra)
+
+
+def _warm_starts(raw: Any, lane_ids: list[int]) -> dict[int, WarmStart]:
+    if not isinstance(raw, list):
+        raise SnapshotError(f"warm_starts must be a list of {{lane, controls, q1, q2}} dicts; got {type(raw).__name__}")
+    starts = {}
+    for i, entry in enumerate(raw):
+        where = f"warm_starts[{i}]"
+        entry = _table(entry, where)
+        _no_unknown(entry, _WARM_KEYS, where)
+        if "lane" not in entry or "controls" not in entry:
+            raise SnapshotError(f"{where} needs 'lane' and 'controls'")
+        lane = _lane_id(entry["lane"], f"{where}.lane")
+        if lane not in lane_ids:
+            raise SnapshotError(f"{where}.lane={lane} is not a lane id; lane ids: {lane_ids}")
+        controls = _array(entry["controls"], f"{where}.controls")
+        if controls.ndim != 2 or controls.shape[1] != 2:
+            raise SnapshotError(f"{where}.controls has shape {controls.shape}; expected (horizon, 2)")
+        q1 = None if entry.get("q1") is None else _number(entry, "q1", where, positive=True)
+        q2 = None if entry.get("q2") is None else _number(entry, "q2", where, positive=True)
+        starts[lane] = WarmStart(controls, q1, q2)
+    return starts
+
+
+def _warm_dict(lane: int, warm: WarmStart) -> dict[str, Any]:
+    return {"lane": lane, "controls": np.asarray(warm.controls).tolist(), "q1": warm.q1, "q2": warm.q2}
 
 
 def _lane_dict(lane: Lane) -> dict[str, Any]:
