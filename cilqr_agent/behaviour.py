@@ -7,7 +7,8 @@ Each step:
 2. keep the collision-free plans (every scaled constraint satisfied), then choose:
    a lane change in progress is kept while its plan stays acceptable (commitment); a new lane
    change needs its plan to beat staying by ``lane_change_cost`` (hysteresis) and may start only
-   ``lane_hold_time`` seconds after the last one ended;
+   ``lane_hold_time`` seconds after the last one ended. With a lane-change command (``behaviour.target_lane``) the candidates are the ego's lane and the next
+   lane towards the commanded one, which is taken as soon as its plan is collision-free;
 3. when no plan is acceptable, the fallback ladder: the previous plan shifted by one step if it is
    still collision-free; else the least violating candidate if its violation stays below
    ``SOFT_VIOLATION`` (the margins of the ellipses still keep the footprints apart: the planner's
@@ -17,6 +18,7 @@ Each step:
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -54,6 +56,7 @@ class _State:
     last_change_end: float = -np.inf       # when the last lane change ended [s]
     warm: dict[int, WarmStart] = field(default_factory=dict)  # lane id -> the next solve's start
     previous: Plan | None = None
+    warned_target: bool = False            # behaviour.target_lane was not a lane of the road
 
 
 class DrivingBehaviour:
@@ -73,13 +76,17 @@ class DrivingBehaviour:
         if st.target_lane is not None and st.target_lane == scene.ego_lane:
             st.target_lane = None  # the lane change is done
             st.last_change_end = st.time
-        lanes = self.planner.candidate_lanes(scene)
-        if st.time - st.last_change_end < cfg.behaviour.lane_hold_time:
-            lanes = [lane for lane in lanes if lane.id in (scene.ego_lane, st.target_lane)]
+        command = self._commanded_lane(scene, cfg)
+        if command is not None:
+            lanes = self._lanes_towards(scene, command)
+        else:
+            lanes = self.planner.candidate_lanes(scene)
+            if st.time - st.last_change_end < cfg.behaviour.lane_hold_time:
+                lanes = [lane for lane in lanes if lane.id in (scene.ego_lane, st.target_lane)]
         warm_used = st.warm
         candidates = self.planner.solve_candidates(scene, lanes, warm_used)
         st.warm = {c.lane: self._warm_start(c, cfg) for c in candidates if np.all(np.isfinite(c.result.controls))}
-        chosen = self._choose(candidates, scene)
+        chosen = self._choose(candidates, scene, command)
         if chosen is not None:
             plan = self.planner.make_plan(chosen, candidates, scene)
             mode = PLANNED
@@ -105,14 +112,40 @@ class DrivingBehaviour:
             q1 = max(cfg.barrier.q1, q1 / cfg.barrier.growth)
         return WarmStart(_shift(r.controls), q1, r.q2)
 
-    def _choose(self, candidates: list[Candidate], scene: Scene) -> Candidate | None:
+    def _choose(self, candidates: list[Candidate], scene: Scene, command: int | None) -> Candidate | None:
         feasible = {c.lane: c for c in candidates if c.result.feasible}
         if not feasible:
             return None
         target = self._state.target_lane
         if target is not None and target in feasible:
             return feasible[target]  # commitment: finish the lane change
+        if command is not None:
+            towards = [c.lane for c in candidates if c.lane != scene.ego_lane and c.lane in feasible]
+            if towards:
+                return feasible[towards[0]]  # commanded: move over as soon as a collision-free plan does
         return min(feasible.values(), key=lambda c: c.score)
+
+    def _commanded_lane(self, scene: Scene, cfg: PlannerConfig) -> int | None:
+        """``behaviour.target_lane`` when the scene has that lane; a road without it gets free lane choice
+        (warned once per episode, naming the lanes the road has)."""
+        command = cfg.behaviour.target_lane
+        if command is None:
+            return None
+        if command in [lane.id for lane in scene.lanes]:
+            return command
+        if not self._state.warned_target:
+            warnings.warn(f"behaviour.target_lane={command} is not a lane of this road (lane ids "
+                          f"{[lane.id for lane in scene.lanes]}); choosing lanes freely", stacklevel=3)
+            self._state.warned_target = True
+        return None
+
+    def _lanes_towards(self, scene: Scene, command: int):
+        """The ego's lane, and the next lane towards the commanded one (none once the ego is in it)."""
+        here, there = scene.lane_position(scene.ego_lane), scene.lane_position(command)
+        lanes = [scene.lanes[here]]
+        if there != here:
+            lanes.append(scene.lanes[here + (1 if there > here else -1)])
+        return lanes
 
     def _fallback(self, scene: Scene, candidates: list[Candidate], cfg: PlannerConfig) -> tuple[Plan, str]:
         previous = self._state.previous

@@ -96,6 +96,7 @@ class BehaviourConfig:
     lateral_prediction_time: float = 1.0 # [s] a vehicle's current lateral speed lasts this long
     lane_hold_time: float = 2.0          # [s] after a lane change ends, no new one starts
     lane_span: int = 1                   # candidate lanes reach this many lanes across on each side
+    target_lane: int | None = None       # a lane-change command: the lane id to reach, then keep; None: free choice
     min_lane_length: float = 40.0        # [m] a target lane must go on this far ahead of the ego
     perception_range: float = 150.0      # [m] obstacles farther away are left out of planning
     fallback_deceleration: float = 5.0   # [m/s^2] braking in lane when no plan is acceptable
@@ -278,6 +279,8 @@ def _validate(cfg: PlannerConfig) -> None:
         value = getattr(h, name)
         _check(math.isfinite(value) and value >= 0, f"behaviour.{name}", value, ">= 0")
     _check(isinstance(h.lane_span, int) and 0 <= h.lane_span <= 3, "behaviour.lane_span", h.lane_span, "0..3")
+    _check(h.target_lane is None or (isinstance(h.target_lane, int) and h.target_lane >= 0), "behaviour.target_lane",
+           h.target_lane, "None (free lane choice) or a lane id >= 0 (highway-env's lane index across the road)")
     _check(_positive(h.perception_range), "behaviour.perception_range", h.perception_range, "> 0 [m]")
     _check(_positive(h.fallback_deceleration), "behaviour.fallback_deceleration", h.fallback_deceleration,
            "> 0 [m/s^2]")

@@ -1,0 +1,286 @@
+"""Evaluation over seeds: the drivers, identical results for 1 and 2 workers (and Ray), the CSV / JSON
+schema, failure capture and replaying a saved snapshot."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+import cilqr_agent as ca
+from cilqr_agent.behaviour import FALLBACK_BRAKE, FALLBACK_SHIFTED, PLANNED
+from cilqr_agent.cli import main as cli_main
+from cilqr_agent.drivers import ConstantDriver, IDMDriver, make_driver
+from cilqr_agent.errors import ConfigError, SnapshotError
+from cilqr_agent.evaluation import (ID_COLUMNS, TIMING_COLUMNS, EpisodeRecord, parse_seeds, summarise_policy)
+from cilqr_agent.failures import COLLISION, FALLBACK, FailureCapture, write_events
+from cilqr_agent.replay import replay
+
+FAST = "highway-fast-v0"
+LIGHT = {"vehicles_count": 5, "duration": 2}  # [s]: 10 steps at 5 Hz
+
+
+def _deterministic(rows):
+    return [{k: v for k, v in row.items() if k not in TIMING_COLUMNS} for row in rows]
+
+
+# --- seeds and arguments ---------------------------------------------------------------------------
+
+
+def test_parse_seeds():
+    assert parse_seeds("0-3") == [0, 1, 2, 3]
+    assert parse_seeds("0,3,5-7") == [0, 3, 5, 6, 7]
+    assert parse_seeds(4) == [4]
+    assert parse_seeds([2, 1]) == [2, 1]
+    for bad, fragment in (("0-x", "'0-x' is not a seed"), ("5-2", "runs backwards"), ("1,1", "repeat"), ("", "not a seed")):
+        with pytest.raises(ConfigError, match=fragment):
+            parse_seeds(bad)
+
+
+def test_bad_evaluate_arguments_name_the_value():
+    with pytest.raises(ConfigError, match="unknown policy 'mpc'.*cilqr, idm, constant"):
+        ca.evaluate(FAST, [0], policies=["mpc"])
+    with pytest.raises(ConfigError, match="workers=0"):
+        ca.evaluate(FAST, [0], workers=0)
+    with pytest.raises(ConfigError, match="backend='dask'"):
+        ca.evaluate(FAST, [0], backend="dask")
+    with pytest.raises(ca.EnvError, match="not registered"):
+        ca.evaluate("nowhere-v0", [0])
+
+
+# --- drivers ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.sim
+def test_idm_driver_takes_the_egos_place_and_ignores_the_action():
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    env = ca.make_env(FAST, LIGHT)
+    env.reset(seed=0)
+    old = env.unwrapped.vehicle
+    driver = make_driver("idm", env)
+    assert isinstance(driver, IDMDriver)
+    driver.start(env)
+    ego = env.unwrapped.vehicle
+    assert isinstance(ego, IDMVehicle) and ego in env.unwrapped.road.vehicles and old not in env.unwrapped.road.vehicles
+    assert np.allclose(ego.position, old.position) and ego.speed == old.speed
+    assert ego.target_speed == pytest.approx(30.0)  # the CILQR agent's desired speed: the lane's speed limit
+    x0 = ego.position[0]
+    env.step(np.array([-1.0, 1.0], dtype=np.float32))  # full braking and steering: ignored
+    assert ego.position[0] - x0 > 0.2 * 20 and abs(ego.heading) < 0.2
+    env.close()
+
+
+@pytest.mark.sim
+def test_constant_driver_sends_the_mapped_controls():
+    env = ca.make_env(FAST, LIGHT)
+    driver = make_driver("constant", env, constant_controls=(1.0, 0.0))
+    assert isinstance(driver, ConstantDriver)
+    action = driver.act(None)
+    assert env.action_space.contains(action)
+    assert np.allclose(driver.applied_controls(env, action), [1.0, 0.0], atol=1e-6)
+    with pytest.raises(ConfigError, match="unknown policy"):
+        make_driver("mpc", env)
+    env.close()
+
+
+# --- evaluate: workers, schema, outputs ------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def evaluated(tmp_path_factory):
+    """One light evaluation through the command line (1 worker), with its output folder."""
+    out = tmp_path_factory.mktemp("eval")
+    code = cli_main(["evaluate", "--env", FAST, "--seeds", "0-1", "--policy", "cilqr", "--policy", "constant",
+                     "--env-config", json.dumps(LIGHT), "--out", str(out), "--no-progress"])
+    assert code == 0
+    return out
+
+
+@pytest.mark.sim
+def test_two_workers_give_the_same_results_as_one(evaluated):
+    with open(evaluated / "episodes.csv") as fh:
+        one = list(csv.DictReader(fh))
+    two = ca.evaluate(FAST, "0-1", policies=["cilqr", "constant"], env_config=LIGHT, workers=2, progress=False)
+    assert len(two.rows) == len(one) == 4
+    text_rows = [{k: _cell(v) for k, v in row.items()} for row in two.rows]
+    assert _deterministic(text_rows) == _deterministic(one)
+    assert [(r["policy"], r["seed"]) for r in two.rows] == [("cilqr", 0), ("cilqr", 1), ("constant", 0), ("constant", 1)]
+
+
+def _cell(value):
+    from cilqr_agent.evaluation import _cell as cell
+
+    return cell(value)
+
+
+@pytest.mark.sim
+def test_csv_and_summary_schema(evaluated):
+    with open(evaluated / "episodes.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    columns = set(rows[0])
+    required = set(ID_COLUMNS) | {"collision", "at_fault_collision", "off_road", "survived_time_s", "distance_m",
+                                  "mean_speed_mps", "lane_changes", "a_lon_max_abs_mps2", "a_lat_max_abs_mps2",
+                                  "jerk_lon_max_abs_mps3", "jerk_lon_rms_mps3", "share_comfort_all", "min_ttc_s",
+                                  "min_gap_m", "planning_ms_p50", "planning_ms_p95", "planning_ms_max",
+                                  "iterations_mean", "fallbacks", "modes", "statuses", "wall_time_s"}
+    assert required <= columns, required - columns
+    cilqr = [r for r in rows if r["policy"] == "cilqr"]
+    constant = [r for r in rows if r["policy"] == "constant"]
+    assert all(r["package_version"] == ca.__version__ and r["env_id"] == FAST for r in rows)
+    assert all(float(r["planning_ms_p50"]) > 0 and int(r["fallbacks"]) >= 0 for r in cilqr)
+    assert all(r["planning_ms_p50"] == "" and r["fallbacks"] == "" for r in constant)  # no planner: empty
+    assert all(float(r["mean_speed_mps"]) == 25.0 for r in constant)  # holds the initial 25 m/s
+    assert sum(json.loads(r["modes"])[PLANNED] for r in cilqr) <= 20
+
+    summary = json.loads((evaluated / "summary.json").read_text())
+    meta = summary["meta"]
+    assert meta["package_version"] == ca.__version__ and meta["env_id"] == FAST and meta["seeds"] == [0, 1]
+    assert meta["policies"] == ["cilqr", "constant"] and meta["command"][:2] == ["cilqr-agent", "evaluate"]
+    assert ca.PlannerConfig.from_dict(meta["planner_config"]) == ca.PlannerConfig()
+    assert meta["env_config"]["vehicles_count"] == 5 and meta["env_config"]["action"]["type"] == "ContinuousAction"
+    for name in ("cilqr", "constant"):
+        s = summary["policies"][name]
+        assert s["episodes"] == 2
+        assert s["collision"]["count"] == 0 and s["collision"]["ci95"][0] == 0.0 and 0.5 < s["collision"]["ci95"][1] < 1
+        assert {"mean", "std", "median", "min", "max"} <= set(s["mean_speed_mps"])
+        assert {"off_road", "at_fault_collision", "distance_m", "share_comfort_all", "min_ttc_s", "timing"} <= set(s)
+    assert summary["policies"]["cilqr"]["timing"]["planning_ms"]["p50"] > 0
+    assert summary["policies"]["cilqr"]["planner"]["steps"] == 20
+    assert "planner" not in summary["policies"]["constant"]
+    assert summary["timing"]["workers"] == 1 and summary["timing"]["episodes"] == 4
+
+    table = (evaluated / "table.md").read_text()
+    assert table.startswith("| policy |") and "| cilqr | 2 |" in table and "| constant | 2 |" in table
+    for name in ("distributions.png", "timeseries-seed0.png", "trajectories-seed0.png"):
+        assert (evaluated / "plots" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+
+
+@pytest.mark.sim
+def test_ray_backend_gives_the_same_results(evaluated):
+    pytest.importorskip("ray")
+    with open(evaluated / "episodes.csv") as fh:
+        one = list(csv.DictReader(fh))
+    on_ray = ca.evaluate(FAST, "0-1", policies=["cilqr", "constant"], env_config=LIGHT, workers=2, backend="ray",
+                         progress=False)
+    assert _deterministic([{k: _cell(v) for k, v in row.items()} for row in on_ray.rows]) == _deterministic(one)
+    assert on_ray.summary["timing"]["backend"] == "ray"
+
+
+def test_summarise_policy_rates_and_spread():
+    def record(seed, collision, speed):
+        row = {"collision": collision, "at_fault_collision": collision, "off_road": False, "mean_speed_mps": speed,
+               "distance_m": 40 * speed, "survived_time_s": 40.0, "lane_changes": 1, "share_comfort_all": 0.9,
+               "a_lon_max_abs_mps2": 1.0, "a_lon_rms_mps2": 0.5, "a_lat_max_abs_mps2": 2.0, "a_lat_rms_mps2": 0.5,
+               "jerk_lon_max_abs_mps3": 3.0, "jerk_lon_rms_mps3": 1.0, "yaw_rate_max_abs_radps": 0.1,
+               "min_ttc_s": None, "min_gap_m": 10.0, "fallbacks": None, "wall_time_s": 1.0, "steps": 200}
+        return EpisodeRecord("idm", seed, row, {}, [], [])
+
+    s = summarise_policy([record(0, True, 20.0), record(1, False, 22.0), record(2, False, 24.0), record(3, False, 26.0)])
+    assert s["episodes"] == 4 and s["collision"]["count"] == 1 and s["collision"]["rate"] == 0.25
+    lo, hi = s["collision"]["ci95"]
+    assert lo == pytest.approx(0.0456, abs=1e-3) and hi == pytest.approx(0.6994, abs=1e-3)  # Wilson, n = 4
+    assert s["mean_speed_mps"]["mean"] == 23.0 and s["mean_speed_mps"]["std"] == pytest.approx(np.std([20, 22, 24, 26], ddof=1))
+    assert s["min_ttc_s"]["n"] == 0 and s["min_ttc_s"]["mean"] is None
+    assert "planner" not in s and s["timing"]["planning_ms"]["p50"] is None
+
+
+# --- failure capture and replay --------------------------------------------------------------------
+
+
+class _FakePolicy:
+    """Just what FailureCapture reads: the last mode and a snapshot."""
+
+    def __init__(self):
+        self.last_mode = PLANNED
+        self.step = -1
+
+    def last_snapshot(self, **meta):
+        return {"step_seen": self.step, "meta": meta}
+
+
+def test_failure_capture_keeps_the_steps_before_each_event():
+    policy, capture = _FakePolicy(), FailureCapture(steps_before=2, max_events=2, seed=7)
+    modes = [PLANNED] * 4 + [FALLBACK_SHIFTED, FALLBACK_BRAKE, PLANNED, FALLBACK_BRAKE, PLANNED, PLANNED]
+    for k, mode in enumerate(modes):
+        policy.step, policy.last_mode = k, mode
+        capture.after_step(k, 0.2 * (k + 1), policy, crashed=k >= 8)
+    # a fallback run counts once (steps 4-5), then step 7, then the collision at step 8 (over max_events)
+    assert capture.event_count == 3
+    assert [(e["kind"], e["step"]) for e in capture.events] == [(FALLBACK, 4), (FALLBACK, 7)]
+    assert sorted(capture.events[0]["snapshots"]) == [2, 3, 4]
+    assert [s["step_seen"] for s in capture.events[0]["snapshots"].values()] == [2, 3, 4]
+    assert capture.events[0]["snapshots"][4]["meta"]["seed"] == 7
+
+    collision = FailureCapture(steps_before=1)
+    for k in range(3):
+        policy.step, policy.last_mode = k, PLANNED
+        collision.after_step(k, 0.2, policy, crashed=k == 2)
+    assert [(e["kind"], e["step"], sorted(e["snapshots"])) for e in collision.events] == [(COLLISION, 2, [1, 2])]
+    with pytest.raises(ValueError, match="steps_before=-1"):
+        FailureCapture(steps_before=-1)
+
+
+@pytest.mark.sim
+def test_replaying_a_saved_snapshot_reproduces_its_plan(tmp_path):
+    env = ca.make_env(FAST, {"vehicles_count": 10, "duration": 3})
+    policy = ca.CILQRPolicy(env)
+    obs, _ = env.reset(seed=1)
+    snapshots = []
+    for k in range(6):  # a few steps, so that the solves are warm-started
+        action = policy(obs)
+        snapshots.append((policy.last_snapshot(step=k), policy.last_plan))
+        obs, *_ = env.step(action)
+    env.close()
+    events = [{"kind": FALLBACK, "step": 5, "time": 1.2, "mode": PLANNED,
+               "snapshots": {k: snap for k, (snap, _) in enumerate(snapshots)}}]
+    files = write_events(events, tmp_path)
+    assert len(files) == 6
+    recorded_plan = snapshots[-1][1]
+    result = replay(files[-1])
+    assert result.reproduces
+    assert result.snapshot["warm_starts"] and result.snapshot["candidate_lanes"]
+    replayed = {c.lane: c.result for c in result.plan.candidates}
+    for c in recorded_plan.candidates:
+        np.testing.assert_array_equal(replayed[c.lane].controls, c.result.controls)
+        assert replayed[c.lane].cost == c.result.cost
+    # without its warm starts the same scene is solved from cold: a different solve
+    cold = dict(result.snapshot)
+    cold.pop("warm_starts")
+    assert not replay(cold).reproduces
+
+    png = tmp_path / "replay.png"
+    assert cli_main(["replay", str(files[-1]), "--plot", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_snapshot_warm_starts_are_validated():
+    base = {"ego": {"x": 0.0, "y": 0.0, "heading": 0.0, "speed": 20.0},
+            "lanes": [{"id": 0, "center": [[-50, 0], [500, 0]], "width": 4.0}], "ego_lane": 0, "desired_speed": 25.0}
+    good = ca.parse_snapshot({**base, "warm_starts": [{"lane": 0, "controls": [[0.0, 0.0]] * 30, "q1": 100.0}],
+                              "candidate_lanes": [0]})
+    assert good.warm_starts[0].controls.shape == (30, 2) and good.warm_starts[0].q2 is None
+    assert ca.parse_snapshot(good.to_snapshot()).warm_starts[0].q1 == 100.0
+    for bad, fragment in (
+            ({"warm_starts": [{"lane": 3, "controls": [[0.0, 0.0]]}]}, "lane=3 is not a lane id"),
+            ({"warm_starts": [{"lane": 0, "controls": [0.0, 0.0]}]}, "expected \\(horizon, 2\\)"),
+            ({"warm_starts": [{"lane": 0, "controls": [[0.0, 0.0]], "q1": -1.0}]}, "must be positive"),
+            ({"warm_starts": [{"lane": 0}]}, "needs 'lane' and 'controls'"),
+            ({"candidate_lanes": [0, 4]}, "candidate_lanes \\[4\\] are not lane ids"),
+            ({"candidate_lanes": []}, "non-empty list")):
+        with pytest.raises(SnapshotError, match=fragment):
+            ca.parse_snapshot({**base, **bad})
+
+
+def test_planner_metrics_are_none_for_a_driver_that_does_not_plan():
+    from cilqr_agent.episode import Trace
+    from cilqr_agent.metrics import episode_metrics
+
+    trace = Trace(t=[0.0, 0.2], ego=[np.array([0.0, 0.0, 20.0, 0.0]), np.array([4.0, 0.0, 20.0, 0.0])],
+                  others=[np.zeros((0, 3))] * 2, on_road=[True, True], lane=[("a", "b", 0)] * 2)
+    m = episode_metrics(trace, dt=0.2)
+    assert m["fallbacks"] is None and m["planning_ms_p50"] is None and m["iterations_mean"] is None
+    assert m["modes"] == {} and m["distance_m"] == 4.0 and not math.isnan(m["mean_speed_mps"])
