@@ -5,6 +5,10 @@
         + w_vel (v cos(theta - theta_r) - v_des)^2       speed along the curve's tangent
     l_N = w_terminal (w_off d^2 + w_vel (v_t - v_des)^2)
 
+and, off by default (``w_point = 0``), the paper's eq. 23, time-indexed reference points ``r_k``:
+``w_point |p_k - r_k|^2``. The paper argues against it (Fig. 2: the points pull the car along the road);
+it is here to show that pull (``scripts/reproduce_paper.py``), not to drive with.
+
 plus, at the first stage only, ``w_dacc (a_0 - a_prev)^2 + w_dsteer (u2_0 - u2_prev)^2`` against the
 control applied at the previous planning step (ours: it damps the closed loop's step-to-step jerk
 without adding state).
@@ -21,8 +25,8 @@ import numpy as np
 from ._jit import njit
 
 # Layout of the float64 weight vector the kernels read.
-W_ACC, W_STEER, W_OFF, W_VEL, V_DES, W_TERMINAL, W_DACC, W_DSTEER = range(8)
-N_WEIGHTS = 8
+W_ACC, W_STEER, W_OFF, W_VEL, V_DES, W_TERMINAL, W_DACC, W_DSTEER, W_POINT = range(9)
+N_WEIGHTS = 9
 
 
 @njit
@@ -50,6 +54,21 @@ def tracking_cost(x, d, theta_r, dth_px, dth_py, w, scale, lx, lxx, want):
             for j in range(4):
                 lxx[i, j] += go * j_d[i] * j_d[j] + gv * j_v[i] * j_v[j]
     return cost
+
+
+@njit
+def point_cost(x, rx, ry, w, scale, lx, lxx, want):
+    """``w_point |p - r|^2`` towards the time-indexed reference point ``r = (rx, ry)``, times ``scale``."""
+    if w[W_POINT] == 0.0:
+        return 0.0
+    ex, ey = x[0] - rx, x[1] - ry
+    g = 2.0 * scale * w[W_POINT]
+    if want:
+        lx[0] += g * ex
+        lx[1] += g * ey
+        lxx[0, 0] += g
+        lxx[1, 1] += g
+    return scale * w[W_POINT] * (ex * ex + ey * ey)
 
 
 @njit

@@ -39,7 +39,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .costs import V_DES, W_ACC, W_DACC, W_DSTEER, W_OFF, W_STEER, W_TERMINAL, W_VEL
+from .costs import V_DES, W_ACC, W_DACC, W_DSTEER, W_OFF, W_POINT, W_STEER, W_TERMINAL, W_VEL
+from .errors import ProblemError
 from .dynamics import N_CONTROL, N_STATE, P_A, P_B, P_DT, P_HALF_LENGTH, P_SUBSTEPS, P_V_MAX, P_V_MIN
 from .problem import Problem
 
@@ -269,7 +270,7 @@ def _build_nlp(ca, problem: Problem, road_sides: tuple[bool, bool]) -> tuple[dic
 class _ParameterLayout:
     """Where each problem datum sits in the parameter vector ``p``.
 
-    ``x0 (4) | u_prev (2) | weights (8) | ref point (2), cos, sin of ref heading (2) | road (2) |
+    ``x0 (4) | u_prev (2) | weights (8, all but W_POINT) | ref point (2), cos, sin of ref heading (2) | road (2) |
     per step k = 0..N, per obstacle: ox, oy, cos h, sin h, 1/a^2, 1/b^2 (6)``.
     """
 
@@ -293,13 +294,15 @@ class _ParameterLayout:
 
 def _parameters(problem: Problem) -> np.ndarray:
     """The parameter vector of ``problem`` in :class:`_ParameterLayout`'s order."""
+    if problem.weights[W_POINT] != 0.0:
+        raise ProblemError("the IPOPT baseline has no time-indexed reference points: set the W_POINT weight to 0")
     p0, heading = straight_reference(problem)
     road = [0.0 if not np.isfinite(r) else float(r) for r in problem.road]
     obs = problem.obstacles
     per_obstacle = np.stack([obs.centers[..., 0], obs.centers[..., 1], np.cos(obs.headings),
                              np.sin(obs.headings), 1.0 / obs.half_axes[..., 0] ** 2,
                              1.0 / obs.half_axes[..., 1] ** 2], axis=-1)   # (N+1, J, 6)
-    return np.concatenate([problem.x0, problem.u_prev, problem.weights, p0, [np.cos(heading), np.sin(heading)],
+    return np.concatenate([problem.x0, problem.u_prev, problem.weights[:W_POINT], p0, [np.cos(heading), np.sin(heading)],
                            road, per_obstacle.ravel()])
 
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .config import PlannerConfig
-from .costs import N_WEIGHTS, V_DES, W_ACC, W_DACC, W_DSTEER, W_OFF, W_STEER, W_TERMINAL, W_VEL
+from .costs import N_WEIGHTS, V_DES, W_ACC, W_DACC, W_DSTEER, W_OFF, W_POINT, W_STEER, W_TERMINAL, W_VEL
 from .dynamics import N_CONTROL, N_STATE, VehicleModel, bicycle_steering
 from .errors import ProblemError
 from .geometry import ego_circles, ellipse_half_axes
@@ -83,7 +83,7 @@ class Problem:
         x0: ``(4,)`` start state.
         horizon: ``N``.
         reference: the curve the offset and tangent speed are measured against.
-        weights: ``(8,)`` weight vector in the layout of :mod:`cilqr_agent.costs`.
+        weights: ``(9,)`` weight vector in the layout of :mod:`cilqr_agent.costs`.
         u_min, u_max: ``(2,)`` control bounds.
         road: ``(d_right, d_left)`` lateral offsets of the drivable edges from the reference [m],
             already shrunk by the ego's road margin; ``(-inf, inf)`` for none.
@@ -92,6 +92,8 @@ class Problem:
         ego_half_size: ``(half length, half width)`` of the ego [m], for the road-edge corners.
         q1, q2: barrier parameters.
         u_prev: ``(2,)`` control applied at the previous planning step (for the rate terms).
+        reference_points: ``(N+1, 2)`` time-indexed reference points for the ``W_POINT`` term (the paper's
+            eq. 23, off unless that weight is set; zeros by default) [m].
     """
 
     model: VehicleModel
@@ -108,6 +110,7 @@ class Problem:
     q1: float
     q2: float
     u_prev: np.ndarray = field(default_factory=lambda: np.zeros(N_CONTROL))
+    reference_points: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         N = self.horizon
@@ -115,6 +118,11 @@ class Problem:
             raise ProblemError(f"horizon={N!r} must be a positive integer")
         _shape(self.x0, (N_STATE,), "x0")
         _shape(self.weights, (N_WEIGHTS,), "weights")
+        points = np.zeros((N + 1, 2)) if self.reference_points is None else self.reference_points
+        object.__setattr__(self, "reference_points", np.ascontiguousarray(points, dtype=np.float64))
+        _shape(self.reference_points, (N + 1, 2), "reference_points")
+        if self.weights[W_POINT] != 0.0 and not np.all(np.isfinite(self.reference_points)):
+            raise ProblemError("reference_points must be finite where their weight is set [m]")
         _shape(self.u_min, (N_CONTROL,), "u_min")
         _shape(self.u_max, (N_CONTROL,), "u_max")
         _shape(self.u_prev, (N_CONTROL,), "u_prev")

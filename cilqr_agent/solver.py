@@ -30,7 +30,7 @@ from ._jit import njit
 from .config import BarrierConfig, SolverOptions
 from .constraints import (N_ROAD, Z_NEGLIGIBLE, barrier, control_bound, ellipse_constraint, ellipse_value,
                           road_constraints)
-from .costs import W_TERMINAL, control_cost, tracking_cost
+from .costs import W_TERMINAL, control_cost, point_cost, tracking_cost
 from .dynamics import rollout, step_jacobians, step_state
 from .errors import ProblemError
 from .problem import Problem
@@ -120,7 +120,7 @@ def _project_all(X, s0, h, coef, proj):
 
 
 @njit
-def _evaluate(X, U, proj, s0, h, coef, w, u_prev, u_min, u_max, road, half_size,
+def _evaluate(X, U, proj, s0, h, coef, points, w, u_prev, u_min, u_max, road, half_size,
               ocent, ohead, oaxes, offsets, q1, q2, viol):
     """Barrier-augmented cost and objective of ``(X, U)``; fills ``proj`` and ``viol`` (control, road, obstacle)."""
     N = U.shape[0]
@@ -139,6 +139,7 @@ def _evaluate(X, U, proj, s0, h, coef, w, u_prev, u_min, u_max, road, half_size,
         scale = w[W_TERMINAL] if k == N else 1.0
         objective += tracking_cost(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], w, scale,
                                    dummy4, dummy44, False)
+        objective += point_cost(X[k], points[k, 0], points[k, 1], w, scale, dummy4, dummy44, False)
         if k < N:
             objective += control_cost(U[k], u_prev, w, k == 0, dummy2, dummy22, False)
             for i in range(2):
@@ -168,7 +169,7 @@ def _evaluate(X, U, proj, s0, h, coef, w, u_prev, u_min, u_max, road, half_size,
 
 
 @njit
-def _quadratize(model_id, mparams, X, U, proj, s0, h, coef, w, u_prev, u_min, u_max, road, half_size,
+def _quadratize(model_id, mparams, X, U, proj, s0, h, coef, points, w, u_prev, u_min, u_max, road, half_size,
                 ocent, ohead, oaxes, offsets, q1, q2, A, B, lx, lu, lxx, luu):
     """Dynamics Jacobians and the barrier-augmented cost's gradient and Hessian along ``(X, U)``."""
     N = U.shape[0]
@@ -183,6 +184,7 @@ def _quadratize(model_id, mparams, X, U, proj, s0, h, coef, w, u_prev, u_min, u_
     for k in range(N + 1):
         scale = w[W_TERMINAL] if k == N else 1.0
         tracking_cost(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], w, scale, lx[k], lxx[k], True)
+        point_cost(X[k], points[k, 0], points[k, 1], w, scale, lx[k], lxx[k], True)
         if k < N:
             step_jacobians(model_id, mparams, X[k], U[k], A[k], B[k])
             control_cost(U[k], u_prev, w, k == 0, lu[k], luu[k], True)
@@ -338,7 +340,7 @@ def _forward(model_id, mparams, X, U, K, kff, alpha, Xn, Un):
 
 @njit
 def _line_search(model_id, mparams, X, U, K, kff, dV1, dV2, cost, armijo, steps, Xn, Un, proj_n,
-                 s0, h, coef, w, u_prev, u_min, u_max, road, half_size, ocent, ohead, oaxes, offsets, q1, q2,
+                 s0, h, coef, points, w, u_prev, u_min, u_max, road, half_size, ocent, ohead, oaxes, offsets, q1, q2,
                  viol_n):
     """Backtracking on ``alpha = 1, 1/2, ...``: the first step whose true barrier-augmented cost of the
     new trajectory decreases by ``armijo`` times the expected reduction. Returns
@@ -346,7 +348,7 @@ def _line_search(model_id, mparams, X, U, K, kff, dV1, dV2, cost, armijo, steps,
     alpha = 1.0
     for _ in range(steps):
         _forward(model_id, mparams, X, U, K, kff, alpha, Xn, Un)
-        new_cost, new_obj = _evaluate(Xn, Un, proj_n, s0, h, coef, w, u_prev, u_min, u_max, road, half_size,
+        new_cost, new_obj = _evaluate(Xn, Un, proj_n, s0, h, coef, points, w, u_prev, u_min, u_max, road, half_size,
                                       ocent, ohead, oaxes, offsets, q1, q2, viol_n)
         expected = -(alpha * dV1 + alpha * alpha * dV2)
         if np.isfinite(new_cost) and cost - new_cost > armijo * expected:
@@ -566,7 +568,7 @@ class CILQRSolver:
         """The problem's arrays in the order the kernels take them."""
         ref, obs = problem.reference, problem.obstacles
         ohead = np.ascontiguousarray(np.stack([np.cos(obs.headings), np.sin(obs.headings)], axis=-1))
-        return (ref.s0, ref.h, ref.coef, problem.weights, problem.u_prev, problem.u_min, problem.u_max,
+        return (ref.s0, ref.h, ref.coef, problem.reference_points, problem.weights, problem.u_prev, problem.u_min, problem.u_max,
                 np.array(problem.road, dtype=np.float64), np.array(problem.ego_half_size, dtype=np.float64),
                 obs.centers, ohead, obs.half_axes, problem.circle_offsets)
 

@@ -13,8 +13,8 @@ import pytest
 from cilqr_agent import geometry
 from cilqr_agent.config import PlannerConfig, SolverOptions
 from cilqr_agent.constraints import barrier, control_bound, ellipse_constraint, road_constraints
-from cilqr_agent.costs import (V_DES, W_ACC, W_DACC, W_DSTEER, W_OFF, W_STEER, W_TERMINAL, W_VEL,
-                               control_cost, tracking_cost)
+from cilqr_agent.costs import (N_WEIGHTS, V_DES, W_ACC, W_DACC, W_DSTEER, W_OFF, W_POINT, W_STEER, W_TERMINAL,
+                               W_VEL, control_cost, tracking_cost)
 from cilqr_agent.dynamics import VehicleModel
 from cilqr_agent.errors import ProblemError
 from cilqr_agent.problem import Obstacles, Problem
@@ -24,10 +24,11 @@ from cilqr_agent.solver import CILQRSolver, Status, solve
 # --- linear-quadratic problem: CILQR = LQR -------------------------------------------------------
 
 
-def lq_reference_solution(A, B, N, x0, w, u_prev):
+def lq_reference_solution(A, B, N, x0, w, u_prev, points=None):
     """Dense least squares over ``U`` with ``X = Phi x0 + G U``: the objective of cilqr_agent.costs
     on a straight reference along +x (``d = py``, ``theta_r = 0``) with ``theta`` kept at 0, so that
-    ``v cos(theta - theta_r) - v_des = v - v_des`` and every residual is linear in ``U``."""
+    ``v cos(theta - theta_r) - v_des = v - v_des`` and every residual is linear in ``U``; with
+    ``points`` ``(N+1, 2)`` also the time-indexed point term ``w_point |p_k - r_k|^2``."""
     n, m = 4, 2
     powers = [np.linalg.matrix_power(A, k) for k in range(N + 1)]
     Phi = np.vstack(powers)
@@ -45,6 +46,9 @@ def lq_reference_solution(A, B, N, x0, w, u_prev):
         scale = w[W_TERMINAL] if k == N else 1.0
         residual(G[k * n + 1], Phi[k * n + 1] @ x0, scale * w[W_OFF])              # d = py
         residual(G[k * n + 2], Phi[k * n + 2] @ x0 - w[V_DES], scale * w[W_VEL])   # v - v_des
+        if points is not None:
+            for i in range(2):                                                       # p - r_k
+                residual(G[k * n + i], Phi[k * n + i] @ x0 - points[k, i], scale * w[W_POINT])
     for k in range(N):
         for i, wi in ((0, w[W_ACC]), (1, w[W_STEER])):
             e = np.zeros(N * m)
@@ -78,7 +82,7 @@ def _lq_problem(kind, seed):
     rng = np.random.default_rng(seed)
     dt, N = 0.1, 25
     A, B = _lq_matrices(kind, dt, rng)
-    w = np.zeros(8)
+    w = np.zeros(N_WEIGHTS)
     w[[W_ACC, W_STEER, W_OFF, W_VEL, W_DACC, W_DSTEER]] = rng.uniform(0.2, 4.0, 6)
     w[V_DES] = 20.0
     w[W_TERMINAL] = 3.0
@@ -124,6 +128,27 @@ def test_lq_solution_sees_the_rate_and_terminal_terms():
     result = CILQRSolver(SolverOptions(mu_init=1e-12, mu_min=1e-12)).solve(other)
     np.testing.assert_allclose(result.controls, U2, atol=1e-9)
     assert result.objective == pytest.approx(J2, rel=1e-12)
+
+
+def test_time_indexed_reference_points_are_the_lq_solution():
+    """The paper's eq. 23 term (points advancing along the road) on the LQ problem: CILQR = LQR, and
+    the points pull the car along the road (it ends nearer the last point than without them)."""
+    problem, (_, U_free, _) = _lq_problem("integrator", 5)
+    N, dt = problem.horizon, problem.model.dt
+    w = problem.weights.copy()
+    w[W_POINT] = 2.0
+    t = dt * np.arange(N + 1)
+    points = np.column_stack([problem.x0[0] + 30.0 * t, 1.0 + 0.0 * t])  # faster than v_des, 1 m to the side
+    pulled = dataclasses.replace(problem, weights=w, reference_points=points)
+    X2, U2, J2 = lq_reference_solution(np.array(pulled.model.A), np.array(pulled.model.B), N, pulled.x0, w,
+                                       pulled.u_prev, points)
+    result = CILQRSolver(SolverOptions(mu_init=1e-12, mu_min=1e-12)).solve(pulled)
+    np.testing.assert_allclose(result.controls, U2, atol=1e-9)
+    assert result.objective == pytest.approx(J2, rel=1e-12)
+    free = CILQRSolver().solve(problem)
+    assert np.linalg.norm(result.states[-1, :2] - points[-1]) < np.linalg.norm(free.states[-1, :2] - points[-1])
+    with pytest.raises(ProblemError, match="reference_points has shape"):
+        dataclasses.replace(problem, reference_points=np.zeros((N, 2)))
 
 
 # --- driving problems ----------------------------------------------------------------------------
