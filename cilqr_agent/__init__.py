@@ -17,6 +17,7 @@ from .errors import (CilqrError, ConfigError, EnvError, ObservationError, Proble
 from .planner import Plan, Planner, plan_snapshot
 from .policy import CILQRPolicy
 from .problem import Obstacles, Problem
+from . import scenarios  # noqa: F401  (registers the paper's scenario env ids with gymnasium)
 from .reference import ReferenceCurve
 from .snapshot import Scene, parse_snapshot
 from .solver import CILQRSolver, IterationRecord, SolveResult, Status, solve

@@ -18,6 +18,7 @@ Each step:
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from dataclasses import dataclass, field
 
@@ -25,6 +26,7 @@ import numpy as np
 
 from .config import PlannerConfig
 from .planner import Candidate, Plan, Planner, plan_from_result, total_solve_time
+from .reference import project_on_polyline
 from .snapshot import Scene, WarmStart
 
 PLANNED = "planned"
@@ -57,6 +59,7 @@ class _State:
     warm: dict[int, WarmStart] = field(default_factory=dict)  # lane id -> the next solve's start
     previous: Plan | None = None
     warned_target: bool = False            # behaviour.target_lane was not a lane of the road
+    keeping_lane: bool = False             # the commanded lane is reached: its edges bound the plans
 
 
 class DrivingBehaviour:
@@ -78,6 +81,13 @@ class DrivingBehaviour:
             st.last_change_end = st.time
         command = self._commanded_lane(scene, cfg)
         if command is not None:
+            if scene.ego_lane == command and _inside_lane(scene, command, cfg):
+                # Arrived: keep the lane. Its edges become the road's, so the planner follows its front
+                # vehicle (adaptive cruise) instead of passing it through another lane.
+                scene = dataclasses.replace(scene, lanes=(scene.lanes[scene.lane_position(command)],))
+                if not st.keeping_lane:
+                    st.warm = {}  # plans that used the whole road are no start inside one lane: start cold
+                st.keeping_lane = True
             lanes = self._lanes_towards(scene, command)
         else:
             lanes = self.planner.candidate_lanes(scene)
@@ -180,6 +190,20 @@ class DrivingBehaviour:
         braking = self.planner.evaluate(scene, own.lane, controls)
         return plan_from_result(braking.result, own.lane, cfg, solve_time_s=total_solve_time(candidates),
                                 candidates=tuple(candidates))
+
+
+def _inside_lane(scene: Scene, lane_id: int, cfg: PlannerConfig) -> bool:
+    """Whether the ego's footprint lies inside lane ``lane_id`` (with the road margin), by its centre's
+    offset from the lane centre plus the half extent of its rotated rectangle across the lane."""
+    lane = scene.lanes[scene.lane_position(lane_id)]
+    _, offset, foot = project_on_polyline(lane.center, scene.ego.state[:2])
+    i = int(np.argmin(np.hypot(*(lane.center - foot).T)))
+    j = min(i + 1, len(lane.center) - 1)
+    a, b = lane.center[max(j - 1, 0)], lane.center[j]
+    lane_heading = np.arctan2(b[1] - a[1], b[0] - a[0])
+    e = scene.ego.heading - lane_heading
+    half_across = 0.5 * (scene.ego.length * abs(np.sin(e)) + scene.ego.width * abs(np.cos(e)))
+    return abs(offset) + half_across + cfg.safety.road_margin <= lane.width / 2
 
 
 def _shift(U: np.ndarray) -> np.ndarray:
