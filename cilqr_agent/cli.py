@@ -7,6 +7,8 @@
     cilqr-agent evaluate --env highway-v0 --seeds 0-49 --policy cilqr --policy idm --policy constant \
         --workers 2 --out results/eval-highway [--config FILE]
     cilqr-agent replay SNAPSHOT.json [--plot PATH]
+    cilqr-agent run --preset lane_change            # a scenario preset of envs/
+    cilqr-agent paper --out results/paper           # the paper's cases: figures
 """
 
 from __future__ import annotations
@@ -20,8 +22,8 @@ from pathlib import Path
 def _run(args) -> int:
     from .episode import format_summary, run_episode
 
-    env_config = json.loads(args.env_config) if args.env_config else None
-    result = run_episode(args.env, args.seed, config=args.config, env_config=env_config, video=args.video,
+    env, env_config, config = _env_and_config(args)
+    result = run_episode(env, args.seed, config=config, env_config=env_config, video=args.video,
                          plot=args.plot, max_duration=args.duration, progress=args.progress)
     print(format_summary(result.summary))
     if args.json:
@@ -29,7 +31,7 @@ def _run(args) -> int:
     if args.plot:
         print(f"trajectory plot: {args.plot}")
     if args.video:
-        print(f"video: {args.video}/{args.env}-seed{args.seed}-episode-0.mp4")
+        print(f"video: {args.video}/{env}-seed{args.seed}-episode-0.mp4")
     return 0
 
 
@@ -53,10 +55,10 @@ def _evaluate(args) -> int:
     from .drivers import POLICIES
     from .evaluation import evaluate
 
-    env_config = json.loads(args.env_config) if args.env_config else None
-    out = args.out or f"results/eval-{args.env}"
-    evaluation = evaluate(args.env, args.seeds, policies=args.policy or POLICIES,
-                          config=args.config, env_config=env_config, workers=args.workers, backend=args.backend,
+    env, env_config, config = _env_and_config(args)
+    out = args.out or f"results/eval-{args.preset and Path(args.preset).stem or env}"
+    evaluation = evaluate(env, args.seeds, policies=args.policy or POLICIES,
+                          config=config, env_config=env_config, workers=args.workers, backend=args.backend,
                           out=out, progress=not args.no_progress, constant_controls=tuple(args.constant_controls),
                           max_duration=args.duration, capture_steps_before=None if args.capture_steps < 0 else args.capture_steps,
                           plot_seeds=args.plot_seeds, argv=args.command_line)
@@ -66,6 +68,27 @@ def _evaluate(args) -> int:
           f"minute, {timing['sim_seconds_per_wall_second']:.1f} simulated s per wall s, {timing['workers']} worker(s), "
           f"{timing['backend']})")
     print(f"written: {out}/episodes.csv, summary.json, table.md, plots/, failures/")
+    return 0
+
+
+def _env_and_config(args):
+    """The env id, env config and planner config of ``run`` / ``evaluate``: a ``--preset`` of ``envs/`` gives
+    all three; ``--env``, ``--env-config`` and ``--config`` given with it take precedence."""
+    env_config = json.loads(args.env_config) if args.env_config else None
+    if not args.preset:
+        return args.env, env_config, args.config
+    from .scenarios import load_preset
+
+    preset = load_preset(args.preset)
+    merged = {**preset.env_config, **(env_config or {})}
+    return (args.env if args.env_given else preset.env_id), merged, (args.config or preset.planner)
+
+
+def _paper(args) -> int:
+    from .paper import reproduce
+
+    reproduce(args.out, seed=args.seed, cases=args.case or None)
+    print(f"figures and paper.json: {args.out}")
     return 0
 
 
@@ -102,7 +125,8 @@ def main(argv: list[str] | None = None) -> int:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("run", help="one closed-loop episode with a printed summary")
-    p.add_argument("--env", default="highway-fast-v0", help="gymnasium env id (default: highway-fast-v0)")
+    p.add_argument("--env", default=None, help="gymnasium env id (default: highway-fast-v0)")
+    p.add_argument("--preset", default=None, help="a scenario preset of envs/ (a path or a name, e.g. lane_change)")
     p.add_argument("--seed", type=int, default=0, help="reset seed (default: 0)")
     p.add_argument("--config", default=None, help="planner config TOML (default: built-in defaults)")
     p.add_argument("--env-config", default=None, help='highway-env config as JSON, e.g. \'{"vehicles_count": 20}\'')
@@ -120,7 +144,8 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=_plan)
 
     p = sub.add_parser("evaluate", help="several policies over the same seeds: metrics, CSV/JSON, table, plots")
-    p.add_argument("--env", default="highway-fast-v0", help="gymnasium env id (default: highway-fast-v0)")
+    p.add_argument("--env", default=None, help="gymnasium env id (default: highway-fast-v0)")
+    p.add_argument("--preset", default=None, help="a scenario preset of envs/ (a path or a name, e.g. lane_change)")
     p.add_argument("--seeds", default="0-9", help="e.g. 0-49 or 0,3,5-7 (default: 0-9)")
     p.add_argument("--policy", action="append", choices=("cilqr", "idm", "constant"),
                    help="repeat for several (default: all three)")
@@ -140,6 +165,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_evaluate)
 
+    from .paper import CASES
+
+    p = sub.add_parser("paper", help="the paper's cases as scenario episodes: figures and measured figures")
+    p.add_argument("--out", default="results/paper", help="folder for the PNGs and paper.json (default: results/paper)")
+    p.add_argument("--seed", type=int, default=0, help="reset seed of every case (default: 0)")
+    p.add_argument("--case", action="append", choices=CASES, help="repeat for several (default: all)")
+    p.set_defaults(func=_paper)
+
     p = sub.add_parser("replay", help="re-solve a saved planning snapshot offline and plot it")
     p.add_argument("snapshot", help="snapshot JSON (e.g. from an evaluation's failures/ folder)")
     p.add_argument("--config", default=None, help="planner config TOML (default: the snapshot's own)")
@@ -157,6 +190,9 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=bench.run)
 
     args = parser.parse_args(argv)
+    if hasattr(args, "preset"):
+        args.env_given = args.env is not None
+        args.env = args.env or "highway-fast-v0"
     args.command_line = ["cilqr-agent", *(sys.argv[1:] if argv is None else argv)]
     return int(args.func(args) or 0)
 

@@ -64,3 +64,17 @@ def rectangles_overlap(corners_a: np.ndarray, corners_b: np.ndarray) -> bool:
             if pa.max() <= pb.min() or pb.max() <= pa.min():
                 return False
     return True
+
+
+def footprint_distance(corners_a: np.ndarray, corners_b: np.ndarray) -> float:
+    """Smallest distance between two rectangles ``(4, 2)`` [m]; 0 when they overlap or touch."""
+    if rectangles_overlap(corners_a, corners_b):
+        return 0.0
+    best = np.inf
+    for points, edges in ((corners_a, corners_b), (corners_b, corners_a)):
+        for i in range(4):
+            a, b = edges[i], edges[(i + 1) % 4]
+            ab = b - a
+            t = np.clip(((points - a) @ ab) / (ab @ ab), 0.0, 1.0)
+            best = min(best, float(np.min(np.hypot(*(points - a - t[:, None] * ab).T))))
+    return best

@@ -265,3 +265,164 @@ def plot_replay(replay, path: Path) -> Path:
     ax_u.grid(alpha=0.3)
     fig.tight_layout()
     return _save(fig, path, None)
+
+
+# --------------------------------------------------------------------------------------------------
+# The paper's cases (cilqr_agent.paper)
+
+ROLE_COLORS = {"beside": "tab:purple", "front": "tab:brown", "obstacle": "tab:red", "slow": "tab:brown"}
+
+
+def _case_window(run, margin: float = 15.0):
+    ego = np.asarray(run.result.trace.ego)
+    xs, ys = [ego[:, 0]], [ego[:, 1]]
+    for j in run.rows.values():
+        xy = np.array([o[j, :2] for o in run.result.trace.others])
+        xs.append(xy[:, 0])
+        ys.append(xy[:, 1])
+    if run.stop_line is not None:
+        xs.append(run.stop_line[:, 0])
+        ys.append(run.stop_line[:, 1])
+    x, y = np.concatenate(xs), np.concatenate(ys)
+    return (x.min() - margin, x.max() + margin), (y.min() - margin, y.max() + margin)
+
+
+def plot_case_trajectory(run, path: Path, title: str, n_times: int = 4) -> Path:
+    """Top-down: the ego's path coloured by time, the case's vehicles' paths, and at ``n_times`` times
+    the footprints, the planned horizon and the obstacle ellipses of that plan (at its start)."""
+    from matplotlib.patches import Polygon
+
+    from .geometry import footprint
+
+    plt = _pyplot()
+    trace, cfg = run.result.trace, run.config
+    ego = np.asarray(trace.ego)
+    xlim, ylim = _case_window(run)
+    stretched = (xlim[1] - xlim[0]) > 4 * (ylim[1] - ylim[0])
+    height = 5.5 if stretched else float(np.clip(13 * (ylim[1] - ylim[0]) / (xlim[1] - xlim[0]), 4, 12)) + 1.5
+    fig, ax = plt.subplots(figsize=(15, height))
+    draw_road(ax, run.road, xlim, ylim, spacing=1.0)
+    sc = ax.scatter(ego[:, 0], ego[:, 1], c=trace.t, s=6, cmap="viridis", zorder=4)
+    fig.colorbar(sc, ax=ax, label="t [s]")
+    for role, j in run.rows.items():
+        xy = np.array([o[j, :2] for o in trace.others])
+        ax.plot(xy[:, 0], xy[:, 1], color=ROLE_COLORS.get(role, "0.5"), lw=1, ls=":", label=f"{role} (path)")
+    if run.stop_line_segments is not None:
+        _draw_stop_line(ax, run.stop_line_segments)
+    steps = np.linspace(0, len(trace.plans) - 1, n_times).round().astype(int)
+    for i, k in enumerate(steps):
+        alpha = 0.35 + 0.65 * (i + 1) / n_times
+        e = ego[k]
+        ax.add_patch(Polygon(footprint(e[0], e[1], e[3], cfg.ego_length, cfg.ego_width), color="tab:blue", alpha=alpha,
+                             zorder=5))
+        ax.annotate(f"{trace.t[k]:.1f} s", e[:2], textcoords="offset points", xytext=(0, -14), fontsize=8, ha="center")
+        for role, j in run.rows.items():
+            o = trace.others[k][j]
+            ax.add_patch(Polygon(footprint(o[0], o[1], o[2], 5.0, 2.0), color=ROLE_COLORS.get(role, "0.5"),
+                                 alpha=alpha, zorder=5))
+        plan = trace.plans[k]
+        if plan is not None:
+            ax.plot(plan.xy[:, 0], plan.xy[:, 1], color="tab:orange", lw=1.3, zorder=5,
+                    label="planned horizon" if i == 0 else None)
+            draw_ellipses(ax, plan, None, 0)
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+    if not stretched:
+        ax.set_aspect("equal")
+    ax.invert_yaxis()  # highway-env draws +y downwards
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]" + (" (stretched)" if stretched else ""))
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title(f"{title}\nego footprints at {', '.join(f'{trace.t[k]:.1f}' for k in steps)} s, with the plan "
+                 "of that step (orange) and the obstacle ellipses it was solved against (red)", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path, None)
+
+
+def plot_case_profiles(run, path: Path, title: str) -> Path:
+    """Speed, applied acceleration, yaw rate and steering of the ego over time."""
+    from .metrics import yaw_rate
+
+    plt = _pyplot()
+    trace = run.result.trace
+    ego = np.asarray(trace.ego)
+    t = np.asarray(trace.t)
+    controls = np.asarray(trace.controls)
+    dt = run.config.dt
+    fig, axes = plt.subplots(4, 1, figsize=(11, 9), sharex=True)
+    axes[0].plot(t, ego[:, 2], color="tab:blue")
+    axes[1].step(t[:-1], controls[:, 0], where="post", color="tab:green")
+    axes[2].step(t[:-1], yaw_rate(ego[:, 3], dt), where="post", color="tab:orange")
+    axes[3].step(t[:-1], controls[:, 1], where="post", color="tab:red")
+    for ax, label in zip(axes, ("speed [m/s]", "acceleration [m/s^2]", "yaw rate [rad/s]", "steering [rad]")):
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle(f"{title}: profiles")
+    fig.tight_layout()
+    return _save(fig, path, None)
+
+
+def plot_case_distances(run, gaps: dict, stop_gaps, path: Path, title: str) -> Path:
+    """Footprint-to-footprint distance to each vehicle of the case (and the stop line gap) over time."""
+    plt = _pyplot()
+    t = np.asarray(run.result.trace.t)
+    fig, ax = plt.subplots(figsize=(11, 4.5))
+    for role, g in gaps.items():
+        ax.plot(t, g, color=ROLE_COLORS.get(role, "0.5"), label=f"to the {role} vehicle (footprints)")
+    if stop_gaps is not None:
+        ax.plot(t, stop_gaps, color="tab:red", ls="--", label="front bumper to the stop line (along the lane)")
+    ax.axhline(run.config.safety.s_safe, color="0.4", lw=0.8, ls=":", label=f"s_safe = {run.config.safety.s_safe} m")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("distance [m]")
+    ax.set_ylim(bottom=min(0.0, ax.get_ylim()[0]))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(f"{title}: distances", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path, None)
+
+
+def _draw_stop_line(ax, segments) -> None:
+    for i, (a, b) in enumerate(segments):
+        ax.plot([a[0], b[0]], [a[1], b[1]], color="tab:red", lw=3, zorder=6, label="stop line" if i == 0 else None)
+
+
+def plot_reference_comparison(comparison, curve_offsets, point_offsets, path: Path) -> Path:
+    """One planning step on the curve solved with the distance to the curve and with time-indexed points."""
+    plt = _pyplot()
+    problem = comparison.problem
+    X1, X2, R = comparison.curve.states, comparison.points.states, comparison.reference_points
+    xy = np.concatenate([X1[:, :2], X2[:, :2], R])
+    xlim = (xy[:, 0].min() - 15, xy[:, 0].max() + 15)
+    ylim = (xy[:, 1].min() - 15, xy[:, 1].max() + 15)
+    fig, (ax, ax_off) = plt.subplots(1, 2, figsize=(15, 7), gridspec_kw={"width_ratios": [3, 2]})
+    draw_road(ax, comparison.road, xlim, ylim, spacing=1.0)
+    s = np.linspace(problem.reference.project(problem.x0[:2])[0], problem.reference.s_end, 200)
+    centre = np.array([problem.reference.position(si) for si in s])
+    ax.plot(centre[:, 0], centre[:, 1], color="0.6", ls="--", lw=0.8, label="lane centre (the reference curve)")
+    _draw_stop_line(ax, comparison.stop_line_segments)
+    ax.plot(X1[:, 0], X1[:, 1], "o-", ms=3, color="tab:blue", label="distance to the curve (the agent)")
+    ax.plot(X2[:, 0], X2[:, 1], "o-", ms=3, color="tab:orange", label="time-indexed reference points (eq. 23)")
+    ax.scatter(R[:, 0], R[:, 1], s=10, color="tab:green", label="reference points r_k (advance at v_des)")
+    for k in range(0, len(R), 3):
+        ax.plot([X2[k, 0], R[k, 0]], [X2[k, 1], R[k, 1]], color="tab:green", lw=0.6, alpha=0.7)
+    ax.set_xlim(*xlim)
+    ax.set_ylim(*ylim)
+    ax.set_aspect("equal")
+    ax.invert_yaxis()
+    ax.legend(fontsize=8, loc="best")
+    ax.set_title("the points pull the plan along the road and off the lane centre (paper Fig. 2)", fontsize=10)
+    t = problem.model.dt * np.arange(len(X1))
+    ax_off.plot(t, curve_offsets, color="tab:blue", label="distance to the curve")
+    ax_off.plot(t, point_offsets, color="tab:orange", label="time-indexed points")
+    ax_off.plot(t, X1[:, 2] / 10, color="tab:blue", ls=":", label="speed / 10 [m/s] (curve)")
+    ax_off.plot(t, X2[:, 2] / 10, color="tab:orange", ls=":", label="speed / 10 [m/s] (points)")
+    ax_off.set_xlabel("horizon time [s]")
+    ax_off.set_ylabel("offset from the lane centre [m]")
+    ax_off.grid(alpha=0.3)
+    ax_off.legend(fontsize=8)
+    fig.suptitle("the curve of curve_stop with its stop line: one planning step solved two ways (same constraints, "
+                 "cold start)")
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    return _save(fig, path, None)

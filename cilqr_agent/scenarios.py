@@ -24,6 +24,9 @@ from __future__ import annotations
 
 import copy
 import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -35,7 +38,9 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Obstacle
 
+from .config import PlannerConfig
 from .environment import AGENT_ACTION, AGENT_OBSERVATION, AGENT_POLICY_FREQUENCY
+from .errors import ConfigError
 
 LANE_WIDTH = StraightLane.DEFAULT_WIDTH  # [m]
 STOP_LINE_DEPTH = 0.5  # [m] along the lane: the objects that make the stop line are thin
@@ -74,6 +79,10 @@ class ScenarioEnv(AbstractEnv):
 
     def _rewards(self, action) -> dict[str, float]:
         return {"speed": self._reward(action)}
+
+    def named_vehicles(self) -> dict:
+        """The scenario's vehicles by role (``{"beside": vehicle, ...}``), for reports and tests."""
+        return {}
 
     def _is_terminated(self) -> bool:
         return bool(self.vehicle.crashed or (self.config["offroad_terminal"] and not self.vehicle.on_road))
@@ -150,6 +159,9 @@ class StaticObstacleEnv(ScenarioEnv):
         else:
             self.obstacle = self._add_stopped(obstacle_lane, s0 + c["obstacle_distance"])
 
+    def named_vehicles(self) -> dict:
+        return {"obstacle": self.obstacle}
+
 
 class LaneChangeEnv(ScenarioEnv):
     """The paper's Case 2: change into ``target_lane`` past the vehicle beside, then follow its front vehicle."""
@@ -180,6 +192,9 @@ class LaneChangeEnv(ScenarioEnv):
         self.beside = self._add_idm(target, s0 + c["beside_offset"], c["beside_speed"])
         self.front = self._add_idm(target, s0 + c["front_distance"], c["front_speed"])
 
+    def named_vehicles(self) -> dict:
+        return {"beside": self.beside, "front": self.front}
+
 
 class CurveStopEnv(ScenarioEnv):
     """A two-lane curve of circular arcs (straight, arc, straight), a slower vehicle ahead, a stop line on the arc."""
@@ -197,6 +212,8 @@ class CurveStopEnv(ScenarioEnv):
             "radius": 60.0,              # [m] of the outer lane's arc (lane 0); inner lanes 4 m less each
             "arc_angle": 90.0,           # [deg]
             "exit_length": 200.0,        # [m] straight after the arc
+            "ego_position": 5.0,         # [m] along the straight lead-in
+            "slow_vehicle": True,        # False: the curve and the stop line alone (the paper's Fig. 2)
             "slow_distance": 30.0,       # [m] ahead of the ego, in the ego's lane
             "slow_speed": 6.0,           # [m/s]
             "stop_line_angle": 55.0,     # [deg] into the arc, measured at its centre
@@ -206,8 +223,10 @@ class CurveStopEnv(ScenarioEnv):
     def _reset(self) -> None:
         c = self.config
         self._new_road(self._curve_network())
-        self._add_ego(("a", "b", c["ego_lane"]), 5.0, c["ego_speed"])
-        self.slow = self._add_idm(("a", "b", c["ego_lane"]), 5.0 + c["slow_distance"], c["slow_speed"])
+        self._add_ego(("a", "b", c["ego_lane"]), c["ego_position"], c["ego_speed"])
+        self.slow = None
+        if c["slow_vehicle"]:
+            self.slow = self._add_idm(("a", "b", c["ego_lane"]), c["ego_position"] + c["slow_distance"], c["slow_speed"])
         self.stop_line = []
         angle = math.radians(c["stop_line_angle"])
         for i in range(c["lanes_count"]):
@@ -218,6 +237,18 @@ class CurveStopEnv(ScenarioEnv):
             line.diagonal = math.hypot(line.LENGTH, line.WIDTH)
             self.road.objects.append(line)
             self.stop_line.append(line)
+
+    def named_vehicles(self) -> dict:
+        return {"slow": self.slow} if self.slow is not None else {}
+
+    @property
+    def stop_line_segments(self) -> np.ndarray:
+        """``(lanes, 2, 2)`` the stop line across each lane: its two ends [m]."""
+        ends = []
+        for line in self.stop_line:
+            across = np.array([-math.sin(line.heading), math.cos(line.heading)]) * line.WIDTH / 2
+            ends.append([line.position - across, line.position + across])
+        return np.array(ends)
 
     @property
     def stop_line_position(self) -> np.ndarray:
@@ -243,6 +274,45 @@ class CurveStopEnv(ScenarioEnv):
             exit_end = end + c["exit_length"] * np.array([math.cos(heading), math.sin(heading)])
             net.add_lane("c", "d", StraightLane(end, exit_end, line_types=lines, speed_limit=c["speed_limit"]))
         return net
+
+
+@dataclass(frozen=True)
+class Preset:
+    """A scenario preset of ``envs/``: the env id, its config and the planner settings the case needs."""
+
+    name: str
+    env_id: str
+    env_config: dict
+    planner: dict
+    path: Path
+
+
+PRESETS_DIR = Path(__file__).resolve().parents[1] / "envs"  # the repository's envs/ folder
+
+
+def load_preset(path_or_name: str | Path) -> Preset:
+    """Read a preset TOML (``[env] id``, ``[env.config]``, ``[planner]``); a bare name is looked up in ``envs/``."""
+    path = Path(path_or_name)
+    if not path.suffix and not path.exists():
+        path = PRESETS_DIR / f"{path_or_name}.toml"
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        known = sorted(p.stem for p in PRESETS_DIR.glob("*.toml")) if PRESETS_DIR.exists() else []
+        raise ConfigError(f"no preset {str(path_or_name)!r}; presets in {PRESETS_DIR}: {known}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"preset {str(path)!r} is not valid TOML: {exc}") from None
+    unknown = sorted(set(data) - {"env", "planner"})
+    env = data.get("env")
+    if unknown or not isinstance(env, dict) or "id" not in env:
+        raise ConfigError(f"preset {str(path)!r} needs an [env] table with an id (and optionally [env.config] and "
+                          f"[planner]); unknown tables: {unknown}")
+    extra = sorted(set(env) - {"id", "config"})
+    if extra:
+        raise ConfigError(f"preset {str(path)!r}: unknown key(s) {extra} in [env]; allowed: id, config")
+    planner = data.get("planner", {})
+    PlannerConfig.from_dict(planner)  # validates now, naming a bad key
+    return Preset(name=path.stem, env_id=env["id"], env_config=dict(env.get("config", {})), planner=planner, path=path)
 
 
 SCENARIOS = {
