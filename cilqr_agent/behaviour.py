@@ -49,6 +49,7 @@ class Decision:
     lane_change: bool            # the plan leaves the ego's lane
     lanes: tuple[int, ...] = ()  # the candidate lanes solved, in order
     warm_starts: dict[int, WarmStart] = field(default_factory=dict)  # what their solves started from
+    scene: Scene | None = None   # the scene solved (a commanded lane being kept: that lane alone)
 
 
 @dataclass
@@ -110,7 +111,8 @@ class DrivingBehaviour:
         st.time += cfg.dt
         return Decision(plan=plan, mode=mode, target_lane=plan.lane, lane_change=plan.lane != scene.ego_lane,
                         lanes=tuple(c.lane for c in candidates),
-                        warm_starts={c.lane: warm_used[c.lane] for c in candidates if c.lane in warm_used})
+                        warm_starts={c.lane: warm_used[c.lane] for c in candidates if c.lane in warm_used},
+                        scene=scene)
 
     @staticmethod
     def _warm_start(candidate: Candidate, cfg: PlannerConfig) -> WarmStart:

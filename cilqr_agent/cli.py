@@ -73,21 +73,33 @@ def _evaluate(args) -> int:
 
 def _env_and_config(args):
     """The env id, env config and planner config of ``run`` / ``evaluate``: a ``--preset`` of ``envs/`` gives
-    all three; ``--env``, ``--env-config`` and ``--config`` given with it take precedence."""
+    all three; ``--env`` and ``--env-config`` given with it take precedence, ``--config`` is the base its
+    ``[planner]`` settings go on top of."""
     env_config = json.loads(args.env_config) if args.env_config else None
     if not args.preset:
         return args.env, env_config, args.config
+    from .config import PlannerConfig, as_config
     from .scenarios import load_preset
 
     preset = load_preset(args.preset)
     merged = {**preset.env_config, **(env_config or {})}
-    return (args.env if args.env_given else preset.env_id), merged, (args.config or preset.planner)
+    # The preset's [planner] settings (what the case needs, e.g. its lane-change command) on top of --config.
+    planner = PlannerConfig.from_dict(_deep_update(as_config(args.config).to_dict(), preset.planner))
+    return (args.env if args.env_given else preset.env_id), merged, planner
+
+
+def _deep_update(base: dict, changes: dict) -> dict:
+    for key, value in changes.items():
+        base[key] = _deep_update(base.get(key, {}), value) if isinstance(value, dict) else value
+    return base
 
 
 def _paper(args) -> int:
     from .paper import reproduce
 
-    reproduce(args.out, seed=args.seed, cases=args.case or None)
+    from .paper import CASES
+
+    reproduce(args.out, seed=args.seed, cases=args.case or CASES)
     print(f"figures and paper.json: {args.out}")
     return 0
 

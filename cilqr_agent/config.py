@@ -279,7 +279,8 @@ def _validate(cfg: PlannerConfig) -> None:
         value = getattr(h, name)
         _check(math.isfinite(value) and value >= 0, f"behaviour.{name}", value, ">= 0")
     _check(isinstance(h.lane_span, int) and 0 <= h.lane_span <= 3, "behaviour.lane_span", h.lane_span, "0..3")
-    _check(h.target_lane is None or (isinstance(h.target_lane, int) and h.target_lane >= 0), "behaviour.target_lane",
+    _check(h.target_lane is None or (isinstance(h.target_lane, int) and not isinstance(h.target_lane, bool)
+                                     and h.target_lane >= 0), "behaviour.target_lane",
            h.target_lane, "None (free lane choice) or a lane id >= 0 (highway-env's lane index across the road)")
     _check(_positive(h.perception_range), "behaviour.perception_range", h.perception_range, "> 0 [m]")
     _check(_positive(h.fallback_deceleration), "behaviour.fallback_deceleration", h.fallback_deceleration,

@@ -175,7 +175,7 @@ def continuous_reward_class(env_class: type) -> type:
             return super()._rewards(self._discrete_equivalent())
 
         def _discrete_equivalent(self) -> int:
-            from highway_env.vehicle.controller import MDPVehicle
+            from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
 
             ego = self.vehicle
             speeds = np.asarray(self.config.get("action", {}).get("target_speeds", MDPVehicle.DEFAULT_TARGET_SPEEDS),
@@ -185,7 +185,9 @@ def continuous_reward_class(env_class: type) -> type:
             # The attributes the MDPVehicle-based reward code reads, derived from what the ego does.
             ego.target_speeds = speeds
             ego.speed_index = int(np.argmin(np.abs(speeds - ego.speed)))
-            ego.target_lane_index = ego.lane_index
+            if not isinstance(ego, ControlledVehicle):
+                # (an IDM ego steers towards its own target lane: overwriting it would undo MOBIL's changes)
+                ego.target_lane_index = ego.lane_index
             lane, previous = ego.lane_index, getattr(self, "_cilqr_previous_lane", None)
             self._cilqr_previous_lane = lane
             if previous is not None and lane is not None and previous[:2] == lane[:2] and previous[2] != lane[2]:

@@ -61,6 +61,7 @@ class EpisodeResult:
     trace: Trace
     summary: dict[str, Any]
     policy: str = "cilqr"
+    dt: float = 0.2                                          # the env's policy period [s]
     metrics: dict[str, Any] = field(default_factory=dict)   # cilqr_agent.metrics.episode_metrics
     failures: list[dict] = field(default_factory=list)      # captured events (see cilqr_agent.failures)
 
@@ -132,7 +133,7 @@ def _drive(env, env_id, seed, driver, max_duration, plot, progress, capture) -> 
     summary.update(env_id=env_id, seed=seed, policy=driver.name, terminated=bool(terminated),
                    truncated=bool(truncated))
     result = EpisodeResult(env_id=env_id, seed=seed, config=driver.config, trace=trace, summary=summary,
-                           policy=driver.name, metrics=m, failures=capture.events if capture else [])
+                           policy=driver.name, dt=dt, metrics=m, failures=capture.events if capture else [])
     if capture is not None:
         summary["failure_events"] = capture.event_count
     if plot:

@@ -25,6 +25,7 @@ import json
 import math
 import os
 import platform
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field
@@ -36,6 +37,7 @@ import numpy as np
 from . import metrics
 from .config import PlannerConfig, as_config
 from .drivers import POLICIES
+from .policy import ERROR_BRAKE
 from .errors import ConfigError
 
 BACKENDS = ("process", "ray")
@@ -86,9 +88,9 @@ def run_task(task: EpisodeTask) -> EpisodeRecord:
     trace, summary = result.trace, result.summary
     row = {key: value for key, value in result.metrics.items()}
     row.update(wall_time_s=summary["wall_time_s"], terminated=summary["terminated"],
-               truncated=summary["truncated"], caught_errors=len(summary["errors"]),
+               truncated=summary["truncated"], caught_errors=(summary["modes"] or {}).get(ERROR_BRAKE, 0),
                failure_events=summary.get("failure_events"))
-    return EpisodeRecord(policy=task.policy, seed=task.seed, row=row, series=_series(trace, result.config.dt),
+    return EpisodeRecord(policy=task.policy, seed=task.seed, row=row, series=_series(trace, result.dt),
                          step_times_s=list(trace.step_time_s), solve_times_s=list(trace.solve_time_s),
                          failures=result.failures)
 
@@ -192,6 +194,9 @@ def evaluate(env_id: str, seeds: str | Sequence[int] = "0-9", policies: Sequence
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
         raise ConfigError(f"workers={workers!r} must be an integer >= 1")
     seeds = parse_seeds(seeds)
+    unknown = sorted(set(plot_seeds or []) - set(seeds))
+    if unknown:
+        raise ConfigError(f"plot_seeds {unknown} are not among the evaluated seeds {_seed_text(seeds)}")
     cfg = as_config(config)
     from .environment import make_env  # checks the env id and config before any worker starts
 
@@ -252,16 +257,22 @@ def _run_pool(tasks, workers, bar) -> list[EpisodeRecord]:
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    # One thread per worker process: the episodes are the parallelism (set before the workers import numpy).
+    # One thread per worker process: the episodes are the parallelism. The workers inherit the environment
+    # when they start (before they import numpy); the caller's own is restored afterwards.
+    saved = dict(os.environ)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     records = []
-    # "spawn": a fresh interpreter per worker, safe beside tqdm's thread and numba's state.
-    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-        futures = [pool.submit(run_task, task) for task in tasks]
-        for future in as_completed(futures):
-            records.append(future.result())
-            bar.update()
+    try:
+        # "spawn": a fresh interpreter per worker, safe beside tqdm's thread and numba's state.
+        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(run_task, task) for task in tasks]
+            for future in as_completed(futures):
+                records.append(future.result())
+                bar.update()
+    finally:
+        os.environ.clear()
+        os.environ.update(saved)
     return records
 
 
@@ -424,6 +435,8 @@ def write_outputs(evaluation: Evaluation, out: Path, plot_seeds: Sequence[int]) 
     from . import plots
 
     out.mkdir(parents=True, exist_ok=True)
+    for stale in ("failures", "plots"):  # a folder reused for another run must not mix in the old files
+        shutil.rmtree(out / stale, ignore_errors=True)
     write_csv(evaluation.rows, out / "episodes.csv")
     (out / "summary.json").write_text(json.dumps(_jsonable(evaluation.summary), indent=1, allow_nan=False))
     (out / "table.md").write_text(evaluation.table() + "\n")

@@ -165,6 +165,7 @@ def _lane_change_figures(run: CaseRun) -> dict[str, Any]:
         start_lane = run.road.network.get_lane(("0", "1", run.preset.env_config.get("ego_lane", 0)))
         drift = [abs(start_lane.local_coordinates(ego[i, :2])[1]) for i in overlap]
         out["lateral_drift_while_beside_m"] = float(max(drift)) if drift else 0.0
+        out["steps_beside_before_start"] = len(overlap)
     # the final following gap to the nearest vehicle ahead in the target lane
     s_ego = lane.local_coordinates(ego[-1, :2])[0]
     ahead = [lane.local_coordinates(row[:2])[0] - s_ego for row in trace.others[-1]
@@ -209,6 +210,9 @@ def compare_references(preset: Preset, seed: int = 0, ego_position: float = 50.0
     road, segments = env.unwrapped.road, env.unwrapped.stop_line_segments
     env.close()
     plan = policy.last_plan
+    if plan is None or not plan.candidates:
+        raise RuntimeError(f"the curve's first planning step did not plan (mode {policy.last_mode}, errors "
+                           f"{policy.diagnostics.errors}); nothing to compare")
     problem = next(c.problem for c in plan.candidates if c.lane == plan.lane)
     ref = problem.reference
     s0, _, _ = ref.project(problem.x0[:2])
@@ -259,9 +263,9 @@ def reproduce(out: str | Path, seed: int = 0, cases=CASES, progress: bool = True
                 "max_violation_points": comparison.points.max_violation}
             plots.plot_reference_comparison(comparison, curve_off, point_off, out / f"{name}-reference.png")
         report[name] = figures
+        (out / "paper.json").write_text(json.dumps(report, indent=1, default=_plain))  # kept case by case
         if progress:
             print(format_case(name, figures), flush=True)
-    (out / "paper.json").write_text(json.dumps(report, indent=1, default=_plain))
     return report
 
 
@@ -271,11 +275,15 @@ def format_case(name: str, f: dict[str, Any]) -> str:
             f"closest approach " + ", ".join(f"{role} {gap:.2f} m" for role, gap in f["closest_approach_m"].items()))
     if "passed_obstacle" in f:
         line += f"; passed the obstacle: {f['passed_obstacle']}"
-    if "lane_change_start_s" in f and f["lane_change_start_s"] is not None:
-        line += (f"; lane change began at {f['lane_change_start_s']:.1f} s with the vehicle beside "
-                 f"{f['beside_bumper_gap_at_start_m']:.1f} m {'behind' if f['ego_ahead_of_beside_at_start'] else 'ahead'}"
-                 f"; final gap {f['final_gap_m']:.1f} m at {f['final_speed_mps']:.1f} m/s "
-                 f"(headway {f['final_time_headway_s']:.2f} s, t_safe {f['t_safe_s']:.2f} s)")
+    if "lane_change_start_s" in f:
+        if f["lane_change_start_s"] is None:
+            line += "; NO lane change"
+        else:
+            line += (f"; lane change began at {f['lane_change_start_s']:.1f} s with the vehicle beside "
+                     f"{f['beside_bumper_gap_at_start_m']:.1f} m "
+                     f"{'behind' if f['ego_ahead_of_beside_at_start'] else 'ahead'}")
+        line += (f"; final gap {_number(f['final_gap_m'], 1)} m at {f['final_speed_mps']:.1f} m/s "
+                 f"(headway {_number(f['final_time_headway_s'], 2)} s, t_safe {f['t_safe_s']:.2f} s)")
     if "stop_line_gap_final_m" in f:
         line += f"; stopped {f['stop_line_gap_final_m']:.1f} m before the stop line (final speed {f['final_speed_mps']:.2f} m/s)"
     if "reference_comparison" in f:
@@ -283,6 +291,10 @@ def format_case(name: str, f: dict[str, Any]) -> str:
         line += (f"; Fig. 2 step: largest offset from the lane centre {r['max_offset_curve_m']:.2f} m with the "
                  f"distance to the curve vs {r['max_offset_points_m']:.2f} m with time-indexed points")
     return line
+
+
+def _number(value, digits: int) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
 
 
 def _plain(value):

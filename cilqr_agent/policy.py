@@ -126,7 +126,7 @@ class CILQRPolicy:
             if not np.all(np.isfinite(controls)):
                 raise FloatingPointError(f"the chosen plan's first control {controls} is not finite")
             mode = decision.mode
-            self.last_scene = dataclasses.replace(scene, warm_starts=decision.warm_starts,
+            self.last_scene = dataclasses.replace(decision.scene or scene, warm_starts=decision.warm_starts,
                                                   candidate_lanes=decision.lanes)
             diag.statuses[plan.status.value] += 1
             diag.solve_times_s.append(plan.solve_time_s)

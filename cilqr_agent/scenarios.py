@@ -287,14 +287,14 @@ class Preset:
     path: Path
 
 
-PRESETS_DIR = Path(__file__).resolve().parents[1] / "envs"  # the repository's envs/ folder
+PRESETS_DIR = Path(__file__).resolve().parents[1] / "envs"  # the repository's envs/ folder (a source checkout)
 
 
 def load_preset(path_or_name: str | Path) -> Preset:
     """Read a preset TOML (``[env] id``, ``[env.config]``, ``[planner]``); a bare name is looked up in ``envs/``."""
     path = Path(path_or_name)
-    if not path.suffix and not path.exists():
-        path = PRESETS_DIR / f"{path_or_name}.toml"
+    if not path.exists() and path.parent == Path("."):
+        path = PRESETS_DIR / (path.name if path.suffix == ".toml" else f"{path.name}.toml")
     try:
         data = tomllib.loads(path.read_text())
     except FileNotFoundError:

@@ -47,6 +47,8 @@ def test_bad_evaluate_arguments_name_the_value():
         ca.evaluate(FAST, [0], workers=0)
     with pytest.raises(ConfigError, match="backend='dask'"):
         ca.evaluate(FAST, [0], backend="dask")
+    with pytest.raises(ConfigError, match=r"plot_seeds \[9\] are not among the evaluated seeds 0-1"):
+        ca.evaluate(FAST, "0-1", plot_seeds=[9])
     with pytest.raises(ca.EnvError, match="not registered"):
         ca.evaluate("nowhere-v0", [0])
 
@@ -72,6 +74,13 @@ def test_idm_driver_takes_the_egos_place_and_ignores_the_action():
     env.step(np.array([-1.0, 1.0], dtype=np.float32))  # full braking and steering: ignored
     assert ego.position[0] - x0 > 0.2 * 20 and abs(ego.heading) < 0.2
     env.close()
+
+
+@pytest.mark.sim
+def test_idm_driver_changes_lanes_by_mobil():
+    """The reward patch for continuous actions must not undo the IDM ego's own lane choice."""
+    result = ca.run_episode(FAST, 1, env_config={"vehicles_count": 30, "duration": 20}, policy="idm")
+    assert result.summary["lane_changes"] >= 1 and not result.summary["crashed"]
 
 
 @pytest.mark.sim
@@ -255,6 +264,21 @@ def test_replaying_a_saved_snapshot_reproduces_its_plan(tmp_path):
     png = tmp_path / "replay.png"
     assert cli_main(["replay", str(files[-1]), "--plot", str(png)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.sim
+def test_a_kept_commanded_lane_replays_too():
+    """Once a lane-change command holds its lane, the planner solves that lane alone: the snapshot says so."""
+    env = ca.make_env("cilqr-lane-change-v0")
+    policy = ca.CILQRPolicy(env, {"behaviour": {"target_lane": 1}})
+    obs, _ = env.reset(seed=0)
+    for _ in range(40):
+        obs, *_ = env.step(policy(obs))
+    policy(obs)
+    env.close()
+    snap = json.loads(json.dumps(policy.last_snapshot()))
+    assert [lane["id"] for lane in snap["lanes"]] == [1]
+    assert replay(snap).reproduces
 
 
 def test_snapshot_warm_starts_are_validated():

@@ -48,6 +48,20 @@ def test_presets_name_their_env_and_config():
         load_preset("nowhere")
 
 
+def test_a_preset_goes_on_top_of_the_config_file(tmp_path):
+    from argparse import Namespace
+
+    from cilqr_agent.cli import _env_and_config
+
+    mine = tmp_path / "mine.toml"
+    mine.write_text("[planner.weights]\noffset = 0.7\n")
+    args = Namespace(preset="lane_change", env="highway-fast-v0", env_given=False, env_config='{"duration": 5.0}',
+                     config=str(mine))
+    env_id, env_config, config = _env_and_config(args)
+    assert env_id == "cilqr-lane-change-v0" and env_config["duration"] == 5.0 and env_config["target_lane"] == 1
+    assert config.behaviour.target_lane == 1 and config.weights.offset == 0.7
+
+
 def test_bad_preset_tables_are_named(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('[envv]\nid = "x"\n')
@@ -81,6 +95,7 @@ def test_lane_change_waits_for_the_vehicle_beside_then_follows_with_the_time_hea
     f = paper.analyse(runs["lane_change"])
     assert f["lane_change_start_s"] is not None and f["in_target_lane_at_end"]
     # While the vehicle beside overlaps the ego lengthwise the ego stays near its own lane's centre ...
+    assert f["steps_beside_before_start"] >= 5  # (it was beside for a while: the check below means something)
     assert f["lateral_drift_while_beside_m"] < 0.5
     # ... and its footprint enters the target lane only once that vehicle is clear of it.
     assert f["beside_bumper_gap_at_start_m"] > 2 * runs["lane_change"].config.safety.s_safe
@@ -123,10 +138,11 @@ def test_unknown_target_lane_warns_and_drives_freely():
 
 
 @pytest.mark.sim
-def test_paper_command_writes_the_figures(tmp_path):
+def test_paper_command_writes_the_figures(tmp_path, monkeypatch):
     from cilqr_agent.cli import main
 
-    assert main(["paper", "--out", str(tmp_path), "--case", "curve_stop"]) == 0
+    monkeypatch.setattr(paper, "CASES", ("curve_stop",))  # the default (all cases), shortened
+    assert main(["paper", "--out", str(tmp_path)]) == 0
     for suffix in ("trajectory", "profiles", "distances", "reference"):
         assert (tmp_path / f"curve_stop-{suffix}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", suffix
     assert "curve_stop" in (tmp_path / "paper.json").read_text()
