@@ -7,8 +7,10 @@ Each step:
 2. keep the collision-free plans (every scaled constraint satisfied), then choose:
    a lane change in progress is kept while its plan stays acceptable (commitment); a new lane
    change needs its plan to beat staying by ``lane_change_cost`` (hysteresis) and may start only
-   ``lane_hold_time`` seconds after the last one ended. With a lane-change command (``behaviour.target_lane``) the candidates are the ego's lane and the next
-   lane towards the commanded one, which is taken as soon as its plan is collision-free;
+   ``lane_hold_time`` seconds after the last one ended. With a lane-change command
+   (``behaviour.target_lane``) the candidates are the ego's lane and the next lane towards the
+   commanded one, which is taken as soon as its plan is collision-free; once the ego's footprint is
+   inside the commanded lane, that lane alone is the road (it follows its front vehicle);
 3. when no plan is acceptable, the fallback ladder: the previous plan shifted by one step if it is
    still collision-free; else the least violating candidate if its violation stays below
    ``SOFT_VIOLATION`` (the margins of the ellipses still keep the footprints apart: the planner's

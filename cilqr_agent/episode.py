@@ -1,4 +1,4 @@
-"""One closed-loop episode: make the env, drive it with the CILQR policy, record a trace, summarise.
+"""One episode: make the env, drive it (the CILQR policy, or a baseline driver), record a trace, summarise.
 
     >>> from cilqr_agent import run_episode
     >>> result = run_episode("highway-fast-v0", seed=0, env_config={"vehicles_count": 5, "duration": 5})
@@ -8,7 +8,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,10 +46,6 @@ class Trace:
     plans: list[Any] = field(default_factory=list)            # the Plan behind each action (or None)
     on_road: list[bool] = field(default_factory=list)         # all four corners of the ego on a lane
     reward: list[float] = field(default_factory=list)
-
-    def without_plans(self) -> "Trace":
-        """A copy without the plans (light: to send between processes or keep for many episodes)."""
-        return dataclasses.replace(self, plans=[])
 
 
 @dataclass
