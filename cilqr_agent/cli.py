@@ -61,7 +61,7 @@ def _evaluate(args) -> int:
                           config=config, env_config=env_config, workers=args.workers, backend=args.backend,
                           out=out, progress=not args.no_progress, constant_controls=tuple(args.constant_controls),
                           max_duration=args.duration, capture_steps_before=None if args.capture_steps < 0 else args.capture_steps,
-                          plot_seeds=args.plot_seeds, argv=args.command_line)
+                          plot_seeds=args.plot_seeds, ray_address=args.ray_address, argv=args.command_line)
     print(evaluation.table())
     timing = evaluation.summary["timing"]
     print(f"\n{timing['episodes']} episodes in {timing['wall_time_s']:.1f} s ({timing['episodes_per_minute']:.1f} per "
@@ -164,6 +164,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=1, help="parallel episodes (default: 1)")
     p.add_argument("--backend", default="process", choices=("process", "ray"),
                    help="local process pool, or Ray (pip install 'cilqr-agent[ray]')")
+    p.add_argument("--ray-address", default=None, help="with --backend ray: the cluster to join (e.g. auto, "
+                   "ray://head:10001); default: a local Ray instance with --workers CPUs")
     p.add_argument("--out", default=None, help="output folder (default: results/eval-ENV)")
     p.add_argument("--config", default=None, help="planner config TOML")
     p.add_argument("--env-config", default=None, help="highway-env config as JSON")

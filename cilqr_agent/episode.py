@@ -92,7 +92,10 @@ def run_episode(env_id: str = "highway-fast-v0", seed: int = 0, config: PlannerC
         driver = make_driver(policy, env, cfg, constant_controls)
         capture = None
         if capture_steps_before is not None and driver.plans:
-            capture = FailureCapture(capture_steps_before, capture_max_events, env_id=env_id, seed=seed)
+            from . import __version__
+
+            capture = FailureCapture(capture_steps_before, capture_max_events, env_id=env_id, seed=seed,
+                                     package_version=__version__)
         return _drive(env, env_id, seed, driver, max_duration, plot, progress, capture)
     finally:
         env.close()

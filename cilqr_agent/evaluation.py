@@ -161,7 +161,7 @@ def evaluate(env_id: str, seeds: str | Sequence[int] = "0-9", policies: Sequence
              workers: int = 1, backend: str = "process", out: str | Path | None = None, progress: bool = True,
              constant_controls: tuple[float, float] = (0.0, 0.0), max_duration: float | None = None,
              capture_steps_before: int | None = 3, plot_seeds: Sequence[int] | None = None,
-             argv: Sequence[str] | None = None) -> Evaluation:
+             ray_address: str | None = None, argv: Sequence[str] | None = None) -> Evaluation:
     """Run every policy on every seed of ``env_id`` and summarise.
 
     Args:
@@ -172,8 +172,9 @@ def evaluate(env_id: str, seeds: str | Sequence[int] = "0-9", policies: Sequence
             desired speed.
         env_config: highway-env config on top of the agent's settings.
         workers: parallel episodes (``1``: in this process).
-        backend: ``"process"`` (a local process pool) or ``"ray"`` (joins a running Ray cluster when
-            ``ray.init`` was called, else starts a local one with ``workers`` CPUs).
+        backend: ``"process"`` (a local process pool) or ``"ray"`` (the Ray cluster at ``ray_address``, or
+            the one ``ray.init`` was already called for, else a local one with ``workers`` CPUs; on a
+            cluster every task asks for one CPU, and ``workers`` does not cap them).
         out: folder for the CSV, JSON, table, plots and failure snapshots; None: nothing is written.
         progress: show a progress bar (tqdm) on stderr.
         constant_controls: the ``constant`` policy's ``[a, delta]`` [m/s^2, rad].
@@ -181,6 +182,7 @@ def evaluate(env_id: str, seeds: str | Sequence[int] = "0-9", policies: Sequence
         capture_steps_before: planning steps kept before each collision / fallback (None: no capture).
         plot_seeds: seeds whose time series and trajectories are plotted (default: the first seed and
             up to two seeds where the CILQR agent collided or left the road).
+        ray_address: a Ray cluster to join (e.g. ``"ray://head:10001"`` or ``"auto"``) with ``backend="ray"``.
         argv: the command line, recorded in the summary.
     """
     policies = list(policies)
@@ -207,7 +209,7 @@ def evaluate(env_id: str, seeds: str | Sequence[int] = "0-9", policies: Sequence
     tasks = [EpisodeTask(env_id, seed, name, cfg.to_dict(), env_config, tuple(map(float, constant_controls)),
                          max_duration, capture_steps_before) for seed in seeds for name in policies]
     t0 = time.perf_counter()
-    records = _run_tasks(tasks, workers, backend, progress, desc=env_id)
+    records = _run_tasks(tasks, workers, backend, progress, desc=env_id, ray_address=ray_address)
     wall = time.perf_counter() - t0
     order = {(name, seed): i for i, (name, seed) in enumerate((n, s) for n in policies for s in seeds)}
     records.sort(key=lambda r: order[(r.policy, r.seed)])
@@ -235,13 +237,14 @@ def evaluate(env_id: str, seeds: str | Sequence[int] = "0-9", policies: Sequence
     return evaluation
 
 
-def _run_tasks(tasks: list[EpisodeTask], workers: int, backend: str, progress: bool, desc: str) -> list[EpisodeRecord]:
+def _run_tasks(tasks: list[EpisodeTask], workers: int, backend: str, progress: bool, desc: str,
+               ray_address: str | None = None) -> list[EpisodeRecord]:
     from tqdm import tqdm
 
     bar = tqdm(total=len(tasks), desc=desc, unit="episode", disable=not progress, file=sys.stderr)
     try:
         if backend == "ray":
-            return _run_ray(tasks, workers, bar)
+            return _run_ray(tasks, workers, bar, ray_address)
         if workers == 1:
             records = []
             for task in tasks:
@@ -276,15 +279,18 @@ def _run_pool(tasks, workers, bar) -> list[EpisodeRecord]:
     return records
 
 
-def _run_ray(tasks, workers, bar) -> list[EpisodeRecord]:
+def _run_ray(tasks, workers, bar, address: str | None) -> list[EpisodeRecord]:
     try:
         import ray
     except ImportError:
         raise ConfigError("backend='ray' needs Ray: pip install 'cilqr-agent[ray]'") from None
     started_here = not ray.is_initialized()
     if started_here:
-        ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False,
-                 runtime_env={"env_vars": {"OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}})
+        runtime_env = {"env_vars": {"OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}}
+        if address is not None:
+            ray.init(address=address, log_to_driver=False, runtime_env=runtime_env)
+        else:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, runtime_env=runtime_env)
     try:
         remote = ray.remote(num_cpus=1)(run_task)
         pending = [remote.remote(task) for task in tasks]
