@@ -311,7 +311,12 @@ def load_preset(path_or_name: str | Path) -> Preset:
     if extra:
         raise ConfigError(f"preset {str(path)!r}: unknown key(s) {extra} in [env]; allowed: id, config")
     planner = data.get("planner", {})
-    PlannerConfig.from_dict(planner)  # validates now, naming a bad key
+    command = PlannerConfig.from_dict(planner).behaviour.target_lane  # validates now, naming a bad key
+    config = env.get("config", {})
+    if "target_lane" in config and command != config["target_lane"]:
+        raise ConfigError(f"preset {str(path)!r}: [env.config] target_lane = {config['target_lane']} (where the scene "
+                          f"puts its traffic) but [planner.behaviour] target_lane = {command} (the command the "
+                          "planner gets); set both to the same lane")
     return Preset(name=path.stem, env_id=env["id"], env_config=dict(env.get("config", {})), planner=planner, path=path)
 
 

@@ -70,6 +70,10 @@ def test_bad_preset_tables_are_named(tmp_path):
     bad.write_text('[env]\nid = "cilqr-lane-change-v0"\n[planner.behaviour]\ntarget_lan = 1\n')
     with pytest.raises(ConfigError, match="target_lan"):
         load_preset(bad)
+    bad.write_text('[env]\nid = "cilqr-lane-change-v0"\n[env.config]\ntarget_lane = 1\n[planner.behaviour]\n'
+                   'target_lane = 0\n')
+    with pytest.raises(ConfigError, match="set both to the same lane"):
+        load_preset(bad)
 
 
 @pytest.fixture(scope="module")
