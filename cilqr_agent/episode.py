@@ -127,7 +127,7 @@ def _drive(env, env_id, seed, driver, max_duration, plot, progress, capture) -> 
     crashed = bool(base.vehicle.crashed)
     ego = base.vehicle
     m = metrics.episode_metrics(trace, dt=dt, crashed=crashed, ego_length=ego.LENGTH, ego_width=ego.WIDTH)
-    summary = summarise(trace, driver, crashed=crashed, wall_time_s=wall)
+    summary = summarise(m, driver, crashed=crashed, wall_time_s=wall)
     summary.update(env_id=env_id, seed=seed, policy=driver.name, terminated=bool(terminated),
                    truncated=bool(truncated))
     result = EpisodeResult(env_id=env_id, seed=seed, config=driver.config, trace=trace, summary=summary,
@@ -176,27 +176,22 @@ def footprint_on_road(road, vehicle) -> bool:
     return all(any(lane.on_lane(corner) for lane in lanes) for corner in corners)
 
 
-def summarise(trace: Trace, driver, *, crashed: bool, wall_time_s: float) -> dict[str, Any]:
-    """The printed summary of an episode (the planner's entries are None for a driver that does not plan)."""
-    ego = np.array(trace.ego)
-    planner = {
-        "planning_ms_p50": metrics.percentile_ms(trace.step_time_s, 50),
-        "planning_ms_p95": metrics.percentile_ms(trace.step_time_s, 95),
-        "solve_ms_p50": metrics.percentile_ms(trace.solve_time_s, 50),
-        "solve_ms_p95": metrics.percentile_ms(trace.solve_time_s, 95),
-        "fallbacks": None, "modes": None, "errors": [],
-    }
+def summarise(m: dict[str, Any], driver, *, crashed: bool, wall_time_s: float) -> dict[str, Any]:
+    """The printed summary of an episode, from its :func:`~cilqr_agent.metrics.episode_metrics` ``m`` (the
+    planner's entries are None for a driver that does not plan)."""
+    planner = {key: m[key] for key in ("planning_ms_p50", "planning_ms_p95", "solve_ms_p50", "solve_ms_p95")}
+    planner.update(fallbacks=None, modes=None, errors=[])
     if driver.plans:
         diag = driver.policy.diagnostics
         planner.update(fallbacks=int(diag.fallbacks), modes=dict(diag.modes), errors=list(diag.errors))
     return {
         "crashed": crashed,
-        "steps": len(trace.action),
-        "duration_s": float(trace.t[-1]),
-        "distance_m": metrics.path_length(ego[:, :2]),
-        "mean_speed": metrics.mean_speed(ego[:, 2]),
-        "off_road_steps": int(np.sum(~np.array(trace.on_road))),
-        "lane_changes": metrics.lane_changes(trace.lane),
+        "steps": m["steps"],
+        "duration_s": m["duration_s"],
+        "distance_m": m["distance_m"],
+        "mean_speed": m["mean_speed_mps"],
+        "off_road_steps": m["off_road_steps"],
+        "lane_changes": m["lane_changes"],
         **planner,
         "wall_time_s": wall_time_s,
     }

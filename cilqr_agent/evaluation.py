@@ -203,7 +203,7 @@ def evaluate(env_id: str, seeds: str | Sequence[int] = "0-9", policies: Sequence
     from .environment import make_env  # checks the env id and config before any worker starts
 
     probe = make_env(env_id, env_config)
-    effective_env_config = _jsonable(dict(probe.unwrapped.config))
+    effective_env_config = jsonable(dict(probe.unwrapped.config))
     probe.close()
 
     tasks = [EpisodeTask(env_id, seed, name, cfg.to_dict(), env_config, tuple(map(float, constant_controls)),
@@ -395,8 +395,8 @@ def format_table(summary: dict[str, Any]) -> str:
             f"| {name} | {s['episodes']} | {c['count']} ({100 * c['rate']:.0f}%, {100 * c['ci95'][0]:.0f}-"
             f"{100 * c['ci95'][1]:.0f}%) | {f['count']} | {o['count']} | {_mean_std(s['mean_speed_mps'])} | "
             f"{_mean_std(s['distance_m'], 0)} | {_percent(s['share_comfort_all']['mean'])} | "
-            f"{_number(s['a_lat_max_abs_mps2']['median'])} | {_number(s['jerk_lon_max_abs_mps3']['median'])} | "
-            f"{_number(s['min_ttc_s']['median'])} | {planning} |")
+            f"{format_number(s['a_lat_max_abs_mps2']['median'])} | {format_number(s['jerk_lon_max_abs_mps3']['median'])} | "
+            f"{format_number(s['min_ttc_s']['median'])} | {planning} |")
     seeds = meta["seeds"]
     lines.append("")
     lines.append(f"{meta['env_id']}, seeds {_seed_text(seeds)} ({len(seeds)} per policy), cilqr-agent "
@@ -412,7 +412,8 @@ def _mean_std(spread: dict, digits: int = 2) -> str:
     return f"{spread['mean']:.{digits}f} ± {spread['std']:.{digits}f}"
 
 
-def _number(value, digits: int = 2) -> str:
+def format_number(value, digits: int = 2) -> str:
+    """``value`` with ``digits`` decimals, ``"-"`` when it is undefined (None)."""
     return "-" if value is None else f"{value:.{digits}f}"
 
 
@@ -444,7 +445,7 @@ def write_outputs(evaluation: Evaluation, out: Path, plot_seeds: Sequence[int]) 
     for stale in ("failures", "plots"):  # a folder reused for another run must not mix in the old files
         shutil.rmtree(out / stale, ignore_errors=True)
     write_csv(evaluation.rows, out / "episodes.csv")
-    (out / "summary.json").write_text(json.dumps(_jsonable(evaluation.summary), indent=1, allow_nan=False))
+    (out / "summary.json").write_text(json.dumps(jsonable(evaluation.summary), indent=1, allow_nan=False))
     (out / "table.md").write_text(evaluation.table() + "\n")
     for record in evaluation.records:
         if record.failures:
@@ -487,14 +488,14 @@ def config_digest(cfg: PlannerConfig) -> str:
     return hashlib.sha256(json.dumps(cfg.to_dict(), sort_keys=True).encode()).hexdigest()[:12]
 
 
-def _jsonable(value: Any) -> Any:
+def jsonable(value: Any) -> Any:
     """Plain JSON types (tuples to lists, numpy scalars to python, non-finite floats to None)."""
     if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
+        return {str(k): jsonable(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
+        return [jsonable(v) for v in value]
     if isinstance(value, np.ndarray):
-        return _jsonable(value.tolist())
+        return jsonable(value.tolist())
     if isinstance(value, (np.integer,)):
         return int(value)
     if isinstance(value, (float, np.floating)):

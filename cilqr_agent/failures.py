@@ -44,20 +44,22 @@ class FailureCapture:
 
     def after_step(self, step: int, t: float, policy, *, crashed: bool) -> None:
         """Record planning step ``step`` (ended at time ``t`` [s]) of ``policy``; ``crashed``: the flag after it."""
-        self._ring.append(policy.last_snapshot(step=step, time=t, **self.meta))
+        # What the step kept (immutable scene and plan); it becomes a snapshot dict only for an event.
         mode = policy.last_mode
+        self._ring.append((policy.last_scene, policy.last_plan, mode, {"step": step, "time": t}))
         if crashed and not self._crashed:
-            self._event(COLLISION, step, t, mode)
+            self._event(COLLISION, step, t, mode, policy)
         elif mode != PLANNED and self._previous_mode == PLANNED:
-            self._event(FALLBACK, step, t, mode)
+            self._event(FALLBACK, step, t, mode, policy)
         self._previous_mode, self._crashed = mode, crashed
 
-    def _event(self, kind: str, step: int, t: float, mode: str) -> None:
+    def _event(self, kind: str, step: int, t: float, mode: str, policy) -> None:
         self.event_count += 1
         if len(self.events) < self.max_events:
             first = step - len(self._ring) + 1
-            self.events.append({"kind": kind, "step": step, "time": t, "mode": mode,
-                                "snapshots": {first + i: snap for i, snap in enumerate(self._ring)}})
+            snapshots = {first + i: policy.snapshot_of(scene, plan, kept_mode, **when, **self.meta)
+                         for i, (scene, plan, kept_mode, when) in enumerate(self._ring)}
+            self.events.append({"kind": kind, "step": step, "time": t, "mode": mode, "snapshots": snapshots})
 
 
 def write_events(events: list[dict[str, Any]], folder: Path) -> list[Path]:

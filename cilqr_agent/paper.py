@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -29,6 +28,7 @@ import numpy as np
 from .config import PlannerConfig, as_config
 from .costs import V_DES, W_OFF, W_POINT
 from .episode import EpisodeResult, run_episode
+from .evaluation import format_number, jsonable
 from .geometry import footprint, footprint_distance
 from .scenarios import STOP_LINE_DEPTH, Preset, load_preset
 
@@ -263,7 +263,7 @@ def reproduce(out: str | Path, seed: int = 0, cases=CASES, progress: bool = True
                 "max_violation_points": comparison.points.max_violation}
             plots.plot_reference_comparison(comparison, curve_off, point_off, out / f"{name}-reference.png")
         report[name] = figures
-        (out / "paper.json").write_text(json.dumps(report, indent=1, default=_plain))  # kept case by case
+        (out / "paper.json").write_text(json.dumps(jsonable(report), indent=1, allow_nan=False))  # kept case by case
         if progress:
             print(format_case(name, figures), flush=True)
     return report
@@ -282,8 +282,8 @@ def format_case(name: str, f: dict[str, Any]) -> str:
             line += (f"; lane change began at {f['lane_change_start_s']:.1f} s with the vehicle beside "
                      f"{f['beside_bumper_gap_at_start_m']:.1f} m "
                      f"{'behind' if f['ego_ahead_of_beside_at_start'] else 'ahead'}")
-        line += (f"; final gap {_number(f['final_gap_m'], 1)} m at {f['final_speed_mps']:.1f} m/s "
-                 f"(headway {_number(f['final_time_headway_s'], 2)} s, t_safe {f['t_safe_s']:.2f} s)")
+        line += (f"; final gap {format_number(f['final_gap_m'], 1)} m at {f['final_speed_mps']:.1f} m/s "
+                 f"(headway {format_number(f['final_time_headway_s'], 2)} s, t_safe {f['t_safe_s']:.2f} s)")
     if "stop_line_gap_final_m" in f:
         line += f"; stopped {f['stop_line_gap_final_m']:.1f} m before the stop line (final speed {f['final_speed_mps']:.2f} m/s)"
     if "reference_comparison" in f:
@@ -291,17 +291,3 @@ def format_case(name: str, f: dict[str, Any]) -> str:
         line += (f"; Fig. 2 step: largest offset from the lane centre {r['max_offset_curve_m']:.2f} m with the "
                  f"distance to the curve vs {r['max_offset_points_m']:.2f} m with time-indexed points")
     return line
-
-
-def _number(value, digits: int) -> str:
-    return "-" if value is None else f"{value:.{digits}f}"
-
-
-def _plain(value):
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return str(value)

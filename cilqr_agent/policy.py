@@ -154,13 +154,17 @@ class CILQRPolicy:
         re-solves it exactly. ``meta`` carries what the step decided (mode, lane, first control, status)
         and any keywords given here (e.g. ``env_id``, ``seed``, ``step``).
         """
-        if self.last_scene is None or self.last_plan is None:
+        return self.snapshot_of(self.last_scene, self.last_plan, self.last_mode, **meta)
+
+    def snapshot_of(self, scene, plan: Plan | None, mode: str | None, **meta) -> dict | None:
+        """The snapshot of a planning step of this policy from what it kept of it (``last_scene``,
+        ``last_plan``, ``last_mode`` at that step); see :meth:`last_snapshot`."""
+        if scene is None or plan is None:
             return None
-        plan = self.last_plan
-        snap = self.last_scene.to_snapshot()
+        snap = scene.to_snapshot()
         snap["config"] = self.config.to_dict()
         snap["meta"] = {
-            "mode": self.last_mode, "lane": plan.lane, "status": plan.status.value,
+            "mode": mode, "lane": plan.lane, "status": plan.status.value,
             "first_control": [float(plan.acceleration[0]), float(plan.steering[0])],
             "candidates": [{"lane": c.lane, "score": float(c.score), "cost": float(c.result.cost),
                             "status": c.result.status.value, "max_violation": float(c.result.max_violation),

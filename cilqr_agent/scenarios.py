@@ -96,6 +96,15 @@ class ScenarioEnv(AbstractEnv):
         self.road = Road(network=network, np_random=self.np_random, record_history=self.config["show_trajectories"],
                          neighbour_vehicles_connected_lanes=self.config["neighbour_vehicles_connected_lanes"])
 
+    def _straight_road_and_ego(self, start: float = 50.0) -> float:
+        """A straight road of ``lanes_count`` lanes and ``road_length``, the ego ``start`` [m] along its
+        ``ego_lane`` at ``ego_speed``; returns ``start``, where the other vehicles' positions count from."""
+        c = self.config
+        self._new_road(RoadNetwork.straight_road_network(c["lanes_count"], start=0.0, length=c["road_length"],
+                                                         speed_limit=c["speed_limit"]))
+        self._add_ego(("0", "1", c["ego_lane"]), start, c["ego_speed"])
+        return start
+
     def _add_ego(self, lane_index, s: float, speed: float) -> Vehicle:
         lane = self.road.network.get_lane(lane_index)
         ego = self.action_type.vehicle_class(self.road, lane.position(s, 0.0), lane.heading_at(s), speed)
@@ -122,10 +131,6 @@ class ScenarioEnv(AbstractEnv):
         return vehicle
 
 
-def _straight_network(lanes: int, length: float, speed_limit: float) -> RoadNetwork:
-    return RoadNetwork.straight_road_network(lanes, start=0.0, length=length, speed_limit=speed_limit)
-
-
 class StaticObstacleEnv(ScenarioEnv):
     """A stopped vehicle in the ego's lane, traffic in the next lane (``traffic_lane``)."""
 
@@ -148,9 +153,7 @@ class StaticObstacleEnv(ScenarioEnv):
 
     def _reset(self) -> None:
         c = self.config
-        self._new_road(_straight_network(c["lanes_count"], c["road_length"], c["speed_limit"]))
-        s0 = 50.0
-        self._add_ego(("0", "1", c["ego_lane"]), s0, c["ego_speed"])
+        s0 = self._straight_road_and_ego()
         for offset in c["traffic_positions"]:
             self._add_idm(("0", "1", c["traffic_lane"]), s0 + offset, c["traffic_speed"])
         obstacle_lane = ("0", "1", c["ego_lane"])
@@ -185,9 +188,7 @@ class LaneChangeEnv(ScenarioEnv):
 
     def _reset(self) -> None:
         c = self.config
-        self._new_road(_straight_network(c["lanes_count"], c["road_length"], c["speed_limit"]))
-        s0 = 50.0
-        self._add_ego(("0", "1", c["ego_lane"]), s0, c["ego_speed"])
+        s0 = self._straight_road_and_ego()
         target = ("0", "1", c["target_lane"])
         self.beside = self._add_idm(target, s0 + c["beside_offset"], c["beside_speed"])
         self.front = self._add_idm(target, s0 + c["front_distance"], c["front_speed"])

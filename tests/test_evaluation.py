@@ -201,14 +201,19 @@ def test_summarise_policy_rates_and_spread():
 
 
 class _FakePolicy:
-    """Just what FailureCapture reads: the last mode and a snapshot."""
+    """Just what FailureCapture reads: what the last step kept, and snapshots made from that."""
 
     def __init__(self):
         self.last_mode = PLANNED
         self.step = -1
+        self.last_plan = "a plan"
 
-    def last_snapshot(self, **meta):
-        return {"step_seen": self.step, "meta": meta}
+    @property
+    def last_scene(self):
+        return self.step  # stands for the scene of that step
+
+    def snapshot_of(self, scene, plan, mode, **meta):
+        return {"step_seen": scene, "meta": meta}
 
 
 def test_failure_capture_keeps_the_steps_before_each_event():
