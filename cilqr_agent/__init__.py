@@ -1,37 +1,35 @@
 """cilqr-agent: a receding-horizon Constrained Iterative LQR planner that drives highway-env's ego car.
 
-The planner's core (dynamics, reference curves, costs, constraints, the solver and headless
-planning on snapshots) knows nothing of the simulator.
+The package is layered; each folder imports only the ones before it:
+
+* :mod:`cilqr_agent.core`: vehicle models, costs, constraints, reference curves, the problem, the solver;
+* :mod:`cilqr_agent.planning`: scenes and their snapshot format, prediction, the planner, the behaviour;
+* :mod:`cilqr_agent.agent`: the simulator adapter (``make_env``, observation -> scene, ``CILQRPolicy``);
+* :mod:`cilqr_agent.evaluation`: episodes, metrics, evaluation over seeds, plots;
+* :mod:`cilqr_agent.scenarios` and :mod:`cilqr_agent.tools`: the paper's cases, the benchmark.
+
+Importing the package does not import highway-env; the first ``make_env`` does.
 """
 
-from importlib.metadata import PackageNotFoundError, version as _version
-
-from .config import (BarrierConfig, BoundsConfig, CostWeights, PlannerConfig, SafetyConfig,
+from ._version import __version__
+from .config import (BarrierConfig, BehaviourConfig, BoundsConfig, CostWeights, PlannerConfig, SafetyConfig,
                      SolverOptions)
-from .dynamics import VehicleModel
-from .environment import make_env
-from .episode import EpisodeResult, run_episode
-from .evaluation import Evaluation, evaluate
-from .errors import (CilqrError, ConfigError, EnvError, ObservationError, ProblemError,
-                     SnapshotError)
-from .planner import Plan, Planner, plan_snapshot
-from .policy import CILQRPolicy
-from .problem import Obstacles, Problem
+from .errors import CilqrError, ConfigError, EnvError, ObservationError, ProblemError, SnapshotError
+from .core.problem import Obstacles, Problem
+from .core.reference import ReferenceCurve
+from .core.solver import CILQRSolver, SolveResult, Status
+from .planning.planner import Plan, Planner, plan_snapshot
+from .planning.snapshot import EgoState, Lane, ObstacleState, Scene, parse_snapshot
+from .agent.environment import make_env
+from .agent.policy import CILQRPolicy
+from .evaluation.episode import EpisodeResult, run_episode
+from .evaluation.runner import Evaluation, evaluate
 from . import scenarios  # noqa: F401  (registers the paper's scenario env ids with gymnasium)
-from .reference import ReferenceCurve
-from .snapshot import Scene, parse_snapshot
-from .solver import CILQRSolver, IterationRecord, SolveResult, Status, solve
-
-try:
-    __version__ = _version("cilqr-agent")
-except PackageNotFoundError:  # running from a source tree that is not installed
-    __version__ = "0.0.0+unknown"
 
 __all__ = [
-    "CILQRPolicy", "EpisodeResult", "Evaluation", "evaluate", "make_env", "run_episode",
-    "BarrierConfig", "BoundsConfig", "CILQRSolver", "CilqrError", "ConfigError", "CostWeights",
-    "EnvError", "IterationRecord", "ObservationError", "Obstacles", "Plan", "Planner", "PlannerConfig",
-    "Problem", "Scene", "parse_snapshot", "plan_snapshot",
-    "ProblemError", "ReferenceCurve", "SafetyConfig", "SnapshotError", "SolveResult", "SolverOptions",
-    "Status", "VehicleModel", "__version__", "solve",
+    "BarrierConfig", "BehaviourConfig", "BoundsConfig", "CILQRPolicy", "CILQRSolver", "CilqrError", "ConfigError",
+    "CostWeights", "EgoState", "EnvError", "EpisodeResult", "Evaluation", "Lane", "ObservationError",
+    "ObstacleState", "Obstacles", "Plan", "Planner", "PlannerConfig", "Problem", "ProblemError", "ReferenceCurve",
+    "SafetyConfig", "Scene", "SnapshotError", "SolveResult", "SolverOptions", "Status", "__version__", "evaluate",
+    "make_env", "parse_snapshot", "plan_snapshot", "run_episode",
 ]

@@ -20,7 +20,7 @@ from pathlib import Path
 
 
 def _run(args) -> int:
-    from .episode import format_summary, run_episode
+    from .evaluation.episode import format_summary, run_episode
 
     env, env_config, config = _env_and_config(args)
     result = run_episode(env, args.seed, config=config, env_config=env_config, video=args.video,
@@ -36,7 +36,7 @@ def _run(args) -> int:
 
 
 def _plan(args) -> int:
-    from .planner import plan_snapshot
+    from .planning.planner import plan_snapshot
 
     with open(args.snapshot) as fh:
         snapshot = json.load(fh)
@@ -52,8 +52,8 @@ def _plan(args) -> int:
 
 
 def _evaluate(args) -> int:
-    from .drivers import POLICIES
-    from .evaluation import evaluate
+    from .evaluation.drivers import POLICIES
+    from .evaluation.runner import evaluate
 
     env, env_config, config = _env_and_config(args)
     out = args.out or f"results/eval-{args.preset and Path(args.preset).stem or env}"
@@ -79,7 +79,7 @@ def _env_and_config(args):
     if not args.preset:
         return args.env, env_config, args.config
     from .config import PlannerConfig, as_config
-    from .scenarios import load_preset
+    from .scenarios.presets import load_preset
 
     preset = load_preset(args.preset)
     merged = {**preset.env_config, **(env_config or {})}
@@ -95,9 +95,9 @@ def _deep_update(base: dict, changes: dict) -> dict:
 
 
 def _paper(args) -> int:
-    from .paper import reproduce
+    from .scenarios.paper import reproduce
 
-    from .paper import CASES
+    from .scenarios.paper import CASES
 
     reproduce(args.out, seed=args.seed, cases=args.case or CASES)
     print(f"figures and paper.json: {args.out}")
@@ -105,8 +105,8 @@ def _paper(args) -> int:
 
 
 def _replay(args) -> int:
-    from .plots import plot_replay
-    from .replay import format_replay, replay
+    from .evaluation.plots import plot_replay
+    from .evaluation.replay import format_replay, replay
 
     result = replay(args.snapshot, args.config)
     print(format_replay(result))
@@ -117,7 +117,7 @@ def _replay(args) -> int:
 
 
 def _seed_list(text: str) -> list[int]:
-    from .evaluation import parse_seeds
+    from .evaluation.runner import parse_seeds
 
     return parse_seeds(text)
 
@@ -151,7 +151,7 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=_run)
 
     p = sub.add_parser("plan", help="one headless planning step on a snapshot JSON file")
-    p.add_argument("snapshot", help="snapshot JSON (format: cilqr_agent.snapshot)")
+    p.add_argument("snapshot", help="snapshot JSON (format: cilqr_agent.planning.snapshot)")
     p.add_argument("--config", default=None, help="planner config TOML")
     p.set_defaults(func=_plan)
 
@@ -179,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_evaluate)
 
-    from .paper import CASES
+    from .scenarios.paper import CASES
 
     p = sub.add_parser("paper", help="the paper's cases as scenario episodes: figures and measured figures")
     p.add_argument("--out", default="results/paper", help="folder for the PNGs and paper.json (default: results/paper)")
@@ -193,7 +193,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--plot", default=None, help="PNG path (default: the snapshot's path with .png)")
     p.set_defaults(func=_replay)
 
-    from . import bench, soak
+    from .tools import bench
+
+    from .evaluation import soak
 
     p = sub.add_parser("soak", help="many episodes across env ids and seeds: exceptions, NaN actions, fallbacks")
     soak.add_arguments(p)

@@ -23,7 +23,7 @@ from .errors import ConfigError
 
 @dataclass(frozen=True)
 class CostWeights:
-    """Weights of the objective (see :mod:`cilqr_agent.costs`)."""
+    """Weights of the objective (see :mod:`cilqr_agent.core.costs`)."""
 
     acceleration: float = 1.0          # on a^2                      [1 / (m/s^2)^2]
     steering: float = 200.0            # on delta^2 or omega^2       [1 / rad^2]
@@ -38,7 +38,7 @@ class CostWeights:
 
 @dataclass(frozen=True)
 class SafetyConfig:
-    """Obstacle ellipses and road margins (see :mod:`cilqr_agent.geometry`)."""
+    """Obstacle ellipses and road margins (see :mod:`cilqr_agent.core.geometry`)."""
 
     t_safe: float = 0.5          # ellipse length grows by v * t_safe                 [s]
     s_safe: float = 0.3          # margin added to both half axes                     [m]

@@ -8,7 +8,7 @@ curve with a stop line); the figures and the measured figures (paper.json) land 
 
 import argparse
 
-from cilqr_agent.paper import CASES, reproduce
+from cilqr_agent.scenarios.paper import CASES, reproduce
 
 
 def main() -> None:

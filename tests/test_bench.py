@@ -4,7 +4,7 @@ import importlib.util
 import json
 import math
 
-from cilqr_agent.bench import run_bench
+from cilqr_agent.tools.bench import run_bench
 
 
 def _positive_finite(value) -> bool:

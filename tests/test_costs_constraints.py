@@ -10,11 +10,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from cilqr_agent import geometry
-from cilqr_agent.constraints import Z_MAX, Z_NEGLIGIBLE, barrier, control_bound, ellipse_constraint, road_constraints
-from cilqr_agent.costs import (N_WEIGHTS, V_DES, W_ACC, W_DACC, W_DSTEER, W_OFF, W_STEER, W_TERMINAL,
+from cilqr_agent.core import geometry
+from cilqr_agent.core.constraints import Z_MAX, Z_NEGLIGIBLE, barrier, control_bound, ellipse_constraint, road_constraints
+from cilqr_agent.core.costs import (N_WEIGHTS, V_DES, W_ACC, W_DACC, W_DSTEER, W_OFF, W_STEER, W_TERMINAL,
                                W_VEL, control_cost, tracking_cost)
-from cilqr_agent.reference import ReferenceCurve, project
+from cilqr_agent.core.reference import ReferenceCurve, project
 
 
 def _curves():

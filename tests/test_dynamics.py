@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cilqr_agent.dynamics import VehicleModel, steering_from_yaw_rate
+from cilqr_agent.core.dynamics import VehicleModel, steering_from_yaw_rate
 from cilqr_agent.errors import ConfigError
 
 

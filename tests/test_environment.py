@@ -10,7 +10,7 @@ import pytest
 
 import cilqr_agent
 from cilqr_agent import EnvError, make_env
-from cilqr_agent.environment import REQUIRED_FEATURES
+from cilqr_agent.agent.environment import REQUIRED_FEATURES
 
 FAST = "highway-fast-v0"
 LIGHT = {"vehicles_count": 5, "duration": 3}

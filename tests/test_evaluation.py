@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 
 import cilqr_agent as ca
-from cilqr_agent.behaviour import FALLBACK_BRAKE, FALLBACK_SHIFTED, PLANNED
+from cilqr_agent.planning.behaviour import FALLBACK_BRAKE, FALLBACK_SHIFTED, PLANNED
 from cilqr_agent.cli import main as cli_main
-from cilqr_agent.drivers import ConstantDriver, IDMDriver, make_driver
+from cilqr_agent.evaluation.drivers import ConstantDriver, IDMDriver, make_driver
 from cilqr_agent.errors import ConfigError, SnapshotError
-from cilqr_agent.evaluation import (ID_COLUMNS, TIMING_COLUMNS, EpisodeRecord, parse_seeds, summarise_policy)
-from cilqr_agent.failures import COLLISION, FALLBACK, FailureCapture, write_events
-from cilqr_agent.replay import replay
+from cilqr_agent.evaluation.runner import (ID_COLUMNS, TIMING_COLUMNS, EpisodeRecord, parse_seeds, summarise_policy)
+from cilqr_agent.evaluation.failures import COLLISION, FALLBACK, FailureCapture, write_events
+from cilqr_agent.evaluation.replay import replay
 
 FAST = "highway-fast-v0"
 LIGHT = {"vehicles_count": 5, "duration": 2}  # [s]: 10 steps at 5 Hz
@@ -121,7 +121,7 @@ def test_two_workers_give_the_same_results_as_one(evaluated):
 
 
 def _cell(value):
-    from cilqr_agent.evaluation import _cell as cell
+    from cilqr_agent.evaluation.runner import _cell as cell
 
     return cell(value)
 
@@ -305,8 +305,8 @@ def test_snapshot_warm_starts_are_validated():
 
 
 def test_planner_metrics_are_none_for_a_driver_that_does_not_plan():
-    from cilqr_agent.episode import Trace
-    from cilqr_agent.metrics import episode_metrics
+    from cilqr_agent.evaluation.episode import Trace
+    from cilqr_agent.evaluation.metrics import episode_metrics
 
     trace = Trace(t=[0.0, 0.2], ego=[np.array([0.0, 0.0, 20.0, 0.0]), np.array([4.0, 0.0, 20.0, 0.0])],
                   others=[np.zeros((0, 3))] * 2, on_road=[True, True], lane=[("a", "b", 0)] * 2)

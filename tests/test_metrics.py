@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from cilqr_agent.episode import Trace
-from cilqr_agent.metrics import (
+from cilqr_agent.evaluation.episode import Trace
+from cilqr_agent.evaluation.metrics import (
     episode_metrics,
     lane_changes,
     lateral_acceleration,

@@ -8,8 +8,8 @@ import pytest
 
 from cilqr_agent import ObservationError, make_env
 from cilqr_agent.config import PlannerConfig
-from cilqr_agent.observation import scene_from_observation
-from cilqr_agent.road import follow_lane, lane_geometry
+from cilqr_agent.agent.observation import scene_from_observation
+from cilqr_agent.agent.road import follow_lane, lane_geometry
 
 EGO_HEADING = 0.03
 EGO_SPEED = 25.0

@@ -12,7 +12,7 @@ import pytest
 
 from cilqr_agent import CILQRPolicy, EnvError, Plan, make_env, run_episode
 from cilqr_agent.errors import ObservationError
-from cilqr_agent.policy import ERROR_BRAKE, ActionMap
+from cilqr_agent.agent.policy import ERROR_BRAKE, ActionMap
 
 FAST = "highway-fast-v0"
 LIGHT = {"vehicles_count": 5, "duration": 3}

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from cilqr_agent.errors import ProblemError
-from cilqr_agent.reference import ReferenceCurve, project
+from cilqr_agent.core.reference import ReferenceCurve, project
 
 R_ARC = 50.0
 CENTRE = np.array([0.0, R_ARC])

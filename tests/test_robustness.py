@@ -13,8 +13,8 @@ from hypothesis.extra import numpy as hnp
 
 import cilqr_agent as ca
 from cilqr_agent import CILQRPolicy, SnapshotError, make_env, plan_snapshot
-from cilqr_agent.behaviour import FALLBACK_BRAKE, PLANNED
-from cilqr_agent.geometry import footprint
+from cilqr_agent.planning.behaviour import FALLBACK_BRAKE, PLANNED
+from cilqr_agent.core.geometry import footprint
 
 LIGHT = {"vehicles_count": 5, "duration": 3}
 LANES = [{"id": i, "center": [[-100.0, 4.0 * i], [600.0, 4.0 * i]], "width": 4.0} for i in range(3)]

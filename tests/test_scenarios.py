@@ -12,9 +12,10 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import cilqr_agent as ca
-from cilqr_agent import paper
+from cilqr_agent.scenarios import paper
 from cilqr_agent.errors import ConfigError
-from cilqr_agent.scenarios import SCENARIOS, load_preset
+from cilqr_agent.scenarios import SCENARIOS
+from cilqr_agent.scenarios.presets import load_preset
 
 
 @pytest.mark.parametrize("env_id", sorted(SCENARIOS))

@@ -10,22 +10,22 @@ import warnings
 import numpy as np
 import pytest
 
-from cilqr_agent import geometry
+from cilqr_agent.core import geometry
 from cilqr_agent.config import PlannerConfig, SolverOptions
-from cilqr_agent.constraints import barrier, control_bound, ellipse_constraint, road_constraints
-from cilqr_agent.costs import (N_WEIGHTS, V_DES, W_ACC, W_DACC, W_DSTEER, W_OFF, W_POINT, W_STEER, W_TERMINAL,
+from cilqr_agent.core.constraints import barrier, control_bound, ellipse_constraint, road_constraints
+from cilqr_agent.core.costs import (N_WEIGHTS, V_DES, W_ACC, W_DACC, W_DSTEER, W_OFF, W_POINT, W_STEER, W_TERMINAL,
                                W_VEL, control_cost, tracking_cost)
-from cilqr_agent.dynamics import VehicleModel
+from cilqr_agent.core.dynamics import VehicleModel
 from cilqr_agent.errors import ProblemError
-from cilqr_agent.problem import Obstacles, Problem
-from cilqr_agent.reference import ReferenceCurve, project
-from cilqr_agent.solver import CILQRSolver, Status, solve
+from cilqr_agent.core.problem import Obstacles, Problem
+from cilqr_agent.core.reference import ReferenceCurve, project
+from cilqr_agent.core.solver import CILQRSolver, Status, solve
 
 # --- linear-quadratic problem: CILQR = LQR -------------------------------------------------------
 
 
 def lq_reference_solution(A, B, N, x0, w, u_prev, points=None):
-    """Dense least squares over ``U`` with ``X = Phi x0 + G U``: the objective of cilqr_agent.costs
+    """Dense least squares over ``U`` with ``X = Phi x0 + G U``: the objective of cilqr_agent.core.costs
     on a straight reference along +x (``d = py``, ``theta_r = 0``) with ``theta`` kept at 0, so that
     ``v cos(theta - theta_r) - v_des = v - v_des`` and every residual is linear in ``U``; with
     ``points`` ``(N+1, 2)`` also the time-indexed point term ``w_point |p_k - r_k|^2``."""

@@ -1,0 +1,227 @@
+"""Making highway-env environments that the agent can drive: :func:`make_env`.
+
+The agent needs (``../shared/HIGHWAY_ENV.md`` lists why):
+
+* a ``Kinematics`` observation with absolute, un-normalised SI features (heading as ``cos_h`` /
+  ``sin_h``, since static obstacles report a NaN heading), ``see_behind`` and enough vehicles;
+* ``ContinuousAction`` with both acceleration and steering, and a ``speed_range`` that forbids
+  reversing;
+* a policy frequency that divides the simulation frequency (each ``env.step`` then runs an integer
+  number of sub-steps with the action held; otherwise highway-env silently runs ``frames = 0``).
+
+Several envs compute rewards that assume the discrete meta-actions and the ``MDPVehicle`` ego
+(merge-v0 and roundabout-v0 test ``action in [0, 2]``; two-way-v0 and u-turn-v0 read
+``vehicle.target_speeds``). :func:`make_env` makes the env from a subclass of its class so that the reward code sees the
+discrete action equivalent to what the ego did (``1`` = IDLE, ``0`` / ``2`` when its lane changed to
+the left / right) and the ego carries the attributes the code reads. Traffic and termination are not
+touched.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from ..errors import EnvError
+
+REQUIRED_FEATURES = ("presence", "x", "y", "vx", "vy", "cos_h", "sin_h")
+
+AGENT_OBSERVATION = {
+    "type": "Kinematics",
+    "features": list(REQUIRED_FEATURES),
+    "vehicles_count": 20,
+    "absolute": True,
+    "normalize": False,
+    "clip": False,
+    "see_behind": True,
+    "order": "sorted",
+}
+AGENT_ACTION = {
+    "type": "ContinuousAction",
+    "acceleration_range": [-5.0, 5.0],       # [m/s^2] highway-env's default
+    "steering_range": [-math.pi / 4, math.pi / 4],  # [rad] highway-env's default
+    "speed_range": [0.0, 40.0],              # [m/s] no reversing
+    "longitudinal": True,
+    "lateral": True,
+    "clip": True,
+    "dynamical": False,
+}
+AGENT_POLICY_FREQUENCY = 5  # [Hz] the env keeps its own simulation frequency (15 Hz, or 5 Hz in *-fast)
+
+
+def agent_env_config(user: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Our settings with the user's on top: the ``observation`` and ``action`` tables are merged key by key."""
+    config: dict[str, Any] = {"observation": dict(AGENT_OBSERVATION), "action": dict(AGENT_ACTION),
+                              "policy_frequency": AGENT_POLICY_FREQUENCY}
+    for key, value in (user or {}).items():
+        if key in ("observation", "action"):
+            if not isinstance(value, dict):
+                example = "{'vehicles_count': 15}" if key == "observation" else "{'speed_range': [0, 30]}"
+                raise EnvError(f"env config {key}={value!r} must be a dict of {config[key]['type']} settings, "
+                               f"e.g. {example}")
+            if value.get("type", config[key]["type"]) != config[key]["type"]:
+                raise EnvError(f"env config {key}.type={value['type']!r} cannot be driven by the agent; "
+                               f"allowed: {config[key]['type']!r}")
+            config[key].update(copy.deepcopy(value))
+        else:
+            config[key] = copy.deepcopy(value)
+    return config
+
+
+def validate_env_config(config: dict[str, Any], defaults: dict[str, Any], env_id: str) -> None:
+    """Raise :class:`EnvError` for unknown keys, a bad frequency pair, or settings the agent cannot read.
+
+    ``config`` is the merged config that goes on top of the env's ``defaults``.
+    """
+    unknown = sorted(set(config) - set(defaults))
+    if unknown:
+        raise EnvError(f"unknown env config key(s) {unknown} for {env_id!r}; known keys: {sorted(defaults)}")
+    sim = config.get("simulation_frequency", defaults.get("simulation_frequency"))
+    pol = config.get("policy_frequency", defaults.get("policy_frequency"))
+    for name, value in (("simulation_frequency", sim), ("policy_frequency", pol)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+            raise EnvError(f"env config {name}={value!r} must be a positive number [Hz]")
+    substeps_per_step(sim, pol)
+    _check_table_keys(config)
+    obs = config["observation"]
+    missing = [f for f in REQUIRED_FEATURES if f not in obs.get("features", [])]
+    if missing:
+        raise EnvError(f"env config observation.features lacks {missing}; the agent needs {list(REQUIRED_FEATURES)}")
+    for key, needed in (("absolute", True), ("normalize", False)):
+        if obs.get(key) != needed:
+            raise EnvError(f"env config observation.{key}={obs.get(key)!r}; the agent needs {needed!r} (SI units, "
+                           "world frame)")
+    if not (isinstance(obs.get("vehicles_count"), int) and obs["vehicles_count"] >= 1):
+        raise EnvError(f"env config observation.vehicles_count={obs.get('vehicles_count')!r} must be an integer >= 1")
+    act = config["action"]
+    if not (act.get("longitudinal", True) and act.get("lateral", True)):
+        raise EnvError("env config action needs longitudinal=True and lateral=True: the agent sends "
+                       "[acceleration, steering]")
+    if act.get("dynamical", False):
+        raise EnvError("env config action.dynamical=True is not supported: the planner's model is the "
+                       "kinematic ego of highway-env (dynamical=False)")
+    speed_range = act.get("speed_range")
+    if speed_range is not None and not (len(speed_range) == 2 and speed_range[0] < speed_range[1]):
+        raise EnvError(f"env config action.speed_range={speed_range!r} must be [low, high] with low < high [m/s]")
+
+
+def _check_table_keys(config: dict[str, Any]) -> None:
+    """Misspelt keys inside the observation / action tables: highway-env would drop them silently."""
+    import inspect
+
+    from highway_env.envs.common.action import ContinuousAction
+    from highway_env.envs.common.observation import KinematicObservation
+
+    for key, cls in (("observation", KinematicObservation), ("action", ContinuousAction)):
+        params = set(inspect.signature(cls.__init__).parameters) - {"self", "env", "kwargs"}
+        unknown = sorted(set(config[key]) - params - {"type"})
+        if unknown:
+            raise EnvError(f"unknown key(s) {unknown} in env config {key!r} ({cls.__name__}); allowed: "
+                           f"{sorted(params | {'type'})}")
+
+
+def make_env(env_id: str, config: dict[str, Any] | None = None, render_mode: str | None = None,
+             **make_kwargs: Any) -> gym.Env:
+    """``gymnasium.make(env_id)`` with the settings the agent needs, the user's ``config`` on top.
+
+    Works for any highway-env id with lanes, including merge, roundabout, two-way and u-turn
+    (whose reward code is patched for continuous actions), and for env ids others register with
+    gymnasium, as long as the env takes highway-env's ``config`` dict.
+
+    Example:
+        >>> env = make_env("highway-fast-v0", {"vehicles_count": 5})
+        >>> obs, info = env.reset(seed=0)
+    """
+    import highway_env  # noqa: F401  (registers the highway-env ids)
+
+    if not isinstance(env_id, str):
+        raise EnvError(f"env_id must be a string such as 'highway-v0'; got {env_id!r}")
+    try:
+        spec = gym.spec(env_id)
+    except gym.error.Error as exc:
+        raise EnvError(f"env id {env_id!r} is not registered with gymnasium ({exc}); highway-env ids include "
+                       "'highway-v0', 'highway-fast-v0', 'merge-v0', 'racetrack-v0'") from None
+    if config is not None and not isinstance(config, dict):
+        raise EnvError(f"env config must be a dict; got {type(config).__name__}")
+    env_class = _entry_point_class(spec)
+    if not hasattr(env_class, "default_config"):
+        raise EnvError(f"env {env_id!r} ({env_class.__name__}) is not a highway-env environment "
+                       "(no default_config); the agent reads highway-env's road network")
+    merged = agent_env_config(config)
+    validate_env_config(merged, env_class.default_config(), env_id)
+    patched_spec = dataclasses.replace(spec, entry_point=continuous_reward_class(env_class))
+    return gym.make(patched_spec, config=merged, render_mode=render_mode, **make_kwargs)
+
+
+_PATCHED_CLASSES: dict[type, type] = {}
+
+
+def continuous_reward_class(env_class: type) -> type:
+    """A subclass of ``env_class`` whose reward code runs under ``ContinuousAction`` (cached).
+
+    The patch has to live on the class: highway-env's ``__init__`` already calls ``reset()``, which
+    computes the rewards once.
+    """
+    if env_class in _PATCHED_CLASSES or not hasattr(env_class, "_rewards"):
+        return _PATCHED_CLASSES.get(env_class, env_class)
+
+    class ContinuousRewards(env_class):
+        def _rewards(self, action):
+            return super()._rewards(self._discrete_equivalent())
+
+        def _discrete_equivalent(self) -> int:
+            from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
+
+            ego = self.vehicle
+            speeds = np.asarray(self.config.get("action", {}).get("target_speeds", MDPVehicle.DEFAULT_TARGET_SPEEDS),
+                                dtype=float)
+            if speeds.size < 2:
+                speeds = np.asarray(MDPVehicle.DEFAULT_TARGET_SPEEDS, dtype=float)
+            # The attributes the MDPVehicle-based reward code reads, derived from what the ego does.
+            ego.target_speeds = speeds
+            ego.speed_index = int(np.argmin(np.abs(speeds - ego.speed)))
+            if not isinstance(ego, ControlledVehicle):
+                # (an IDM ego steers towards its own target lane: overwriting it would undo MOBIL's changes)
+                ego.target_lane_index = ego.lane_index
+            lane, previous = ego.lane_index, getattr(self, "_cilqr_previous_lane", None)
+            self._cilqr_previous_lane = lane
+            if previous is not None and lane is not None and previous[:2] == lane[:2] and previous[2] != lane[2]:
+                return 0 if lane[2] < previous[2] else 2  # LANE_LEFT / LANE_RIGHT
+            return 1  # IDLE
+
+    ContinuousRewards.__name__ = ContinuousRewards.__qualname__ = env_class.__name__
+    ContinuousRewards.__module__ = env_class.__module__
+    _PATCHED_CLASSES[env_class] = ContinuousRewards
+    return ContinuousRewards
+
+
+def substeps_per_step(sim: float, pol: float) -> int:
+    """Simulator sub-steps per ``env.step``; :class:`EnvError` unless ``sim`` is an integer multiple of ``pol``."""
+    ratio = sim / pol
+    if ratio < 1 or abs(ratio - round(ratio)) > 1e-9:
+        raise EnvError(f"simulation_frequency={sim} must be an integer multiple of policy_frequency={pol} "
+                       f"(ratio {ratio:.3g}); highway-env would run int(sim // policy) sub-steps with the "
+                       "action held. Choose e.g. simulation 15 Hz with policy 5 or 15 Hz")
+    return int(round(ratio))
+
+
+def env_timing(env) -> tuple[float, int]:
+    """``(dt, substeps)``: the policy period [s] and the simulator sub-steps per ``env.step``."""
+    config = env.unwrapped.config
+    sim, pol = config["simulation_frequency"], config["policy_frequency"]
+    return 1.0 / pol, substeps_per_step(sim, pol)
+
+
+def _entry_point_class(spec):
+    entry = spec.entry_point
+    if callable(entry):
+        return entry
+    module, _, name = entry.partition(":")
+    import importlib
+
+    return getattr(importlib.import_module(module), name)

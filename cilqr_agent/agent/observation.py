@@ -1,0 +1,145 @@
+"""From a highway-env observation (and the env's road network) to a planning :class:`Scene`.
+
+Rows of the ``Kinematics`` observation (absolute, SI units) hold the ego (row 0) and the other
+vehicles; columns follow ``env.unwrapped.observation_type.features``. Rows with ``presence = 0`` are
+padding. Static obstacles have no heading (NaN) but finite ``cos_h`` / ``sin_h``. A row with a
+non-finite position or speed, or an absurd value, is left out and counted (``SceneInfo.dropped``).
+
+Lanes come from the road network, not from the observation: the ego's road's lanes (in their id
+order across the road), each as a centre polyline over the horizon's reach that follows lane
+successions (racetrack segments, the merge ramp). Vehicle sizes are highway-env's defaults
+(the observation has none).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..config import PlannerConfig
+from ..errors import ObservationError
+from ..planning.planner import REFERENCE_BEHIND, reference_reach
+from .road import follow_lane, lane_geometry
+from ..planning.snapshot import MAX_COORDINATE, MAX_SPEED, EgoState, Lane, ObstacleState, Scene
+
+
+
+@dataclass
+class SceneInfo:
+    """What building the scene saw besides the scene itself."""
+
+    lane_indices: dict[int, tuple] = field(default_factory=dict)  # scene lane id -> highway-env lane index
+    ego_lane_index: tuple | None = None
+    dropped: int = 0            # rows left out for non-finite or absurd values
+    out_of_range: int = 0       # rows beyond the perception range
+
+
+def read_rows(obs, features) -> np.ndarray:
+    """The observation as a float array ``(V, F)``, checked against the feature list."""
+    try:
+        arr = np.asarray(obs, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ObservationError(f"observation of type {type(obs).__name__} is not a numeric array; expected "
+                               f"(vehicles, {len(features)}) floats for features {list(features)}") from None
+    if arr.ndim != 2 or arr.shape[1] != len(features) or arr.shape[0] < 1:
+        raise ObservationError(f"observation has shape {arr.shape}; expected (vehicles, {len(features)}) for "
+                               f"features {list(features)} (is the env made with cilqr_agent.make_env?)")
+    return arr
+
+
+def desired_speed(behaviour, speed_limit: float | None) -> float:
+    """The speed the agent aims for [m/s]: ``behaviour.desired_speed`` when set, else
+    ``speed_limit_factor`` times the ego lane's ``speed_limit`` (``default_speed_limit`` if it has none)."""
+    if behaviour.desired_speed is not None:
+        return float(behaviour.desired_speed)
+    return float(behaviour.speed_limit_factor * (speed_limit if speed_limit else behaviour.default_speed_limit))
+
+
+def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None) -> tuple[Scene, SceneInfo]:
+    """Build the planning scene of one step.
+
+    Args:
+        obs: the ``Kinematics`` observation ``(V, F)``.
+        env: the (unwrapped) highway-env environment, for its road network and features.
+        config: planner config (horizon, dt, behaviour).
+        previous_action: the ``[a, u2]`` control applied at the previous step, or None.
+
+    Raises:
+        ObservationError: the ego row is missing, not present, or not finite.
+    """
+    features = list(env.observation_type.features)
+    rows = read_rows(obs, features)
+    col = {name: features.index(name) for name in ("presence", "x", "y", "vx", "vy", "cos_h", "sin_h")}
+    info = SceneInfo()
+    ego_row = rows[0]
+    ego_values = ego_row[[col["x"], col["y"], col["vx"], col["vy"], col["cos_h"], col["sin_h"]]]
+    if ego_row[col["presence"]] < 0.5 or not np.all(np.isfinite(ego_values)) or not _sane(ego_row, col):
+        raise ObservationError(f"the ego row {ego_row.tolist()} is absent, not finite or absurd")
+    heading = float(np.arctan2(ego_row[col["sin_h"]], ego_row[col["cos_h"]]))
+    # Signed speed: the velocity along the heading (highway-env's vx, vy ignore the slip angle).
+    speed = float(ego_row[col["vx"]] * np.cos(heading) + ego_row[col["vy"]] * np.sin(heading))
+    ego = EgoState(x=float(ego_row[col["x"]]), y=float(ego_row[col["y"]]), heading=heading, speed=speed)
+    ego_xy = np.array([ego.x, ego.y])
+
+    network = env.road.network
+    ego_index = tuple(network.get_closest_lane_index(ego_xy, heading))
+    info.ego_lane_index = ego_index
+    beh = config.behaviour
+    lanes = []
+    speed_limit = None
+    reach = reference_reach(max(speed, 0.0), beh.desired_speed or 0.0, config) + 20.0
+    for index in network.all_side_lanes(ego_index):
+        geo = lane_geometry(network, index, ego_xy, behind=REFERENCE_BEHIND + 10.0, ahead=reach)
+        lane_id = int(index[2])
+        lanes.append(Lane(id=lane_id, center=geo.center, width=geo.width, speed_limit=geo.speed_limit,
+                          ends_after=geo.length_ahead if geo.ends else None))
+        info.lane_indices[lane_id] = tuple(index)
+        if tuple(index) == ego_index:
+            speed_limit = geo.speed_limit
+    desired = desired_speed(beh, speed_limit)
+
+    obstacles = []
+    for row in rows[1:]:
+        presence = row[col["presence"]]
+        if not np.isfinite(presence):
+            info.dropped += 1
+            continue
+        if presence < 0.5:
+            continue  # padding
+        values = row[[col["x"], col["y"], col["vx"], col["vy"]]]
+        if not np.all(np.isfinite(values)) or not _sane(row, col):
+            info.dropped += 1
+            continue
+        xy = values[:2]
+        if np.hypot(*(xy - ego_xy)) > beh.perception_range:
+            info.out_of_range += 1
+            continue
+        ob_heading = _heading(row, col)
+        ob_speed = float(np.hypot(values[2], values[3]))
+        trajectory = None
+        if beh.prediction == "lane_following" and ob_speed > 0.5:
+            index = network.get_closest_lane_index(xy, ob_heading)
+            centers, headings = follow_lane(network, index, xy, ob_heading, ob_speed, config.horizon, config.dt,
+                                            beh.lateral_prediction_time)
+            trajectory = np.column_stack([centers, headings])
+        obstacles.append(ObstacleState(x=float(xy[0]), y=float(xy[1]), vx=float(values[2]), vy=float(values[3]),
+                                       heading=ob_heading, trajectory=trajectory))
+    scene = Scene(ego=ego, obstacles=tuple(obstacles), lanes=tuple(lanes), ego_lane=int(ego_index[2]),
+                  desired_speed=float(desired), dt=config.dt, horizon=config.horizon,
+                  previous_action=None if previous_action is None else np.asarray(previous_action, dtype=float))
+    return scene, info
+
+
+def _heading(row, col) -> float:
+    c, s = row[col["cos_h"]], row[col["sin_h"]]
+    if np.isfinite(c) and np.isfinite(s) and c * c + s * s > 1e-12:
+        return float(np.arctan2(s, c))
+    vx, vy = row[col["vx"]], row[col["vy"]]
+    return float(np.arctan2(vy, vx)) if vx * vx + vy * vy > 1e-12 else 0.0
+
+
+def _sane(row, col) -> bool:
+    # The snapshot format's ranges: a scene built here must be a valid snapshot too.
+    return (abs(row[col["x"]]) < MAX_COORDINATE and abs(row[col["y"]]) < MAX_COORDINATE
+            and np.hypot(row[col["vx"]], row[col["vy"]]) < MAX_SPEED)

@@ -1,0 +1,218 @@
+"""The gymnasium-compatible driving policy: observation in, continuous action out.
+
+    >>> import cilqr_agent as ca
+    >>> env = ca.make_env("highway-fast-v0")
+    >>> policy = ca.CILQRPolicy(env)
+    >>> obs, info = env.reset(seed=0)
+    >>> action = policy(obs)                 # float32 (2,), inside env.action_space
+    >>> action, _ = policy.predict(obs)      # Stable-Baselines3 style
+
+The policy reads ``env.unwrapped`` (road network, action ranges, frequencies) on every call, so it
+works through gymnasium wrappers and across resets. The planner's ``dt`` and sub-steps come from the
+env's policy and simulation frequencies; its speed limits from the action's ``speed_range`` and its
+steering bound is kept inside the env's steering range.
+
+Anything that goes wrong inside planning (an unreadable observation, a solver failure, an
+exception) ends in braking in lane: the action is always finite and inside the action space, and
+``diagnostics`` counts what happened. With ``behaviour.strict = true`` the error is raised instead.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..planning.behaviour import FALLBACK_BRAKE, PLANNED, DrivingBehaviour
+from ..config import PlannerConfig, as_config
+from .environment import env_timing
+from ..errors import EnvError, ObservationError
+from .observation import scene_from_observation
+from ..planning.planner import Plan
+
+ERROR_BRAKE = "error_brake"
+
+
+@dataclass
+class PolicyDiagnostics:
+    """Counts over the policy's life (reset with :meth:`CILQRPolicy.reset`)."""
+
+    steps: int = 0
+    modes: Counter = field(default_factory=Counter)      # planned / fallback_* / error_brake
+    statuses: Counter = field(default_factory=Counter)   # solver status of the chosen plan
+    dropped_rows: int = 0                               # observation rows left out (non-finite, absurd)
+    errors: list[str] = field(default_factory=list)     # exceptions caught inside planning (last 20)
+    step_times_s: list[float] = field(default_factory=list)   # wall time of each policy call [s]
+    solve_times_s: list[float] = field(default_factory=list)  # solver time of each step [s]
+
+    @property
+    def fallbacks(self) -> int:
+        return sum(n for mode, n in self.modes.items() if mode != PLANNED)
+
+
+class ActionMap:
+    """Linear map between physical controls and ``ContinuousAction``'s ``[-1, 1]^2`` (highway-env's ``lmap``)."""
+
+    def __init__(self, acceleration_range, steering_range) -> None:
+        self.acc = tuple(map(float, acceleration_range))
+        self.steer = tuple(map(float, steering_range))
+
+    @classmethod
+    def from_env(cls, env) -> "ActionMap":
+        from highway_env.envs.common.action import ContinuousAction
+
+        action_type = env.unwrapped.action_type
+        if not isinstance(action_type, ContinuousAction) or not (action_type.lateral and action_type.longitudinal):
+            raise EnvError(f"the env's action type is {type(action_type).__name__}; the agent needs a "
+                           "ContinuousAction with longitudinal and lateral control (use cilqr_agent.make_env)")
+        return cls(action_type.acceleration_range, action_type.steering_range)
+
+    def to_action(self, acceleration: float, steering: float) -> np.ndarray:
+        """``[a, delta]`` [m/s^2, rad] -> action in ``[-1, 1]^2`` (float32), clipped; a non-finite value
+        becomes a zero control (or the nearest value of its range when 0 is outside it)."""
+        physical = np.array([acceleration, steering], dtype=np.float64)
+        physical = np.where(np.isfinite(physical), physical, 0.0)
+        raw = np.array([_normalise(physical[0], self.acc), _normalise(physical[1], self.steer)])
+        return np.clip(raw, -1.0, 1.0).astype(np.float32)
+
+    def to_controls(self, action) -> np.ndarray:
+        """Action in ``[-1, 1]^2`` -> ``[a, delta]`` as highway-env applies it (clipped first)."""
+        a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        return np.array([_denormalise(a[0], self.acc), _denormalise(a[1], self.steer)])
+
+
+def _normalise(value: float, bounds) -> float:
+    lo, hi = bounds
+    return 2.0 * (value - lo) / (hi - lo) - 1.0
+
+
+def _denormalise(value: float, bounds) -> float:
+    lo, hi = bounds
+    return lo + (value + 1.0) * (hi - lo) / 2.0
+
+
+class CILQRPolicy:
+    """Drives highway-env's ego with the receding-horizon CILQR planner.
+
+    Args:
+        env: an environment made with :func:`cilqr_agent.make_env` (any wrappers around it).
+        config: a :class:`PlannerConfig`, a nested dict, a TOML path, or None (defaults).
+    """
+
+    def __init__(self, env, config: PlannerConfig | dict | str | None = None) -> None:
+        self.env = env
+        self.action_map = ActionMap.from_env(env)
+        self.config = self._config_for_env(as_config(config), env)
+        self.behaviour = DrivingBehaviour(self.config)
+        self.last_plan: Plan | None = None
+        self.last_scene = None
+        self.last_mode: str | None = None
+        self.diagnostics = PolicyDiagnostics()
+        self._previous_controls: np.ndarray | None = None
+
+    def __call__(self, obs) -> np.ndarray:
+        t0 = time.perf_counter()
+        diag = self.diagnostics
+        diag.steps += 1
+        try:
+            scene, info = scene_from_observation(obs, self.env.unwrapped, self.config, self._previous_controls)
+            diag.dropped_rows += info.dropped
+            decision = self.behaviour.step(scene)
+            plan = decision.plan
+            controls = np.array([plan.acceleration[0], plan.steering[0]])
+            if not np.all(np.isfinite(controls)):
+                raise FloatingPointError(f"the chosen plan's first control {controls} is not finite")
+            mode = decision.mode
+            self.last_scene = dataclasses.replace(decision.scene or scene, warm_starts=decision.warm_starts,
+                                                  candidate_lanes=decision.lanes)
+            diag.statuses[plan.status.value] += 1
+            diag.solve_times_s.append(plan.solve_time_s)
+        except Exception as exc:  # noqa: BLE001 - a driving agent must always answer
+            if self.config.behaviour.strict:
+                raise
+            diag.errors = (diag.errors + [f"{type(exc).__name__}: {exc}"])[-20:]
+            plan, mode = None, ERROR_BRAKE
+            self.last_scene = None
+            controls = np.array([-self.config.behaviour.fallback_deceleration, 0.0])
+        diag.modes[mode] += 1
+        self.last_plan, self.last_mode = plan, mode
+        action = self.action_map.to_action(*controls)
+        # What the simulator will apply (after its own clipping), for the next step's rate terms.
+        self._previous_controls = self.action_map.to_controls(action)
+        diag.step_times_s.append(time.perf_counter() - t0)
+        return action
+
+    def last_snapshot(self, **meta) -> dict | None:
+        """The last planning step as a snapshot dict (JSON-able; see :mod:`cilqr_agent.planning.snapshot`), or None
+        when the last step did not plan (an error before or inside planning).
+
+        It holds everything that step's solves saw: the scene, each lane's warm start, the lanes solved
+        and the full planner config, so :func:`cilqr_agent.plan_snapshot` (or ``cilqr-agent replay``)
+        re-solves it exactly. ``meta`` carries what the step decided (mode, lane, first control, status)
+        and any keywords given here (e.g. ``env_id``, ``seed``, ``step``).
+        """
+        return self.snapshot_of(self.last_scene, self.last_plan, self.last_mode, **meta)
+
+    def snapshot_of(self, scene, plan: Plan | None, mode: str | None, **meta) -> dict | None:
+        """The snapshot of a planning step of this policy from what it kept of it (``last_scene``,
+        ``last_plan``, ``last_mode`` at that step); see :meth:`last_snapshot`."""
+        if scene is None or plan is None:
+            return None
+        snap = scene.to_snapshot()
+        snap["config"] = self.config.to_dict()
+        snap["meta"] = {
+            "mode": mode, "lane": plan.lane, "status": plan.status.value,
+            "first_control": [float(plan.acceleration[0]), float(plan.steering[0])],
+            "candidates": [{"lane": c.lane, "score": float(c.score), "cost": float(c.result.cost),
+                            "status": c.result.status.value, "max_violation": float(c.result.max_violation),
+                            "first_control": c.result.controls[0].tolist()} for c in plan.candidates],
+            **meta,
+        }
+        return snap
+
+    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+        """Stable-Baselines3's protocol: ``(action, state)``; a true ``episode_start`` resets the policy.
+
+        A batch of one observation ``(1, V, F)`` (a vectorised env with one env) gives a ``(1, 2)``
+        action; the policy drives one env, so larger batches are an error.
+        """
+        if episode_start is not None and np.any(episode_start):
+            self.reset()
+        obs = np.asarray(observation)
+        if obs.ndim == 3:
+            if obs.shape[0] != 1:
+                raise ObservationError(f"predict got a batch of {obs.shape[0]} observations; a CILQRPolicy drives "
+                                       "one env: make one policy per env")
+            return self(obs[0])[None, :], state
+        return self(obs), state
+
+    def reset(self) -> None:
+        """Forget the previous episode (warm starts, lane-change commitment, diagnostics)."""
+        self.behaviour.reset()
+        self.last_plan = None
+        self.last_scene = None
+        self.last_mode = None
+        self.diagnostics = PolicyDiagnostics()
+        self._previous_controls = None
+
+    def _config_for_env(self, config: PlannerConfig, env) -> PlannerConfig:
+        if config.model != "bicycle":
+            raise EnvError(f"model={config.model!r} cannot drive highway-env's ego, whose controls are "
+                           "[acceleration, steering]; use model='bicycle' (the 'paper' model is for headless use)")
+        dt, substeps = env_timing(env)
+        action_type = env.unwrapped.action_type
+        speed_range = action_type.speed_range or (env.unwrapped.vehicle.MIN_SPEED, env.unwrapped.vehicle.MAX_SPEED)
+        lo_a, hi_a = config.bounds.acceleration
+        lo_s, hi_s = config.bounds.steering
+        env_acc, env_steer = self.action_map.acc, self.action_map.steer
+        bounds = dataclasses.replace(
+            config.bounds, speed=(float(speed_range[0]), float(speed_range[1])),
+            acceleration=(max(lo_a, env_acc[0]), min(hi_a, env_acc[1])),
+            steering=(max(lo_s, env_steer[0]), min(hi_s, env_steer[1])))
+        return config.replace(dt=dt, substeps=substeps, bounds=bounds)
+
+
+__all__ = ["ActionMap", "CILQRPolicy", "ERROR_BRAKE", "FALLBACK_BRAKE", "PolicyDiagnostics"]

@@ -1,0 +1,92 @@
+"""The paper's objective, per stage, with gradients and Hessians (eq. 20-23 and Section III-C).
+
+    l_k = w_acc a^2 + w_steer u2^2                       comfort (u2: steering angle or yaw rate)
+        + w_off d(p)^2                                   offset to the reference curve
+        + w_vel (v cos(theta - theta_r) - v_des)^2       speed along the curve's tangent
+    l_N = w_terminal (w_off d^2 + w_vel (v_t - v_des)^2)
+
+and, off by default (``w_point = 0``), the paper's eq. 23, time-indexed reference points ``r_k``:
+``w_point |p_k - r_k|^2`` (times ``w_terminal`` at ``k = N``, like the tracking terms). The paper argues against it (Fig. 2: the points pull the car along the road);
+it is here to show that pull (``scripts/reproduce_paper.py``), not to drive with.
+
+plus, at the first stage only, ``w_dacc (a_0 - a_prev)^2 + w_dsteer (u2_0 - u2_prev)^2`` against the
+control applied at the previous planning step (ours: it damps the closed loop's step-to-step jerk
+without adding state).
+
+Hessians are Gauss-Newton (``2 w J^T J`` for each squared residual with Jacobian ``J``): positive
+semi-definite, which the Riccati pass needs, and equal to the exact Hessian on the control terms and
+on straight references. Gradients are exact.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._jit import njit
+
+# Layout of the float64 weight vector the kernels read.
+W_ACC, W_STEER, W_OFF, W_VEL, V_DES, W_TERMINAL, W_DACC, W_DSTEER, W_POINT = range(9)
+N_WEIGHTS = 9
+
+
+@njit
+def tracking_cost(x, d, theta_r, dth_px, dth_py, w, scale, lx, lxx, want):
+    """Offset and tangent-speed terms at state ``x: (4,)``, times ``scale``; adds into lx (4,), lxx (4,4).
+
+    ``d, theta_r, dth_px, dth_py`` come from :func:`cilqr_agent.core.reference.project` at ``x[:2]``.
+    """
+    v, th = x[2], x[3]
+    e = th - theta_r
+    ce, se = np.cos(e), np.sin(e)
+    r_vel = v * ce - w[V_DES]
+    cost = scale * (w[W_OFF] * d * d + w[W_VEL] * r_vel * r_vel)
+    if want:
+        j_d0, j_d1 = -np.sin(theta_r), np.cos(theta_r)
+        j_v = (v * se * dth_px, v * se * dth_py, ce, -v * se)
+        go = 2.0 * scale * w[W_OFF]
+        gv = 2.0 * scale * w[W_VEL]
+        lx[0] += go * d * j_d0 + gv * r_vel * j_v[0]
+        lx[1] += go * d * j_d1 + gv * r_vel * j_v[1]
+        lx[2] += gv * r_vel * j_v[2]
+        lx[3] += gv * r_vel * j_v[3]
+        j_d = (j_d0, j_d1, 0.0, 0.0)
+        for i in range(4):
+            for j in range(4):
+                lxx[i, j] += go * j_d[i] * j_d[j] + gv * j_v[i] * j_v[j]
+    return cost
+
+
+@njit
+def point_cost(x, rx, ry, w, scale, lx, lxx, want):
+    """``w_point |p - r|^2`` towards the time-indexed reference point ``r = (rx, ry)``, times ``scale``."""
+    if w[W_POINT] == 0.0:
+        return 0.0
+    ex, ey = x[0] - rx, x[1] - ry
+    g = 2.0 * scale * w[W_POINT]
+    if want:
+        lx[0] += g * ex
+        lx[1] += g * ey
+        lxx[0, 0] += g
+        lxx[1, 1] += g
+    return scale * w[W_POINT] * (ex * ex + ey * ey)
+
+
+@njit
+def control_cost(u, u_prev, w, first, lu, luu, want):
+    """Comfort terms of control ``u: (2,)``; rate terms against ``u_prev`` when ``first``."""
+    cost = w[W_ACC] * u[0] * u[0] + w[W_STEER] * u[1] * u[1]
+    if want:
+        lu[0] += 2.0 * w[W_ACC] * u[0]
+        lu[1] += 2.0 * w[W_STEER] * u[1]
+        luu[0, 0] += 2.0 * w[W_ACC]
+        luu[1, 1] += 2.0 * w[W_STEER]
+    if first:
+        da = u[0] - u_prev[0]
+        ds = u[1] - u_prev[1]
+        cost += w[W_DACC] * da * da + w[W_DSTEER] * ds * ds
+        if want:
+            lu[0] += 2.0 * w[W_DACC] * da
+            lu[1] += 2.0 * w[W_DSTEER] * ds
+            luu[0, 0] += 2.0 * w[W_DACC]
+            luu[1, 1] += 2.0 * w[W_DSTEER]
+    return cost

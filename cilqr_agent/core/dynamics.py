@@ -1,0 +1,294 @@
+"""Vehicle models of the planner, each with analytic Jacobians.
+
+Notation (shared by the whole solver):
+    state   x = [px, py, v, theta]   position [m], speed [m/s], heading [rad] (world frame)
+    control u = [a, u2]              acceleration [m/s^2] and either the front steering angle
+                                     delta [rad] (bicycle) or the yaw rate omega [rad/s] (paper)
+    one planner step lasts ``dt`` [s]; the control is held over it (zero-order hold).
+
+Two models sit behind one interface (:class:`VehicleModel`):
+
+* ``"bicycle"`` -- the model that highway-env 1.12 integrates for its ego under ``ContinuousAction``
+  (``Vehicle.step``): a kinematic bicycle with slip angle ``beta = atan(tan(delta) / 2)``, integrated by
+  explicit Euler over ``substeps`` sub-steps of ``dt / substeps`` with the old heading and speed, and with
+  the simulator's soft speed limits (acceleration clipped once the speed leaves ``[v_min, v_max]``).
+  It reproduces the simulator's ego step to rounding error, so a plan's first step is what happens.
+* ``"linear"`` -- ``x' = A x + B u`` with given matrices: the linear-quadratic test bed of the solver.
+* ``"paper"`` -- the model of Chen et al. (ITSC 2017), ``u = [a, omega]``, discretised for a held control:
+  ``px' = px + cos(theta) (v dt + a dt^2 / 2)``, likewise ``py``, ``v' = v + a dt``, ``theta' = theta + omega dt``.
+
+The kernels are numba-compiled; :class:`VehicleModel` wraps them for Python callers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._jit import njit
+from ..errors import ConfigError
+
+N_STATE = 4
+N_CONTROL = 2
+PX, PY, V, THETA = 0, 1, 2, 3
+ACC, STEER = 0, 1
+
+MODEL_BICYCLE = 0
+MODEL_PAPER = 1
+MODEL_LINEAR = 2
+MODEL_IDS = {"bicycle": MODEL_BICYCLE, "paper": MODEL_PAPER, "linear": MODEL_LINEAR}
+
+# Layout of the float64 parameter vector the kernels read: five scalars, then (linear model only)
+# the matrices A (4x4) and B (4x2), row-major.
+P_DT, P_SUBSTEPS, P_HALF_LENGTH, P_V_MIN, P_V_MAX = 0, 1, 2, 3, 4
+P_A = 5
+P_B = P_A + 16
+N_MODEL_PARAMS = P_B + 8
+
+
+@njit
+def _clipped_acceleration(v, acc, v_min, v_max):
+    """highway-env's ``clip_actions``: outside the speed range the acceleration is pulled back into it.
+
+    The simulator overwrites its held action with the clipped value, so the clip persists over the
+    remaining sub-steps of the step; the callers carry the returned value forward for that reason.
+    Returns ``(acceleration, clipped)``.
+    """
+    if v > v_max and v_max - v < acc:
+        return v_max - v, True
+    if v < v_min and v_min - v > acc:
+        return v_min - v, True
+    return acc, False
+
+
+@njit
+def step_state(model_id, params, px, py, v, th, acc, u2):
+    """x_{k+1} = f(x_k, u_k) on scalars, without allocating: returns ``(px, py, v, theta)``."""
+    if model_id == MODEL_PAPER:
+        dt = params[P_DT]
+        dist = v * dt + 0.5 * acc * dt * dt
+        return px + np.cos(th) * dist, py + np.sin(th) * dist, v + acc * dt, th + u2 * dt
+    if model_id == MODEL_LINEAR:
+        x = (px, py, v, th)
+        y = [0.0, 0.0, 0.0, 0.0]
+        for i in range(4):
+            acc_i = params[P_B + 2 * i] * acc + params[P_B + 2 * i + 1] * u2
+            for j in range(4):
+                acc_i += params[P_A + 4 * i + j] * x[j]
+            y[i] = acc_i
+        return y[0], y[1], y[2], y[3]
+    substeps = int(params[P_SUBSTEPS])
+    h = params[P_DT] / substeps
+    half_length = params[P_HALF_LENGTH]
+    beta = np.arctan(0.5 * np.tan(u2))
+    sb = np.sin(beta)
+    for _ in range(substeps):
+        acc, _ = _clipped_acceleration(v, acc, params[P_V_MIN], params[P_V_MAX])
+        # Explicit Euler with the old heading and speed, in highway-env's order.
+        px, py, th, v = (px + v * np.cos(th + beta) * h, py + v * np.sin(th + beta) * h,
+                         th + v * sb / half_length * h, v + acc * h)
+    return px, py, v, th
+
+
+@njit
+def step_jacobians(model_id, params, x, u, A, B):
+    """A = df/dx (4x4) and B = df/du (4x2) at ``(x, u)``, written into the given arrays."""
+    for i in range(4):
+        for j in range(4):
+            A[i, j] = 1.0 if i == j else 0.0
+        B[i, 0] = 0.0
+        B[i, 1] = 0.0
+    px, py, v, th = x[0], x[1], x[2], x[3]
+    acc, u2 = u[0], u[1]
+    if model_id == MODEL_LINEAR:
+        for i in range(4):
+            for j in range(4):
+                A[i, j] = params[P_A + 4 * i + j]
+            B[i, 0] = params[P_B + 2 * i]
+            B[i, 1] = params[P_B + 2 * i + 1]
+        return
+    if model_id == MODEL_PAPER:
+        dt = params[P_DT]
+        c = np.cos(th)
+        s = np.sin(th)
+        dist = v * dt + 0.5 * acc * dt * dt
+        A[0, 2] = c * dt
+        A[0, 3] = -s * dist
+        A[1, 2] = s * dt
+        A[1, 3] = c * dist
+        B[0, 0] = 0.5 * c * dt * dt
+        B[1, 0] = 0.5 * s * dt * dt
+        B[2, 0] = dt
+        B[3, 1] = dt
+        return
+    substeps = int(params[P_SUBSTEPS])
+    h = params[P_DT] / substeps
+    half_length = params[P_HALF_LENGTH]
+    tan_d = np.tan(u2)
+    beta = np.arctan(0.5 * tan_d)
+    sb = np.sin(beta)
+    cb = np.cos(beta)
+    dbeta = 0.5 * (1.0 + tan_d * tan_d) / (1.0 + 0.25 * tan_d * tan_d)  # d beta / d delta
+    # Gradient of the held (possibly clipped) acceleration by x0 (ga*) and by u (gb*).
+    ga0 = ga1 = ga2 = ga3 = 0.0
+    gb0, gb1 = 1.0, 0.0
+    for _ in range(substeps):
+        acc, clipped = _clipped_acceleration(v, acc, params[P_V_MIN], params[P_V_MAX])
+        if clipped:  # acc = v_limit - v: its gradient is minus the speed's
+            ga0, ga1, ga2, ga3 = -A[2, 0], -A[2, 1], -A[2, 2], -A[2, 3]
+            gb0, gb1 = -B[2, 0], -B[2, 1]
+        c = np.cos(th + beta)
+        s = np.sin(th + beta)
+        # Sub-step Jacobian Ai = I + sparse terms; chain rule A <- Ai A, B <- Ai B + Bi, in place:
+        # rows 0, 1 and 3 read the old rows 2 and 3, so they are updated before those rows change.
+        a02, a03 = c * h, -v * s * h
+        a12, a13 = s * h, v * c * h
+        a32 = sb / half_length * h
+        for j in range(4):
+            r2, r3 = A[2, j], A[3, j]
+            A[0, j] += a02 * r2 + a03 * r3
+            A[1, j] += a12 * r2 + a13 * r3
+            A[3, j] += a32 * r2
+        for j in range(2):
+            r2, r3 = B[2, j], B[3, j]
+            B[0, j] += a02 * r2 + a03 * r3
+            B[1, j] += a12 * r2 + a13 * r3
+            B[3, j] += a32 * r2
+        A[2, 0] += ga0 * h
+        A[2, 1] += ga1 * h
+        A[2, 2] += ga2 * h
+        A[2, 3] += ga3 * h
+        B[2, 0] += gb0 * h
+        B[2, 1] += gb1 * h
+        B[0, 1] += -v * s * h * dbeta
+        B[1, 1] += v * c * h * dbeta
+        B[3, 1] += v * cb / half_length * h * dbeta
+        px, py, th, v = (px + v * c * h, py + v * s * h, th + v * sb / half_length * h, v + acc * h)
+
+
+@njit
+def rollout(model_id, params, x0, U, X):
+    """Roll the controls ``U: (N, 2)`` from ``x0: (4,)`` into ``X: (N+1, 4)``."""
+    X[0, :] = x0
+    for k in range(U.shape[0]):
+        X[k + 1, 0], X[k + 1, 1], X[k + 1, 2], X[k + 1, 3] = step_state(
+            model_id, params, X[k, 0], X[k, 1], X[k, 2], X[k, 3], U[k, 0], U[k, 1])
+
+
+@dataclass(frozen=True)
+class VehicleModel:
+    """A discrete-time vehicle model ``x_{k+1} = f(x_k, u_k)`` over one planner step of ``dt`` [s].
+
+    Attributes:
+        kind: ``"bicycle"`` (highway-env's ego, ``u = [a, delta]``), ``"paper"`` (``u = [a, omega]``) or
+            ``"linear"`` (``x' = A x + B u`` with the matrices ``A: (4, 4)`` and ``B: (4, 2)`` given).
+        dt: planner step [s].
+        substeps: explicit-Euler sub-steps per planner step (bicycle only; highway-env's ``frames``).
+        length: vehicle length [m]; the bicycle's wheelbase term is ``length / 2`` as in highway-env.
+        v_min, v_max: the simulator's soft speed limits [m/s] (bicycle only).
+    """
+
+    kind: str = "bicycle"
+    dt: float = 0.2
+    substeps: int = 3
+    length: float = 5.0
+    v_min: float = -40.0
+    v_max: float = 40.0
+    A: tuple | None = None
+    B: tuple | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind == "linear":
+            if self.A is None or np.shape(self.A) != (4, 4) or self.B is None or np.shape(self.B) != (4, 2):
+                raise ConfigError(f"a linear model needs A of shape (4, 4) and B of shape (4, 2); got "
+                                  f"{None if self.A is None else np.shape(self.A)} and "
+                                  f"{None if self.B is None else np.shape(self.B)}")
+            # Stored as nested tuples so that the frozen model stays hashable and immutable.
+            object.__setattr__(self, "A", tuple(map(tuple, np.asarray(self.A, dtype=float))))
+            object.__setattr__(self, "B", tuple(map(tuple, np.asarray(self.B, dtype=float))))
+        if self.kind not in MODEL_IDS:
+            raise ConfigError(f"model kind {self.kind!r} is unknown; allowed: {sorted(MODEL_IDS)}")
+        if not (np.isfinite(self.dt) and self.dt > 0):
+            raise ConfigError(f"model dt={self.dt!r} must be a positive number of seconds")
+        if int(self.substeps) != self.substeps or self.substeps < 1:
+            raise ConfigError(f"model substeps={self.substeps!r} must be a positive integer")
+        if not self.length > 0:
+            raise ConfigError(f"model length={self.length!r} must be positive [m]")
+        if not self.v_min < self.v_max:
+            raise ConfigError(f"model speed range [{self.v_min}, {self.v_max}] must have v_min < v_max")
+
+    @property
+    def model_id(self) -> int:
+        return MODEL_IDS[self.kind]
+
+    @property
+    def params(self) -> np.ndarray:
+        p = np.empty(N_MODEL_PARAMS)
+        p[P_DT] = self.dt
+        p[P_SUBSTEPS] = self.substeps
+        p[P_HALF_LENGTH] = self.length / 2.0
+        p[P_V_MIN] = self.v_min
+        p[P_V_MAX] = self.v_max
+        if self.kind == "linear":
+            p[P_A:P_B] = np.ravel(self.A)
+            p[P_B:] = np.ravel(self.B)
+        else:
+            p[P_A:] = 0.0
+        return p
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Next state, ``(4,)``, from state ``x: (4,)`` and control ``u: (2,)``."""
+        x = _vec(x, N_STATE, "x")
+        u = _vec(u, N_CONTROL, "u")
+        return np.array(step_state(self.model_id, self.params, x[0], x[1], x[2], x[3], u[0], u[1]))
+
+    def jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(A, B)`` with ``A = df/dx: (4, 4)`` and ``B = df/du: (4, 2)`` at ``(x, u)``."""
+        A = np.empty((4, 4))
+        B = np.empty((4, 2))
+        step_jacobians(self.model_id, self.params, _vec(x, N_STATE, "x"), _vec(u, N_CONTROL, "u"), A, B)
+        return A, B
+
+    def rollout(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """States ``X: (N+1, 4)`` from ``x0: (4,)`` under controls ``U: (N, 2)``."""
+        U = np.ascontiguousarray(U, dtype=np.float64)
+        if U.ndim != 2 or U.shape[1] != N_CONTROL:
+            raise ValueError(f"U has shape {U.shape}; expected (N, {N_CONTROL})")
+        X = np.empty((U.shape[0] + 1, N_STATE))
+        rollout(self.model_id, self.params, _vec(x0, N_STATE, "x0"), U, X)
+        return X
+
+    def yaw_rate(self, x: np.ndarray, u: np.ndarray) -> float:
+        """Yaw rate [rad/s] that control ``u`` gives at state ``x`` (at the start of the step)."""
+        if self.kind != "bicycle":
+            return float(u[1])
+        return float(bicycle_yaw_rate(x[V], u[1], self.length))
+
+
+def bicycle_yaw_rate(speed, steering, length: float = 5.0):
+    """Yaw rate [rad/s] of highway-env's bicycle: ``v sin(beta) / (L/2)``, ``beta = atan(tan(delta) / 2)``
+    (scalars or arrays)."""
+    return speed * np.sin(np.arctan(0.5 * np.tan(steering))) / (length / 2.0)
+
+
+def bicycle_steering(yaw_rate, speed, length: float = 5.0):
+    """Steering [rad] that gives ``yaw_rate`` [rad/s] at ``speed`` [m/s] (scalars or arrays, speed > 0):
+    ``sin(beta) = yaw_rate (L/2) / v`` clipped to [-1, 1] (unreachable beyond), ``delta = atan(2 tan(beta))``."""
+    sin_beta = np.clip(yaw_rate * (length / 2.0) / speed, -1.0, 1.0)
+    return np.arctan(2.0 * np.tan(np.arcsin(sin_beta)))
+
+
+def steering_from_yaw_rate(yaw_rate: float, speed: float, length: float = 5.0) -> float:
+    """Steering angle [rad] that gives ``yaw_rate`` [rad/s] at ``speed`` [m/s] in highway-env's bicycle;
+    needs ``speed > 0`` (see :func:`bicycle_steering`)."""
+    if not speed > 0:
+        raise ValueError(f"speed={speed!r} must be positive to convert a yaw rate into a steering angle")
+    return float(bicycle_steering(yaw_rate, speed, length))
+
+
+def _vec(a, n: int, name: str) -> np.ndarray:
+    arr = np.ascontiguousarray(a, dtype=np.float64)
+    if arr.shape != (n,):
+        raise ValueError(f"{name} has shape {arr.shape}; expected ({n},)")
+    return arr

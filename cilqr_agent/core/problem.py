@@ -1,0 +1,227 @@
+"""The optimal-control problem as data: model, start, reference, weights, bounds, road and obstacles.
+
+Shapes are checked here, once, when the problem is built (never inside the solver's loops).
+
+Notation: ``N`` planner steps, states ``X: (N+1, 4)`` = ``[px, py, v, theta]``, controls ``U: (N, 2)``,
+``J`` obstacles, ``C`` circles covering the ego. Obstacle arrays are given for every state index
+``k = 0..N`` (the ellipse at step ``k`` sits at the obstacle's predicted pose at time ``k dt``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..config import PlannerConfig
+from .costs import N_WEIGHTS, V_DES, W_ACC, W_DACC, W_DSTEER, W_OFF, W_POINT, W_STEER, W_TERMINAL, W_VEL
+from .dynamics import N_CONTROL, N_STATE, VehicleModel, bicycle_steering
+from ..errors import ProblemError
+from .geometry import ego_circles, ellipse_half_axes
+from .reference import ReferenceCurve
+
+
+@dataclass(frozen=True)
+class Obstacles:
+    """Obstacle ellipses over the horizon.
+
+    Attributes:
+        centers: ``(N+1, J, 2)`` predicted centres [m].
+        headings: ``(N+1, J)`` predicted headings [rad]; the ellipse's long axis follows it.
+        half_axes: ``(N+1, J, 2)`` half axes ``(a, b)`` [m], already inflated for the ego's circles.
+    """
+
+    centers: np.ndarray
+    headings: np.ndarray
+    half_axes: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return self.centers.shape[1]
+
+    @classmethod
+    def none(cls, horizon: int) -> "Obstacles":
+        return cls(np.zeros((horizon + 1, 0, 2)), np.zeros((horizon + 1, 0)), np.ones((horizon + 1, 0, 2)))
+
+    @classmethod
+    def from_predictions(cls, centers, headings, lengths, widths, speeds, *, ego_radius: float,
+                         t_safe: float, s_safe: float, lateral_factor: float) -> "Obstacles":
+        """Ellipses for predicted poses ``centers: (N+1, J, 2)``, ``headings: (N+1, J)``.
+
+        ``lengths, widths, speeds: (J,)`` are the obstacles' sizes [m] and speeds [m/s]; see
+        :func:`cilqr_agent.core.geometry.ellipse_half_axes` for how the axes are made.
+        """
+        centers = np.asarray(centers, dtype=np.float64)
+        headings = np.asarray(headings, dtype=np.float64)
+        if centers.ndim != 3 or centers.shape[2] != 2:
+            raise ProblemError(f"obstacle centers have shape {centers.shape}; expected (N+1, J, 2)")
+        if headings.shape != centers.shape[:2]:
+            raise ProblemError(f"obstacle headings have shape {headings.shape}; expected {centers.shape[:2]}")
+        a, b = ellipse_half_axes(lengths, widths, speeds, ego_radius=ego_radius, t_safe=t_safe,
+                                 s_safe=s_safe, lateral_factor=lateral_factor)
+        J = centers.shape[1]
+        if np.shape(a) != (J,):
+            raise ProblemError(f"obstacle lengths/widths/speeds must have shape ({J},); got {np.shape(a)}")
+        axes = np.broadcast_to(np.stack([a, b], axis=-1), centers.shape).copy()
+        return cls(centers, headings, axes)
+
+    @classmethod
+    def for_config(cls, centers, headings, lengths, widths, speeds, config: PlannerConfig) -> "Obstacles":
+        """:meth:`from_predictions` with the ego circles and safety margins of ``config``."""
+        _, radius = ego_circles(config.ego_length, config.ego_width, config.safety.ego_circles)
+        s = config.safety
+        return cls.from_predictions(centers, headings, lengths, widths, speeds, ego_radius=radius,
+                                    t_safe=s.t_safe, s_safe=s.s_safe, lateral_factor=s.lateral_factor)
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One CILQR problem. Build it with :meth:`Problem.build` from a :class:`PlannerConfig`.
+
+    Attributes:
+        model: the vehicle model (its ``dt`` is the planner step).
+        x0: ``(4,)`` start state.
+        horizon: ``N``.
+        reference: the curve the offset and tangent speed are measured against.
+        weights: ``(9,)`` weight vector in the layout of :mod:`cilqr_agent.core.costs`.
+        u_min, u_max: ``(2,)`` control bounds.
+        road: ``(d_right, d_left)`` lateral offsets of the drivable edges from the reference [m],
+            already shrunk by the ego's road margin; ``(-inf, inf)`` for none.
+        obstacles: ellipses over the horizon.
+        circle_offsets: ``(C,)`` centres of the ego's covering circles along its heading [m].
+        ego_half_size: ``(half length, half width)`` of the ego [m], for the road-edge corners.
+        q1, q2: barrier parameters.
+        u_prev: ``(2,)`` control applied at the previous planning step (for the rate terms).
+        reference_points: ``(N+1, 2)`` time-indexed reference points for the ``W_POINT`` term (the paper's
+            eq. 23, off unless that weight is set; zeros by default) [m].
+    """
+
+    model: VehicleModel
+    x0: np.ndarray
+    horizon: int
+    reference: ReferenceCurve
+    weights: np.ndarray
+    u_min: np.ndarray
+    u_max: np.ndarray
+    road: tuple[float, float]
+    obstacles: Obstacles
+    circle_offsets: np.ndarray
+    ego_half_size: tuple[float, float]
+    q1: float
+    q2: float
+    u_prev: np.ndarray = field(default_factory=lambda: np.zeros(N_CONTROL))
+    reference_points: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        N = self.horizon
+        if not (isinstance(N, (int, np.integer)) and N >= 1):
+            raise ProblemError(f"horizon={N!r} must be a positive integer")
+        _shape(self.x0, (N_STATE,), "x0")
+        _shape(self.weights, (N_WEIGHTS,), "weights")
+        points = np.zeros((N + 1, 2)) if self.reference_points is None else self.reference_points
+        object.__setattr__(self, "reference_points", np.ascontiguousarray(points, dtype=np.float64))
+        _shape(self.reference_points, (N + 1, 2), "reference_points")
+        if self.weights[W_POINT] != 0.0 and not np.all(np.isfinite(self.reference_points)):
+            raise ProblemError("reference_points must be finite where their weight is set [m]")
+        _shape(self.u_min, (N_CONTROL,), "u_min")
+        _shape(self.u_max, (N_CONTROL,), "u_max")
+        _shape(self.u_prev, (N_CONTROL,), "u_prev")
+        if not np.all(self.u_min < self.u_max):
+            raise ProblemError(f"control bounds need u_min < u_max; got {self.u_min} and {self.u_max}")
+        if not np.all(np.isfinite(self.x0)):
+            raise ProblemError(f"x0={self.x0} must be finite")
+        if not self.road[0] < self.road[1]:
+            raise ProblemError(f"road edges (d_right, d_left)={self.road} need d_right < d_left")
+        J = self.obstacles.count
+        _shape(self.obstacles.centers, (N + 1, J, 2), "obstacles.centers")
+        _shape(self.obstacles.headings, (N + 1, J), "obstacles.headings")
+        _shape(self.obstacles.half_axes, (N + 1, J, 2), "obstacles.half_axes")
+        if J and not (np.all(np.isfinite(self.obstacles.centers)) and np.all(np.isfinite(self.obstacles.headings))):
+            raise ProblemError("obstacle centers and headings must be finite (a static obstacle's heading: use "
+                               "its cos_h / sin_h, or 0)")
+        if J and not (np.all(np.isfinite(self.obstacles.half_axes)) and np.all(self.obstacles.half_axes > 0)):
+            raise ProblemError("obstacle half_axes must be finite and positive [m]")
+
+    @classmethod
+    def build(cls, x0, reference: ReferenceCurve, config: PlannerConfig | None = None, *,
+              desired_speed: float, road: tuple[float, float] = (-np.inf, np.inf),
+              obstacles: Obstacles | None = None, u_prev=None) -> "Problem":
+        """Assemble a problem from a config.
+
+        Args:
+            x0: ``(4,)`` start state ``[px, py, v, theta]``.
+            reference: the reference curve.
+            config: planner config (defaults if None).
+            desired_speed: ``v_des`` [m/s].
+            road: ``(d_right, d_left)`` drivable edges as offsets from the reference [m]; the
+                config's road margin is taken off both.
+            obstacles: ellipses over the horizon (see :meth:`Obstacles.from_predictions`).
+            u_prev: control applied at the previous step (zeros if None).
+        """
+        cfg = config or PlannerConfig()
+        w = cfg.weights
+        weights = np.zeros(N_WEIGHTS)
+        # Lateral acceleration v^2 sin(beta) / (L/2) ~ v^2 delta / L (bicycle) or v omega (paper), with
+        # the start speed standing for the horizon's: a steering weight that grows with v^4 (or v^2).
+        v0 = float(np.asarray(x0, dtype=float)[2]) if np.size(x0) == N_STATE else 0.0
+        v0 = v0 if np.isfinite(v0) else 0.0
+        lateral_gain = v0 * v0 / cfg.ego_length if cfg.model == "bicycle" else abs(v0)
+        weights[W_ACC] = w.acceleration
+        weights[W_STEER] = w.steering + w.lateral_acceleration * lateral_gain**2
+        weights[W_OFF], weights[W_VEL], weights[V_DES] = w.offset, w.velocity, float(desired_speed)
+        weights[W_TERMINAL], weights[W_DACC], weights[W_DSTEER] = w.terminal, w.acceleration_change, w.steering_change
+        if not np.isfinite(desired_speed):
+            raise ProblemError(f"desired_speed={desired_speed!r} must be finite [m/s]")
+        second = cfg.bounds.steering if cfg.model == "bicycle" else cfg.bounds.yaw_rate
+        if cfg.model == "bicycle":
+            second = _steering_bounds_for_curvature(second, reference, x0, cfg)
+        offsets, _ = ego_circles(cfg.ego_length, cfg.ego_width, cfg.safety.ego_circles)
+        margin = cfg.safety.road_margin
+        d_right, d_left = float(road[0]) + margin, float(road[1]) - margin
+        model = VehicleModel(cfg.model, dt=cfg.dt, substeps=cfg.substeps, length=cfg.ego_length,
+                             v_min=cfg.bounds.speed[0], v_max=cfg.bounds.speed[1])
+        return cls(
+            model=model,
+            x0=np.asarray(x0, dtype=np.float64).copy(),
+            horizon=cfg.horizon,
+            reference=reference,
+            weights=weights,
+            u_min=np.array([cfg.bounds.acceleration[0], second[0]]),
+            u_max=np.array([cfg.bounds.acceleration[1], second[1]]),
+            road=(d_right, d_left),
+            obstacles=obstacles if obstacles is not None else Obstacles.none(cfg.horizon),
+            circle_offsets=offsets,
+            ego_half_size=(cfg.ego_length / 2, cfg.ego_width / 2),
+            q1=cfg.barrier.q1,
+            q2=cfg.barrier.q2,
+            u_prev=np.zeros(N_CONTROL) if u_prev is None else np.asarray(u_prev, dtype=np.float64),
+        )
+
+
+CURVE_STEERING_MARGIN = 1.5   # steering bound >= this times what the sharpest bend ahead needs
+MAX_CURVE_STEERING = 0.7      # [rad] and never more than this (highway-env allows pi/4)
+
+
+def _steering_bounds_for_curvature(bounds, reference: ReferenceCurve, x0, cfg: PlannerConfig):
+    """Widen the steering bounds where the reference bends more sharply than they allow.
+
+    The kinematic bicycle follows curvature ``kappa`` with ``sin(beta) = kappa L / 2`` and
+    ``delta = atan(2 tan(beta))``; a comfortable highway bound (0.25 rad: radius 20 m) cannot take a
+    racetrack hairpin, so the bound grows to ``CURVE_STEERING_MARGIN`` times the need there.
+    """
+    lo, hi = bounds
+    x0 = np.asarray(x0, dtype=float)
+    if x0.shape != (N_STATE,) or not np.all(np.isfinite(x0)):
+        return bounds  # Problem's own checks report the bad start state
+    s_ego, _, _ = reference.project(x0[:2])
+    reach = max(float(x0[2]), 5.0) * cfg.horizon * cfg.dt + cfg.ego_length
+    kappa = reference.max_curvature(s_ego, s_ego + reach)
+    # Following curvature kappa at any speed v is a yaw rate of v kappa: the steering for kappa at 1 m/s.
+    need = min(CURVE_STEERING_MARGIN * float(bicycle_steering(kappa, 1.0, cfg.ego_length)), MAX_CURVE_STEERING)
+    return (min(lo, -need), max(hi, need))
+
+
+def _shape(a, shape, name: str) -> None:
+    arr = np.asarray(a)
+    if arr.shape != tuple(shape):
+        raise ProblemError(f"{name} has shape {arr.shape}; expected {tuple(shape)}")

@@ -1,0 +1,273 @@
+"""Reference curves: a lane centreline as a smooth curve, and the distance and tangent the paper uses.
+
+The paper fits the reference as a polynomial so that the distance to it is continuously
+differentiable. A single polynomial cannot follow a lane that turns by more than a few tens of
+degrees over the horizon (racetrack bends, roundabouts), so we fit a cubic spline in arc length
+``s`` with uniform knots instead: C2 like a polynomial, accurate on straight lines, circular arcs and
+sine ramps alike, and cheap to evaluate (the segment of ``s`` is found in O(1)).
+
+Fitting (:meth:`ReferenceCurve.fit`): the centre polyline is cut to the window of arc length that
+the horizon can reach, interpolated by a chord-length cubic spline through its vertices, and
+resampled at uniform arc length; a second spline through those samples is the curve ``c(s)``.
+Beyond its ends the curve continues as straight lines along the end tangents.
+
+Projection (:func:`project`): the closest point ``s*`` of ``p`` is found by Newton's method on
+``g(s) = (c(s) - p) . c'(s) = 0`` from a guess (the previous stage's ``s*`` along a trajectory), so
+a whole rollout costs O(N). The results are
+
+    d       signed distance, positive to the left of the tangent: ``d = (p - c(s*)) . n``  [m]
+    theta_r tangent heading at ``s*``  [rad]
+    dtheta_r / dp = kappa |c'| c'^T / g'(s*)  (implicit function theorem), and ``dd/dp = n``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from ._jit import njit
+from ..errors import ProblemError
+
+
+MAX_KNOTS = 4096  # knots of one fitted curve at the most
+
+
+@njit
+def _eval(s0, h, coef, s):
+    """Point, first and second derivative of the curve at ``s``; straight extensions beyond the ends."""
+    K = coef.shape[0]
+    s_end = s0 + K * h
+    if not np.isfinite(s):
+        s = s0  # never index with a NaN (a non-finite rollout): its cost is NaN anyway
+    if s < s0:
+        i, t, ext = 0, 0.0, s - s0
+    elif s >= s_end:
+        i, t, ext = K - 1, h, s - s_end
+    else:
+        i = min(int((s - s0) / h), K - 1)
+        t, ext = s - (s0 + i * h), 0.0
+    c = coef[i]  # (2, 4): ascending powers of t
+    x = c[0, 0] + t * (c[0, 1] + t * (c[0, 2] + t * c[0, 3]))
+    y = c[1, 0] + t * (c[1, 1] + t * (c[1, 2] + t * c[1, 3]))
+    dx = c[0, 1] + t * (2.0 * c[0, 2] + 3.0 * t * c[0, 3])
+    dy = c[1, 1] + t * (2.0 * c[1, 2] + 3.0 * t * c[1, 3])
+    if ext != 0.0:
+        return x + ext * dx, y + ext * dy, dx, dy, 0.0, 0.0
+    ddx = 2.0 * c[0, 2] + 6.0 * t * c[0, 3]
+    ddy = 2.0 * c[1, 2] + 6.0 * t * c[1, 3]
+    return x, y, dx, dy, ddx, ddy
+
+
+@njit
+def project(s0, h, coef, px, py, s_guess):
+    """Closest point of the curve to ``(px, py)``, starting Newton's method at ``s_guess``.
+
+    ``s_guess = nan`` starts from the nearest knot (a global search, O(K)).
+    Returns ``(s, d, theta_r, dth_dpx, dth_dpy)``; see the module docstring.
+    """
+    K = coef.shape[0]
+    s = s_guess
+    if not np.isfinite(s):
+        best = np.inf
+        for i in range(K + 1):
+            j = min(i, K - 1)
+            t = h if i == K else 0.0
+            cx = coef[j, 0, 0] + t * (coef[j, 0, 1] + t * (coef[j, 0, 2] + t * coef[j, 0, 3]))
+            cy = coef[j, 1, 0] + t * (coef[j, 1, 1] + t * (coef[j, 1, 2] + t * coef[j, 1, 3]))
+            dist = (cx - px) ** 2 + (cy - py) ** 2
+            if dist < best:
+                best = dist
+                s = s0 + i * h
+    x, y, dx, dy, ddx, ddy = _eval(s0, h, coef, s)
+    gp = 1.0
+    for _ in range(20):
+        ex, ey = x - px, y - py
+        g = ex * dx + ey * dy
+        gp = dx * dx + dy * dy + ex * ddx + ey * ddy
+        if gp < 1e-6:  # past a centre of curvature: fall back to the Gauss-Newton step
+            gp = dx * dx + dy * dy
+        step = -g / gp
+        if s0 <= s <= s0 + K * h:  # on the spline, steps of at most one knot; beyond, the line is exact
+            if step > h:
+                step = h
+            elif step < -h:
+                step = -h
+        s += step
+        x, y, dx, dy, ddx, ddy = _eval(s0, h, coef, s)
+        if abs(step) < 1e-10:
+            break
+    ex, ey = x - px, y - py
+    gp = dx * dx + dy * dy + ex * ddx + ey * ddy
+    if gp < 1e-6:
+        gp = dx * dx + dy * dy
+    speed = np.sqrt(dx * dx + dy * dy)
+    tx, ty = dx / speed, dy / speed
+    d = -(px - x) * ty + (py - y) * tx
+    theta_r = np.arctan2(dy, dx)
+    # d theta_r / ds = (x' y'' - y' x'') / |c'|^2 ; ds*/dp = c'^T / g'(s*)
+    dth_ds = (dx * ddy - dy * ddx) / (speed * speed)
+    return s, d, theta_r, dth_ds * dx / gp, dth_ds * dy / gp
+
+
+@njit
+def _natural_spline(points, h):
+    """Coefficients ``(K, 2, 4)`` (ascending powers) of the natural cubic spline through ``points``
+    ``(K+1, 2)`` at uniform knot spacing ``h`` (tridiagonal solve for the second derivatives)."""
+    n = points.shape[0] - 1
+    coef = np.zeros((n, 2, 4))
+    M = np.zeros(n + 1)
+    cp = np.zeros(n + 1)
+    dp = np.zeros(n + 1)
+    for dim in range(2):
+        y = points[:, dim]
+        # M[i-1] + 4 M[i] + M[i+1] = 6 (y[i+1] - 2 y[i] + y[i-1]) / h^2, M[0] = M[n] = 0 (Thomas algorithm)
+        for i in range(1, n):
+            rhs = 6.0 * (y[i + 1] - 2.0 * y[i] + y[i - 1]) / (h * h)
+            denom = 4.0 - (cp[i - 1] if i > 1 else 0.0)
+            cp[i] = 1.0 / denom
+            dp[i] = (rhs - (dp[i - 1] if i > 1 else 0.0)) / denom
+        M[n] = 0.0
+        for i in range(n - 1, 0, -1):
+            M[i] = dp[i] - cp[i] * M[i + 1]
+        M[0] = 0.0
+        for i in range(n):
+            coef[i, dim, 0] = y[i]
+            coef[i, dim, 1] = (y[i + 1] - y[i]) / h - h * (2.0 * M[i] + M[i + 1]) / 6.0
+            coef[i, dim, 2] = 0.5 * M[i]
+            coef[i, dim, 3] = (M[i + 1] - M[i]) / (6.0 * h)
+    return coef
+
+
+def _uniformly_sampled(P: np.ndarray, seg: np.ndarray, spacing: float) -> bool:
+    """Equal segments no longer than ``spacing``, on a polyline gentle enough that a chord is its arc
+    to 1e-5 (relative chord error (h kappa)^2 / 24, with the turning angle per segment as h kappa)."""
+    if len(seg) < 2 or seg.max() > 1.02 * seg.min() or seg.max() > 1.05 * spacing:
+        return False
+    d = np.diff(P, axis=0)
+    turn = np.abs(np.arctan2(d[:-1, 0] * d[1:, 1] - d[:-1, 1] * d[1:, 0], np.einsum("ij,ij->i", d[:-1], d[1:])))
+    return bool(turn.max() ** 2 / 24.0 < 1e-5)
+
+
+@dataclass(frozen=True)
+class ReferenceCurve:
+    """A C2 cubic spline ``c(s)`` in arc length with uniform knots ``s0 + i h``.
+
+    Attributes:
+        s0: arc length of the first knot, measured along the source polyline [m].
+        h: knot spacing [m].
+        coef: ``(K, 2, 4)`` coefficients of x and y in ascending powers of ``s - s_i``.
+    """
+
+    s0: float
+    h: float
+    coef: np.ndarray
+
+    @property
+    def s_end(self) -> float:
+        return self.s0 + self.coef.shape[0] * self.h
+
+    @classmethod
+    def fit(cls, polyline, s_from: float | None = None, s_to: float | None = None,
+            spacing: float = 2.0) -> "ReferenceCurve":
+        """Fit the curve to a centre polyline ``(M, 2)``, over arc lengths ``[s_from, s_to]`` of it [m].
+
+        The window defaults to the whole polyline; it is clipped to the polyline's extent.
+        ``spacing`` is the knot spacing [m] (finer where the lane curves sharply).
+        """
+        P = np.asarray(polyline, dtype=np.float64)
+        if P.ndim != 2 or P.shape[1] != 2 or P.shape[0] < 2:
+            raise ProblemError(f"a centre polyline must have shape (M >= 2, 2); got {P.shape}")
+        if not np.all(np.isfinite(P)):
+            raise ProblemError("a centre polyline has non-finite points; give finite [x, y] pairs [m]")
+        if not spacing > 0:
+            raise ProblemError(f"spacing={spacing!r} must be positive [m]")
+        if s_from is not None and s_to is not None and s_to - s_from > MAX_KNOTS * spacing:
+            spacing = (s_to - s_from) / MAX_KNOTS  # a very long window: coarser knots, bounded memory
+        seg = np.hypot(*np.diff(P, axis=0).T)
+        keep = np.concatenate([[True], seg > 1e-9])
+        P, seg = P[keep], seg[seg > 1e-9]
+        if len(P) < 2:
+            raise ProblemError("a centre polyline has fewer than two distinct points")
+        t = np.concatenate([[0.0], np.cumsum(seg)])
+        lo = 0.0 if s_from is None else float(np.clip(s_from, 0.0, t[-1]))
+        hi = t[-1] if s_to is None else float(np.clip(s_to, 0.0, t[-1]))
+        if hi - lo < spacing:
+            lo, hi = max(0.0, min(lo, t[-1] - spacing)), min(t[-1], max(hi, lo + spacing))
+        if len(P) == 2:  # a straight line
+            direction = (P[1] - P[0]) / seg[0]
+            knots = np.linspace(lo, hi, max(1, int(np.ceil((hi - lo) / spacing))) + 1)
+            pts = P[0] + knots[:, None] * direction
+            return cls(s0=float(knots[0]), h=float(knots[1] - knots[0]), coef=_natural_spline(pts, knots[1] - knots[0]))
+        inside = (t >= lo - spacing) & (t <= hi + spacing)
+        if _uniformly_sampled(P, seg, spacing) and inside.sum() >= 3:
+            # Fast path: a polyline sampled at uniform arc length (cilqr_agent.agent.road's lanes) whose
+            # chords match the arc to 1e-5 already gives the knots.
+            pts = P[inside]
+            h = float(np.mean(seg[inside[1:] & inside[:-1]]))
+            return cls(s0=float(t[inside][0]), h=h, coef=_natural_spline(pts, h))
+        # Chord-length spline through the vertices.
+        through = CubicSpline(t, P, bc_type="not-a-knot")
+        if True:  # noqa: SIM108 (kept as a block for the comment)
+            # Arc length of the interpolating spline, measured on a fine grid, then uniform resampling.
+            fine_t = np.linspace(0.0, t[-1], max(200, 20 * len(P)))
+            fine_p = through(fine_t)
+            arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(fine_p, axis=0).T))])
+            # Map the window (given on the polyline's chord length) onto the spline's arc length.
+            a_lo, a_hi = np.interp([lo, hi], fine_t, arc)
+            knots_arc = np.linspace(a_lo, a_hi, max(1, int(np.ceil((a_hi - a_lo) / spacing))) + 1)
+            pts = through(np.interp(knots_arc, arc, fine_t))
+            h = float(knots_arc[1] - knots_arc[0])
+            return cls(s0=float(knots_arc[0]), h=h, coef=_natural_spline(pts, h))
+
+    def position(self, s: float) -> np.ndarray:
+        """Point ``c(s)`` [m]."""
+        x, y, *_ = _eval(self.s0, self.h, self.coef, float(s))
+        return np.array([x, y])
+
+    def heading(self, s: float) -> float:
+        """Tangent heading at ``s`` [rad]."""
+        _, _, dx, dy, _, _ = _eval(self.s0, self.h, self.coef, float(s))
+        return float(np.arctan2(dy, dx))
+
+    def max_curvature(self, s_from: float | None = None, s_to: float | None = None) -> float:
+        """Largest ``|kappa|`` [1/m] of the curve between two arc lengths (the whole curve by default)."""
+        i0 = 0 if s_from is None else int(np.clip((s_from - self.s0) // self.h, 0, self.coef.shape[0] - 1))
+        i1 = self.coef.shape[0] if s_to is None else int(np.clip((s_to - self.s0) // self.h + 1, i0 + 1,
+                                                                   self.coef.shape[0]))
+        c = self.coef[i0:i1]  # (K', 2, 4)
+        t = np.linspace(0.0, self.h, 5)[None, :]
+        d1 = c[:, :, 1:2] + 2 * c[:, :, 2:3] * t + 3 * c[:, :, 3:4] * t**2   # (K', 2, 5)
+        d2 = 2 * c[:, :, 2:3] + 6 * c[:, :, 3:4] * t
+        cross = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+        speed = np.hypot(d1[:, 0], d1[:, 1])
+        return float(np.max(np.abs(cross) / np.maximum(speed, 1e-9) ** 3))
+
+    def project(self, xy, s_guess: float = np.nan) -> tuple[float, float, float]:
+        """``(s, d, theta_r)``: arc length, signed lateral offset (left positive) and tangent heading."""
+        s, d, th, _, _ = project(self.s0, self.h, self.coef, float(xy[0]), float(xy[1]), float(s_guess))
+        return s, d, th
+
+
+def locate_on_polyline(polyline, xy) -> tuple[float, float]:
+    """``(s, d)``: arc length along a polyline ``(M, 2)`` of the point closest to ``xy``, and the signed
+    lateral offset (left positive) of ``xy`` from it [m]. Used to place windows, not inside the solver."""
+    s, d, _ = project_on_polyline(polyline, xy)
+    return s, d
+
+
+def project_on_polyline(polyline, xy) -> tuple[float, float, np.ndarray]:
+    """``(s, d, foot)``: as :func:`locate_on_polyline`, with the closest point itself ``(2,)`` [m]."""
+    P = np.asarray(polyline, dtype=np.float64)
+    p = np.asarray(xy, dtype=np.float64)
+    a, b = P[:-1], P[1:]
+    ab = b - a
+    length2 = np.einsum("ij,ij->i", ab, ab)
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.where(length2 > 0, length2, 1.0), 0.0, 1.0)
+    foot = a + t[:, None] * ab
+    i = int(np.argmin(np.einsum("ij,ij->i", p - foot, p - foot)))
+    cum = np.concatenate([[0.0], np.cumsum(np.sqrt(length2))])
+    seg_len = np.sqrt(length2[i])
+    cross = (ab[i, 0] * (p[1] - a[i, 1]) - ab[i, 1] * (p[0] - a[i, 0])) / (seg_len if seg_len > 0 else 1.0)
+    return float(cum[i] + t[i] * seg_len), float(cross), foot[i].copy()

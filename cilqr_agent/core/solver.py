@@ -1,0 +1,591 @@
+"""Constrained iterative LQR (Chen, Zhan, Tomizuka, ITSC 2017), compiled with numba.
+
+One iteration from controls ``U: (N, 2)`` and their rollout ``X: (N+1, 4)``:
+
+1. linearise the dynamics (``A_k, B_k``) and quadratise the cost (Gauss-Newton);
+2. linearise every constraint and shape it by the barrier ``b = q1 exp(q2 c)``:
+   ``grad_b = b'(c) grad_c``, ``hess_b = b''(c) grad_c grad_c^T``;
+3. Riccati backward pass with Levenberg-Marquardt ``mu I`` on ``Q_uu`` (not positive definite: raise
+   ``mu`` and redo the pass);
+4. forward pass ``u = u_bar + alpha k + K (x - x_bar)`` through the true nonlinear model, with a
+   backtracking line search accepted on sufficient decrease of the *true barrier-augmented cost of the
+   new trajectory*;
+5. stop on a small relative decrease, the iteration budget or the time budget.
+
+A plan that converges while a constraint is still violated gets a steeper barrier (``q1 *= growth``, at
+most ``max_updates`` times) and the iterations go on. The numerical kernels are nopython numba
+functions; the loop that calls them is Python, so that the time budget can be read between iterations
+(an anytime answer: the accepted iterate is always the best found so far).
+"""
+
+from __future__ import annotations
+
+import enum
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._jit import njit
+from ..config import BarrierConfig, SolverOptions
+from .constraints import (N_ROAD, Z_NEGLIGIBLE, barrier, control_bound, ellipse_constraint, ellipse_value,
+                          road_constraints)
+from .costs import W_TERMINAL, control_cost, point_cost, tracking_cost
+from .dynamics import rollout, step_jacobians, step_state
+from ..errors import ProblemError
+from .problem import Problem
+from .reference import project
+
+
+COLD_START_ACCELERATIONS = (0.0, -1.0, -3.0, 1.0)  # [m/s^2] constant controls tried for a cold start
+COLD_START_LANE_OFFSET = 4.0        # [m] sideways shift of the lane-change guesses (one lane)
+COLD_START_LANE_CHANGE_TIME = 3.0   # [s] their duration
+
+
+class Status(enum.Enum):
+    """Why a solve ended."""
+
+    CONVERGED = "converged"                      # relative decrease below tolerance
+    MAX_ITERATIONS = "max_iterations"            # iteration budget spent
+    TIME_BUDGET = "time_budget"                  # wall-clock budget spent (best iterate returned)
+    LINE_SEARCH_FAILED = "line_search_failed"    # no step decreased the cost even at mu_max
+    NOT_POSITIVE_DEFINITE = "not_positive_definite"  # Q_uu stayed indefinite up to mu_max
+    NON_FINITE = "non_finite"                    # the initial rollout or its cost is not finite
+    EVALUATED = "evaluated"                      # evaluate(): the given controls, not optimised
+
+
+@dataclass(frozen=True)
+class IterationRecord:
+    """One accepted (or final, failed) iteration."""
+
+    iteration: int
+    cost: float                 # barrier-augmented cost after the iteration
+    alpha: float                # accepted step (0 when none was)
+    mu: float                   # regularisation used by the backward pass
+    expected_reduction: float   # -(alpha dV1 + alpha^2 dV2) of the accepted step
+    max_violation: float        # largest scaled constraint value (<= 0 is feasible)
+    q1: float                   # barrier scale in force
+    q2: float = 10.0            # barrier sharpness in force
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """What :meth:`CILQRSolver.solve` returns.
+
+    Attributes:
+        states: ``(N+1, 4)``; controls: ``(N, 2)``.
+        cost: barrier-augmented cost at the end (with the final ``q1``).
+        objective: the objective alone (the paper's four terms and ours), without barrier terms.
+        max_violation: ``max(0, c)`` over every scaled constraint of the horizon (0: all satisfied);
+            ``violations`` splits it into ``control``, ``road`` and ``obstacle``.
+        iterations: accepted iterations; status: why it stopped; history: per-iteration records.
+        solve_time_s: wall-clock time of the solve [s].
+        tolerance: largest violation still called feasible.
+        max_constraint: the largest scaled constraint value itself (negative: the margin left).
+        q1, q2: the barrier scale and sharpness at the end (after any continuation steps).
+    """
+
+    states: np.ndarray
+    controls: np.ndarray
+    cost: float
+    objective: float
+    max_violation: float
+    violations: dict[str, float]
+    iterations: int
+    status: Status
+    history: tuple[IterationRecord, ...]
+    solve_time_s: float
+    tolerance: float = 0.0
+    max_constraint: float = -np.inf
+    q1: float = 1.0
+    q2: float = 10.0
+
+    @property
+    def feasible(self) -> bool:
+        """Every constraint holds to within ``tolerance`` (the barrier's ``violation_tolerance``)."""
+        return bool(self.max_violation <= self.tolerance)
+
+
+# ----------------------------------------------------------------------------------------------
+# Kernels. They share one argument list ("the problem tuple", see CILQRSolver._problem_args).
+
+@njit
+def _project_all(X, s0, h, coef, proj):
+    """Project every state's position on the reference; each stage starts from the previous s*."""
+    s_guess = np.nan
+    for k in range(X.shape[0]):
+        s, d, th, gx, gy = project(s0, h, coef, X[k, 0], X[k, 1], s_guess)
+        proj[k, 0], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4] = s, d, th, gx, gy
+        s_guess = s
+
+
+@njit
+def _evaluate(X, U, proj, s0, h, coef, points, w, u_prev, u_min, u_max, road, half_size,
+              ocent, ohead, oaxes, offsets, q1, q2, viol):
+    """Barrier-augmented cost and objective of ``(X, U)``; fills ``proj`` and ``viol`` (control, road, obstacle)."""
+    N = U.shape[0]
+    reach = np.max(np.abs(offsets)) if offsets.shape[0] else 0.0
+    _project_all(X, s0, h, coef, proj)
+    dummy4 = np.empty(4)
+    dummy44 = np.empty((4, 4))
+    dummy2 = np.empty(2)
+    dummy22 = np.empty((2, 2))
+    croad = np.empty(N_ROAD)
+    groad = np.empty((N_ROAD, 4))
+    objective = 0.0
+    bar = 0.0
+    viol[0] = viol[1] = viol[2] = -np.inf
+    for k in range(N + 1):
+        scale = w[W_TERMINAL] if k == N else 1.0
+        objective += tracking_cost(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], w, scale,
+                                   dummy4, dummy44, False)
+        objective += point_cost(X[k], points[k, 0], points[k, 1], w, scale, dummy4, dummy44, False)
+        if k < N:
+            objective += control_cost(U[k], u_prev, w, k == 0, dummy2, dummy22, False)
+            for i in range(2):
+                for upper in (True, False):
+                    c, _ = control_bound(U[k], i, u_min, u_max, upper)
+                    bar += barrier(c, q1, q2)[0]
+                    viol[0] = max(viol[0], c)
+        if k == 0:
+            continue  # the start state is given: its constraints cannot be acted on
+        if np.isfinite(road[0]) or np.isfinite(road[1]):
+            road_constraints(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], road[0], road[1],
+                             half_size[0], half_size[1], croad, groad)
+            for i in range(N_ROAD):
+                bar += barrier(croad[i], q1, q2)[0]
+                viol[1] = max(viol[1], croad[i])
+        ct, st = np.cos(X[k, 3]), np.sin(X[k, 3])
+        for j in range(ocent.shape[1]):
+            if _far(X[k], ocent[k, j], oaxes[k, j], reach, q2):
+                continue
+            for m in range(offsets.shape[0]):
+                c = ellipse_value(X[k], ct, st, offsets[m], ocent[k, j, 0], ocent[k, j, 1], ohead[k, j, 0],
+                                  ohead[k, j, 1], oaxes[k, j, 0], oaxes[k, j, 1])
+                viol[2] = max(viol[2], c)
+                if q2 * c > Z_NEGLIGIBLE:
+                    bar += barrier(c, q1, q2)[0]
+    return objective + bar, objective
+
+
+@njit
+def _quadratize(model_id, mparams, X, U, proj, s0, h, coef, points, w, u_prev, u_min, u_max, road, half_size,
+                ocent, ohead, oaxes, offsets, q1, q2, A, B, lx, lu, lxx, luu):
+    """Dynamics Jacobians and the barrier-augmented cost's gradient and Hessian along ``(X, U)``."""
+    N = U.shape[0]
+    reach = np.max(np.abs(offsets)) if offsets.shape[0] else 0.0
+    croad = np.empty(N_ROAD)
+    groad = np.empty((N_ROAD, 4))
+    g = np.empty(4)
+    lx[:] = 0.0
+    lu[:] = 0.0
+    lxx[:] = 0.0
+    luu[:] = 0.0
+    for k in range(N + 1):
+        scale = w[W_TERMINAL] if k == N else 1.0
+        tracking_cost(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], w, scale, lx[k], lxx[k], True)
+        point_cost(X[k], points[k, 0], points[k, 1], w, scale, lx[k], lxx[k], True)
+        if k < N:
+            step_jacobians(model_id, mparams, X[k], U[k], A[k], B[k])
+            control_cost(U[k], u_prev, w, k == 0, lu[k], luu[k], True)
+            for i in range(2):
+                for upper in (True, False):
+                    c, dc = control_bound(U[k], i, u_min, u_max, upper)
+                    _, db, d2b = barrier(c, q1, q2)
+                    lu[k, i] += db * dc
+                    luu[k, i, i] += d2b * dc * dc
+        if k == 0:
+            continue
+        if np.isfinite(road[0]) or np.isfinite(road[1]):
+            road_constraints(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], road[0], road[1],
+                             half_size[0], half_size[1], croad, groad)
+            for i in range(N_ROAD):
+                _, db, d2b = barrier(croad[i], q1, q2)
+                _add_outer(lx[k], lxx[k], groad[i], db, d2b)
+        ct, st = np.cos(X[k, 3]), np.sin(X[k, 3])
+        for j in range(ocent.shape[1]):
+            if _far(X[k], ocent[k, j], oaxes[k, j], reach, q2):
+                continue
+            for m in range(offsets.shape[0]):
+                c = ellipse_value(X[k], ct, st, offsets[m], ocent[k, j, 0], ocent[k, j, 1], ohead[k, j, 0],
+                                  ohead[k, j, 1], oaxes[k, j, 0], oaxes[k, j, 1])
+                if q2 * c <= Z_NEGLIGIBLE:
+                    continue  # far outside: the barrier and its derivatives vanish
+                ellipse_constraint(X[k], offsets[m], ocent[k, j, 0], ocent[k, j, 1], ohead[k, j, 0],
+                                   ohead[k, j, 1], oaxes[k, j, 0], oaxes[k, j, 1], g)
+                _, db, d2b = barrier(c, q1, q2)
+                _add_outer(lx[k], lxx[k], g, db, d2b)
+
+
+@njit
+def _far(x, center, axes, reach, q2):
+    """Broad phase: every ego circle (within ``reach`` of the ego's centre) is so far outside the
+    ellipse that its barrier is negligible. Outside the circle of radius ``r = sqrt(1 + 40/q2) a``
+    (``a`` the larger half axis) every point has ``q >= 1 + 40/q2``, i.e. ``q2 c <= -40``."""
+    dx = x[0] - center[0]
+    dy = x[1] - center[1]
+    r = np.sqrt(1.0 - Z_NEGLIGIBLE / q2) * max(axes[0], axes[1]) + reach
+    return dx * dx + dy * dy > r * r
+
+
+@njit
+def _add_outer(lx, lxx, g, db, d2b):
+    for i in range(4):
+        lx[i] += db * g[i]
+        for j in range(4):
+            lxx[i, j] += d2b * g[i] * g[j]
+
+
+@njit
+def _backward(A, B, lx, lu, lxx, luu, mu, K, kff, dV):
+    """Riccati pass; gains into ``K: (N, 2, 4)`` and ``kff: (N, 2)``. False if ``Q_uu`` is not PD."""
+    N = A.shape[0]
+    Vx = lx[N].copy()
+    Vxx = lxx[N].copy()
+    Qx = np.empty(4)
+    Qu = np.empty(2)
+    Qxx = np.empty((4, 4))
+    Quu = np.empty((2, 2))
+    Qux = np.empty((2, 4))
+    VA = np.empty((4, 4))
+    VB = np.empty((4, 2))
+    dV[0] = 0.0
+    dV[1] = 0.0
+    for k in range(N - 1, -1, -1):
+        Ak, Bk = A[k], B[k]
+        for i in range(4):
+            for j in range(4):
+                acc = 0.0
+                for m in range(4):
+                    acc += Vxx[i, m] * Ak[m, j]
+                VA[i, j] = acc
+            for j in range(2):
+                acc = 0.0
+                for m in range(4):
+                    acc += Vxx[i, m] * Bk[m, j]
+                VB[i, j] = acc
+        for i in range(4):
+            acc = lx[k, i]
+            for m in range(4):
+                acc += Ak[m, i] * Vx[m]
+            Qx[i] = acc
+            for j in range(4):
+                acc = lxx[k, i, j]
+                for m in range(4):
+                    acc += Ak[m, i] * VA[m, j]
+                Qxx[i, j] = acc
+        for i in range(2):
+            acc = lu[k, i]
+            for m in range(4):
+                acc += Bk[m, i] * Vx[m]
+            Qu[i] = acc
+            for j in range(2):
+                acc = luu[k, i, j]
+                for m in range(4):
+                    acc += Bk[m, i] * VB[m, j]
+                Quu[i, j] = acc
+            Quu[i, i] += mu
+            for j in range(4):
+                acc = 0.0
+                for m in range(4):
+                    acc += Bk[m, i] * VA[m, j]
+                Qux[i, j] = acc
+        q01 = 0.5 * (Quu[0, 1] + Quu[1, 0])
+        det = Quu[0, 0] * Quu[1, 1] - q01 * q01
+        if not (Quu[0, 0] > 0.0 and det > 0.0 and np.isfinite(det)):
+            return False
+        i00, i11, i01 = Quu[1, 1] / det, Quu[0, 0] / det, -q01 / det
+        kff[k, 0] = -(i00 * Qu[0] + i01 * Qu[1])
+        kff[k, 1] = -(i01 * Qu[0] + i11 * Qu[1])
+        for j in range(4):
+            K[k, 0, j] = -(i00 * Qux[0, j] + i01 * Qux[1, j])
+            K[k, 1, j] = -(i01 * Qux[0, j] + i11 * Qux[1, j])
+        k0, k1 = kff[k, 0], kff[k, 1]
+        dV[0] += k0 * Qu[0] + k1 * Qu[1]
+        dV[1] += 0.5 * (k0 * (Quu[0, 0] * k0 + q01 * k1) + k1 * (q01 * k0 + Quu[1, 1] * k1))
+        # V_x = Q_x + K^T Q_uu k + K^T Q_u + Q_ux^T k;  V_xx = Q_xx + K^T Q_uu K + K^T Q_ux + Q_ux^T K
+        Quu_k0 = Quu[0, 0] * k0 + q01 * k1
+        Quu_k1 = q01 * k0 + Quu[1, 1] * k1
+        for i in range(4):
+            Ki0, Ki1 = K[k, 0, i], K[k, 1, i]
+            Vx[i] = (Qx[i] + Ki0 * Quu_k0 + Ki1 * Quu_k1 + Ki0 * Qu[0] + Ki1 * Qu[1]
+                     + Qux[0, i] * k0 + Qux[1, i] * k1)
+            for j in range(4):
+                Kj0, Kj1 = K[k, 0, j], K[k, 1, j]
+                QuuK0 = Quu[0, 0] * Kj0 + q01 * Kj1
+                QuuK1 = q01 * Kj0 + Quu[1, 1] * Kj1
+                Vxx[i, j] = (Qxx[i, j] + Ki0 * QuuK0 + Ki1 * QuuK1 + Ki0 * Qux[0, j] + Ki1 * Qux[1, j]
+                             + Qux[0, i] * Kj0 + Qux[1, i] * Kj1)
+        for i in range(4):
+            for j in range(i + 1, 4):
+                sym = 0.5 * (Vxx[i, j] + Vxx[j, i])
+                Vxx[i, j] = sym
+                Vxx[j, i] = sym
+    return True
+
+
+@njit
+def _forward(model_id, mparams, X, U, K, kff, alpha, Xn, Un):
+    """``u_k = u_bar_k + alpha k_k + K_k (x_k - x_bar_k)`` rolled through the nonlinear model."""
+    Xn[0, :] = X[0]
+    for k in range(U.shape[0]):
+        for i in range(2):
+            acc = U[k, i] + alpha * kff[k, i]
+            for j in range(4):
+                acc += K[k, i, j] * (Xn[k, j] - X[k, j])
+            Un[k, i] = acc
+        Xn[k + 1, 0], Xn[k + 1, 1], Xn[k + 1, 2], Xn[k + 1, 3] = step_state(
+            model_id, mparams, Xn[k, 0], Xn[k, 1], Xn[k, 2], Xn[k, 3], Un[k, 0], Un[k, 1])
+
+
+@njit
+def _line_search(model_id, mparams, X, U, K, kff, dV1, dV2, cost, armijo, steps, Xn, Un, proj_n,
+                 s0, h, coef, points, w, u_prev, u_min, u_max, road, half_size, ocent, ohead, oaxes, offsets, q1, q2,
+                 viol_n):
+    """Backtracking on ``alpha = 1, 1/2, ...``: the first step whose true barrier-augmented cost of the
+    new trajectory decreases by ``armijo`` times the expected reduction. Returns
+    ``(accepted, alpha, cost, objective, expected)``; the new trajectory is left in ``Xn, Un``."""
+    alpha = 1.0
+    for _ in range(steps):
+        _forward(model_id, mparams, X, U, K, kff, alpha, Xn, Un)
+        new_cost, new_obj = _evaluate(Xn, Un, proj_n, s0, h, coef, points, w, u_prev, u_min, u_max, road, half_size,
+                                      ocent, ohead, oaxes, offsets, q1, q2, viol_n)
+        expected = -(alpha * dV1 + alpha * alpha * dV2)
+        if np.isfinite(new_cost) and cost - new_cost > armijo * expected:
+            return True, alpha, new_cost, new_obj, expected
+        alpha *= 0.5
+    return False, 0.0, cost, 0.0, 0.0
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+class _Workspace:
+    """Arrays of one horizon length, reused across solves."""
+
+    def __init__(self, N: int) -> None:
+        self.N = N
+        self.X = np.empty((N + 1, 4))
+        self.Xn = np.empty((N + 1, 4))
+        self.Un = np.empty((N, 2))
+        self.proj = np.empty((N + 1, 5))
+        self.proj_n = np.empty((N + 1, 5))
+        self.A = np.empty((N, 4, 4))
+        self.B = np.empty((N, 4, 2))
+        self.lx = np.empty((N + 1, 4))
+        self.lu = np.empty((N, 2))
+        self.lxx = np.empty((N + 1, 4, 4))
+        self.luu = np.empty((N, 2, 2))
+        self.K = np.empty((N, 2, 4))
+        self.kff = np.empty((N, 2))
+        self.dV = np.empty(2)
+        self.viol = np.empty(3)
+        self.viol_n = np.empty(3)
+
+
+class CILQRSolver:
+    """The CILQR solver: options and a reusable workspace; :meth:`solve` is the one entry point.
+
+    Example:
+        >>> from cilqr_agent import PlannerConfig, Problem, ReferenceCurve, CILQRSolver
+        >>> cfg = PlannerConfig()
+        >>> ref = ReferenceCurve.fit([[0.0, 0.0], [400.0, 0.0]])
+        >>> problem = Problem.build([0.0, 0.5, 20.0, 0.0], ref, cfg, desired_speed=25.0, road=(-2.0, 6.0))
+        >>> result = CILQRSolver(cfg.solver, cfg.barrier).solve(problem)
+        >>> result.status.value, result.feasible
+        ('converged', True)
+    """
+
+    def __init__(self, options: SolverOptions | None = None, barrier: BarrierConfig | None = None) -> None:
+        self.options = options or SolverOptions()
+        self.barrier = barrier or BarrierConfig()
+        self._ws: _Workspace | None = None
+
+    def solve(self, problem: Problem, U0: np.ndarray | None = None, *,
+              time_budget_s: float | None = None, q1: float | None = None, q2: float | None = None) -> SolveResult:
+        """Solve ``problem`` from the initial controls ``U0: (N, 2)``; None is a cold start from the best of
+        a few open-loop manoeuvres (constant accelerations, a lane change to either side).
+
+        ``time_budget_s`` overrides the options' budget for this call. ``q1`` starts the barrier at
+        another scale than the problem's (a receding-horizon warm start passes the previous solve's
+        final ``q1``, so that it need not climb the barrier continuation again); ``q2`` likewise starts
+        the sharpness within ``[problem.q2, q2_final]``.
+        """
+        t_start = time.perf_counter()
+        opt, bar = self.options, self.barrier
+        budget = opt.time_budget_s if time_budget_s is None else time_budget_s
+        N = problem.horizon
+        if U0 is not None:
+            U = np.array(U0, dtype=np.float64)
+            if U.shape != (N, 2):
+                raise ProblemError(f"U0 has shape {U.shape}; expected ({N}, 2) for horizon N={N}")
+        if self._ws is None or self._ws.N != N:
+            self._ws = _Workspace(N)
+        ws = self._ws
+        mid, mpar = problem.model.model_id, problem.model.params
+        # The barrier scale stays within [q1, q1 growth^max_updates] of the problem, warm start or not.
+        q1_max = problem.q1 * bar.growth ** bar.max_updates
+        q1 = problem.q1 if q1 is None else float(np.clip(q1, problem.q1, q1_max))
+        q2_max = problem.q2 if bar.q2_final is None else max(problem.q2, bar.q2_final)
+        q2 = problem.q2 if q2 is None else float(np.clip(q2, problem.q2, q2_max))
+        data = self._data(problem)
+
+        def evaluate(X, Uc, proj, viol, q1_):
+            return _evaluate(X, Uc, proj, *data, q1_, q2, viol)
+
+        X = ws.X
+        history: list[IterationRecord] = []
+        if U0 is None:
+            U = self._cold_start(problem, data, q1, q2)
+        rollout(mid, mpar, problem.x0, U, X)
+        if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U))):
+            ws.viol[:] = np.nan
+            return self._result(X, U, np.nan, np.nan, ws.viol, 0, Status.NON_FINITE, history, t_start, q1, q2)
+        cost, objective = evaluate(X, U, ws.proj, ws.viol, q1)
+        if not np.isfinite(cost):
+            return self._result(X, U, cost, objective, ws.viol, 0, Status.NON_FINITE, history, t_start, q1, q2)
+
+        mu = opt.mu_init
+        iterations = 0
+        status = Status.MAX_ITERATIONS
+        for _ in range(opt.max_iterations):
+            if budget is not None and time.perf_counter() - t_start > budget:
+                status = Status.TIME_BUDGET
+                break
+            _quadratize(mid, mpar, X, U, ws.proj, *data, q1, q2, ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu)
+            while not _backward(ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu, mu, ws.K, ws.kff, ws.dV):
+                mu = max(mu * opt.mu_factor, 1e-6)
+                if mu > opt.mu_max:
+                    break
+            if mu > opt.mu_max:
+                status = Status.NOT_POSITIVE_DEFINITE
+                break
+            dV1, dV2 = ws.dV
+            if -(dV1 + dV2) <= opt.tolerance * 1e-3 * max(abs(cost), 1.0):
+                converged = True  # no descent left to find
+                accepted = False
+            else:
+                converged = False
+                accepted, alpha, new_cost, new_obj, expected = _line_search(
+                    mid, mpar, X, U, ws.K, ws.kff, dV1, dV2, cost, opt.armijo, opt.line_search_steps,
+                    ws.Xn, ws.Un, ws.proj_n, *data, q1, q2, ws.viol_n)
+            if accepted:
+                relative = (cost - new_cost) / max(abs(cost), 1e-12)
+                # Swap buffers: the accepted trajectory becomes the current one.
+                X, ws.Xn = ws.Xn, X
+                U, ws.Un = ws.Un, U
+                ws.proj, ws.proj_n = ws.proj_n, ws.proj
+                ws.viol, ws.viol_n = ws.viol_n, ws.viol
+                cost, objective = new_cost, new_obj
+                iterations += 1
+                history.append(IterationRecord(iterations, float(cost), alpha, mu, float(expected),
+                                               float(ws.viol.max()), q1, q2))
+                mu = max(mu / opt.mu_factor, opt.mu_min)
+                converged = relative < opt.tolerance
+            elif not converged:
+                mu = max(mu * opt.mu_factor, 1e-6)
+                if mu > opt.mu_max:
+                    status = Status.LINE_SEARCH_FAILED
+                    break
+                continue
+            if converged:
+                if ws.viol.max() > bar.violation_tolerance and q1 * bar.growth <= q1_max * (1 + 1e-12):
+                    # Still inside a constraint: steepen the barrier and keep going.
+                    q1 *= bar.growth
+                    cost, objective = evaluate(X, U, ws.proj, ws.viol, q1)
+                    mu = opt.mu_init
+                    continue
+                if q2 < q2_max and ws.viol.max() <= bar.violation_tolerance:
+                    # Feasible: sharpen the barrier so that the plan may ride closer to the constraints.
+                    q2 = min(2.0 * q2, q2_max)
+                    cost, objective = evaluate(X, U, ws.proj, ws.viol, q1)
+                    mu = opt.mu_init
+                    continue
+                status = Status.CONVERGED
+                break
+        ws.X = X
+        return self._result(X, U, cost, objective, ws.viol, iterations, status, history, t_start, q1, q2)
+
+    def _cold_start(self, problem: Problem, data: tuple, q1: float, q2: float) -> np.ndarray:
+        """The best of a few open-loop manoeuvres: constant accelerations (coasting, gentle and firm
+        braking, mild acceleration) and a lane change to either side, so that a cold start neither
+        begins by driving through a slower car ahead nor only ever finds the basin of following it."""
+        N = problem.horizon
+        X, proj, viol = np.empty((N + 1, 4)), np.empty((N + 1, 5)), np.empty(3)
+        best, best_cost = np.zeros((N, 2)), np.inf
+        for U in self._cold_start_guesses(problem):
+            rollout(problem.model.model_id, problem.model.params, problem.x0, U, X)
+            if not np.all(np.isfinite(X)):
+                continue
+            cost, _ = _evaluate(X, U, proj, *data, q1, q2, viol)
+            if cost < best_cost:
+                best, best_cost = U, cost
+        return best
+
+    @staticmethod
+    def _cold_start_guesses(problem: Problem):
+        N, dt = problem.horizon, problem.model.dt
+        lo, hi = problem.u_min, problem.u_max
+
+        def clip(value, i):
+            return min(max(value, lo[i]), hi[i]) if np.isfinite(lo[i]) and np.isfinite(hi[i]) else value
+
+        for acc in COLD_START_ACCELERATIONS:
+            U = np.zeros((N, 2))
+            U[:, 0] = clip(acc, 0)
+            yield U
+        speed = problem.x0[2]
+        if problem.model.kind == "linear" or speed < 1.0:
+            return
+        # A steering (or yaw-rate) doublet over T moves the car sideways by y = v w0 T^2 / 4, with
+        # w0 the peak yaw rate; the bicycle needs delta0 = 2 (L/2) w0 / v for it (small angles).
+        steps = max(2, min(N, int(round(COLD_START_LANE_CHANGE_TIME / dt))))
+        T = steps * dt
+        for side in (1.0, -1.0):
+            yaw_rate = 4.0 * side * COLD_START_LANE_OFFSET / (speed * T * T)
+            u2 = yaw_rate if problem.model.kind == "paper" else 2.0 * (problem.model.length / 2) * yaw_rate / speed
+            U = np.zeros((N, 2))
+            U[: steps // 2, 1] = clip(u2, 1)
+            U[steps // 2: steps, 1] = clip(-u2, 1)
+            yield U
+
+    def evaluate(self, problem: Problem, U: np.ndarray) -> SolveResult:
+        """Roll out ``U: (N, 2)`` and report its cost and constraint violations, without optimising."""
+        t_start = time.perf_counter()
+        N = problem.horizon
+        U = np.array(U, dtype=np.float64)
+        if U.shape != (N, 2):
+            raise ProblemError(f"U has shape {U.shape}; expected ({N}, 2) for horizon N={N}")
+        X = np.empty((N + 1, 4))
+        rollout(problem.model.model_id, problem.model.params, problem.x0, U, X)
+        proj, viol = np.empty((N + 1, 5)), np.empty(3)
+        cost, objective = _evaluate(X, U, proj, *self._data(problem), problem.q1, problem.q2, viol)
+        status = Status.EVALUATED if np.isfinite(cost) else Status.NON_FINITE
+        return self._result(X, U, cost, objective, viol, 0, status, [], t_start, problem.q1, problem.q2)
+
+    @staticmethod
+    def _data(problem: Problem) -> tuple:
+        """The problem's arrays in the order the kernels take them."""
+        ref, obs = problem.reference, problem.obstacles
+        ohead = np.ascontiguousarray(np.stack([np.cos(obs.headings), np.sin(obs.headings)], axis=-1))
+        return (ref.s0, ref.h, ref.coef, problem.reference_points, problem.weights, problem.u_prev, problem.u_min, problem.u_max,
+                np.array(problem.road, dtype=np.float64), np.array(problem.ego_half_size, dtype=np.float64),
+                obs.centers, ohead, obs.half_axes, problem.circle_offsets)
+
+    def _result(self, X, U, cost, objective, viol, iterations, status, history, t_start, q1, q2) -> SolveResult:
+        # A violation is how far a scaled constraint exceeds zero; 0 where every one holds; infinite
+        # where it could not be evaluated (a non-finite trajectory is never feasible).
+        v = {name: (max(0.0, float(viol[i])) if not np.isnan(viol[i]) else np.inf)
+             for i, name in enumerate(("control", "road", "obstacle"))}
+        return SolveResult(
+            states=X.copy(), controls=U.copy(), cost=float(cost), objective=float(objective),
+            max_violation=float(max(v.values())), violations=v, iterations=iterations, status=status,
+            history=tuple(history), solve_time_s=time.perf_counter() - t_start,
+            tolerance=self.barrier.violation_tolerance, max_constraint=float(np.max(viol)), q1=float(q1),
+            q2=float(q2))
+
+
+def solve(problem: Problem, U0: np.ndarray | None = None, options: SolverOptions | None = None,
+          barrier_config: BarrierConfig | None = None) -> SolveResult:
+    """One-off solve with a fresh :class:`CILQRSolver` (keep a solver to reuse its workspace)."""
+    return CILQRSolver(options, barrier_config).solve(problem, U0)

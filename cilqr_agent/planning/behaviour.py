@@ -1,0 +1,215 @@
+"""Closed-loop behaviour around the planner: lane choice with commitment, warm starts, fallbacks.
+
+Each step:
+
+1. solve one CILQR per candidate lane (the ego's lane and its neighbours), each warm-started from
+   that lane's previous solution shifted by one step (cold when there is none);
+2. keep the collision-free plans (every scaled constraint satisfied), then choose:
+   a lane change in progress is kept while its plan stays acceptable (commitment); a new lane
+   change needs its plan to beat staying by ``lane_change_cost`` (hysteresis) and may start only
+   ``lane_hold_time`` seconds after the last one ended. With a lane-change command
+   (``behaviour.target_lane``) the candidates are the ego's lane and the next lane towards the
+   commanded one, which is taken as soon as its plan is collision-free; once the ego's footprint is
+   inside the commanded lane, that lane alone is the road (it follows its front vehicle);
+3. when no plan is acceptable, the fallback ladder: the previous plan shifted by one step if it is
+   still collision-free; else the least violating candidate if its violation stays below
+   ``SOFT_VIOLATION`` (the margins of the ellipses still keep the footprints apart: the planner's
+   best effort to get out of the way); else braking in lane (``fallback_deceleration``, with a
+   lane-keeping steering law).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..config import PlannerConfig
+from .planner import Candidate, Plan, Planner, plan_from_result, total_solve_time
+from ..core.reference import project_on_polyline
+from .snapshot import Scene, WarmStart
+
+PLANNED = "planned"
+FALLBACK_SHIFTED = "fallback_shifted"
+FALLBACK_BEST_EFFORT = "fallback_best_effort"
+FALLBACK_BRAKE = "fallback_brake"
+
+SOFT_VIOLATION = 0.2  # scaled: an ego circle at sqrt(0.8) = 89 % of an ellipse's size from its centre
+RELAX_MARGIN = 0.05  # scaled constraint margin above which the warm-started barrier may relax
+LANE_KEEPING_GAINS = (0.1, 0.8)  # steering per metre of offset [rad/m] and per radian of heading error
+
+
+@dataclass(frozen=True)
+class Decision:
+    """What one behaviour step decided."""
+
+    plan: Plan
+    mode: str                    # PLANNED, FALLBACK_SHIFTED or FALLBACK_BRAKE
+    target_lane: int
+    lane_change: bool            # the plan leaves the ego's lane
+    lanes: tuple[int, ...] = ()  # the candidate lanes solved, in order
+    warm_starts: dict[int, WarmStart] = field(default_factory=dict)  # what their solves started from
+    scene: Scene | None = None   # the scene solved (a commanded lane being kept: that lane alone)
+
+
+@dataclass
+class _State:
+    time: float = 0.0
+    target_lane: int | None = None         # lane of a lane change in progress
+    last_change_end: float = -np.inf       # when the last lane change ended [s]
+    warm: dict[int, WarmStart] = field(default_factory=dict)  # lane id -> the next solve's start
+    previous: Plan | None = None
+    warned_target: bool = False            # behaviour.target_lane was not a lane of the road
+    keeping_lane: bool = False             # the commanded lane is reached: its edges bound the plans
+
+
+class DrivingBehaviour:
+    """Chooses the plan to drive at each step; keeps what a step needs from the one before."""
+
+    def __init__(self, config: PlannerConfig) -> None:
+        self.config = config
+        self.planner = Planner(config)
+        self._state = _State()
+
+    def reset(self) -> None:
+        self._state = _State()
+
+    def step(self, scene: Scene) -> Decision:
+        st = self._state
+        cfg = self.planner.scene_config(scene)
+        if st.target_lane is not None and st.target_lane == scene.ego_lane:
+            st.target_lane = None  # the lane change is done
+            st.last_change_end = st.time
+        command = self._commanded_lane(scene, cfg)
+        if command is not None:
+            if scene.ego_lane == command and _inside_lane(scene, command, cfg):
+                # Arrived: keep the lane. Its edges become the road's, so the planner follows its front
+                # vehicle (adaptive cruise) instead of passing it through another lane.
+                scene = dataclasses.replace(scene, lanes=(scene.lanes[scene.lane_position(command)],))
+                if not st.keeping_lane:
+                    st.warm = {}  # plans that used the whole road are no start inside one lane: start cold
+                st.keeping_lane = True
+            lanes = self._lanes_towards(scene, command)
+        else:
+            lanes = self.planner.candidate_lanes(scene)
+            if st.time - st.last_change_end < cfg.behaviour.lane_hold_time:
+                lanes = [lane for lane in lanes if lane.id in (scene.ego_lane, st.target_lane)]
+        warm_used = st.warm
+        candidates = self.planner.solve_candidates(scene, lanes, warm_used)
+        st.warm = {c.lane: self._warm_start(c, cfg) for c in candidates if np.all(np.isfinite(c.result.controls))}
+        chosen = self._choose(candidates, scene, command)
+        if chosen is not None:
+            plan = self.planner.make_plan(chosen, candidates, scene)
+            mode = PLANNED
+        else:
+            plan, mode = self._fallback(scene, candidates, cfg)
+        if plan.lane != scene.ego_lane and mode == PLANNED:
+            st.target_lane = plan.lane
+        elif mode != PLANNED:
+            st.target_lane = None
+        st.previous = plan
+        st.time += cfg.dt
+        return Decision(plan=plan, mode=mode, target_lane=plan.lane, lane_change=plan.lane != scene.ego_lane,
+                        lanes=tuple(c.lane for c in candidates),
+                        warm_starts={c.lane: warm_used[c.lane] for c in candidates if c.lane in warm_used},
+                        scene=scene)
+
+    @staticmethod
+    def _warm_start(candidate: Candidate, cfg: PlannerConfig) -> WarmStart:
+        """The shifted controls and the final barrier scale; the scale relaxes one level once the
+        plan keeps a clear margin (``max c < -RELAX_MARGIN``), so it does not stay stiff for ever."""
+        r = candidate.result
+        q1 = r.q1
+        if r.max_constraint < -RELAX_MARGIN:
+            q1 = max(cfg.barrier.q1, q1 / cfg.barrier.growth)
+        return WarmStart(_shift(r.controls), q1, r.q2)
+
+    def _choose(self, candidates: list[Candidate], scene: Scene, command: int | None) -> Candidate | None:
+        feasible = {c.lane: c for c in candidates if c.result.feasible}
+        if not feasible:
+            return None
+        target = self._state.target_lane
+        if target is not None and target in feasible:
+            return feasible[target]  # commitment: finish the lane change
+        if command is not None:
+            towards = [c.lane for c in candidates if c.lane != scene.ego_lane and c.lane in feasible]
+            if towards:
+                return feasible[towards[0]]  # commanded: move over as soon as a collision-free plan does
+        return min(feasible.values(), key=lambda c: c.score)
+
+    def _commanded_lane(self, scene: Scene, cfg: PlannerConfig) -> int | None:
+        """``behaviour.target_lane`` when the scene has that lane; a road without it gets free lane choice
+        (warned once per episode, naming the lanes the road has)."""
+        command = cfg.behaviour.target_lane
+        if command is None:
+            return None
+        if command in [lane.id for lane in scene.lanes]:
+            return command
+        if not self._state.warned_target:
+            warnings.warn(f"behaviour.target_lane={command} is not a lane of this road (lane ids "
+                          f"{[lane.id for lane in scene.lanes]}); choosing lanes freely", stacklevel=3)
+            self._state.warned_target = True
+        return None
+
+    def _lanes_towards(self, scene: Scene, command: int):
+        """The ego's lane, and the next lane towards the commanded one (none once the ego is in it)."""
+        here, there = scene.lane_position(scene.ego_lane), scene.lane_position(command)
+        lanes = [scene.lanes[here]]
+        if there != here:
+            lanes.append(scene.lanes[here + (1 if there > here else -1)])
+        return lanes
+
+    def _fallback(self, scene: Scene, candidates: list[Candidate], cfg: PlannerConfig) -> tuple[Plan, str]:
+        previous = self._state.previous
+        if previous is not None and previous.controls.shape == (cfg.horizon, 2):
+            try:
+                lane = previous.lane if previous.lane in [l.id for l in scene.lanes] else scene.ego_lane
+                shifted = self.planner.evaluate(scene, lane, _shift(previous.controls))
+            except Exception:  # noqa: BLE001 - the ladder goes on to braking
+                shifted = None
+            if shifted is not None and shifted.result.feasible:
+                return plan_from_result(shifted.result, shifted.lane, cfg, solve_time_s=total_solve_time(candidates),
+                                        candidates=tuple(candidates)), FALLBACK_SHIFTED
+        finite = [c for c in candidates if np.all(np.isfinite(c.result.controls))]
+        if finite:
+            least = min(finite, key=lambda c: (c.result.max_violation, c.score))
+            if least.result.max_violation <= SOFT_VIOLATION:
+                return self.planner.make_plan(least, candidates, scene), FALLBACK_BEST_EFFORT
+        return self._brake_in_lane(scene, candidates, cfg), FALLBACK_BRAKE
+
+    def _brake_in_lane(self, scene: Scene, candidates: list[Candidate], cfg: PlannerConfig) -> Plan:
+        """Full braking while a proportional law steers back to the ego lane's centre."""
+        own = next((c for c in candidates if c.lane == scene.ego_lane), None)
+        if own is None:
+            own = self.planner.evaluate(scene, scene.ego_lane, np.zeros((cfg.horizon, 2)))
+        _, offset, lane_heading = own.problem.reference.project(scene.ego.state[:2])
+        heading_error = np.arctan2(np.sin(scene.ego.heading - lane_heading), np.cos(scene.ego.heading - lane_heading))
+        k_offset, k_heading = LANE_KEEPING_GAINS
+        lo, hi = cfg.bounds.steering
+        controls = np.zeros((cfg.horizon, 2))
+        controls[:, 0] = -cfg.behaviour.fallback_deceleration
+        controls[0, 1] = np.clip(-k_offset * offset - k_heading * heading_error, lo, hi)
+        braking = self.planner.evaluate(scene, own.lane, controls)
+        return plan_from_result(braking.result, own.lane, cfg, solve_time_s=total_solve_time(candidates),
+                                candidates=tuple(candidates))
+
+
+def _inside_lane(scene: Scene, lane_id: int, cfg: PlannerConfig) -> bool:
+    """Whether the ego's footprint lies inside lane ``lane_id`` (with the road margin), by its centre's
+    offset from the lane centre plus the half extent of its rotated rectangle across the lane."""
+    lane = scene.lanes[scene.lane_position(lane_id)]
+    _, offset, foot = project_on_polyline(lane.center, scene.ego.state[:2])
+    i = int(np.argmin(np.hypot(*(lane.center - foot).T)))
+    j = min(i + 1, len(lane.center) - 1)
+    a, b = lane.center[max(j - 1, 0)], lane.center[j]
+    lane_heading = np.arctan2(b[1] - a[1], b[0] - a[0])
+    e = scene.ego.heading - lane_heading
+    half_across = 0.5 * (scene.ego.length * abs(np.sin(e)) + scene.ego.width * abs(np.cos(e)))
+    return abs(offset) + half_across + cfg.safety.road_margin <= lane.width / 2
+
+
+def _shift(U: np.ndarray) -> np.ndarray:
+    """Receding horizon: drop the first control, repeat the last."""
+    return np.concatenate([U[1:], U[-1:]], axis=0)

@@ -1,0 +1,265 @@
+"""One planning step: a CILQR solve per candidate lane, and the best plan.
+
+Candidates are the ego's lane and its neighbours across the road (where they exist). Each one's
+centre is fitted as the reference curve over the horizon's reach; the road edges are the outermost
+lanes' edges measured from that reference; obstacles are predicted over the horizon and turned into
+ellipses. The plans whose true constraints all hold are kept, and the lowest cost wins, with a
+``lane_change_cost`` added per lane a plan crosses. When none holds, the least violating
+plan is returned and marked infeasible (the closed-loop layer decides what to do with it).
+
+    >>> import cilqr_agent as ca
+    >>> plan = ca.plan_snapshot({
+    ...     "ego": {"x": 0.0, "y": 0.0, "heading": 0.0, "speed": 25.0},
+    ...     "obstacles": [{"x": 30.0, "y": 0.0, "vx": 15.0, "vy": 0.0}],
+    ...     "lanes": [{"id": 0, "center": [[-50, 0], [500, 0]], "width": 4.0},
+    ...               {"id": 1, "center": [[-50, 4], [500, 4]], "width": 4.0}],
+    ...     "ego_lane": 0, "desired_speed": 25.0})
+    >>> plan.lane, plan.feasible
+    (1, True)
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..config import PlannerConfig, as_config
+from ..core.dynamics import bicycle_steering, bicycle_yaw_rate
+from .prediction import predict_obstacles
+from ..core.problem import Obstacles, Problem
+from ..core.reference import ReferenceCurve, project_on_polyline
+from .snapshot import Scene, WarmStart, parse_snapshot
+from ..core.solver import CILQRSolver, SolveResult, Status
+
+REFERENCE_BEHIND = 20.0  # the reference starts this far behind the ego [m]
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """The outcome of one candidate lane's solve."""
+
+    lane: int
+    score: float          # cost used to rank candidates (with the lane-change cost)
+    result: SolveResult
+    problem: Problem
+
+
+@dataclass(frozen=True)
+class Plan:
+    """One planned trajectory, world frame, SI units.
+
+    Attributes:
+        t: ``(N+1,)`` times [s]; xy: ``(N+1, 2)`` [m]; heading: ``(N+1,)`` [rad]; speed: ``(N+1,)`` [m/s].
+        acceleration, steering, yaw_rate: ``(N,)`` per step [m/s^2], [rad], [rad/s].
+        controls: ``(N, 2)`` the solver's controls (``[a, delta]`` or ``[a, omega]`` by model).
+        cost: the chosen solve's barrier-augmented cost; iterations; status; solve_time_s: the whole
+            planning step's solve time (all candidates) [s]; lane: the target lane id.
+        max_violation: ``max(0, c)`` over the plan's scaled constraints (0: all hold).
+        candidates: every candidate's outcome.
+        feasible: the violation is within the barrier's ``violation_tolerance``.
+    """
+
+    t: np.ndarray
+    xy: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+    acceleration: np.ndarray
+    steering: np.ndarray
+    yaw_rate: np.ndarray
+    controls: np.ndarray
+    cost: float
+    iterations: int
+    status: Status
+    solve_time_s: float
+    lane: int
+    max_violation: float
+    model: str
+    candidates: tuple[Candidate, ...] = ()
+
+    feasible: bool = True
+
+
+    @property
+    def states(self) -> np.ndarray:
+        """``(N+1, 4)`` states ``[px, py, v, theta]``."""
+        return np.column_stack([self.xy, self.speed, self.heading])
+
+
+class Planner:
+    """Plans on scenes; keeps one solver (and its workspace) across calls."""
+
+    def __init__(self, config: PlannerConfig | dict | str | None = None) -> None:
+        self.config = as_config(config)
+        self.solver = CILQRSolver(self.config.solver, self.config.barrier)
+
+    def plan(self, scene: Scene, warm_starts: dict[int, WarmStart] | None = None) -> Plan:
+        """Solve every candidate lane of ``scene`` and return the best plan (headless planning).
+
+        ``warm_starts`` maps a lane id to a :class:`WarmStart` (default: the scene's own); the scene's
+        ``previous_controls`` serve lanes without one; the rest start cold. The lanes solved are the
+        scene's ``candidate_lanes`` when it lists them, else :meth:`candidate_lanes`.
+        """
+        if scene.candidate_lanes is not None:
+            lanes = [scene.lanes[scene.lane_position(i)] for i in scene.candidate_lanes]
+        else:
+            lanes = self.candidate_lanes(scene)
+        candidates = self.solve_candidates(scene, lanes, scene.warm_starts if warm_starts is None else warm_starts)
+        return self.make_plan(best_candidate(candidates), candidates, scene)
+
+    def solve_candidates(self, scene: Scene, lanes, warm_starts: dict[int, WarmStart] | None = None
+                         ) -> list[Candidate]:
+        """One CILQR solve per lane in ``lanes`` (in that order); ranked by cost plus the lane-change cost.
+
+        With ``behaviour.step_time_budget_s`` the solves share that budget: each gets what is left of
+        it (anytime: a solve cut short returns its best iterate with ``Status.TIME_BUDGET``), and lanes
+        not reached in time are not candidates. The first lane (the ego's) is always solved.
+        """
+        cfg = self.scene_config(scene)
+        obstacles = self._obstacles(scene, cfg)
+        anchors = lane_anchors(scene)
+        candidates = []
+        budget = cfg.behaviour.step_time_budget_s
+        deadline = None if budget is None else time.perf_counter() + budget
+        for lane in lanes:
+            remaining = None if deadline is None else deadline - time.perf_counter()
+            if remaining is not None and remaining <= 0.0 and candidates:
+                break  # the step's budget is spent: the lanes solved so far are the candidates
+            problem = self.problem(scene, lane, cfg, obstacles, anchors)
+            warm = (warm_starts or {}).get(lane.id)
+            U0, q1, q2 = (warm.controls, warm.q1, warm.q2) if warm is not None else (scene.previous_controls, None, None)
+            if U0 is not None and np.shape(U0) != (cfg.horizon, 2):
+                U0, q1, q2 = None, None, None  # a warm start of another horizon is no use: start cold
+            own = cfg.solver.time_budget_s
+            limit = own if remaining is None else (max(remaining, 0.0) if own is None else min(own, max(remaining, 0.0)))
+            result = self.solver.solve(problem, U0, q1=q1, q2=q2, time_budget_s=limit)
+            lanes_across = abs(scene.lane_position(lane.id) - scene.lane_position(scene.ego_lane))
+            score = result.cost + cfg.lane_change_cost * lanes_across
+            candidates.append(Candidate(lane.id, score, result, problem))
+        return candidates
+
+    def evaluate(self, scene: Scene, lane_id: int, controls: np.ndarray) -> Candidate:
+        """The outcome of fixed ``controls`` on lane ``lane_id``'s problem, without optimising."""
+        cfg = self.scene_config(scene)
+        lane = scene.lanes[scene.lane_position(lane_id)]
+        problem = self.problem(scene, lane, cfg, self._obstacles(scene, cfg), lane_anchors(scene))
+        result = self.solver.evaluate(problem, controls)
+        return Candidate(lane_id, result.cost, result, problem)
+
+    def problem(self, scene: Scene, lane, cfg: PlannerConfig, obstacles: Obstacles, anchors: dict) -> Problem:
+        """The CILQR problem of following ``lane``: its fitted centre, the road edges, the obstacles.
+
+        ``anchors`` are :func:`lane_anchors` of the scene (computed once per planning step).
+        """
+        x0 = scene.ego.state
+        s_ego = anchors[lane.id][0]
+        reach = reference_reach(scene.ego.speed, scene.desired_speed, cfg)
+        reference = ReferenceCurve.fit(lane.center, s_ego - REFERENCE_BEHIND, s_ego + reach,
+                                       spacing=cfg.reference_spacing)
+        u_prev = scene.previous_action if scene.previous_action is not None else np.zeros(2)
+        return Problem.build(x0, reference, cfg, desired_speed=scene.desired_speed,
+                             road=road_edges(scene, reference, anchors), obstacles=obstacles, u_prev=u_prev)
+
+    def candidate_lanes(self, scene: Scene):
+        """The ego's lane, then the lanes up to ``behaviour.lane_span`` across on either side that do
+        not end soon (nearest first)."""
+        i = scene.lane_position(scene.ego_lane)
+        beh = self.config.behaviour
+        order = [i]
+        for offset in range(1, beh.lane_span + 1):
+            for j in (i - offset, i + offset):
+                lane = scene.lanes[j] if 0 <= j < len(scene.lanes) else None
+                if lane is not None and (lane.ends_after is None or lane.ends_after >= beh.min_lane_length):
+                    order.append(j)
+        return [scene.lanes[j] for j in order]
+
+    def scene_config(self, scene: Scene) -> PlannerConfig:
+        """The config with the scene's own ``dt``, ``horizon`` and ego size."""
+        changes = {}
+        if scene.dt is not None and scene.dt != self.config.dt:
+            changes["dt"] = scene.dt
+        if scene.horizon is not None and scene.horizon != self.config.horizon:
+            changes["horizon"] = scene.horizon
+        if scene.ego.length != self.config.ego_length:
+            changes["ego_length"] = scene.ego.length
+        if scene.ego.width != self.config.ego_width:
+            changes["ego_width"] = scene.ego.width
+        return self.config.replace(**changes) if changes else self.config
+
+    def make_plan(self, chosen: Candidate, candidates, scene: Scene) -> Plan:
+        """The :class:`Plan` of a candidate, with the step's total solve time."""
+        cfg = self.scene_config(scene)
+        return plan_from_result(chosen.result, chosen.lane, cfg, solve_time_s=total_solve_time(candidates),
+                                candidates=tuple(candidates))
+
+    @staticmethod
+    def _obstacles(scene: Scene, cfg: PlannerConfig) -> Obstacles:
+        centers, headings = predict_obstacles(scene.obstacles, cfg.horizon, cfg.dt)
+        return Obstacles.for_config(centers, headings, [o.length for o in scene.obstacles],
+                                    [o.width for o in scene.obstacles], [o.speed for o in scene.obstacles], cfg)
+
+
+def total_solve_time(candidates) -> float:
+    """The planning step's solver time: all candidates' solves [s]."""
+    return sum(c.result.solve_time_s for c in candidates)
+
+
+def reference_reach(speed: float, desired_speed: float, cfg: PlannerConfig) -> float:
+    """How far ahead of the ego the reference curve must reach [m]."""
+    return max(speed, desired_speed, 5.0) * cfg.horizon * cfg.dt * 1.2 + 20.0
+
+
+def best_candidate(candidates: list[Candidate]) -> Candidate:
+    """The lowest score among the feasible candidates; the least violating one when none is."""
+    feasible = [c for c in candidates if c.result.feasible]
+    if feasible:
+        return min(feasible, key=lambda c: c.score)
+    return min(candidates, key=lambda c: (c.result.max_violation, c.score))
+
+
+def lane_anchors(scene: Scene) -> dict[int, tuple[float, np.ndarray]]:
+    """Per lane id: the arc length along its centre of the point nearest the ego, and that point."""
+    xy = scene.ego.state[:2]
+    anchors = {}
+    for lane in scene.lanes:
+        s, _, foot = project_on_polyline(lane.center, xy)
+        anchors[lane.id] = (s, foot)
+    return anchors
+
+
+def road_edges(scene: Scene, reference: ReferenceCurve, anchors: dict) -> tuple[float, float]:
+    """``(d_right, d_left)``: the outermost lanes' edges as offsets from ``reference`` beside the ego [m]."""
+    lows, highs = [], []
+    for lane in scene.lanes:
+        _, d, _ = reference.project(anchors[lane.id][1])
+        lows.append(d - lane.width / 2)
+        highs.append(d + lane.width / 2)
+    return min(lows), max(highs)
+
+
+def plan_snapshot(snapshot: dict, config: PlannerConfig | dict | str | None = None) -> Plan:
+    """One headless planning step on a snapshot dict (see :mod:`cilqr_agent.planning.snapshot`)."""
+    scene = parse_snapshot(snapshot)
+    if config is None and "config" in snapshot:
+        config = snapshot["config"]  # a snapshot saved by the agent carries its planner config
+    return Planner(config).plan(scene)
+
+
+def plan_from_result(r: SolveResult, lane: int, cfg: PlannerConfig, *, solve_time_s: float,
+                     candidates: tuple[Candidate, ...] = ()) -> Plan:
+    """A :class:`Plan` in world-frame quantities from a solver result."""
+    X, U = r.states, r.controls
+    if cfg.model == "bicycle":
+        steering = U[:, 1].copy()
+        yaw_rate = bicycle_yaw_rate(X[:-1, 2], steering, cfg.ego_length)
+    else:
+        yaw_rate = U[:, 1].copy()
+        speed = X[:-1, 2]
+        # Near standstill no steering gives a yaw rate: report straight wheels there.
+        steering = bicycle_steering(yaw_rate, np.where(speed > 0.1, speed, np.inf), cfg.ego_length)
+    return Plan(
+        t=cfg.dt * np.arange(X.shape[0]), xy=X[:, :2].copy(), heading=X[:, 3].copy(), speed=X[:, 2].copy(),
+        acceleration=U[:, 0].copy(), steering=steering, yaw_rate=yaw_rate, controls=U.copy(), cost=r.cost,
+        iterations=r.iterations, status=r.status, solve_time_s=solve_time_s, lane=lane,
+        max_violation=r.max_violation, model=cfg.model, candidates=candidates, feasible=r.feasible)

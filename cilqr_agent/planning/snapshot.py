@@ -1,0 +1,343 @@
+"""Planning snapshots: everything one planning step sees, as a plain JSON-able dict.
+
+Format (world frame, SI units, angles in radians)::
+
+    {"ego": {"x": 0.0, "y": 4.0, "heading": 0.0, "speed": 25.0, "length": 5.0, "width": 2.0},
+     "obstacles": [{"x": 30.0, "y": 4.0, "vx": 20.0, "vy": 0.0, "heading": 0.0,
+                    "length": 5.0, "width": 2.0}],
+     "lanes": [{"id": 0, "center": [[-50, 0], [500, 0]], "width": 4.0},
+               {"id": 1, "center": [[-50, 4], [500, 4]], "width": 4.0}],
+     "ego_lane": 1, "desired_speed": 30.0, "dt": 0.2, "horizon": 30}
+
+* ``lanes`` are listed in order across the road; ``center`` is a polyline with as many points as the
+  geometry needs (straight or curved). Optional per lane: ``speed_limit`` [m/s] and ``ends_after``
+  [m], how far ahead of the ego the lane ends (a merge lane; such a lane is no target).
+* ``ego.length``, ``ego.width``, an obstacle's ``heading``, ``length`` and ``width`` are optional
+  (highway-env's 5 m x 2 m; heading from the velocity). ``dt`` and ``horizon`` are optional (config).
+* An obstacle may carry ``"trajectory": [[x, y, heading], ...]`` with ``horizon + 1`` rows, its
+  predicted poses at ``k dt``; otherwise it is predicted at constant velocity.
+* Optional ``"previous_controls"`` (``(horizon, 2)``) warm-starts the solver and
+  ``"previous_action"`` (``[a, u2]``) is the control applied last (for the rate terms).
+* Optional ``"warm_starts"``: ``[{"lane": id, "controls": [[a, u2], ...], "q1": 100.0, "q2": 10.0}]``,
+  one lane's own start (``horizon`` rows; ``q1``/``q2`` optional), in place of ``previous_controls``
+  for that lane; and ``"candidate_lanes"``: the lane ids to solve, in that order (default: the ego's
+  lane and its neighbours). A closed-loop step saved by :meth:`CILQRPolicy.last_snapshot` carries
+  both, so that replaying it reproduces the step's solves exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..errors import SnapshotError
+
+DEFAULT_LENGTH = 5.0  # highway-env's Vehicle.LENGTH [m]
+DEFAULT_WIDTH = 2.0   # highway-env's Vehicle.WIDTH [m]
+MAX_COORDINATE = 1e6  # [m] positions beyond this are refused (absurd, and their windows unbounded)
+MAX_SPEED = 100.0     # [m/s] likewise for speeds
+MAX_SIZE = 100.0      # [m] lane widths and vehicle sizes
+
+_EGO_KEYS = {"x", "y", "heading", "speed", "length", "width"}
+_OBSTACLE_KEYS = {"x", "y", "vx", "vy", "heading", "length", "width", "trajectory", "id"}
+_LANE_KEYS = {"id", "center", "width", "speed_limit", "ends_after"}
+_WARM_KEYS = {"lane", "controls", "q1", "q2"}
+_TOP_KEYS = {"ego", "obstacles", "lanes", "ego_lane", "desired_speed", "dt", "horizon",
+             "previous_controls", "previous_action", "warm_starts", "candidate_lanes", "config", "time", "meta"}
+
+
+@dataclass(frozen=True)
+class EgoState:
+    x: float        # [m]
+    y: float        # [m]
+    heading: float  # [rad]
+    speed: float    # [m/s]
+    length: float = DEFAULT_LENGTH  # [m]
+    width: float = DEFAULT_WIDTH    # [m]
+
+    @property
+    def state(self) -> np.ndarray:
+        """The solver's state ``[px, py, v, theta]``."""
+        return np.array([self.x, self.y, self.speed, self.heading])
+
+
+@dataclass(frozen=True)
+class ObstacleState:
+    x: float        # [m]
+    y: float        # [m]
+    vx: float       # [m/s]
+    vy: float       # [m/s]
+    heading: float  # [rad]
+    length: float = DEFAULT_LENGTH  # [m]
+    width: float = DEFAULT_WIDTH    # [m]
+    trajectory: np.ndarray | None = None  # (N+1, 3) predicted [x, y, heading], or None
+
+    @property
+    def speed(self) -> float:
+        return math.hypot(self.vx, self.vy)
+
+
+@dataclass(frozen=True)
+class Lane:
+    id: int
+    center: np.ndarray  # (M, 2) centre polyline [m]
+    width: float        # [m]
+    speed_limit: float | None = None  # [m/s]
+    ends_after: float | None = None   # the lane ends this far ahead of the ego [m]; None: it goes on
+
+
+@dataclass(frozen=True)
+class WarmStart:
+    """What a lane's solve starts from: controls ``(N, 2)`` and the barrier's ``q1`` and ``q2`` (None: the config's)."""
+
+    controls: np.ndarray
+    q1: float | None = None
+    q2: float | None = None
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A parsed, validated snapshot."""
+
+    ego: EgoState
+    obstacles: tuple[ObstacleState, ...]
+    lanes: tuple[Lane, ...]
+    ego_lane: int
+    desired_speed: float
+    dt: float | None = None
+    horizon: int | None = None
+    previous_controls: np.ndarray | None = None
+    previous_action: np.ndarray | None = None
+    warm_starts: dict[int, WarmStart] = field(default_factory=dict)  # lane id -> its own start
+    candidate_lanes: tuple[int, ...] | None = None                   # lane ids to solve; None: the planner's
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def lane_position(self, lane_id: int) -> int:
+        """Index of lane ``lane_id`` in ``lanes`` (the order across the road)."""
+        for i, lane in enumerate(self.lanes):
+            if lane.id == lane_id:
+                return i
+        raise SnapshotError(f"lane id {lane_id!r} is not among the snapshot's lanes {[l.id for l in self.lanes]}")
+
+    def to_snapshot(self) -> dict[str, Any]:
+        """Back to the JSON-able dict format."""
+        snap: dict[str, Any] = {
+            "ego": {k: float(getattr(self.ego, k)) for k in ("x", "y", "heading", "speed", "length", "width")},
+            "obstacles": [],
+            "lanes": [_lane_dict(lane) for lane in self.lanes],
+            "ego_lane": self.ego_lane,
+            "desired_speed": self.desired_speed,
+        }
+        for ob in self.obstacles:
+            entry = {k: float(getattr(ob, k)) for k in ("x", "y", "vx", "vy", "heading", "length", "width")}
+            if ob.trajectory is not None:
+                entry["trajectory"] = ob.trajectory.tolist()
+            snap["obstacles"].append(entry)
+        if self.dt is not None:
+            snap["dt"] = self.dt
+        if self.horizon is not None:
+            snap["horizon"] = self.horizon
+        if self.previous_controls is not None:
+            snap["previous_controls"] = self.previous_controls.tolist()
+        if self.previous_action is not None:
+            snap["previous_action"] = self.previous_action.tolist()
+        if self.warm_starts:
+            snap["warm_starts"] = [_warm_dict(lane, w) for lane, w in self.warm_starts.items()]
+        if self.candidate_lanes is not None:
+            snap["candidate_lanes"] = list(self.candidate_lanes)
+        snap.update(self.extra)
+        return snap
+
+
+def parse_snapshot(snapshot: dict[str, Any]) -> Scene:
+    """Validate a snapshot dict and return a :class:`Scene`; malformed input raises :class:`SnapshotError`."""
+    if not isinstance(snapshot, dict):
+        raise SnapshotError(f"a snapshot must be a dict; got {type(snapshot).__name__}")
+    _no_unknown(snapshot, _TOP_KEYS, "snapshot")
+    for key in ("ego", "lanes", "ego_lane", "desired_speed"):
+        if key not in snapshot:
+            raise SnapshotError(f"snapshot is missing the key {key!r}; required: ego, lanes, ego_lane, desired_speed")
+    ego_d = _table(snapshot["ego"], "ego")
+    _no_unknown(ego_d, _EGO_KEYS, "ego")
+    ego = EgoState(
+        x=_bounded(ego_d, "x", "ego", MAX_COORDINATE), y=_bounded(ego_d, "y", "ego", MAX_COORDINATE),
+        heading=_bounded(ego_d, "heading", "ego", MAX_COORDINATE), speed=_bounded(ego_d, "speed", "ego", MAX_SPEED),
+        length=_bounded(ego_d, "length", "ego", MAX_SIZE, DEFAULT_LENGTH, positive=True),
+        width=_bounded(ego_d, "width", "ego", MAX_SIZE, DEFAULT_WIDTH, positive=True))
+    horizon = snapshot.get("horizon")
+    if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, int) or not 2 <= horizon <= 1000):
+        raise SnapshotError(f"snapshot horizon={horizon!r} must be an integer in 2..1000 (planner steps)")
+    dt = snapshot.get("dt")
+    if dt is not None:
+        dt = _bounded(snapshot, "dt", "snapshot", 5.0, positive=True)
+
+    lanes_raw = snapshot["lanes"]
+    if not isinstance(lanes_raw, list) or not lanes_raw:
+        raise SnapshotError(f"snapshot 'lanes' must be a non-empty list; got {lanes_raw!r:.80}")
+    lanes = []
+    for i, lane_d in enumerate(lanes_raw):
+        where = f"lanes[{i}]"
+        lane_d = _table(lane_d, where)
+        _no_unknown(lane_d, _LANE_KEYS, where)
+        if "id" not in lane_d or "center" not in lane_d:
+            raise SnapshotError(f"{where} needs 'id' and 'center'")
+        center = _array(lane_d["center"], f"{where}.center")
+        if center.ndim != 2 or center.shape[1] != 2 or center.shape[0] < 2:
+            raise SnapshotError(f"{where}.center has shape {center.shape}; expected (M >= 2, 2) [m]")
+        if np.abs(center).max() > MAX_COORDINATE:
+            raise SnapshotError(f"{where}.center has coordinates beyond {MAX_COORDINATE:g} m")
+        if not np.any(np.hypot(*np.diff(center, axis=0).T) > 1e-6):
+            raise SnapshotError(f"{where}.center has no two distinct points; a lane centre needs a length [m]")
+        speed_limit = lane_d.get("speed_limit")
+        ends_after = lane_d.get("ends_after")
+        lanes.append(Lane(id=_lane_id(lane_d["id"], f"{where}.id"), center=center,
+                          width=_bounded(lane_d, "width", where, MAX_SIZE, 4.0, positive=True),
+                          speed_limit=None if speed_limit is None else _number(lane_d, "speed_limit", where),
+                          ends_after=None if ends_after is None else _number(lane_d, "ends_after", where)))
+    ids = [lane.id for lane in lanes]
+    if len(set(ids)) != len(ids):
+        raise SnapshotError(f"lane ids must be unique; got {ids}")
+    ego_lane = _lane_id(snapshot["ego_lane"], "ego_lane")
+    if ego_lane not in ids:
+        raise SnapshotError(f"ego_lane={ego_lane!r} is not a lane id; lane ids: {ids}")
+
+    obstacles = []
+    obs_raw = snapshot.get("obstacles", [])
+    if not isinstance(obs_raw, list):
+        raise SnapshotError(f"snapshot 'obstacles' must be a list; got {type(obs_raw).__name__}")
+    for i, ob_d in enumerate(obs_raw):
+        where = f"obstacles[{i}]"
+        ob_d = _table(ob_d, where)
+        _no_unknown(ob_d, _OBSTACLE_KEYS, where)
+        vx, vy = _bounded(ob_d, "vx", where, MAX_SPEED, 0.0), _bounded(ob_d, "vy", where, MAX_SPEED, 0.0)
+        default_heading = math.atan2(vy, vx) if math.hypot(vx, vy) > 1e-6 else None
+        if "heading" not in ob_d and default_heading is None:
+            raise SnapshotError(f"{where} has neither a heading nor a non-zero velocity to take it from")
+        trajectory = None
+        if "trajectory" in ob_d:
+            trajectory = _array(ob_d["trajectory"], f"{where}.trajectory")
+            if trajectory.ndim != 2 or trajectory.shape[1] != 3:
+                raise SnapshotError(f"{where}.trajectory has shape {trajectory.shape}; expected (horizon+1, 3) "
+                                    "rows of [x, y, heading]")
+            if horizon is not None and trajectory.shape[0] != horizon + 1:
+                raise SnapshotError(f"{where}.trajectory has {trajectory.shape[0]} rows; expected horizon+1 = {horizon + 1}")
+        obstacles.append(ObstacleState(
+            x=_bounded(ob_d, "x", where, MAX_COORDINATE), y=_bounded(ob_d, "y", where, MAX_COORDINATE), vx=vx, vy=vy,
+            heading=_bounded(ob_d, "heading", where, MAX_COORDINATE, default_heading),
+            length=_bounded(ob_d, "length", where, MAX_SIZE, DEFAULT_LENGTH, positive=True),
+            width=_bounded(ob_d, "width", where, MAX_SIZE, DEFAULT_WIDTH, positive=True), trajectory=trajectory))
+
+    prev_u = snapshot.get("previous_controls")
+    if prev_u is not None:
+        prev_u = _array(prev_u, "previous_controls")
+        if prev_u.ndim != 2 or prev_u.shape[1] != 2:
+            raise SnapshotError(f"previous_controls has shape {prev_u.shape}; expected (horizon, 2)")
+    prev_a = snapshot.get("previous_action")
+    if prev_a is not None:
+        prev_a = _array(prev_a, "previous_action")
+        if prev_a.shape != (2,):
+            raise SnapshotError(f"previous_action has shape {prev_a.shape}; expected (2,) = [a, u2]")
+    warm_starts = _warm_starts(snapshot.get("warm_starts", []), ids)
+    candidate_lanes = snapshot.get("candidate_lanes")
+    if candidate_lanes is not None:
+        if not isinstance(candidate_lanes, list) or not candidate_lanes:
+            raise SnapshotError(f"candidate_lanes must be a non-empty list of lane ids; got {candidate_lanes!r:.80}")
+        candidate_lanes = tuple(_lane_id(v, f"candidate_lanes[{i}]") for i, v in enumerate(candidate_lanes))
+        unknown = [v for v in candidate_lanes if v not in ids]
+        if unknown:
+            raise SnapshotError(f"candidate_lanes {unknown} are not lane ids; lane ids: {ids}")
+    extra = {k: snapshot[k] for k in ("config", "time", "meta") if k in snapshot}
+    return Scene(ego=ego, obstacles=tuple(obstacles), lanes=tuple(lanes), ego_lane=ego_lane,
+                 desired_speed=_bounded(snapshot, "desired_speed", "snapshot", MAX_SPEED), dt=dt, horizon=horizon,
+                 previous_controls=prev_u, previous_action=prev_a, warm_starts=warm_starts,
+                 candidate_lanes=candidate_lanes, extra=extra)
+
+
+def _warm_starts(raw: Any, lane_ids: list[int]) -> dict[int, WarmStart]:
+    if not isinstance(raw, list):
+        raise SnapshotError(f"warm_starts must be a list of {{lane, controls, q1, q2}} dicts; got {type(raw).__name__}")
+    starts = {}
+    for i, entry in enumerate(raw):
+        where = f"warm_starts[{i}]"
+        entry = _table(entry, where)
+        _no_unknown(entry, _WARM_KEYS, where)
+        if "lane" not in entry or "controls" not in entry:
+            raise SnapshotError(f"{where} needs 'lane' and 'controls'")
+        lane = _lane_id(entry["lane"], f"{where}.lane")
+        if lane not in lane_ids:
+            raise SnapshotError(f"{where}.lane={lane} is not a lane id; lane ids: {lane_ids}")
+        controls = _array(entry["controls"], f"{where}.controls")
+        if controls.ndim != 2 or controls.shape[1] != 2:
+            raise SnapshotError(f"{where}.controls has shape {controls.shape}; expected (horizon, 2)")
+        q1 = None if entry.get("q1") is None else _number(entry, "q1", where, positive=True)
+        q2 = None if entry.get("q2") is None else _number(entry, "q2", where, positive=True)
+        starts[lane] = WarmStart(controls, q1, q2)
+    return starts
+
+
+def _warm_dict(lane: int, warm: WarmStart) -> dict[str, Any]:
+    return {"lane": lane, "controls": np.asarray(warm.controls).tolist(), "q1": warm.q1, "q2": warm.q2}
+
+
+def _lane_dict(lane: Lane) -> dict[str, Any]:
+    d: dict[str, Any] = {"id": lane.id, "center": lane.center.tolist(), "width": lane.width}
+    if lane.speed_limit is not None:
+        d["speed_limit"] = lane.speed_limit
+    if lane.ends_after is not None:
+        d["ends_after"] = lane.ends_after
+    return d
+
+
+def _table(value: Any, where: str) -> dict:
+    if not isinstance(value, dict):
+        raise SnapshotError(f"{where} must be a dict; got {type(value).__name__}")
+    return value
+
+
+def _no_unknown(d: dict, allowed: set[str], where: str) -> None:
+    unknown = sorted(set(d) - allowed)
+    if unknown:
+        raise SnapshotError(f"unknown key(s) {unknown} in {where}; allowed: {sorted(allowed)}")
+
+
+def _bounded(d: dict, key: str, where: str, limit: float, default: float | None = None,
+             positive: bool = False) -> float:
+    value = _number(d, key, where, default, positive)
+    if abs(value) > limit:
+        raise SnapshotError(f"{where}.{key}={value!r} is out of range; allowed: |{key}| <= {limit:g}")
+    return value
+
+
+def _number(d: dict, key: str, where: str, default: float | None = None, positive: bool = False) -> float:
+    if key not in d or d[key] is None:
+        if default is None:
+            raise SnapshotError(f"{where} is missing the number {key!r}")
+        return float(default)
+    value = d[key]
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise SnapshotError(f"{where}.{key} must be a number; got {value!r}")
+    value = float(value)
+    if not math.isfinite(value):
+        raise SnapshotError(f"{where}.{key}={value!r} must be finite")
+    if positive and value <= 0:
+        raise SnapshotError(f"{where}.{key}={value!r} must be positive")
+    return value
+
+
+def _array(value: Any, where: str) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise SnapshotError(f"{where} must be a numeric array; got {value!r:.80}") from None
+    if not np.all(np.isfinite(arr)):
+        raise SnapshotError(f"{where} has non-finite values; all entries must be finite")
+    return arr
+
+
+def _lane_id(value: Any, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise SnapshotError(f"{where}={value!r} must be an integer lane id")
+    return int(value)

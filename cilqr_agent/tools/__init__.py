@@ -1,0 +1,1 @@
+"""Developer tools: the solver benchmark and the IPOPT baseline it compares against."""

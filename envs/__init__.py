@@ -1,0 +1,1 @@
+"""Scenario presets (TOML), installed as the package ``cilqr_agent.presets``."""
