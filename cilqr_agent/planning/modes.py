@@ -12,7 +12,9 @@ class Mode(str, enum.Enum):
     CSV, JSON and snapshots.
     """
 
-    PLANNED = "planned"                            # an accepted, collision-free plan
+    PLANNED = "planned"                            # an accepted, collision-free plan at the comfort limits
+    EMERGENCY = "emergency"                        # no comfortable plan was collision-free: one at the
+                                                   # vehicle's physical limits
     FALLBACK_SHIFTED = "fallback_shifted"          # no candidate held: the previous plan shifted by a step
     FALLBACK_BEST_EFFORT = "fallback_best_effort"  # the least violating candidate, violation still small
     FALLBACK_BRAKE = "fallback_brake"              # braking in lane, steering back to its centre
@@ -23,5 +25,5 @@ class Mode(str, enum.Enum):
 
     @property
     def is_fallback(self) -> bool:
-        """Any mode but :attr:`PLANNED`: the step did not drive an accepted plan."""
-        return self is not Mode.PLANNED
+        """The step did not drive an accepted, collision-free plan (comfortable or emergency)."""
+        return self not in (Mode.PLANNED, Mode.EMERGENCY)
