@@ -317,3 +317,96 @@ def test_wilson_interval_edge_cases():
     narrow = wilson_interval(50, 100, z=1.0)
     wide = wilson_interval(50, 100)
     assert wide[0] < narrow[0] < 0.5 < narrow[1] < wide[1]
+
+
+# --------------------------------------------------------------------------------------------------
+# nuPlan's comfort check, time headway, lane changes per km, emergencies
+
+from cilqr_agent.evaluation.metrics import (  # noqa: E402
+    NUPLAN_SIGNALS,
+    emergencies,
+    fallbacks,
+    nuplan_comfortable,
+    nuplan_signals,
+    per_km,
+    savgol_window,
+    time_headway,
+)
+
+
+@pytest.mark.parametrize("seconds,dt,samples,window", [
+    (0.8, 0.1, 100, 9),     # 8 samples -> the odd 9
+    (0.8, 0.2, 100, 5),     # 4 -> 5
+    (1.5, 0.2, 100, 9),     # 7.5 rounds to 8 -> 9
+    (0.5, 0.2, 100, 3),     # 2.5 rounds to 2, but a quadratic needs 3
+    (1.5, 0.2, 6, 5),       # no wider than the series (and odd)
+    (1.5, 0.2, 2, None),    # too short for a quadratic
+])
+def test_savgol_window_in_seconds(seconds, dt, samples, window):
+    assert savgol_window(seconds, dt, samples) == window
+
+
+def test_constant_acceleration_on_a_circle_gives_exact_filtered_signals():
+    # Speed grows linearly (a = 1.5), heading linearly (omega = 0.1): a quadratic Savitzky-Golay filter
+    # reproduces polynomials of degree <= 2 exactly, so each signal is known in closed form everywhere.
+    dt, n = 0.2, 60
+    t = dt * np.arange(n)
+    speed, heading = 10.0 + 1.5 * t, 0.3 + 0.1 * t
+    s = nuplan_signals(speed, heading, dt)
+    assert set(s) == set(NUPLAN_SIGNALS)
+    np.testing.assert_allclose(s["a_lon"], 1.5, atol=1e-9)
+    np.testing.assert_allclose(s["yaw_rate"], 0.1, atol=1e-9)
+    np.testing.assert_allclose(s["jerk_lon"], 0.0, atol=1e-9)
+    np.testing.assert_allclose(s["yaw_accel"], 0.0, atol=1e-9)
+    # a_lat = v omega is linear in t: the smoothing filter leaves it as it is.
+    np.testing.assert_allclose(s["a_lat"], 0.1 * speed, atol=1e-9)
+    # |a| = hypot(1.5, 0.1 v) grows with v = 10 + 1.5 t: its derivative is 0.1 v * 0.15 / |a| (a curve, so
+    # only inside the series, where the window is centred, is the filtered slope close to the true one).
+    true = (0.1 * speed) * 0.15 / np.hypot(1.5, 0.1 * speed)
+    np.testing.assert_allclose(s["jerk"][5:-5], true[5:-5], rtol=2e-3)
+    # 2.4 m/s^2 is the upper limit: 1.5 passes, a_lat reaches 0.1 * 21.8 = 2.18 < 4.89, yaw rate 0.1 < 0.95.
+    assert nuplan_comfortable(s) is True
+
+
+def test_comfort_check_fails_on_one_sample_and_is_strict_at_the_limit():
+    dt, n = 0.2, 40
+    t = dt * np.arange(n)
+    heading = np.zeros(n)
+    assert nuplan_comfortable(nuplan_signals(20.0 + 2.4 * t, heading, dt)) is False   # a_lon == 2.40: not inside
+    assert nuplan_comfortable(nuplan_signals(20.0 + 2.39 * t, heading, dt)) is True
+    speed = np.full(n, 20.0)
+    speed[20:] -= 3.0  # one hard brake step: -15 m/s^2 between two samples, smoothed but far beyond -4.05
+    signals = nuplan_signals(speed, heading, dt)
+    assert signals["a_lon"].min() < -4.05 and nuplan_comfortable(signals) is False
+
+
+def test_comfort_check_is_undefined_for_a_series_too_short_to_filter():
+    assert nuplan_comfortable(nuplan_signals([20.0, 20.0], [0.0, 0.0], 0.2)) is None
+
+
+def test_time_headway_is_gap_over_speed_where_someone_is_ahead_and_the_ego_moves():
+    gap = np.array([np.nan, 30.0, 10.0, -1.0, 5.0])
+    speed = np.array([20.0, 20.0, 20.0, 20.0, 0.5])
+    np.testing.assert_allclose(time_headway(gap, speed), [np.nan, 1.5, 0.5, 0.0, np.nan])
+
+
+def test_lane_changes_per_km_and_mode_counts():
+    assert per_km(3, 1500.0) == pytest.approx(2.0)
+    assert per_km(0, 0.0) is None
+    modes = ["planned", "emergency", "fallback_brake", "planned", "error_brake", "emergency"]
+    assert emergencies(modes) == 2
+    assert fallbacks(modes) == 2  # an emergency plan is a plan: not a fallback
+
+
+def test_episode_metrics_report_headway_share_and_nuplan_pass():
+    # The ego at 20 m/s follows a car 15 m (bumper to bumper: 10 m, headway 0.5 s) ahead for the first
+    # half of the episode; then the car is 45 m ahead (40 m, 2 s).
+    n, v = 21, 20.0
+    ego = [[v * DT * k, 0.0, v, 0.0] for k in range(n)]
+    others = [[[v * DT * k + (15.0 if k <= 10 else 45.0), 0.0, 0.0]] for k in range(n)]
+    m = episode_metrics(make_trace(ego, others), dt=DT, **SIZES)
+    assert m["min_headway_s"] == pytest.approx(0.5)
+    assert m["share_headway_below_1s"] == pytest.approx(10 / 20)  # times 1..10 of the 20 after the reset
+    assert m["nuplan_comfortable"] is True
+    assert m["nuplan_a_lon_max_mps2"] == pytest.approx(0.0, abs=1e-9)
+    assert m["emergencies"] == 0 and m["lane_changes_per_km"] == pytest.approx(0.0)

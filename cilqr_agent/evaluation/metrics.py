@@ -1,4 +1,5 @@
-"""Per-episode metrics (DESIGN.md section 5), computed from plain arrays of a :class:`~.episode.Trace`.
+"""Per-episode metrics (outcome, progress, comfort, safety margin, planner), computed from plain arrays of a
+:class:`~.episode.Trace`.
 
 Every metric is defined once, as a small pure function of arrays, so that it can be checked on synthetic
 traces with answers known by hand; :func:`episode_metrics` assembles them from a ``Trace`` into a flat,
@@ -13,7 +14,12 @@ Conventions:
   time ``k`` to time ``k + 1``. The longitudinal acceleration is taken from the *speed series*
   (``(v[k+1] - v[k]) / dt``): what the car did, including the simulator's speed clipping, not the
   commanded ``controls``.
-* Comfort limits are nuPlan's (:data:`NUPLAN_COMFORT`).
+* Comfort limits are nuPlan's (:data:`NUPLAN_COMFORT`). Two views of comfort are reported: the raw
+  per-step differences above (what happened from one step to the next), and nuPlan's own check,
+  ``ego_is_comfortable``: six signals smoothed by Savitzky-Golay filters (:func:`nuplan_signals`), an
+  episode passing only if every sample of every signal lies strictly inside its limit
+  (:func:`nuplan_comfortable`). The filters' windows are given in seconds (nuPlan's 8 and 15 samples
+  at 10 Hz), so that they mean the same at the agent's 5 Hz.
 """
 
 from __future__ import annotations
@@ -24,11 +30,10 @@ from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
 
 import numpy as np
+from scipy.signal import savgol_filter
 
 from ..core.geometry import footprint, rectangles_overlap
-
-PLANNED_MODE = "planned"  # the policy's mode when the step's action comes from an accepted plan
-
+from ..planning.modes import Mode
 
 @dataclass(frozen=True)
 class ComfortLimits:
@@ -38,7 +43,9 @@ class ComfortLimits:
     a_lon_max: float = 2.40       # [m/s^2]
     a_lat_abs: float = 4.89       # [m/s^2]
     jerk_lon_abs: float = 4.13    # [m/s^3]
+    jerk_abs: float = 8.37        # [m/s^3] rate of change of the acceleration's magnitude
     yaw_rate_abs: float = 0.95    # [rad/s]
+    yaw_accel_abs: float = 1.93   # [rad/s^2]
 
 
 NUPLAN_COMFORT = ComfortLimits()
@@ -242,6 +249,105 @@ def comfort_masks(a_lon: np.ndarray, a_lat: np.ndarray, jerk: np.ndarray, yaw: n
 
 
 # --------------------------------------------------------------------------------------------------
+# nuPlan's comfort check
+
+SAVGOL_ORDER = 2                  # polynomial order of nuPlan's Savitzky-Golay filters
+ACCELERATION_WINDOW_S = 0.8       # [s] smoothing of accelerations (nuPlan: 8 samples at 10 Hz)
+JERK_WINDOW_S = 1.5               # [s] derivative of the smoothed accelerations (nuPlan: 15 samples at 10 Hz)
+YAW_RATE_WINDOW_S = 0.5           # [s] derivative of the heading (nuPlan: 5 samples at 10 Hz)
+YAW_ACCEL_ORDER = 3               # the second derivative of the heading fits a cubic
+NUPLAN_UNITS = {"a_lon": "mps2", "a_lat": "mps2", "jerk_lon": "mps3", "jerk": "mps3", "yaw_rate": "radps",
+                "yaw_accel": "radps2"}  # the signals, and the unit suffix of their metric keys
+NUPLAN_SIGNALS = tuple(NUPLAN_UNITS)
+
+
+def savgol_window(seconds: float, dt: float, samples: int, order: int = SAVGOL_ORDER) -> int | None:
+    """The odd window (in samples) nearest to ``seconds`` at step ``dt``, at least ``order + 1`` wide (the
+    narrowest a polynomial of that order can be fitted on) and at most ``samples``; ``None`` when the
+    series is too short for any."""
+    n = max(int(round(seconds / dt)), order + 1)
+    n += 1 - n % 2                      # odd: a centred window
+    n = min(n, samples - (1 - samples % 2))
+    return n if n > order else None
+
+
+def _savgol(y: np.ndarray, seconds: float, dt: float, deriv: int = 0, order: int = SAVGOL_ORDER) -> np.ndarray:
+    window = savgol_window(seconds, dt, len(y), order)
+    if window is None:
+        return np.full(len(y), np.nan)
+    return savgol_filter(y, window_length=window, polyorder=order, deriv=deriv, delta=dt)
+
+
+def nuplan_signals(speed: np.ndarray, heading: np.ndarray, dt: float) -> dict[str, np.ndarray]:
+    """nuPlan's six comfort signals at every recorded time ``(N + 1,)``, Savitzky-Golay filtered.
+
+    * ``a_lon`` [m/s^2]: the smoothed derivative of the speed;
+    * ``a_lat`` [m/s^2]: ``v * yaw_rate``, smoothed like ``a_lon``;
+    * ``jerk_lon`` [m/s^3]: the smoothed derivative of ``a_lon``;
+    * ``jerk`` [m/s^3]: the smoothed derivative of the acceleration's magnitude ``hypot(a_lon, a_lat)``;
+    * ``yaw_rate`` [rad/s], ``yaw_accel`` [rad/s^2]: first and second derivatives of the unwrapped heading.
+
+    All NaN when the series is too short for the filters (fewer than 3 or 4 samples).
+    """
+    speed = np.asarray(speed, dtype=float)
+    heading = np.unwrap(np.asarray(heading, dtype=float))
+    yaw = _savgol(heading, YAW_RATE_WINDOW_S, dt, deriv=1)
+    a_lon = _savgol(speed, ACCELERATION_WINDOW_S, dt, deriv=1)
+    a_lat = _savgol(speed * yaw, ACCELERATION_WINDOW_S, dt)
+    return {
+        "a_lon": a_lon,
+        "a_lat": a_lat,
+        "jerk_lon": _savgol(a_lon, JERK_WINDOW_S, dt, deriv=1),
+        "jerk": _savgol(np.hypot(a_lon, a_lat), JERK_WINDOW_S, dt, deriv=1),
+        "yaw_rate": yaw,
+        "yaw_accel": _savgol(heading, JERK_WINDOW_S, dt, deriv=2, order=YAW_ACCEL_ORDER),
+    }
+
+
+def nuplan_bounds(limits: ComfortLimits = NUPLAN_COMFORT) -> dict[str, tuple[float, float]]:
+    """``(low, high)`` of each of :data:`NUPLAN_SIGNALS`, in its unit."""
+    return {"a_lon": (limits.a_lon_min, limits.a_lon_max), "a_lat": (-limits.a_lat_abs, limits.a_lat_abs),
+            "jerk_lon": (-limits.jerk_lon_abs, limits.jerk_lon_abs), "jerk": (-limits.jerk_abs, limits.jerk_abs),
+            "yaw_rate": (-limits.yaw_rate_abs, limits.yaw_rate_abs),
+            "yaw_accel": (-limits.yaw_accel_abs, limits.yaw_accel_abs)}
+
+
+def nuplan_inside(signals: dict[str, np.ndarray], limits: ComfortLimits = NUPLAN_COMFORT) -> dict[str, np.ndarray]:
+    """Per signal, per sample: strictly inside its bounds (nuPlan's test); a NaN sample is not inside."""
+    return {name: (signals[name] > lo) & (signals[name] < hi) for name, (lo, hi) in nuplan_bounds(limits).items()}
+
+
+def nuplan_comfortable(signals: dict[str, np.ndarray], limits: ComfortLimits = NUPLAN_COMFORT) -> bool | None:
+    """nuPlan's ``ego_is_comfortable``: every sample of every signal inside its limit; ``None`` when the
+    episode is too short to filter."""
+    if any(not np.any(np.isfinite(v)) for v in signals.values()):
+        return None
+    return bool(all(np.all(inside) for inside in nuplan_inside(signals, limits).values()))
+
+
+def percentile_abs(values: np.ndarray, q: float) -> float | None:
+    """The ``q``-th percentile of ``|values|`` over the finite ones (same unit), ``None`` if there is none."""
+    values = np.asarray(values, dtype=float)
+    values = np.abs(values[np.isfinite(values)])
+    return float(np.percentile(values, q)) if values.size else None
+
+
+def time_headway(gap: np.ndarray, speed: np.ndarray, min_speed: float = 1.0) -> np.ndarray:
+    """Per recorded time [s]: the bumper-to-bumper gap to the vehicle ahead over the ego's speed; NaN where
+    nobody is ahead or the ego is slower than ``min_speed`` [m/s] (a stopped car has no headway to keep)."""
+    gap, speed = np.asarray(gap, dtype=float), np.asarray(speed, dtype=float)
+    headway = np.full(gap.shape, np.nan)
+    moving = np.isfinite(gap) & (speed >= min_speed)
+    headway[moving] = np.maximum(gap[moving], 0.0) / speed[moving]
+    return headway
+
+
+def per_km(count: int, distance_m: float) -> float | None:
+    """``count`` per kilometre driven; ``None`` when nothing was driven."""
+    return float(count / (distance_m / 1000.0)) if distance_m > 0 else None
+
+
+# --------------------------------------------------------------------------------------------------
 # Safety margin to the vehicle ahead
 
 
@@ -303,8 +409,14 @@ def percentile_ms(seconds: Sequence[float], q: float) -> float | None:
 
 
 def fallbacks(modes: Sequence[str]) -> int:
-    """Number of steps whose policy mode is not ``"planned"`` (fallback plans, braking, errors)."""
-    return sum(1 for mode in modes if mode != PLANNED_MODE)
+    """Number of steps that did not drive an accepted plan (fallback plans, braking, errors); a plan of
+    the emergency tier is an accepted plan."""
+    return sum(1 for mode in modes if Mode(mode).is_fallback)
+
+
+def emergencies(modes: Sequence[str]) -> int:
+    """Number of steps driven by a plan of the emergency tier (no comfortable plan was collision-free)."""
+    return sum(1 for mode in modes if mode == Mode.EMERGENCY)
 
 
 def counts(labels: Sequence[Any]) -> dict[str, int]:
@@ -369,7 +481,13 @@ def episode_metrics(trace, *, dt: float, ego_length: float = 5.0, ego_width: flo
     yaw = yaw_rate(heading, dt)
     masks = comfort_masks(a_lon, a_lat, jerk, yaw, limits)
 
+    signals = nuplan_signals(speed, heading, dt)
+    inside = nuplan_inside(signals, limits)
+
     gap, closing = lead_gaps(ego, trace.others, dt, corridor_margin=corridor_margin, **sizes)
+    headway = time_headway(gap, speed)[1:]  # after the reset: the steps the driver is responsible for
+    distance = path_length(ego[:, :2])
+    changes = lane_changes(trace.lane)
     on_road = np.asarray(trace.on_road, dtype=bool)
     iterations = np.asarray(trace.iterations, dtype=float)
 
@@ -384,9 +502,10 @@ def episode_metrics(trace, *, dt: float, ego_length: float = 5.0, ego_width: flo
         "steps": int(len(t) - 1),
         "duration_s": float(t[-1] - t[0]),
         "survived_time_s": float(t[end] - t[0]),
-        "distance_m": path_length(ego[:, :2]),
+        "distance_m": distance,
         "mean_speed_mps": mean_speed(speed),
-        "lane_changes": lane_changes(trace.lane),
+        "lane_changes": changes,
+        "lane_changes_per_km": per_km(changes, distance),
         # comfort
         "a_lon_max_abs_mps2": max_abs(a_lon),
         "a_lon_rms_mps2": rms(a_lon),
@@ -397,9 +516,16 @@ def episode_metrics(trace, *, dt: float, ego_length: float = 5.0, ego_width: flo
         "yaw_rate_max_abs_radps": max_abs(yaw),
         "yaw_rate_rms_radps": rms(yaw),
         **{f"share_comfort_{name}": share(mask) for name, mask in masks.items()},
+        # nuPlan's check, on its filtered signals
+        "nuplan_comfortable": nuplan_comfortable(signals, limits),
+        **{f"nuplan_share_{name}": share(inside[name]) for name in NUPLAN_SIGNALS},
+        **{f"nuplan_{name}_p95_{unit}": percentile_abs(signals[name], 95) for name, unit in NUPLAN_UNITS.items()},
+        **{f"nuplan_{name}_max_{unit}": percentile_abs(signals[name], 100) for name, unit in NUPLAN_UNITS.items()},
         # safety margin
         "min_ttc_s": _finite_min(time_to_collision(gap, closing)),
         "min_gap_m": _finite_min(gap),
+        "min_headway_s": _finite_min(headway),
+        "share_headway_below_1s": share(np.isfinite(headway) & (headway < 1.0)),
         # planner
         "planning_ms_p50": percentile_ms(trace.step_time_s, 50),
         "planning_ms_p95": percentile_ms(trace.step_time_s, 95),
@@ -409,6 +535,7 @@ def episode_metrics(trace, *, dt: float, ego_length: float = 5.0, ego_width: flo
         "iterations_mean": float(np.mean(iterations)) if iterations.size else None,
         "iterations_max": int(np.max(iterations)) if iterations.size else None,
         "fallbacks": fallbacks(trace.mode) if len(trace.mode) else None,  # None: the driver does not plan
+        "emergencies": emergencies(trace.mode) if len(trace.mode) else None,
         "modes": counts(trace.mode),
         "statuses": counts(trace.status),
     }
