@@ -1,0 +1,143 @@
+"""The traffic of one lane as the ego sees it: its leader over the horizon, its follower, and whether a lane
+change into it is courteous to that follower.
+
+Positions along a lane are Frenet coordinates on its centre polyline: ``s`` the arc length [m] and ``d`` the
+signed offset to the left [m]. A vehicle is *in* a lane when its centre lies within half the lane's width of
+the centre line.
+
+Courtesy follows MOBIL's safety criterion, with the follower modelled as the IDM driver highway-env's traffic
+is: at the first planned step at which the ego is in the follower's lane, the follower's IDM acceleration
+behind the ego must stay above ``-max_deceleration`` and its time gap to the ego above the headway floor.
+From then on the follower reacts to the ego, so later steps are not judged against a follower that would
+drive on blind.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# highway-env's IDM driver (its IDMVehicle's constants), used to tell how hard a follower would brake.
+IDM_COMFORT_ACCELERATION = 3.0    # [m/s^2] a
+IDM_COMFORT_DECELERATION = 5.0    # [m/s^2] b
+IDM_DISTANCE_WANTED = 10.0        # [m] jam distance, centre to centre (5 m plus a car length)
+IDM_TIME_WANTED = 1.5             # [s] desired time gap
+IN_LANE_MARGIN = 1.0              # [m] the follower reacts to the ego once its centre is this close to the lane
+
+
+def frenet(polyline: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(s, d)`` of ``points: (..., 2)`` on ``polyline: (M, 2)``: arc length of the nearest point [m] and the
+    signed offset to the left of the line [m], each of shape ``points.shape[:-1]``."""
+    P = np.asarray(polyline, dtype=np.float64)
+    p = np.asarray(points, dtype=np.float64)
+    flat = p.reshape(-1, 2)
+    a, ab = P[:-1], np.diff(P, axis=0)
+    length2 = np.einsum("ij,ij->i", ab, ab)
+    rel = flat[:, None, :] - a[None, :, :]                                   # (Q, M-1, 2)
+    t = np.clip(np.einsum("qij,ij->qi", rel, ab) / np.where(length2 > 0, length2, 1.0), 0.0, 1.0)
+    foot = a[None] + t[..., None] * ab[None]
+    dist2 = np.einsum("qij,qij->qi", flat[:, None, :] - foot, flat[:, None, :] - foot)
+    i = np.argmin(dist2, axis=1)
+    q = np.arange(len(flat))
+    seg = np.sqrt(length2)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    s = cum[i] + t[q, i] * seg[i]
+    cross = ab[i, 0] * rel[q, i, 1] - ab[i, 1] * rel[q, i, 0]
+    d = cross / np.where(seg[i] > 0, seg[i], 1.0)
+    return s.reshape(p.shape[:-1]), d.reshape(p.shape[:-1])
+
+
+@dataclass(frozen=True)
+class LaneTraffic:
+    """The vehicles of one lane around the ego.
+
+    Attributes:
+        leader: ``(N+1,)`` index into the obstacles of the vehicle ahead in the lane at each step, -1 where
+            none; only vehicles whose centre is ahead of the ego's at the start qualify.
+        follower: index of the nearest vehicle behind the ego in the lane at the start, or None.
+        s: ``(N+1, J)`` the obstacles' arc lengths along the lane [m]; d: ``(N+1, J)`` their offsets [m].
+        s_ego: the ego's arc length at the start [m].
+    """
+
+    leader: np.ndarray
+    follower: int | None
+    s: np.ndarray
+    d: np.ndarray
+    s_ego: float
+
+
+def lane_traffic(center: np.ndarray, width: float, ego_xy, obstacle_centers: np.ndarray) -> LaneTraffic:
+    """The leader at each step and the follower of the lane with centre ``center`` and ``width`` [m].
+
+    Args:
+        ego_xy: ``(2,)`` the ego's position at the start [m].
+        obstacle_centers: ``(N+1, J, 2)`` the obstacles' predicted centres [m].
+    """
+    centers = np.asarray(obstacle_centers, dtype=np.float64)
+    steps, J = centers.shape[:2]
+    (s_ego,), _ = frenet(center, np.asarray(ego_xy, dtype=np.float64)[None])
+    if J == 0:
+        empty = np.zeros((steps, 0))
+        return LaneTraffic(np.full(steps, -1), None, empty, empty, float(s_ego))
+    s, d = frenet(center, centers)
+    inside = np.abs(d) < width / 2
+    ahead_at_start = s[0] > s_ego
+    candidates = np.where(inside & ahead_at_start[None, :], s, np.inf)
+    leader = np.where(np.isfinite(candidates).any(axis=1), np.argmin(candidates, axis=1), -1)
+    behind = inside[0] & ~ahead_at_start
+    follower = int(np.argmax(np.where(behind, s[0], -np.inf))) if behind.any() else None
+    return LaneTraffic(leader, follower, s, d, float(s_ego))
+
+
+def idm_acceleration(speed: float, gap: float, closing_speed: float) -> float:
+    """The interaction term of highway-env's IDM [m/s^2]: how a driver at ``speed`` [m/s] reacts to a vehicle
+    ``gap`` metres ahead (centre to centre) that it closes in on at ``closing_speed`` [m/s]. Its free-road term
+    is left out: a follower cruising at its own desired speed has none."""
+    ab = IDM_COMFORT_ACCELERATION * IDM_COMFORT_DECELERATION
+    desired = IDM_DISTANCE_WANTED + speed * IDM_TIME_WANTED + speed * closing_speed / (2.0 * np.sqrt(ab))
+    return -IDM_COMFORT_ACCELERATION * (max(desired, 0.0) / max(gap, 1e-3)) ** 2
+
+
+@dataclass(frozen=True)
+class Courtesy:
+    """Whether a plan that enters a lane leaves its follower a safe gap."""
+
+    courteous: bool
+    follower_deceleration: float   # the braking the follower needs when the ego moves in [m/s^2] (0: none)
+    follower_headway: float        # its time gap to the ego then, bumper to bumper [s] (inf: no follower)
+    reason: str = ""               # why not, in words
+
+
+def courtesy(center: np.ndarray, width: float, plan_xy: np.ndarray, plan_speed: np.ndarray,
+             traffic: LaneTraffic, follower_speed: float, *, ego_length: float, follower_length: float,
+             max_deceleration: float, min_headway: float) -> Courtesy:
+    """MOBIL's safety criterion along a plan into the lane (``center``, ``width``).
+
+    Args:
+        plan_xy: ``(N+1, 2)`` the ego's planned positions [m]; plan_speed: ``(N+1,)`` its speeds [m/s].
+        traffic: :func:`lane_traffic` of the lane; follower_speed: the follower's speed [m/s].
+        max_deceleration: the courtesy limit on the follower's braking [m/s^2] (MOBIL's ``b_safe``).
+        min_headway: the follower's smallest acceptable time gap to the ego [s].
+    """
+    if traffic.follower is None:
+        return Courtesy(True, 0.0, np.inf)
+    s_ego, d_ego = frenet(center, plan_xy)
+    entered = np.flatnonzero(np.abs(d_ego) < width / 2 + IN_LANE_MARGIN)
+    if not entered.size:
+        return Courtesy(True, 0.0, np.inf)
+    # As MOBIL judges it, at the moment of the change: the follower then reacts (it is not predicted on).
+    k, j = entered[0], traffic.follower
+    gap = s_ego[k] - traffic.s[k, j]                              # centre to centre
+    bumper_gap = gap - 0.5 * (ego_length + follower_length)
+    headway = float(bumper_gap / follower_speed) if follower_speed > 0.1 else np.inf
+    braking = max(0.0, -idm_acceleration(follower_speed, gap, follower_speed - float(plan_speed[k])))
+    if bumper_gap <= 0.0:
+        return Courtesy(False, braking, 0.0, "lane change deferred: the follower is alongside")
+    if braking > max_deceleration:
+        return Courtesy(False, braking, headway,
+                        f"lane change deferred: gap (the follower would brake {braking:.1f} m/s^2)")
+    if headway < min_headway:
+        return Courtesy(False, braking, headway,
+                        f"lane change deferred: gap (the follower's headway would be {headway:.2f} s)")
+    return Courtesy(True, braking, headway)
