@@ -15,7 +15,8 @@ from cilqr_agent.planning.behaviour import FALLBACK_BRAKE, FALLBACK_SHIFTED, PLA
 from cilqr_agent.cli import main as cli_main
 from cilqr_agent.evaluation.drivers import ConstantDriver, IDMDriver, make_driver
 from cilqr_agent.errors import ConfigError, SnapshotError
-from cilqr_agent.evaluation.runner import (ID_COLUMNS, TIMING_COLUMNS, EpisodeRecord, parse_seeds, summarise_policy)
+from cilqr_agent.evaluation.report import ID_COLUMNS, TIMING_COLUMNS, summarise_policy
+from cilqr_agent.evaluation.runner import EpisodeRecord, parse_seeds
 from cilqr_agent.evaluation.failures import COLLISION, FALLBACK, FailureCapture, write_events
 from cilqr_agent.evaluation.replay import replay
 
@@ -121,7 +122,7 @@ def test_two_workers_give_the_same_results_as_one(evaluated):
 
 
 def _cell(value):
-    from cilqr_agent.evaluation.runner import _cell as cell
+    from cilqr_agent.evaluation.report import _cell as cell
 
     return cell(value)
 

@@ -97,7 +97,7 @@ def plot_episode(result, road, path: Path, n_plans: int = 4) -> Path:
 
 
 # --------------------------------------------------------------------------------------------------
-# Evaluation reports (records of cilqr_agent.evaluation.runner)
+# Evaluation reports (records of cilqr_agent.evaluation.runner, drawn for cilqr_agent.evaluation.report)
 
 POLICY_COLORS = {"cilqr": "tab:blue", "idm": "tab:green", "constant": "tab:gray"}
 DISTRIBUTION_METRICS = (

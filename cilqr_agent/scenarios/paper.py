@@ -28,7 +28,7 @@ import numpy as np
 from ..config import PlannerConfig, as_config
 from ..core.costs import V_DES, W_OFF, W_POINT
 from ..evaluation.episode import EpisodeResult, run_episode
-from ..evaluation.runner import format_number, jsonable
+from ..evaluation.report import format_number, jsonable
 from ..core.geometry import footprint, footprint_distance
 from .envs import STOP_LINE_DEPTH
 from .presets import Preset, load_preset
