@@ -34,6 +34,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from . import metrics
+from .._version import __version__
 from ..config import PlannerConfig, as_config
 from .drivers import POLICIES
 from ..agent.policy import ERROR_BRAKE
@@ -182,6 +183,29 @@ def evaluate(env_id: str, seeds: str | Sequence[int] = "0-9", policies: Sequence
         ray_address: a Ray cluster to join (e.g. ``"ray://head:10001"`` or ``"auto"``) with ``backend="ray"``.
         argv: the command line, recorded in the summary.
     """
+    policies, seeds, cfg, effective_env_config = _check_inputs(env_id, seeds, policies, config, env_config, workers,
+                                                               backend, plot_seeds)
+    tasks = [EpisodeTask(env_id, seed, name, cfg.to_dict(), env_config, tuple(map(float, constant_controls)),
+                         max_duration, capture_steps_before) for seed in seeds for name in policies]
+    records, wall = _run_episodes(tasks, policies, seeds, workers, backend, progress, env_id, ray_address)
+    meta = {
+        "package_version": __version__, "env_id": env_id, "seeds": seeds, "policies": policies,
+        "planner_config": cfg.to_dict(), "planner_config_sha": config_digest(cfg), "env_config_given": env_config,
+        "env_config": effective_env_config, "constant_controls": list(map(float, constant_controls)),
+        "max_duration_s": max_duration, "capture_steps_before": capture_steps_before,
+        "command": list(argv) if argv is not None else None, "software": _software(), "machine": _machine(),
+    }
+    evaluation = Evaluation(rows=_rows(records, meta), summary=_summary(meta, records, wall, workers, backend),
+                            records=records, out=Path(out) if out else None)
+    if out is not None:
+        chosen = list(plot_seeds) if plot_seeds is not None else default_plot_seeds(records, seeds)
+        write_outputs(evaluation, Path(out), chosen)
+    return evaluation
+
+
+def _check_inputs(env_id, seeds, policies, config, env_config, workers, backend, plot_seeds):
+    """The arguments of :func:`evaluate` checked before any episode runs: ``(policies, seeds, planner config,
+    effective env config)``; a bad one raises :class:`ConfigError` (or :class:`EnvError`) naming it."""
     policies = list(policies)
     for name in policies:
         if name not in POLICIES:
@@ -202,55 +226,49 @@ def evaluate(env_id: str, seeds: str | Sequence[int] = "0-9", policies: Sequence
     probe = make_env(env_id, env_config)
     effective_env_config = jsonable(dict(probe.unwrapped.config))
     probe.close()
-
-    tasks = [EpisodeTask(env_id, seed, name, cfg.to_dict(), env_config, tuple(map(float, constant_controls)),
-                         max_duration, capture_steps_before) for seed in seeds for name in policies]
-    t0 = time.perf_counter()
-    records = _run_tasks(tasks, workers, backend, progress, desc=env_id, ray_address=ray_address)
-    wall = time.perf_counter() - t0
-    order = {(name, seed): i for i, (name, seed) in enumerate((n, s) for n in policies for s in seeds)}
-    records.sort(key=lambda r: order[(r.policy, r.seed)])
-
-    version = _package_version()
-    config_sha = config_digest(cfg)
-    rows = [{"env_id": env_id, "policy": r.policy, "seed": r.seed, "package_version": version,
-             "config_sha": config_sha, **r.row} for r in records]
-    meta = {
-        "package_version": version, "env_id": env_id, "seeds": seeds, "policies": policies,
-        "planner_config": cfg.to_dict(), "planner_config_sha": config_sha, "env_config_given": env_config,
-        "env_config": effective_env_config, "constant_controls": list(map(float, constant_controls)),
-        "max_duration_s": max_duration, "capture_steps_before": capture_steps_before,
-        "command": list(argv) if argv is not None else None, "software": _software(), "machine": _machine(),
-    }
-    summary = {"meta": meta, "policies": {name: summarise_policy([r for r in records if r.policy == name])
-                                          for name in policies},
-               "timing": {"wall_time_s": wall, "workers": workers, "backend": backend, "episodes": len(records),
-                          "episodes_per_minute": 60.0 * len(records) / wall if wall > 0 else None,
-                          "sim_seconds_per_wall_second": _sim_per_wall(records, wall)}}
-    evaluation = Evaluation(rows=rows, summary=summary, records=records, out=Path(out) if out else None)
-    if out is not None:
-        chosen = list(plot_seeds) if plot_seeds is not None else default_plot_seeds(records, seeds)
-        write_outputs(evaluation, Path(out), chosen)
-    return evaluation
+    return policies, seeds, cfg, effective_env_config
 
 
-def _run_tasks(tasks: list[EpisodeTask], workers: int, backend: str, progress: bool, desc: str,
-               ray_address: str | None = None) -> list[EpisodeRecord]:
+def _rows(records: list[EpisodeRecord], meta: dict[str, Any]) -> list[dict[str, Any]]:
+    """The CSV rows: the ids (:data:`~cilqr_agent.evaluation.report.ID_COLUMNS`), then each record's row."""
+    return [{"env_id": meta["env_id"], "policy": r.policy, "seed": r.seed,
+             "package_version": meta["package_version"], "config_sha": meta["planner_config_sha"], **r.row}
+            for r in records]
+
+
+def _summary(meta: dict[str, Any], records: list[EpisodeRecord], wall: float, workers: int,
+             backend: str) -> dict[str, Any]:
+    """``summary.json``: the run's ``meta``, each policy's aggregates and the run's timing."""
+    return {"meta": meta, "policies": {name: summarise_policy([r for r in records if r.policy == name])
+                                       for name in meta["policies"]},
+            "timing": {"wall_time_s": wall, "workers": workers, "backend": backend, "episodes": len(records),
+                       "episodes_per_minute": 60.0 * len(records) / wall if wall > 0 else None,
+                       "sim_seconds_per_wall_second": _sim_per_wall(records, wall)}}
+
+
+def _run_episodes(tasks: list[EpisodeTask], policies: list[str], seeds: list[int], workers: int, backend: str,
+                  progress: bool, desc: str, ray_address: str | None = None) -> tuple[list[EpisodeRecord], float]:
+    """Run every task; their records in the order of ``policies`` then ``seeds``, and the wall time [s]."""
     from tqdm import tqdm
 
+    t0 = time.perf_counter()
     bar = tqdm(total=len(tasks), desc=desc, unit="episode", disable=not progress, file=sys.stderr)
     try:
         if backend == "ray":
-            return _run_ray(tasks, workers, bar, ray_address)
-        if workers == 1:
+            records = _run_ray(tasks, workers, bar, ray_address)
+        elif workers == 1:
             records = []
             for task in tasks:
                 records.append(run_task(task))
                 bar.update()
-            return records
-        return _run_pool(tasks, workers, bar)
+        else:
+            records = _run_pool(tasks, workers, bar)
     finally:
         bar.close()
+    wall = time.perf_counter() - t0
+    order = {(name, seed): i for i, (name, seed) in enumerate((n, s) for n in policies for s in seeds)}
+    records.sort(key=lambda r: order[(r.policy, r.seed)])
+    return records, wall
 
 
 def _run_pool(tasks, workers, bar) -> list[EpisodeRecord]:
@@ -310,12 +328,6 @@ def _sim_per_wall(records: list[EpisodeRecord], wall: float) -> float | None:
 def config_digest(cfg: PlannerConfig) -> str:
     """A short hash of the full planner config (names a config in rows, plots and tables)."""
     return hashlib.sha256(json.dumps(cfg.to_dict(), sort_keys=True).encode()).hexdigest()[:12]
-
-
-def _package_version() -> str:
-    from .._version import __version__
-
-    return __version__
 
 
 def _software() -> dict[str, str]:
