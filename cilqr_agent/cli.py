@@ -71,13 +71,16 @@ def _evaluate(args) -> int:
     return 0
 
 
+DEFAULT_ENV = "highway-fast-v0"
+
+
 def _env_and_config(args):
     """The env id, env config and planner config of ``run`` / ``evaluate``: a ``--preset`` of ``envs/`` gives
     all three; ``--env`` and ``--env-config`` given with it take precedence, ``--config`` is the base its
-    ``[planner]`` settings go on top of."""
+    ``[planner]`` settings go on top of. Without a preset or ``--env``, the env is :data:`DEFAULT_ENV`."""
     env_config = json.loads(args.env_config) if args.env_config else None
     if not args.preset:
-        return args.env, env_config, args.config
+        return args.env or DEFAULT_ENV, env_config, args.config
     from .config import PlannerConfig, as_config
     from .scenarios.presets import load_preset
 
@@ -85,7 +88,7 @@ def _env_and_config(args):
     merged = {**preset.env_config, **(env_config or {})}
     # The preset's [planner] settings (what the case needs, e.g. its lane-change command) on top of --config.
     planner = PlannerConfig.from_dict(_deep_update(as_config(args.config).to_dict(), preset.planner))
-    return (args.env if args.env_given else preset.env_id), merged, planner
+    return args.env or preset.env_id, merged, planner
 
 
 def _deep_update(base: dict, changes: dict) -> dict:
@@ -95,9 +98,7 @@ def _deep_update(base: dict, changes: dict) -> dict:
 
 
 def _paper(args) -> int:
-    from .scenarios.paper import reproduce
-
-    from .scenarios.paper import CASES
+    from .scenarios.paper import CASES, reproduce
 
     reproduce(args.out, seed=args.seed, cases=args.case or CASES)
     print(f"figures and paper.json: {args.out}")
@@ -132,17 +133,42 @@ def _pair(text: str) -> tuple[float, float]:
         raise argparse.ArgumentTypeError(f"{text!r}: give two numbers 'a,delta' [m/s^2, rad], e.g. '0,0'") from None
 
 
-def main(argv: list[str] | None = None) -> int:
+def _shared_options() -> tuple[argparse.ArgumentParser, ...]:
+    """The options several sub-commands take, each declared once: argparse parent parsers for the planner
+    config (``--config``), the scenario (``--env``, ``--preset``, ``--env-config``, ``--duration``) and the
+    reset seed (``--seed``)."""
+    planner = argparse.ArgumentParser(add_help=False)
+    planner.add_argument("--config", default=None, help="planner config TOML (default: built-in defaults)")
+
+    scenario = argparse.ArgumentParser(add_help=False)
+    scenario.add_argument("--env", default=None, help=f"gymnasium env id (default: the preset's, else {DEFAULT_ENV})")
+    scenario.add_argument("--preset", default=None,
+                          help="a scenario preset of envs/ (a path or a name, e.g. lane_change); its [planner] "
+                               "settings go on top of --config")
+    scenario.add_argument("--env-config", default=None,
+                          help='highway-env config as JSON, e.g. \'{"vehicles_count": 20}\' (on top of a preset\'s)')
+    scenario.add_argument("--duration", type=float, default=None,
+                          help="stop each episode after this many simulated seconds (default: the env's "
+                               "duration, else 40 s)")
+
+    seed = argparse.ArgumentParser(add_help=False)
+    seed.add_argument("--seed", type=int, default=0, help="reset seed (default: 0)")
+    return planner, scenario, seed
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``cilqr-agent`` parser: one sub-parser per command, its handler as ``func``."""
+    from .evaluation import soak
+    from .evaluation.drivers import POLICIES
+    from .evaluation.runner import BACKENDS
+    from .scenarios.paper import CASES
+    from .tools import bench
+
     parser = argparse.ArgumentParser(prog="cilqr-agent", description="A CILQR planner driving highway-env's ego car.")
     sub = parser.add_subparsers(dest="command", required=True)
+    planner, scenario, seed = _shared_options()
 
-    p = sub.add_parser("run", help="one closed-loop episode with a printed summary")
-    p.add_argument("--env", default=None, help="gymnasium env id (default: highway-fast-v0)")
-    p.add_argument("--preset", default=None, help="a scenario preset of envs/ (a path or a name, e.g. lane_change)")
-    p.add_argument("--seed", type=int, default=0, help="reset seed (default: 0)")
-    p.add_argument("--config", default=None, help="planner config TOML (default: built-in defaults)")
-    p.add_argument("--env-config", default=None, help='highway-env config as JSON, e.g. \'{"vehicles_count": 20}\'')
-    p.add_argument("--duration", type=float, default=None, help="stop after this many simulated seconds")
+    p = sub.add_parser("run", parents=[scenario, seed, planner], help="one closed-loop episode with a printed summary")
     p.add_argument("--video", default=None, metavar="DIR", help="write an MP4 of the episode into this folder "
                    "(needs moviepy: pip install 'cilqr-agent[video]')")
     p.add_argument("--plot", default=None, help="write a trajectory plot (PNG) to this path")
@@ -150,26 +176,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true", help="also print the summary as JSON")
     p.set_defaults(func=_run)
 
-    p = sub.add_parser("plan", help="one headless planning step on a snapshot JSON file")
+    p = sub.add_parser("plan", parents=[planner], help="one headless planning step on a snapshot JSON file")
     p.add_argument("snapshot", help="snapshot JSON (format: cilqr_agent.planning.snapshot)")
-    p.add_argument("--config", default=None, help="planner config TOML")
     p.set_defaults(func=_plan)
 
-    p = sub.add_parser("evaluate", help="several policies over the same seeds: metrics, CSV/JSON, table, plots")
-    p.add_argument("--env", default=None, help="gymnasium env id (default: highway-fast-v0)")
-    p.add_argument("--preset", default=None, help="a scenario preset of envs/ (a path or a name, e.g. lane_change)")
+    p = sub.add_parser("evaluate", parents=[scenario, planner],
+                       help="several policies over the same seeds: metrics, CSV/JSON, table, plots")
     p.add_argument("--seeds", default="0-9", help="e.g. 0-49 or 0,3,5-7 (default: 0-9)")
-    p.add_argument("--policy", action="append", choices=("cilqr", "idm", "constant"),
-                   help="repeat for several (default: all three)")
+    p.add_argument("--policy", action="append", choices=POLICIES, help="repeat for several (default: all)")
     p.add_argument("--workers", type=int, default=1, help="parallel episodes (default: 1)")
-    p.add_argument("--backend", default="process", choices=("process", "ray"),
+    p.add_argument("--backend", default="process", choices=BACKENDS,
                    help="local process pool, or Ray (pip install 'cilqr-agent[ray]')")
     p.add_argument("--ray-address", default=None, help="with --backend ray: the cluster to join (e.g. auto, "
                    "ray://head:10001); default: a local Ray instance with --workers CPUs")
     p.add_argument("--out", default=None, help="output folder (default: results/eval-ENV)")
-    p.add_argument("--config", default=None, help="planner config TOML")
-    p.add_argument("--env-config", default=None, help="highway-env config as JSON")
-    p.add_argument("--duration", type=float, default=None, help="cap on simulated seconds per episode")
     p.add_argument("--constant-controls", type=_pair, default=(0.0, 0.0), metavar="A,DELTA",
                    help="the constant policy's acceleration [m/s^2] and steering [rad] (default: 0,0)")
     p.add_argument("--capture-steps", type=int, default=3,
@@ -179,11 +199,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_evaluate)
 
-    from .scenarios.paper import CASES
-
-    p = sub.add_parser("paper", help="the paper's cases as scenario episodes: figures and measured figures")
+    p = sub.add_parser("paper", parents=[seed],
+                       help="the paper's cases as scenario episodes: figures and measured figures")
     p.add_argument("--out", default="results/paper", help="folder for the PNGs and paper.json (default: results/paper)")
-    p.add_argument("--seed", type=int, default=0, help="reset seed of every case (default: 0)")
     p.add_argument("--case", action="append", choices=CASES, help="repeat for several (default: all)")
     p.set_defaults(func=_paper)
 
@@ -193,22 +211,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--plot", default=None, help="PNG path (default: the snapshot's path with .png)")
     p.set_defaults(func=_replay)
 
-    from .tools import bench
-
-    from .evaluation import soak
-
-    p = sub.add_parser("soak", help="many episodes across env ids and seeds: exceptions, NaN actions, fallbacks")
+    p = sub.add_parser("soak", parents=[planner],
+                       help="many episodes across env ids and seeds: exceptions, NaN actions, fallbacks")
     soak.add_arguments(p)
     p.set_defaults(func=soak.run)
 
     p = sub.add_parser("bench", help="solve-time table of the CILQR solver (and IPOPT, with casadi)")
     bench.add_arguments(p)
     p.set_defaults(func=bench.run)
+    return parser
 
-    args = parser.parse_args(argv)
-    if hasattr(args, "preset"):
-        args.env_given = args.env is not None
-        args.env = args.env or "highway-fast-v0"
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     args.command_line = ["cilqr-agent", *(sys.argv[1:] if argv is None else argv)]
     return int(args.func(args) or 0)
 

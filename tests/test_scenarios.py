@@ -56,8 +56,7 @@ def test_a_preset_goes_on_top_of_the_config_file(tmp_path):
 
     mine = tmp_path / "mine.toml"
     mine.write_text("[planner.weights]\noffset = 0.7\n")
-    args = Namespace(preset="lane_change", env="highway-fast-v0", env_given=False, env_config='{"duration": 5.0}',
-                     config=str(mine))
+    args = Namespace(preset="lane_change", env=None, env_config='{"duration": 5.0}', config=str(mine))
     env_id, env_config, config = _env_and_config(args)
     assert env_id == "cilqr-lane-change-v0" and env_config["duration"] == 5.0 and env_config["target_lane"] == 1
     assert config.behaviour.target_lane == 1 and config.weights.offset == 0.7

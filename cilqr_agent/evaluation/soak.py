@@ -105,10 +105,10 @@ def _env_count(text: str) -> tuple[str, int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``soak`` sub-command's own options (``--config`` is one the command line shares with others)."""
     parser.add_argument("--env", type=_env_count, action="append", required=True, metavar="ID:EPISODES",
                         help="env id and number of episodes (seeds seed-start, seed-start+1, ...); repeatable")
     parser.add_argument("--seed-start", type=int, default=0, help="first seed (default 0)")
-    parser.add_argument("--config", default=None, help="planner config TOML")
     parser.add_argument("--out", type=Path, default=Path("results/soak.json"), help="JSON output file")
 
 
