@@ -24,7 +24,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import platform
 import sys
 import time
 from dataclasses import dataclass, field
@@ -37,11 +36,13 @@ from . import metrics
 from .._version import __version__
 from ..config import PlannerConfig, as_config
 from .drivers import POLICIES
+from .machine import machine_facts
 from ..agent.policy import ERROR_BRAKE
 from ..errors import ConfigError
 from .report import default_plot_seeds, format_table, jsonable, seed_text, summarise_policy, write_outputs
 
 BACKENDS = ("process", "ray")
+SOFTWARE = ("numpy", "numba", "gymnasium", "highway-env")  # whose versions summary.json records
 SERIES_STRIDE_S = 0.5  # [s] sampling of the positions kept for trajectory plots
 
 
@@ -193,7 +194,7 @@ def evaluate(env_id: str, seeds: str | Sequence[int] = "0-9", policies: Sequence
         "planner_config": cfg.to_dict(), "planner_config_sha": config_digest(cfg), "env_config_given": env_config,
         "env_config": effective_env_config, "constant_controls": list(map(float, constant_controls)),
         "max_duration_s": max_duration, "capture_steps_before": capture_steps_before,
-        "command": list(argv) if argv is not None else None, "software": _software(), "machine": _machine(),
+        "command": list(argv) if argv is not None else None, **_software_and_machine(),
     }
     evaluation = Evaluation(rows=_rows(records, meta), summary=_summary(meta, records, wall, workers, backend),
                             records=records, out=Path(out) if out else None)
@@ -330,13 +331,10 @@ def config_digest(cfg: PlannerConfig) -> str:
     return hashlib.sha256(json.dumps(cfg.to_dict(), sort_keys=True).encode()).hexdigest()[:12]
 
 
-def _software() -> dict[str, str]:
-    from importlib.metadata import version
-
-    return {"python": platform.python_version(),
-            **{name: version(name) for name in ("numpy", "numba", "gymnasium", "highway-env")}}
-
-
-def _machine() -> dict[str, Any]:
-    return {"node": platform.node(), "processor": platform.processor() or platform.machine(),
-            "cpus": os.cpu_count(), "system": platform.platform()}
+def _software_and_machine() -> dict[str, dict[str, Any]]:
+    """``summary.json``'s ``software`` (Python, :data:`SOFTWARE`) and ``machine`` entries, from
+    :func:`~cilqr_agent.evaluation.machine.machine_facts`."""
+    facts = machine_facts(SOFTWARE)
+    return {"software": {"python": facts["python"], **{name: facts[name] for name in SOFTWARE}},
+            "machine": {"node": facts["node"], "processor": facts["processor"] or facts["machine"],
+                        "cpus": facts["cpu_count"], "system": facts["platform"]}}

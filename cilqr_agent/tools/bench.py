@@ -55,8 +55,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import sys
 import time
 from collections import Counter
@@ -74,6 +72,7 @@ from ..core.geometry import footprint, rectangles_overlap
 from ..core.problem import Obstacles, Problem
 from ..core.reference import ReferenceCurve, project
 from ..core.solver import CILQRSolver
+from ..evaluation.machine import load_average, machine_facts
 
 N_LANES = 4
 LANE_WIDTH = 4.0            # [m]
@@ -90,6 +89,7 @@ LATERAL_JITTER = 0.25              # obstacles drive up to this far off their la
 MODES = ("cold", "warm")
 KINDS = ("control", "road", "obstacle")
 MIN_OBJECTIVE = 1e-6       # cost ratios only where the IPOPT objective exceeds this
+PACKAGES = ("numpy", "numba", "scipy", "casadi")  # whose versions the machine facts record
 
 
 # ---------------------------------------------------------------------------------------------
@@ -531,44 +531,7 @@ def summarise_cell(cell: dict) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------
-# Machine facts, tables
-
-
-def machine_facts() -> dict:
-    """Platform, CPU, load (1, 5, 15 min load averages), library versions and source revision of this run."""
-    import numba
-    import scipy
-
-    from .._version import __version__
-
-    cpu_model = None
-    try:
-        with open("/proc/cpuinfo") as fh:
-            cpu_model = next((line.split(":", 1)[1].strip() for line in fh if line.startswith("model name")), None)
-    except OSError:
-        pass
-    affinity = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None
-    load = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
-    return {"source_revision": _source_revision(), "load_average": load, "platform": platform.platform(),
-            "machine": platform.machine(), "processor": platform.processor(),
-            "cpu_model": cpu_model, "cpu_count": os.cpu_count(), "cpu_affinity": affinity,
-            "python": platform.python_version(), "numpy": np.__version__, "numba": numba.__version__,
-            "scipy": scipy.__version__, "casadi": ipopt_baseline.casadi_version(), "cilqr_agent": __version__}
-
-
-def _source_revision() -> str | None:
-    """The git commit of the package's source tree (``+dirty`` with local changes), or None."""
-    import subprocess
-
-    here = Path(__file__).resolve().parent
-    try:
-        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True,
-                             timeout=5, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--", "."], cwd=here, capture_output=True,
-                               text=True, timeout=5, check=True).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return f"{rev}+dirty" if dirty else rev
+# Tables
 
 
 def _fmt(value, spec: str, width: int) -> str:
@@ -672,7 +635,7 @@ def run_bench(horizons=(25, 50, 100), obstacle_counts=(1, 5, 20), *, steps: int 
         (``cold``, ``warm``) the summaries of :func:`summarise_cell`.
     """
     t_start = time.perf_counter()
-    machine = machine_facts()  # at the start: the source revision imported, the load before the run
+    machine = machine_facts(PACKAGES)  # at the start: the source revision imported, the load before the run
     base = config or PlannerConfig()
     if dt is not None:
         base = base.replace(dt=float(dt))
@@ -703,7 +666,7 @@ def run_bench(horizons=(25, 50, 100), obstacle_counts=(1, 5, 20), *, steps: int 
             if progress is not None:
                 progress(f"  done N={N} obstacles={J} in {cell['wall_time_s']:.1f} s "
                          f"({time.perf_counter() - t_start:.1f} s elapsed)")
-    machine["load_average_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    machine["load_average_at_end"] = load_average()
     return {
         "machine": machine,
         "config": base.to_dict(),
