@@ -21,13 +21,14 @@ from pathlib import Path
 
 def _run(args) -> int:
     from .evaluation.episode import format_summary, run_episode
+    from .evaluation.report import jsonable
 
     env, env_config, config = _env_and_config(args)
     result = run_episode(env, args.seed, config=config, env_config=env_config, video=args.video,
                          plot=args.plot, max_duration=args.duration, progress=args.progress)
     print(format_summary(result.summary))
     if args.json:
-        print(json.dumps(result.summary, default=str))
+        print(json.dumps(jsonable(result.summary), allow_nan=False))
     if args.plot:
         print(f"trajectory plot: {args.plot}")
     if args.video:

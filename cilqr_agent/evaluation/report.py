@@ -6,7 +6,8 @@
 * the files of an output folder (:func:`write_outputs`): ``episodes.csv`` (a row per episode, columns
   :data:`ID_COLUMNS` first), ``summary.json``, ``table.md``, ``plots/`` and ``failures/``;
 * :func:`jsonable`, the one conversion to plain JSON types (numpy values to python, non-finite floats to
-  None) used for every JSON file the package writes, and :func:`format_number`.
+  None) behind the evaluation's, the soak test's, the benchmark's and the paper's JSON (failure snapshots
+  are plain JSON already and are written as they are), and :func:`format_number`.
 """
 
 from __future__ import annotations

@@ -22,6 +22,7 @@ from .._version import __version__
 from ..config import as_config
 from ..agent.environment import make_env
 from ..agent.policy import CILQRPolicy
+from .report import jsonable
 
 
 def soak_episode(env_id: str, seed: int, config=None) -> dict[str, Any]:
@@ -116,7 +117,7 @@ def run(args) -> int:
     result = run_soak(args.env, args.seed_start, args.config)
     print(format_totals(result))
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=1, default=str))
+    args.out.write_text(json.dumps(jsonable(result), indent=1, allow_nan=False))
     print(f"wrote {args.out}")
     bad = sum(t["exceptions"] + t["bad_actions"] for t in result["totals"].values())
     return 1 if bad else 0

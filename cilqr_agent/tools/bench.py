@@ -73,6 +73,7 @@ from ..core.problem import Obstacles, Problem
 from ..core.reference import ReferenceCurve, project
 from ..core.solver import CILQRSolver
 from ..evaluation.machine import load_average, machine_facts
+from ..evaluation.report import jsonable
 
 N_LANES = 4
 LANE_WIDTH = 4.0            # [m]
@@ -755,7 +756,7 @@ def run(args: argparse.Namespace) -> int:
     print(format_report(results))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     with open(args.out, "w") as fh:
-        json.dump(results, fh, indent=1, default=_json_default)
+        json.dump(jsonable(results), fh, indent=1, allow_nan=False)
     print(f"wrote {args.out}")
     return 0
 
@@ -795,11 +796,3 @@ def format_report(results: dict) -> str:
                   "  q1 up: CILQR solves ending above the config's q1"]
     lines.append(f"wall time {results['wall_time_s']:.1f} s")
     return "\n".join(lines)
-
-
-def _json_default(value):
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
