@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from . import metrics
+from .._version import __version__
 from ..config import PlannerConfig, as_config
 from .drivers import make_driver
 from ..agent.environment import make_env
@@ -92,8 +93,6 @@ def run_episode(env_id: str = "highway-fast-v0", seed: int = 0, config: PlannerC
         driver = make_driver(policy, env, cfg, constant_controls)
         capture = None
         if capture_steps_before is not None and driver.plans:
-            from .._version import __version__
-
             capture = FailureCapture(capture_steps_before, capture_max_events, env_id=env_id, seed=seed,
                                      package_version=__version__)
         return _drive(env, env_id, seed, driver, max_duration, plot, progress, capture)
