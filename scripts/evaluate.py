@@ -9,13 +9,14 @@ every seed, then read the per-episode rows and the per-policy summary.
 import argparse
 
 import cilqr_agent as ca
+from cilqr_agent.evaluation.drivers import POLICIES
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--env", default="highway-fast-v0")
     parser.add_argument("--seeds", default="0-9", help="e.g. 0-49 or 0,3,5-7")
-    parser.add_argument("--policies", default="cilqr,idm,constant", help="comma-separated")
+    parser.add_argument("--policies", default=",".join(POLICIES), help="comma-separated")
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--config", default=None, help="planner config TOML")
     parser.add_argument("--out", default=None, help="folder for episodes.csv, summary.json, plots, failures")
