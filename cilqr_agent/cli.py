@@ -18,6 +18,8 @@ import json
 import sys
 from pathlib import Path
 
+DEFAULT_ENV = "highway-fast-v0"  # of run and evaluate without --env or --preset
+
 
 def _run(args) -> int:
     from .evaluation.episode import format_summary, run_episode
@@ -70,9 +72,6 @@ def _evaluate(args) -> int:
           f"{timing['backend']})")
     print(f"written: {out}/episodes.csv, summary.json, table.md, plots/, failures/")
     return 0
-
-
-DEFAULT_ENV = "highway-fast-v0"
 
 
 def _env_and_config(args):

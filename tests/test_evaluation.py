@@ -180,6 +180,25 @@ def test_ray_backend_gives_the_same_results(evaluated):
     assert on_ray.summary["timing"]["backend"] == "ray"
 
 
+def test_jsonable_gives_plain_json_types():
+    from cilqr_agent.evaluation.report import jsonable
+
+    value = {1: (np.float64(2.5), np.int64(3), np.array([1.0, np.inf])), "nan": float("nan"), "ok": [True, None, "a"]}
+    assert jsonable(value) == {"1": [2.5, 3, [1.0, None]], "nan": None, "ok": [True, None, "a"]}
+    assert type(jsonable(np.int64(3))) is int and type(jsonable(np.float32(0.5))) is float
+    json.dumps(jsonable(value), allow_nan=False)
+
+
+def test_machine_facts_name_the_machine_and_the_versions():
+    from cilqr_agent.evaluation.machine import machine_facts
+
+    facts = machine_facts(("numpy", "no-such-distribution"))
+    assert {"platform", "node", "cpu_count", "python", "load_average", "source_revision"} <= set(facts)
+    assert facts["numpy"] == np.__version__ and facts["no-such-distribution"] is None
+    assert facts["cilqr_agent"] == ca.__version__
+    json.dumps(facts, allow_nan=False)
+
+
 def test_summarise_policy_rates_and_spread():
     def record(seed, collision, speed):
         row = {"collision": collision, "at_fault_collision": collision, "off_road": False, "mean_speed_mps": speed,

@@ -321,6 +321,10 @@ def _run_ray(tasks, workers, bar, address: str | None) -> list[EpisodeRecord]:
             ray.shutdown()
 
 
+# --------------------------------------------------------------------------------------------------
+# What the summary records besides the episodes
+
+
 def _sim_per_wall(records: list[EpisodeRecord], wall: float) -> float | None:
     simulated = sum(r.row["duration_s"] for r in records)
     return simulated / wall if wall > 0 else None
