@@ -15,7 +15,8 @@ from cilqr_agent.planning.behaviour import FALLBACK_BRAKE, FALLBACK_SHIFTED, PLA
 from cilqr_agent.cli import main as cli_main
 from cilqr_agent.evaluation.drivers import ConstantDriver, IDMDriver, make_driver
 from cilqr_agent.errors import ConfigError, SnapshotError
-from cilqr_agent.evaluation.runner import (ID_COLUMNS, TIMING_COLUMNS, EpisodeRecord, parse_seeds, summarise_policy)
+from cilqr_agent.evaluation.report import ID_COLUMNS, TIMING_COLUMNS, summarise_policy
+from cilqr_agent.evaluation.runner import EpisodeRecord, parse_seeds
 from cilqr_agent.evaluation.failures import COLLISION, FALLBACK, FailureCapture, write_events
 from cilqr_agent.evaluation.replay import replay
 
@@ -121,7 +122,7 @@ def test_two_workers_give_the_same_results_as_one(evaluated):
 
 
 def _cell(value):
-    from cilqr_agent.evaluation.runner import _cell as cell
+    from cilqr_agent.evaluation.report import _cell as cell
 
     return cell(value)
 
@@ -177,6 +178,25 @@ def test_ray_backend_gives_the_same_results(evaluated):
                          progress=False)
     assert _deterministic([{k: _cell(v) for k, v in row.items()} for row in on_ray.rows]) == _deterministic(one)
     assert on_ray.summary["timing"]["backend"] == "ray"
+
+
+def test_jsonable_gives_plain_json_types():
+    from cilqr_agent.evaluation.report import jsonable
+
+    value = {1: (np.float64(2.5), np.int64(3), np.array([1.0, np.inf])), "nan": float("nan"), "ok": [True, None, "a"]}
+    assert jsonable(value) == {"1": [2.5, 3, [1.0, None]], "nan": None, "ok": [True, None, "a"]}
+    assert type(jsonable(np.int64(3))) is int and type(jsonable(np.float32(0.5))) is float
+    json.dumps(jsonable(value), allow_nan=False)
+
+
+def test_machine_facts_name_the_machine_and_the_versions():
+    from cilqr_agent.evaluation.machine import machine_facts
+
+    facts = machine_facts(("numpy", "no-such-distribution"))
+    assert {"platform", "node", "cpu_count", "python", "load_average", "source_revision"} <= set(facts)
+    assert facts["numpy"] == np.__version__ and facts["no-such-distribution"] is None
+    assert facts["cilqr_agent"] == ca.__version__
+    json.dumps(facts, allow_nan=False)
 
 
 def test_summarise_policy_rates_and_spread():
