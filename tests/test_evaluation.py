@@ -15,7 +15,7 @@ from cilqr_agent.planning.behaviour import FALLBACK_BRAKE, FALLBACK_SHIFTED, PLA
 from cilqr_agent.cli import main as cli_main
 from cilqr_agent.evaluation.drivers import ConstantDriver, IDMDriver, make_driver
 from cilqr_agent.errors import ConfigError, SnapshotError
-from cilqr_agent.evaluation.report import ID_COLUMNS, TIMING_COLUMNS, summarise_policy
+from cilqr_agent.evaluation.report import ID_COLUMNS, SPREAD_METRICS, TIMING_COLUMNS, summarise_policy
 from cilqr_agent.evaluation.runner import EpisodeRecord, parse_seeds
 from cilqr_agent.evaluation.failures import COLLISION, FALLBACK, FailureCapture, write_events
 from cilqr_agent.evaluation.replay import replay
@@ -205,7 +205,10 @@ def test_summarise_policy_rates_and_spread():
                "distance_m": 40 * speed, "survived_time_s": 40.0, "lane_changes": 1, "share_comfort_all": 0.9,
                "a_lon_max_abs_mps2": 1.0, "a_lon_rms_mps2": 0.5, "a_lat_max_abs_mps2": 2.0, "a_lat_rms_mps2": 0.5,
                "jerk_lon_max_abs_mps3": 3.0, "jerk_lon_rms_mps3": 1.0, "yaw_rate_max_abs_radps": 0.1,
-               "min_ttc_s": None, "min_gap_m": 10.0, "fallbacks": None, "wall_time_s": 1.0, "steps": 200}
+               "min_ttc_s": None, "min_gap_m": 10.0, "fallbacks": None, "wall_time_s": 1.0, "steps": 200,
+               "nuplan_comfortable": seed != 3, "lane_changes_per_km": 1.25, "min_headway_s": 1.2,
+               "share_headway_below_1s": 0.01 * seed, "emergencies": None,
+               **{key: 1.0 for key in SPREAD_METRICS if key.startswith("nuplan_")}}
         return EpisodeRecord("idm", seed, row, {}, [], [])
 
     s = summarise_policy([record(0, True, 20.0), record(1, False, 22.0), record(2, False, 24.0), record(3, False, 26.0)])
@@ -215,6 +218,9 @@ def test_summarise_policy_rates_and_spread():
     assert s["mean_speed_mps"]["mean"] == 23.0 and s["mean_speed_mps"]["std"] == pytest.approx(np.std([20, 22, 24, 26], ddof=1))
     assert s["min_ttc_s"]["n"] == 0 and s["min_ttc_s"]["mean"] is None
     assert "planner" not in s and s["timing"]["planning_ms"]["p50"] is None
+    assert s["nuplan_comfortable"]["count"] == 3 and s["lane_changes_per_km"]["mean"] == 1.25
+    assert s["headway_below_1s_share_of_steps"] == pytest.approx((0 + 1 + 2 + 3) * 0.01 * 200 / 800)
+    assert s["emergency_steps"] == 0
 
 
 # --- failure capture and replay --------------------------------------------------------------------

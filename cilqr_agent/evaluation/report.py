@@ -61,10 +61,11 @@ def summarise_policy(records: list[EpisodeRecord]) -> dict[str, Any]:
         "collision": rate("collision"),
         "at_fault_collision": rate("at_fault_collision"),
         "off_road": rate("off_road"),
-        **{key: spread(key) for key in ("mean_speed_mps", "distance_m", "survived_time_s", "lane_changes",
-                                        "share_comfort_all", "a_lon_max_abs_mps2", "a_lon_rms_mps2",
-                                        "a_lat_max_abs_mps2", "a_lat_rms_mps2", "jerk_lon_max_abs_mps3",
-                                        "jerk_lon_rms_mps3", "yaw_rate_max_abs_radps", "min_ttc_s", "min_gap_m")},
+        "nuplan_comfortable": rate("nuplan_comfortable"),  # an episode too short to filter does not pass
+        **{key: spread(key) for key in SPREAD_METRICS},
+        # pooled over every step of every episode, not a mean of episode shares
+        "headway_below_1s_share_of_steps": _pooled_share(rows, "share_headway_below_1s"),
+        "emergency_steps": sum(row.get("emergencies") or 0 for row in rows),
     }
     plans = [row for row in rows if row["fallbacks"] is not None]
     if plans:
@@ -88,6 +89,23 @@ def summarise_policy(records: list[EpisodeRecord]) -> dict[str, Any]:
     return summary
 
 
+SPREAD_METRICS = (
+    "mean_speed_mps", "distance_m", "survived_time_s", "lane_changes", "lane_changes_per_km",
+    "share_comfort_all", "a_lon_max_abs_mps2", "a_lon_rms_mps2", "a_lat_max_abs_mps2", "a_lat_rms_mps2",
+    "jerk_lon_max_abs_mps3", "jerk_lon_rms_mps3", "yaw_rate_max_abs_radps",
+    *(f"nuplan_{name}_max_{unit}" for name, unit in metrics.NUPLAN_UNITS.items()),
+    *(f"nuplan_{name}_p95_{unit}" for name, unit in metrics.NUPLAN_UNITS.items()),
+    "min_ttc_s", "min_gap_m", "min_headway_s", "share_headway_below_1s",
+)  # the metrics whose mean / std / median / min / max over episodes the summary gives
+
+
+def _pooled_share(rows, key: str) -> float | None:
+    """A per-episode share of steps, pooled over every step of every episode."""
+    steps = sum(row["steps"] for row in rows if row.get(key) is not None)
+    hits = sum(row[key] * row["steps"] for row in rows if row.get(key) is not None)
+    return hits / steps if steps else None
+
+
 def _add_counts(dicts) -> dict[str, int]:
     total: dict[str, int] = {}
     for d in dicts:
@@ -105,19 +123,22 @@ def format_table(summary: dict[str, Any]) -> str:
     """The comparison as a Markdown table: one row per policy."""
     meta = summary["meta"]
     header = ("| policy | episodes | collisions (rate, 95% CI) | at fault | off-road | mean speed [m/s] | "
-              "distance [m] | steps inside comfort limits | max a_lat [m/s^2] (median) | "
-              "max jerk [m/s^3] (median) | min TTC [s] (median) | planning step p50 / p95 [ms] |")
+              "distance [m] | nuPlan comfortable | max a_lat [m/s^2] (median) | max jerk [m/s^3] (median) | "
+              "headway < 1 s (steps) | min TTC [s] (median) | lane changes / km | emergency steps | "
+              "planning step p50 / p95 [ms] |")
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
     for name, s in summary["policies"].items():
         c, f, o = s["collision"], s["at_fault_collision"], s["off_road"]
         timing = s["timing"]["planning_ms"]
         planning = "-" if timing["p50"] is None else f"{timing['p50']:.2f} / {timing['p95']:.2f}"
+        emergencies = s["emergency_steps"] if s.get("planner") else "-"
         lines.append(
             f"| {name} | {s['episodes']} | {c['count']} ({100 * c['rate']:.0f}%, {100 * c['ci95'][0]:.0f}-"
             f"{100 * c['ci95'][1]:.0f}%) | {f['count']} | {o['count']} | {_mean_std(s['mean_speed_mps'])} | "
-            f"{_mean_std(s['distance_m'], 0)} | {_percent(s['share_comfort_all']['mean'])} | "
+            f"{_mean_std(s['distance_m'], 0)} | {_percent(s['nuplan_comfortable']['rate'])} | "
             f"{format_number(s['a_lat_max_abs_mps2']['median'])} | {format_number(s['jerk_lon_max_abs_mps3']['median'])} | "
-            f"{format_number(s['min_ttc_s']['median'])} | {planning} |")
+            f"{_percent(s['headway_below_1s_share_of_steps'])} | {format_number(s['min_ttc_s']['median'])} | "
+            f"{format_number(s['lane_changes_per_km']['mean'])} | {emergencies} | {planning} |")
     seeds = meta["seeds"]
     lines.append("")
     lines.append(f"{meta['env_id']}, seeds {seed_text(seeds)} ({len(seeds)} per policy), cilqr-agent "
