@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import cilqr_agent as ca
-from cilqr_agent.planning.behaviour import FALLBACK_BRAKE, FALLBACK_SHIFTED, PLANNED
+from cilqr_agent.planning.modes import Mode
 from cilqr_agent.cli import main as cli_main
 from cilqr_agent.evaluation.drivers import ConstantDriver, IDMDriver, make_driver
 from cilqr_agent.errors import ConfigError, SnapshotError
@@ -143,7 +143,7 @@ def test_csv_and_summary_schema(evaluated):
     assert all(float(r["planning_ms_p50"]) > 0 and int(r["fallbacks"]) >= 0 for r in cilqr)
     assert all(r["planning_ms_p50"] == "" and r["fallbacks"] == "" for r in constant)  # no planner: empty
     assert all(float(r["mean_speed_mps"]) == 25.0 for r in constant)  # holds the initial 25 m/s
-    assert sum(json.loads(r["modes"])[PLANNED] for r in cilqr) <= 20
+    assert sum(json.loads(r["modes"])[Mode.PLANNED] for r in cilqr) <= 20
 
     summary = json.loads((evaluated / "summary.json").read_text())
     meta = summary["meta"]
@@ -204,7 +204,7 @@ class _FakePolicy:
     """Just what FailureCapture reads: what the last step kept, and snapshots made from that."""
 
     def __init__(self):
-        self.last_mode = PLANNED
+        self.last_mode = Mode.PLANNED
         self.step = -1
         self.last_plan = "a plan"
 
@@ -218,7 +218,8 @@ class _FakePolicy:
 
 def test_failure_capture_keeps_the_steps_before_each_event():
     policy, capture = _FakePolicy(), FailureCapture(steps_before=2, max_events=2, seed=7)
-    modes = [PLANNED] * 4 + [FALLBACK_SHIFTED, FALLBACK_BRAKE, PLANNED, FALLBACK_BRAKE, PLANNED, PLANNED]
+    modes = [Mode.PLANNED] * 4 + [Mode.FALLBACK_SHIFTED, Mode.FALLBACK_BRAKE, Mode.PLANNED, Mode.FALLBACK_BRAKE,
+                                  Mode.PLANNED, Mode.PLANNED]
     for k, mode in enumerate(modes):
         policy.step, policy.last_mode = k, mode
         capture.after_step(k, 0.2 * (k + 1), policy, crashed=k >= 8)
@@ -231,7 +232,7 @@ def test_failure_capture_keeps_the_steps_before_each_event():
 
     collision = FailureCapture(steps_before=1)
     for k in range(3):
-        policy.step, policy.last_mode = k, PLANNED
+        policy.step, policy.last_mode = k, Mode.PLANNED
         collision.after_step(k, 0.2, policy, crashed=k == 2)
     assert [(e["kind"], e["step"], sorted(e["snapshots"])) for e in collision.events] == [(COLLISION, 2, [1, 2])]
     with pytest.raises(ValueError, match="steps_before=-1"):
@@ -249,7 +250,7 @@ def test_replaying_a_saved_snapshot_reproduces_its_plan(tmp_path):
         snapshots.append((policy.last_snapshot(step=k), policy.last_plan))
         obs, *_ = env.step(action)
     env.close()
-    events = [{"kind": FALLBACK, "step": 5, "time": 1.2, "mode": PLANNED,
+    events = [{"kind": FALLBACK, "step": 5, "time": 1.2, "mode": Mode.PLANNED,
                "snapshots": {k: snap for k, (snap, _) in enumerate(snapshots)}}]
     files = write_events(events, tmp_path)
     assert len(files) == 6

@@ -12,7 +12,8 @@ import pytest
 
 from cilqr_agent import CILQRPolicy, EnvError, Plan, make_env, run_episode
 from cilqr_agent.errors import ObservationError
-from cilqr_agent.agent.policy import ERROR_BRAKE, ActionMap
+from cilqr_agent.agent.policy import ActionMap
+from cilqr_agent.planning.modes import Mode
 
 FAST = "highway-fast-v0"
 LIGHT = {"vehicles_count": 5, "duration": 3}
@@ -112,7 +113,7 @@ def test_short_episode_gives_valid_actions_and_plans(env):
         assert env.action_space.contains(action)
         plan = policy.last_plan
         assert isinstance(plan, Plan)
-        assert policy.last_mode != ERROR_BRAKE
+        assert policy.last_mode != Mode.ERROR_BRAKE
         shapes = {"t": (N + 1,), "xy": (N + 1, 2), "heading": (N + 1,), "speed": (N + 1,),
                   "acceleration": (N,), "steering": (N,), "yaw_rate": (N,), "controls": (N, 2)}
         for name, shape in shapes.items():
@@ -131,7 +132,7 @@ def test_short_episode_gives_valid_actions_and_plans(env):
             break
     diag = policy.diagnostics
     assert diag.steps == 12 and sum(diag.modes.values()) == 12
-    assert diag.errors == [] and ERROR_BRAKE not in diag.modes
+    assert diag.errors == [] and Mode.ERROR_BRAKE not in diag.modes
     assert not env.unwrapped.vehicle.crashed
 
 
@@ -154,12 +155,12 @@ def test_policy_works_through_wrappers():
         steps += 1
     assert steps == 5 and truncated
     assert "episode" in info
-    assert ERROR_BRAKE not in policy.diagnostics.modes
+    assert Mode.ERROR_BRAKE not in policy.diagnostics.modes
     # a second episode after a reset (new road objects) still plans
     obs, _ = wrapped.reset(seed=2)
     policy.reset()
     policy(obs)
-    assert policy.last_mode != ERROR_BRAKE
+    assert policy.last_mode != Mode.ERROR_BRAKE
     wrapped.close()
 
 
@@ -184,7 +185,7 @@ def test_predict_protocol_and_episode_start_reset(env):
     assert env.action_space.contains(action)
     # A vectorised env with one env passes a batch of one observation.
     batched, _ = policy.predict(obs[None], episode_start=[False])
-    assert batched.shape == (1, 2) and policy.last_mode != "error_brake"
+    assert batched.shape == (1, 2) and policy.last_mode != Mode.ERROR_BRAKE
     with pytest.raises(ObservationError, match="batch of 2"):
         policy.predict(np.stack([obs, obs]))
 
@@ -218,12 +219,12 @@ def test_exception_inside_planning_brakes_and_is_counted(env, monkeypatch):
     a, delta = policy.action_map.to_controls(action)
     assert a == pytest.approx(-policy.config.behaviour.fallback_deceleration, abs=1e-6)
     assert delta == pytest.approx(0.0, abs=1e-6)
-    assert policy.last_mode == ERROR_BRAKE and policy.last_plan is None
+    assert policy.last_mode == Mode.ERROR_BRAKE and policy.last_plan is None
     diag = policy.diagnostics
-    assert diag.modes[ERROR_BRAKE] == 1 and diag.fallbacks == 1
+    assert diag.modes[Mode.ERROR_BRAKE] == 1 and diag.fallbacks == 1
     assert len(diag.errors) == 1 and "injected planning failure" in diag.errors[0]
     policy(obs)
-    assert diag.modes[ERROR_BRAKE] == 2 and len(diag.errors) == 2
+    assert diag.modes[Mode.ERROR_BRAKE] == 2 and len(diag.errors) == 2
 
 
 def test_unreadable_observation_brakes(env):
@@ -233,10 +234,10 @@ def test_unreadable_observation_brakes(env):
     bad[0, 1] = np.nan  # the ego's x
     action = policy(bad)
     assert np.all(np.isfinite(action)) and env.action_space.contains(action)
-    assert policy.last_mode == ERROR_BRAKE
+    assert policy.last_mode == Mode.ERROR_BRAKE
     assert "ObservationError" in policy.diagnostics.errors[0]
     action = policy(obs[:, :3])  # wrong shape
-    assert np.all(np.isfinite(action)) and policy.diagnostics.modes[ERROR_BRAKE] == 2
+    assert np.all(np.isfinite(action)) and policy.diagnostics.modes[Mode.ERROR_BRAKE] == 2
 
 
 def test_strict_config_raises(env, monkeypatch):
@@ -282,7 +283,7 @@ def test_policy_respects_narrow_env_ranges():
     assert b.speed == (0.0, 30.0)
     obs, _ = env.reset(seed=0)
     action = policy(obs)
-    assert env.action_space.contains(action) and policy.last_mode != ERROR_BRAKE
+    assert env.action_space.contains(action) and policy.last_mode != Mode.ERROR_BRAKE
     env.close()
 
 

@@ -13,7 +13,7 @@ from hypothesis.extra import numpy as hnp
 
 import cilqr_agent as ca
 from cilqr_agent import CILQRPolicy, SnapshotError, make_env, plan_snapshot
-from cilqr_agent.planning.behaviour import FALLBACK_BRAKE, PLANNED
+from cilqr_agent.planning.modes import Mode
 from cilqr_agent.core.geometry import footprint
 
 LIGHT = {"vehicles_count": 5, "duration": 3}
@@ -63,7 +63,7 @@ def test_a_non_numeric_observation_is_an_observation_error_in_strict_mode(env):
     with pytest.raises(ca.ObservationError, match="not a numeric array"):
         strict([["a", "b"]])
     lenient = CILQRPolicy(env)
-    assert env.action_space.contains(lenient([["a", "b"]])) and lenient.last_mode == "error_brake"
+    assert env.action_space.contains(lenient([["a", "b"]])) and lenient.last_mode == Mode.ERROR_BRAKE
 
 
 def test_bad_rows_are_left_out_and_counted(env):
@@ -76,7 +76,7 @@ def test_bad_rows_are_left_out_and_counted(env):
     action = policy(obs)
     assert env.action_space.contains(action)
     assert policy.diagnostics.dropped_rows == 3
-    assert policy.last_mode == PLANNED
+    assert policy.last_mode == Mode.PLANNED
 
 
 def test_injected_solver_exception_leads_to_the_fallback(env, monkeypatch):
@@ -89,7 +89,7 @@ def test_injected_solver_exception_leads_to_the_fallback(env, monkeypatch):
     monkeypatch.setattr(policy.behaviour.planner.solver, "solve", broken)
     action = policy(obs)
     assert np.all(np.isfinite(action)) and env.action_space.contains(action)
-    assert policy.diagnostics.modes["error_brake"] == 1
+    assert policy.diagnostics.modes[Mode.ERROR_BRAKE] == 1
     assert "injected" in policy.diagnostics.errors[-1]
     strict = CILQRPolicy(env, {"behaviour": {"strict": True}})
     monkeypatch.setattr(strict.behaviour.planner.solver, "solve", broken)
@@ -241,6 +241,6 @@ def test_fallback_ladder_brakes_when_nothing_is_acceptable(env):
         obs[row, :] = [1.0, ego_x + (1.0 if dy else 6.0), ego_y + dy, 25.0, 0.0, 1.0, 0.0]
     action = policy(obs)
     assert env.action_space.contains(action) and np.all(np.isfinite(action))
-    assert policy.last_mode != PLANNED
-    if policy.last_mode == FALLBACK_BRAKE:
+    assert policy.last_mode != Mode.PLANNED
+    if policy.last_mode == Mode.FALLBACK_BRAKE:
         assert policy.action_map.to_controls(action)[0] < 0.0

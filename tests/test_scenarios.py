@@ -12,6 +12,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import cilqr_agent as ca
+from cilqr_agent.planning.modes import Mode
 from cilqr_agent.scenarios import paper
 from cilqr_agent.errors import ConfigError
 from cilqr_agent.scenarios import SCENARIOS
@@ -136,7 +137,7 @@ def test_unknown_target_lane_warns_and_drives_freely():
     obs, _ = env.reset(seed=0)
     with pytest.warns(UserWarning, match="target_lane=7 is not a lane of this road"):
         action = policy(obs)
-    assert env.action_space.contains(action) and policy.last_mode == "planned"
+    assert env.action_space.contains(action) and policy.last_mode is Mode.PLANNED
     env.close()
     with pytest.raises(ConfigError, match="behaviour.target_lane"):
         ca.PlannerConfig.from_dict({"behaviour": {"target_lane": -1}})

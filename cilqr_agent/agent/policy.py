@@ -26,14 +26,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..planning.behaviour import FALLBACK_BRAKE, PLANNED, DrivingBehaviour
+from ..planning.behaviour import DrivingBehaviour
 from ..config import PlannerConfig, as_config
 from .environment import env_timing
 from ..errors import EnvError, ObservationError
 from .observation import scene_from_observation
+from ..planning.modes import Mode
 from ..planning.planner import Plan
-
-ERROR_BRAKE = "error_brake"
 
 
 @dataclass
@@ -41,7 +40,7 @@ class PolicyDiagnostics:
     """Counts over the policy's life (reset with :meth:`CILQRPolicy.reset`)."""
 
     steps: int = 0
-    modes: Counter = field(default_factory=Counter)      # planned / fallback_* / error_brake
+    modes: Counter = field(default_factory=Counter)      # steps per Mode, keyed by its value (a plain string)
     statuses: Counter = field(default_factory=Counter)   # solver status of the chosen plan
     dropped_rows: int = 0                               # observation rows left out (non-finite, absurd)
     errors: list[str] = field(default_factory=list)     # exceptions caught inside planning (last 20)
@@ -50,7 +49,7 @@ class PolicyDiagnostics:
 
     @property
     def fallbacks(self) -> int:
-        return sum(n for mode, n in self.modes.items() if mode != PLANNED)
+        return sum(n for mode, n in self.modes.items() if Mode(mode).is_fallback)
 
 
 class ActionMap:
@@ -109,7 +108,7 @@ class CILQRPolicy:
         self.behaviour = DrivingBehaviour(self.config)
         self.last_plan: Plan | None = None
         self.last_scene = None
-        self.last_mode: str | None = None
+        self.last_mode: Mode | None = None
         self.diagnostics = PolicyDiagnostics()
         self._previous_controls: np.ndarray | None = None
 
@@ -134,10 +133,10 @@ class CILQRPolicy:
             if self.config.behaviour.strict:
                 raise
             diag.errors = (diag.errors + [f"{type(exc).__name__}: {exc}"])[-20:]
-            plan, mode = None, ERROR_BRAKE
+            plan, mode = None, Mode.ERROR_BRAKE
             self.last_scene = None
             controls = np.array([-self.config.behaviour.fallback_deceleration, 0.0])
-        diag.modes[mode] += 1
+        diag.modes[mode.value] += 1
         self.last_plan, self.last_mode = plan, mode
         action = self.action_map.to_action(*controls)
         # What the simulator will apply (after its own clipping), for the next step's rate terms.
@@ -156,7 +155,7 @@ class CILQRPolicy:
         """
         return self.snapshot_of(self.last_scene, self.last_plan, self.last_mode, **meta)
 
-    def snapshot_of(self, scene, plan: Plan | None, mode: str | None, **meta) -> dict | None:
+    def snapshot_of(self, scene, plan: Plan | None, mode: Mode | None, **meta) -> dict | None:
         """The snapshot of a planning step of this policy from what it kept of it (``last_scene``,
         ``last_plan``, ``last_mode`` at that step); see :meth:`last_snapshot`."""
         if scene is None or plan is None:
@@ -215,4 +214,4 @@ class CILQRPolicy:
         return config.replace(dt=dt, substeps=substeps, bounds=bounds)
 
 
-__all__ = ["ActionMap", "CILQRPolicy", "ERROR_BRAKE", "FALLBACK_BRAKE", "PolicyDiagnostics"]
+__all__ = ["ActionMap", "CILQRPolicy", "PolicyDiagnostics"]

@@ -15,7 +15,7 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
-from ..planning.behaviour import PLANNED
+from ..planning.modes import Mode
 
 COLLISION = "collision"
 FALLBACK = "fallback"
@@ -39,7 +39,7 @@ class FailureCapture:
         self.events: list[dict[str, Any]] = []
         self.event_count = 0
         self._ring: deque = deque(maxlen=self.steps_before + 1)
-        self._previous_mode = PLANNED
+        self._previous_mode = Mode.PLANNED
         self._crashed = False
 
     def after_step(self, step: int, t: float, policy, *, crashed: bool) -> None:
@@ -49,11 +49,11 @@ class FailureCapture:
         self._ring.append((policy.last_scene, policy.last_plan, mode, {"step": step, "time": t}))
         if crashed and not self._crashed:
             self._event(COLLISION, step, t, mode, policy)
-        elif mode != PLANNED and self._previous_mode == PLANNED:
+        elif mode != Mode.PLANNED and self._previous_mode == Mode.PLANNED:
             self._event(FALLBACK, step, t, mode, policy)
         self._previous_mode, self._crashed = mode, crashed
 
-    def _event(self, kind: str, step: int, t: float, mode: str, policy) -> None:
+    def _event(self, kind: str, step: int, t: float, mode: Mode, policy) -> None:
         self.event_count += 1
         if len(self.events) < self.max_events:
             first = step - len(self._ring) + 1

@@ -26,8 +26,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from ..core.geometry import footprint, rectangles_overlap
-
-PLANNED_MODE = "planned"  # the policy's mode when the step's action comes from an accepted plan
+from ..planning.modes import Mode
 
 
 @dataclass(frozen=True)
@@ -304,7 +303,7 @@ def percentile_ms(seconds: Sequence[float], q: float) -> float | None:
 
 def fallbacks(modes: Sequence[str]) -> int:
     """Number of steps whose policy mode is not ``"planned"`` (fallback plans, braking, errors)."""
-    return sum(1 for mode in modes if mode != PLANNED_MODE)
+    return sum(1 for mode in modes if mode != Mode.PLANNED)
 
 
 def counts(labels: Sequence[Any]) -> dict[str, int]:

@@ -37,7 +37,7 @@ import numpy as np
 from . import metrics
 from ..config import PlannerConfig, as_config
 from .drivers import POLICIES
-from ..agent.policy import ERROR_BRAKE
+from ..planning.modes import Mode
 from ..errors import ConfigError
 
 BACKENDS = ("process", "ray")
@@ -88,7 +88,7 @@ def run_task(task: EpisodeTask) -> EpisodeRecord:
     trace, summary = result.trace, result.summary
     row = {key: value for key, value in result.metrics.items()}
     row.update(wall_time_s=summary["wall_time_s"], terminated=summary["terminated"],
-               truncated=summary["truncated"], caught_errors=(summary["modes"] or {}).get(ERROR_BRAKE, 0),
+               truncated=summary["truncated"], caught_errors=(summary["modes"] or {}).get(Mode.ERROR_BRAKE, 0),
                failure_events=summary.get("failure_events"))
     return EpisodeRecord(policy=task.policy, seed=task.seed, row=row, series=_series(trace, result.dt),
                          step_times_s=list(trace.step_time_s), solve_times_s=list(trace.solve_time_s),

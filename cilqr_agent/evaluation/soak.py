@@ -22,6 +22,7 @@ from .._version import __version__
 from ..config import as_config
 from ..agent.environment import make_env
 from ..agent.policy import CILQRPolicy
+from ..planning.modes import Mode
 
 
 def soak_episode(env_id: str, seed: int, config=None) -> dict[str, Any]:
@@ -46,7 +47,7 @@ def soak_episode(env_id: str, seed: int, config=None) -> dict[str, Any]:
             t += dt
             row["steps"] += 1
         diag = policy.diagnostics
-        row.update(caught_errors=int(diag.modes.get("error_brake", 0)), fallbacks=int(diag.fallbacks),
+        row.update(caught_errors=int(diag.modes.get(Mode.ERROR_BRAKE, 0)), fallbacks=int(diag.fallbacks),
                    crashed=bool(env.unwrapped.vehicle.crashed), modes=dict(diag.modes),
                    errors=list(diag.errors[:3]))
     except Exception as exc:  # noqa: BLE001 - counted, that is the point

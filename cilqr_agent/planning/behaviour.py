@@ -27,14 +27,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import PlannerConfig
+from .modes import Mode
 from .planner import Candidate, Plan, Planner, plan_from_result, total_solve_time
 from ..core.reference import project_on_polyline
 from .snapshot import Scene, WarmStart
-
-PLANNED = "planned"
-FALLBACK_SHIFTED = "fallback_shifted"
-FALLBACK_BEST_EFFORT = "fallback_best_effort"
-FALLBACK_BRAKE = "fallback_brake"
 
 SOFT_VIOLATION = 0.2  # scaled: an ego circle at sqrt(0.8) = 89 % of an ellipse's size from its centre
 RELAX_MARGIN = 0.05  # scaled constraint margin above which the warm-started barrier may relax
@@ -46,7 +42,7 @@ class Decision:
     """What one behaviour step decided."""
 
     plan: Plan
-    mode: str                    # PLANNED, FALLBACK_SHIFTED or FALLBACK_BRAKE
+    mode: Mode                   # PLANNED or one of the FALLBACK_* modes
     target_lane: int
     lane_change: bool            # the plan leaves the ego's lane
     lanes: tuple[int, ...] = ()  # the candidate lanes solved, in order
@@ -102,12 +98,12 @@ class DrivingBehaviour:
         chosen = self._choose(candidates, scene, command)
         if chosen is not None:
             plan = self.planner.make_plan(chosen, candidates, scene)
-            mode = PLANNED
+            mode = Mode.PLANNED
         else:
             plan, mode = self._fallback(scene, candidates, cfg)
-        if plan.lane != scene.ego_lane and mode == PLANNED:
+        if plan.lane != scene.ego_lane and mode is Mode.PLANNED:
             st.target_lane = plan.lane
-        elif mode != PLANNED:
+        elif mode is not Mode.PLANNED:
             st.target_lane = None
         st.previous = plan
         st.time += cfg.dt
@@ -161,7 +157,7 @@ class DrivingBehaviour:
             lanes.append(scene.lanes[here + (1 if there > here else -1)])
         return lanes
 
-    def _fallback(self, scene: Scene, candidates: list[Candidate], cfg: PlannerConfig) -> tuple[Plan, str]:
+    def _fallback(self, scene: Scene, candidates: list[Candidate], cfg: PlannerConfig) -> tuple[Plan, Mode]:
         previous = self._state.previous
         if previous is not None and previous.controls.shape == (cfg.horizon, 2):
             try:
@@ -171,13 +167,13 @@ class DrivingBehaviour:
                 shifted = None
             if shifted is not None and shifted.result.feasible:
                 return plan_from_result(shifted.result, shifted.lane, cfg, solve_time_s=total_solve_time(candidates),
-                                        candidates=tuple(candidates)), FALLBACK_SHIFTED
+                                        candidates=tuple(candidates)), Mode.FALLBACK_SHIFTED
         finite = [c for c in candidates if np.all(np.isfinite(c.result.controls))]
         if finite:
             least = min(finite, key=lambda c: (c.result.max_violation, c.score))
             if least.result.max_violation <= SOFT_VIOLATION:
-                return self.planner.make_plan(least, candidates, scene), FALLBACK_BEST_EFFORT
-        return self._brake_in_lane(scene, candidates, cfg), FALLBACK_BRAKE
+                return self.planner.make_plan(least, candidates, scene), Mode.FALLBACK_BEST_EFFORT
+        return self._brake_in_lane(scene, candidates, cfg), Mode.FALLBACK_BRAKE
 
     def _brake_in_lane(self, scene: Scene, candidates: list[Candidate], cfg: PlannerConfig) -> Plan:
         """Full braking while a proportional law steers back to the ego lane's centre."""
