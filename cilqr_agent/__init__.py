@@ -19,7 +19,8 @@ from .core.problem import Obstacles, Problem
 from .core.reference import ReferenceCurve
 from .core.solver import CILQRSolver, SolveResult, Status
 from .planning.planner import Plan, Planner, plan_snapshot
-from .planning.snapshot import EgoState, Lane, ObstacleState, Scene, parse_snapshot
+from .planning.scene import EgoState, Lane, ObstacleState, Scene
+from .planning.snapshot import parse_snapshot, to_snapshot
 from .agent.environment import make_env
 from .agent.policy import CILQRPolicy
 from .evaluation.episode import EpisodeResult, run_episode
@@ -31,5 +32,5 @@ __all__ = [
     "CostWeights", "EgoState", "EnvError", "EpisodeResult", "Evaluation", "Lane", "ObservationError",
     "ObstacleState", "Obstacles", "Plan", "Planner", "PlannerConfig", "Problem", "ProblemError", "ReferenceCurve",
     "SafetyConfig", "Scene", "SnapshotError", "SolveResult", "SolverOptions", "Status", "__version__", "evaluate",
-    "make_env", "parse_snapshot", "plan_snapshot", "run_episode",
+    "make_env", "parse_snapshot", "plan_snapshot", "run_episode", "to_snapshot",
 ]

@@ -293,7 +293,7 @@ def test_snapshot_warm_starts_are_validated():
     good = ca.parse_snapshot({**base, "warm_starts": [{"lane": 0, "controls": [[0.0, 0.0]] * 30, "q1": 100.0}],
                               "candidate_lanes": [0]})
     assert good.warm_starts[0].controls.shape == (30, 2) and good.warm_starts[0].q2 is None
-    assert ca.parse_snapshot(good.to_snapshot()).warm_starts[0].q1 == 100.0
+    assert ca.parse_snapshot(ca.to_snapshot(good)).warm_starts[0].q1 == 100.0
     for bad, fragment in (
             ({"warm_starts": [{"lane": 3, "controls": [[0.0, 0.0]]}]}, "lane=3 is not a lane id"),
             ({"warm_starts": [{"lane": 0, "controls": [0.0, 0.0]}]}, "expected \\(horizon, 2\\)"),

@@ -21,7 +21,8 @@ from ..config import PlannerConfig
 from ..errors import ObservationError
 from ..planning.planner import REFERENCE_BEHIND, reference_reach
 from .road import follow_lane, lane_geometry
-from ..planning.snapshot import MAX_COORDINATE, MAX_SPEED, EgoState, Lane, ObstacleState, Scene
+from ..planning.scene import EgoState, Lane, ObstacleState, Scene
+from ..planning.snapshot import MAX_COORDINATE, MAX_SPEED
 
 
 

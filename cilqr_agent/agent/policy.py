@@ -33,6 +33,7 @@ from ..errors import EnvError, ObservationError
 from .observation import scene_from_observation
 from ..planning.modes import Mode
 from ..planning.planner import Plan
+from ..planning.snapshot import to_snapshot
 
 
 @dataclass
@@ -160,17 +161,7 @@ class CILQRPolicy:
         ``last_plan``, ``last_mode`` at that step); see :meth:`last_snapshot`."""
         if scene is None or plan is None:
             return None
-        snap = scene.to_snapshot()
-        snap["config"] = self.config.to_dict()
-        snap["meta"] = {
-            "mode": mode, "lane": plan.lane, "status": plan.status.value,
-            "first_control": [float(plan.acceleration[0]), float(plan.steering[0])],
-            "candidates": [{"lane": c.lane, "score": float(c.score), "cost": float(c.result.cost),
-                            "status": c.result.status.value, "max_violation": float(c.result.max_violation),
-                            "first_control": c.result.controls[0].tolist()} for c in plan.candidates],
-            **meta,
-        }
-        return snap
+        return to_snapshot(scene, self.config, plan, mode, **meta)
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         """Stable-Baselines3's protocol: ``(action, state)``; a true ``episode_start`` resets the policy.

@@ -30,7 +30,7 @@ from ..config import PlannerConfig
 from .modes import Mode
 from .planner import Candidate, Plan, Planner, plan_from_result, total_solve_time
 from ..core.reference import project_on_polyline
-from .snapshot import Scene, WarmStart
+from .scene import Scene, WarmStart
 
 SOFT_VIOLATION = 0.2  # scaled: an ego circle at sqrt(0.8) = 89 % of an ellipse's size from its centre
 RELAX_MARGIN = 0.05  # scaled constraint margin above which the warm-started barrier may relax

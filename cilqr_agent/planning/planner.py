@@ -30,7 +30,8 @@ from ..core.dynamics import bicycle_steering, bicycle_yaw_rate
 from .prediction import predict_obstacles
 from ..core.problem import Obstacles, Problem
 from ..core.reference import ReferenceCurve, project_on_polyline
-from .snapshot import Scene, WarmStart, parse_snapshot
+from .scene import Scene, WarmStart
+from .snapshot import parse_snapshot
 from ..core.solver import CILQRSolver, SolveResult, Status
 
 REFERENCE_BEHIND = 20.0  # the reference starts this far behind the ego [m]

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import SnapshotError
-from .snapshot import ObstacleState
+from .scene import ObstacleState
 
 
 def constant_velocity(obstacle: ObstacleState, horizon: int, dt: float) -> tuple[np.ndarray, np.ndarray]:

@@ -1,4 +1,7 @@
-"""Planning snapshots: everything one planning step sees, as a plain JSON-able dict.
+"""The snapshot format: a :class:`~cilqr_agent.planning.scene.Scene` as a plain JSON-able dict.
+
+:func:`parse_snapshot` validates a dict and returns its scene; :func:`to_snapshot` writes a scene (and
+what a step decided on it) back.
 
 Format (world frame, SI units, angles in radians)::
 
@@ -23,20 +26,25 @@ Format (world frame, SI units, angles in radians)::
   for that lane; and ``"candidate_lanes"``: the lane ids to solve, in that order (default: the ego's
   lane and its neighbours). A closed-loop step saved by :meth:`CILQRPolicy.last_snapshot` carries
   both, so that replaying it reproduces the step's solves exactly.
+* Optional ``"config"`` (the planner config as a nested dict, which :func:`cilqr_agent.plan_snapshot`
+  solves with), ``"time"`` and ``"meta"`` (what the step recorded) are kept as they are.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ..errors import SnapshotError
+from .modes import Mode
+from .scene import DEFAULT_LENGTH, DEFAULT_WIDTH, EgoState, Lane, ObstacleState, Scene, WarmStart
 
-DEFAULT_LENGTH = 5.0  # highway-env's Vehicle.LENGTH [m]
-DEFAULT_WIDTH = 2.0   # highway-env's Vehicle.WIDTH [m]
+if TYPE_CHECKING:
+    from ..config import PlannerConfig
+    from .planner import Plan
+
 MAX_COORDINATE = 1e6  # [m] positions beyond this are refused (absurd, and their windows unbounded)
 MAX_SPEED = 100.0     # [m/s] likewise for speeds
 MAX_SIZE = 100.0      # [m] lane widths and vehicle sizes
@@ -47,109 +55,6 @@ _LANE_KEYS = {"id", "center", "width", "speed_limit", "ends_after"}
 _WARM_KEYS = {"lane", "controls", "q1", "q2"}
 _TOP_KEYS = {"ego", "obstacles", "lanes", "ego_lane", "desired_speed", "dt", "horizon",
              "previous_controls", "previous_action", "warm_starts", "candidate_lanes", "config", "time", "meta"}
-
-
-@dataclass(frozen=True)
-class EgoState:
-    x: float        # [m]
-    y: float        # [m]
-    heading: float  # [rad]
-    speed: float    # [m/s]
-    length: float = DEFAULT_LENGTH  # [m]
-    width: float = DEFAULT_WIDTH    # [m]
-
-    @property
-    def state(self) -> np.ndarray:
-        """The solver's state ``[px, py, v, theta]``."""
-        return np.array([self.x, self.y, self.speed, self.heading])
-
-
-@dataclass(frozen=True)
-class ObstacleState:
-    x: float        # [m]
-    y: float        # [m]
-    vx: float       # [m/s]
-    vy: float       # [m/s]
-    heading: float  # [rad]
-    length: float = DEFAULT_LENGTH  # [m]
-    width: float = DEFAULT_WIDTH    # [m]
-    trajectory: np.ndarray | None = None  # (N+1, 3) predicted [x, y, heading], or None
-
-    @property
-    def speed(self) -> float:
-        return math.hypot(self.vx, self.vy)
-
-
-@dataclass(frozen=True)
-class Lane:
-    id: int
-    center: np.ndarray  # (M, 2) centre polyline [m]
-    width: float        # [m]
-    speed_limit: float | None = None  # [m/s]
-    ends_after: float | None = None   # the lane ends this far ahead of the ego [m]; None: it goes on
-
-
-@dataclass(frozen=True)
-class WarmStart:
-    """What a lane's solve starts from: controls ``(N, 2)`` and the barrier's ``q1`` and ``q2`` (None: the config's)."""
-
-    controls: np.ndarray
-    q1: float | None = None
-    q2: float | None = None
-
-
-@dataclass(frozen=True)
-class Scene:
-    """A parsed, validated snapshot."""
-
-    ego: EgoState
-    obstacles: tuple[ObstacleState, ...]
-    lanes: tuple[Lane, ...]
-    ego_lane: int
-    desired_speed: float
-    dt: float | None = None
-    horizon: int | None = None
-    previous_controls: np.ndarray | None = None
-    previous_action: np.ndarray | None = None
-    warm_starts: dict[int, WarmStart] = field(default_factory=dict)  # lane id -> its own start
-    candidate_lanes: tuple[int, ...] | None = None                   # lane ids to solve; None: the planner's
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    def lane_position(self, lane_id: int) -> int:
-        """Index of lane ``lane_id`` in ``lanes`` (the order across the road)."""
-        for i, lane in enumerate(self.lanes):
-            if lane.id == lane_id:
-                return i
-        raise SnapshotError(f"lane id {lane_id!r} is not among the snapshot's lanes {[l.id for l in self.lanes]}")
-
-    def to_snapshot(self) -> dict[str, Any]:
-        """Back to the JSON-able dict format."""
-        snap: dict[str, Any] = {
-            "ego": {k: float(getattr(self.ego, k)) for k in ("x", "y", "heading", "speed", "length", "width")},
-            "obstacles": [],
-            "lanes": [_lane_dict(lane) for lane in self.lanes],
-            "ego_lane": self.ego_lane,
-            "desired_speed": self.desired_speed,
-        }
-        for ob in self.obstacles:
-            entry = {k: float(getattr(ob, k)) for k in ("x", "y", "vx", "vy", "heading", "length", "width")}
-            if ob.trajectory is not None:
-                entry["trajectory"] = ob.trajectory.tolist()
-            snap["obstacles"].append(entry)
-        if self.dt is not None:
-            snap["dt"] = self.dt
-        if self.horizon is not None:
-            snap["horizon"] = self.horizon
-        if self.previous_controls is not None:
-            snap["previous_controls"] = self.previous_controls.tolist()
-        if self.previous_action is not None:
-            snap["previous_action"] = self.previous_action.tolist()
-        if self.warm_starts:
-            snap["warm_starts"] = [_warm_dict(lane, w) for lane, w in self.warm_starts.items()]
-        if self.candidate_lanes is not None:
-            snap["candidate_lanes"] = list(self.candidate_lanes)
-        snap.update(self.extra)
-        return snap
 
 
 def parse_snapshot(snapshot: dict[str, Any]) -> Scene:
@@ -276,6 +181,62 @@ def _warm_starts(raw: Any, lane_ids: list[int]) -> dict[int, WarmStart]:
         q2 = None if entry.get("q2") is None else _number(entry, "q2", where, positive=True)
         starts[lane] = WarmStart(controls, q1, q2)
     return starts
+
+
+def to_snapshot(scene: Scene, config: PlannerConfig | None = None, plan: Plan | None = None,
+                mode: Mode | None = None, **meta: Any) -> dict[str, Any]:
+    """``scene`` as a snapshot dict (JSON-able), which :func:`parse_snapshot` reads back.
+
+    Args:
+        scene: the scene; its ``extra`` entries (``config``, ``time``, ``meta``) are written as they are.
+        config: the planner config that solved the scene, written as ``config`` (in place of the scene's).
+        plan, mode: what the step decided; ``meta`` then records the mode, the plan's lane, status and
+            first control, and each candidate's lane, score, cost, status, worst violation and first control.
+        meta: further ``meta`` entries (e.g. ``env_id``, ``seed``, ``step``).
+    """
+    snap: dict[str, Any] = {
+        "ego": {k: float(getattr(scene.ego, k)) for k in ("x", "y", "heading", "speed", "length", "width")},
+        "obstacles": [_obstacle_dict(ob) for ob in scene.obstacles],
+        "lanes": [_lane_dict(lane) for lane in scene.lanes],
+        "ego_lane": scene.ego_lane,
+        "desired_speed": scene.desired_speed,
+    }
+    if scene.dt is not None:
+        snap["dt"] = scene.dt
+    if scene.horizon is not None:
+        snap["horizon"] = scene.horizon
+    if scene.previous_controls is not None:
+        snap["previous_controls"] = scene.previous_controls.tolist()
+    if scene.previous_action is not None:
+        snap["previous_action"] = scene.previous_action.tolist()
+    if scene.warm_starts:
+        snap["warm_starts"] = [_warm_dict(lane, w) for lane, w in scene.warm_starts.items()]
+    if scene.candidate_lanes is not None:
+        snap["candidate_lanes"] = list(scene.candidate_lanes)
+    snap.update(scene.extra)
+    if config is not None:
+        snap["config"] = config.to_dict()
+    if plan is not None or meta:
+        snap["meta"] = {**({} if plan is None else _plan_record(plan, mode)), **meta}
+    return snap
+
+
+def _plan_record(plan: Plan, mode: Mode | None) -> dict[str, Any]:
+    """What a step decided, for a snapshot's ``meta`` (a replay compares its re-solves with it)."""
+    return {
+        "mode": None if mode is None else Mode(mode).value, "lane": plan.lane, "status": plan.status.value,
+        "first_control": [float(plan.acceleration[0]), float(plan.steering[0])],
+        "candidates": [{"lane": c.lane, "score": float(c.score), "cost": float(c.result.cost),
+                        "status": c.result.status.value, "max_violation": float(c.result.max_violation),
+                        "first_control": c.result.controls[0].tolist()} for c in plan.candidates],
+    }
+
+
+def _obstacle_dict(ob: ObstacleState) -> dict[str, Any]:
+    d: dict[str, Any] = {k: float(getattr(ob, k)) for k in ("x", "y", "vx", "vy", "heading", "length", "width")}
+    if ob.trajectory is not None:
+        d["trajectory"] = ob.trajectory.tolist()
+    return d
 
 
 def _warm_dict(lane: int, warm: WarmStart) -> dict[str, Any]:

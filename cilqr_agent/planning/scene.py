@@ -1,0 +1,94 @@
+"""Scene types: everything one planning step sees, world frame, SI units, angles in radians.
+
+A :class:`Scene` is what the planner solves; :mod:`cilqr_agent.planning.snapshot` is its file format
+(a plain JSON-able dict: :func:`~cilqr_agent.planning.snapshot.parse_snapshot` reads and validates one,
+:func:`~cilqr_agent.planning.snapshot.to_snapshot` writes one) and :mod:`cilqr_agent.agent.observation`
+builds scenes from the simulator.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..errors import SnapshotError
+
+DEFAULT_LENGTH = 5.0  # highway-env's Vehicle.LENGTH [m]
+DEFAULT_WIDTH = 2.0   # highway-env's Vehicle.WIDTH [m]
+
+
+@dataclass(frozen=True)
+class EgoState:
+    x: float        # [m]
+    y: float        # [m]
+    heading: float  # [rad]
+    speed: float    # [m/s]
+    length: float = DEFAULT_LENGTH  # [m]
+    width: float = DEFAULT_WIDTH    # [m]
+
+    @property
+    def state(self) -> np.ndarray:
+        """The solver's state ``[px, py, v, theta]``."""
+        return np.array([self.x, self.y, self.speed, self.heading])
+
+
+@dataclass(frozen=True)
+class ObstacleState:
+    x: float        # [m]
+    y: float        # [m]
+    vx: float       # [m/s]
+    vy: float       # [m/s]
+    heading: float  # [rad]
+    length: float = DEFAULT_LENGTH  # [m]
+    width: float = DEFAULT_WIDTH    # [m]
+    trajectory: np.ndarray | None = None  # (N+1, 3) predicted [x, y, heading], or None
+
+    @property
+    def speed(self) -> float:
+        return math.hypot(self.vx, self.vy)
+
+
+@dataclass(frozen=True)
+class Lane:
+    id: int
+    center: np.ndarray  # (M, 2) centre polyline [m]
+    width: float        # [m]
+    speed_limit: float | None = None  # [m/s]
+    ends_after: float | None = None   # the lane ends this far ahead of the ego [m]; None: it goes on
+
+
+@dataclass(frozen=True)
+class WarmStart:
+    """What a lane's solve starts from: controls ``(N, 2)`` and the barrier's ``q1`` and ``q2`` (None: the config's)."""
+
+    controls: np.ndarray
+    q1: float | None = None
+    q2: float | None = None
+
+
+@dataclass(frozen=True)
+class Scene:
+    """One planning step's input: the ego, the obstacles, the lanes across the road and the targets."""
+
+    ego: EgoState
+    obstacles: tuple[ObstacleState, ...]
+    lanes: tuple[Lane, ...]
+    ego_lane: int
+    desired_speed: float
+    dt: float | None = None
+    horizon: int | None = None
+    previous_controls: np.ndarray | None = None
+    previous_action: np.ndarray | None = None
+    warm_starts: dict[int, WarmStart] = field(default_factory=dict)  # lane id -> its own start
+    candidate_lanes: tuple[int, ...] | None = None                   # lane ids to solve; None: the planner's
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def lane_position(self, lane_id: int) -> int:
+        """Index of lane ``lane_id`` in ``lanes`` (the order across the road)."""
+        for i, lane in enumerate(self.lanes):
+            if lane.id == lane_id:
+                return i
+        raise SnapshotError(f"lane id {lane_id!r} is not among the snapshot's lanes {[l.id for l in self.lanes]}")
