@@ -3,6 +3,7 @@ inside the action space; never a crash inside the control loop, never a NaN acti
 
 from __future__ import annotations
 
+import json
 import warnings
 
 import numpy as np
@@ -183,6 +184,14 @@ def test_any_corrupted_snapshot_gives_a_finite_plan_or_a_snapshot_error(snapshot
         assert str(exc)  # the message names what is wrong
         return
     _assert_finite_plan(plan)  # (some corruptions are harmless: an obstacle's heading of 1e12 rad)
+
+
+@settings(max_examples=50, deadline=None)
+@given(wild_snapshots())
+def test_a_scene_written_as_a_snapshot_parses_back_to_the_same_scene(snapshot):
+    scene = ca.parse_snapshot(snapshot)
+    written = ca.to_snapshot(scene)
+    assert ca.to_snapshot(ca.parse_snapshot(json.loads(json.dumps(written)))) == written
 
 
 def _snapshot(ego, obstacles=()):

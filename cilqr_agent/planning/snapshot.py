@@ -33,7 +33,7 @@ Format (world frame, SI units, angles in radians)::
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Iterator
 
 import numpy as np
 
@@ -48,139 +48,125 @@ if TYPE_CHECKING:
 MAX_COORDINATE = 1e6  # [m] positions beyond this are refused (absurd, and their windows unbounded)
 MAX_SPEED = 100.0     # [m/s] likewise for speeds
 MAX_SIZE = 100.0      # [m] lane widths and vehicle sizes
+DEFAULT_LANE_WIDTH = 4.0  # [m] highway-env's AbstractLane.DEFAULT_WIDTH
 
 _EGO_KEYS = {"x", "y", "heading", "speed", "length", "width"}
 _OBSTACLE_KEYS = {"x", "y", "vx", "vy", "heading", "length", "width", "trajectory", "id"}
 _LANE_KEYS = {"id", "center", "width", "speed_limit", "ends_after"}
 _WARM_KEYS = {"lane", "controls", "q1", "q2"}
+_EXTRA_KEYS = ("config", "time", "meta")  # kept as they are (Scene.extra)
 _TOP_KEYS = {"ego", "obstacles", "lanes", "ego_lane", "desired_speed", "dt", "horizon",
-             "previous_controls", "previous_action", "warm_starts", "candidate_lanes", "config", "time", "meta"}
+             "previous_controls", "previous_action", "warm_starts", "candidate_lanes", *_EXTRA_KEYS}
 
 
 def parse_snapshot(snapshot: dict[str, Any]) -> Scene:
     """Validate a snapshot dict and return a :class:`Scene`; malformed input raises :class:`SnapshotError`."""
-    if not isinstance(snapshot, dict):
-        raise SnapshotError(f"a snapshot must be a dict; got {type(snapshot).__name__}")
-    _no_unknown(snapshot, _TOP_KEYS, "snapshot")
-    for key in ("ego", "lanes", "ego_lane", "desired_speed"):
-        if key not in snapshot:
-            raise SnapshotError(f"snapshot is missing the key {key!r}; required: ego, lanes, ego_lane, desired_speed")
-    ego_d = _table(snapshot["ego"], "ego")
-    _no_unknown(ego_d, _EGO_KEYS, "ego")
-    ego = EgoState(
-        x=_bounded(ego_d, "x", "ego", MAX_COORDINATE), y=_bounded(ego_d, "y", "ego", MAX_COORDINATE),
-        heading=_bounded(ego_d, "heading", "ego", MAX_COORDINATE), speed=_bounded(ego_d, "speed", "ego", MAX_SPEED),
-        length=_bounded(ego_d, "length", "ego", MAX_SIZE, DEFAULT_LENGTH, positive=True),
-        width=_bounded(ego_d, "width", "ego", MAX_SIZE, DEFAULT_WIDTH, positive=True))
+    snapshot = _table(snapshot, "snapshot", _TOP_KEYS, required=("ego", "lanes", "ego_lane", "desired_speed"))
+    ego = _ego(snapshot["ego"])
     horizon = snapshot.get("horizon")
     if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, int) or not 2 <= horizon <= 1000):
         raise SnapshotError(f"snapshot horizon={horizon!r} must be an integer in 2..1000 (planner steps)")
     dt = snapshot.get("dt")
     if dt is not None:
         dt = _bounded(snapshot, "dt", "snapshot", 5.0, positive=True)
-
-    lanes_raw = snapshot["lanes"]
-    if not isinstance(lanes_raw, list) or not lanes_raw:
-        raise SnapshotError(f"snapshot 'lanes' must be a non-empty list; got {lanes_raw!r:.80}")
-    lanes = []
-    for i, lane_d in enumerate(lanes_raw):
-        where = f"lanes[{i}]"
-        lane_d = _table(lane_d, where)
-        _no_unknown(lane_d, _LANE_KEYS, where)
-        if "id" not in lane_d or "center" not in lane_d:
-            raise SnapshotError(f"{where} needs 'id' and 'center'")
-        center = _array(lane_d["center"], f"{where}.center")
-        if center.ndim != 2 or center.shape[1] != 2 or center.shape[0] < 2:
-            raise SnapshotError(f"{where}.center has shape {center.shape}; expected (M >= 2, 2) [m]")
-        if np.abs(center).max() > MAX_COORDINATE:
-            raise SnapshotError(f"{where}.center has coordinates beyond {MAX_COORDINATE:g} m")
-        if not np.any(np.hypot(*np.diff(center, axis=0).T) > 1e-6):
-            raise SnapshotError(f"{where}.center has no two distinct points; a lane centre needs a length [m]")
-        speed_limit = lane_d.get("speed_limit")
-        ends_after = lane_d.get("ends_after")
-        lanes.append(Lane(id=_lane_id(lane_d["id"], f"{where}.id"), center=center,
-                          width=_bounded(lane_d, "width", where, MAX_SIZE, 4.0, positive=True),
-                          speed_limit=None if speed_limit is None else _number(lane_d, "speed_limit", where),
-                          ends_after=None if ends_after is None else _number(lane_d, "ends_after", where)))
+    lanes = _lanes(snapshot["lanes"])
     ids = [lane.id for lane in lanes]
-    if len(set(ids)) != len(ids):
-        raise SnapshotError(f"lane ids must be unique; got {ids}")
     ego_lane = _lane_id(snapshot["ego_lane"], "ego_lane")
     if ego_lane not in ids:
         raise SnapshotError(f"ego_lane={ego_lane!r} is not a lane id; lane ids: {ids}")
-
-    obstacles = []
-    obs_raw = snapshot.get("obstacles", [])
-    if not isinstance(obs_raw, list):
-        raise SnapshotError(f"snapshot 'obstacles' must be a list; got {type(obs_raw).__name__}")
-    for i, ob_d in enumerate(obs_raw):
-        where = f"obstacles[{i}]"
-        ob_d = _table(ob_d, where)
-        _no_unknown(ob_d, _OBSTACLE_KEYS, where)
-        vx, vy = _bounded(ob_d, "vx", where, MAX_SPEED, 0.0), _bounded(ob_d, "vy", where, MAX_SPEED, 0.0)
-        default_heading = math.atan2(vy, vx) if math.hypot(vx, vy) > 1e-6 else None
-        if "heading" not in ob_d and default_heading is None:
-            raise SnapshotError(f"{where} has neither a heading nor a non-zero velocity to take it from")
-        trajectory = None
-        if "trajectory" in ob_d:
-            trajectory = _array(ob_d["trajectory"], f"{where}.trajectory")
-            if trajectory.ndim != 2 or trajectory.shape[1] != 3:
-                raise SnapshotError(f"{where}.trajectory has shape {trajectory.shape}; expected (horizon+1, 3) "
-                                    "rows of [x, y, heading]")
-            if horizon is not None and trajectory.shape[0] != horizon + 1:
-                raise SnapshotError(f"{where}.trajectory has {trajectory.shape[0]} rows; expected horizon+1 = {horizon + 1}")
-        obstacles.append(ObstacleState(
-            x=_bounded(ob_d, "x", where, MAX_COORDINATE), y=_bounded(ob_d, "y", where, MAX_COORDINATE), vx=vx, vy=vy,
-            heading=_bounded(ob_d, "heading", where, MAX_COORDINATE, default_heading),
-            length=_bounded(ob_d, "length", where, MAX_SIZE, DEFAULT_LENGTH, positive=True),
-            width=_bounded(ob_d, "width", where, MAX_SIZE, DEFAULT_WIDTH, positive=True), trajectory=trajectory))
-
+    obstacles = _obstacles(snapshot.get("obstacles", []), horizon)
     prev_u = snapshot.get("previous_controls")
     if prev_u is not None:
-        prev_u = _array(prev_u, "previous_controls")
-        if prev_u.ndim != 2 or prev_u.shape[1] != 2:
-            raise SnapshotError(f"previous_controls has shape {prev_u.shape}; expected (horizon, 2)")
+        prev_u = _controls(prev_u, "previous_controls")
     prev_a = snapshot.get("previous_action")
     if prev_a is not None:
         prev_a = _array(prev_a, "previous_action")
         if prev_a.shape != (2,):
             raise SnapshotError(f"previous_action has shape {prev_a.shape}; expected (2,) = [a, u2]")
     warm_starts = _warm_starts(snapshot.get("warm_starts", []), ids)
-    candidate_lanes = snapshot.get("candidate_lanes")
-    if candidate_lanes is not None:
-        if not isinstance(candidate_lanes, list) or not candidate_lanes:
-            raise SnapshotError(f"candidate_lanes must be a non-empty list of lane ids; got {candidate_lanes!r:.80}")
-        candidate_lanes = tuple(_lane_id(v, f"candidate_lanes[{i}]") for i, v in enumerate(candidate_lanes))
-        unknown = [v for v in candidate_lanes if v not in ids]
-        if unknown:
-            raise SnapshotError(f"candidate_lanes {unknown} are not lane ids; lane ids: {ids}")
-    extra = {k: snapshot[k] for k in ("config", "time", "meta") if k in snapshot}
-    return Scene(ego=ego, obstacles=tuple(obstacles), lanes=tuple(lanes), ego_lane=ego_lane,
+    candidate_lanes = _candidate_lanes(snapshot.get("candidate_lanes"), ids)
+    return Scene(ego=ego, obstacles=obstacles, lanes=lanes, ego_lane=ego_lane,
                  desired_speed=_bounded(snapshot, "desired_speed", "snapshot", MAX_SPEED), dt=dt, horizon=horizon,
                  previous_controls=prev_u, previous_action=prev_a, warm_starts=warm_starts,
-                 candidate_lanes=candidate_lanes, extra=extra)
+                 candidate_lanes=candidate_lanes, extra={k: snapshot[k] for k in _EXTRA_KEYS if k in snapshot})
+
+
+def _ego(raw: Any) -> EgoState:
+    d = _table(raw, "ego", _EGO_KEYS)
+    x, y = _position(d, "ego")
+    return EgoState(x=x, y=y, heading=_bounded(d, "heading", "ego", MAX_COORDINATE),
+                    speed=_bounded(d, "speed", "ego", MAX_SPEED), **_size(d, "ego"))
+
+
+def _lanes(raw: Any) -> tuple[Lane, ...]:
+    entries = _tables(raw, "lanes", _LANE_KEYS, ("id", "center"), non_empty=True)
+    lanes = tuple(_lane(d, where) for where, d in entries)
+    ids = [lane.id for lane in lanes]
+    if len(set(ids)) != len(ids):
+        raise SnapshotError(f"lane ids must be unique; got {ids}")
+    return lanes
+
+
+def _lane(d: dict, where: str) -> Lane:
+    center = _array(d["center"], f"{where}.center")
+    if center.ndim != 2 or center.shape[1] != 2 or center.shape[0] < 2:
+        raise SnapshotError(f"{where}.center has shape {center.shape}; expected (M >= 2, 2) [m]")
+    if np.abs(center).max() > MAX_COORDINATE:
+        raise SnapshotError(f"{where}.center has coordinates beyond {MAX_COORDINATE:g} m")
+    if not np.any(np.hypot(*np.diff(center, axis=0).T) > 1e-6):
+        raise SnapshotError(f"{where}.center has no two distinct points; a lane centre needs a length [m]")
+    speed_limit, ends_after = d.get("speed_limit"), d.get("ends_after")
+    return Lane(id=_lane_id(d["id"], f"{where}.id"), center=center,
+                width=_bounded(d, "width", where, MAX_SIZE, DEFAULT_LANE_WIDTH, positive=True),
+                speed_limit=None if speed_limit is None else _number(d, "speed_limit", where),
+                ends_after=None if ends_after is None else _number(d, "ends_after", where))
+
+
+def _obstacles(raw: Any, horizon: int | None) -> tuple[ObstacleState, ...]:
+    return tuple(_obstacle(d, where, horizon) for where, d in _tables(raw, "obstacles", _OBSTACLE_KEYS))
+
+
+def _obstacle(d: dict, where: str, horizon: int | None) -> ObstacleState:
+    vx, vy = _bounded(d, "vx", where, MAX_SPEED, 0.0), _bounded(d, "vy", where, MAX_SPEED, 0.0)
+    default_heading = math.atan2(vy, vx) if math.hypot(vx, vy) > 1e-6 else None
+    if "heading" not in d and default_heading is None:
+        raise SnapshotError(f"{where} has neither a heading nor a non-zero velocity to take it from")
+    trajectory = None
+    if "trajectory" in d:
+        trajectory = _array(d["trajectory"], f"{where}.trajectory")
+        if trajectory.ndim != 2 or trajectory.shape[1] != 3:
+            raise SnapshotError(f"{where}.trajectory has shape {trajectory.shape}; expected (horizon+1, 3) "
+                                "rows of [x, y, heading]")
+        if horizon is not None and trajectory.shape[0] != horizon + 1:
+            raise SnapshotError(f"{where}.trajectory has {trajectory.shape[0]} rows; expected horizon+1 = {horizon + 1}")
+    x, y = _position(d, where)
+    heading = _bounded(d, "heading", where, MAX_COORDINATE, default_heading)
+    return ObstacleState(x=x, y=y, vx=vx, vy=vy, heading=heading, **_size(d, where), trajectory=trajectory)
 
 
 def _warm_starts(raw: Any, lane_ids: list[int]) -> dict[int, WarmStart]:
-    if not isinstance(raw, list):
-        raise SnapshotError(f"warm_starts must be a list of {{lane, controls, q1, q2}} dicts; got {type(raw).__name__}")
     starts = {}
-    for i, entry in enumerate(raw):
-        where = f"warm_starts[{i}]"
-        entry = _table(entry, where)
-        _no_unknown(entry, _WARM_KEYS, where)
-        if "lane" not in entry or "controls" not in entry:
-            raise SnapshotError(f"{where} needs 'lane' and 'controls'")
-        lane = _lane_id(entry["lane"], f"{where}.lane")
+    for where, d in _tables(raw, "warm_starts", _WARM_KEYS, ("lane", "controls")):
+        lane = _lane_id(d["lane"], f"{where}.lane")
         if lane not in lane_ids:
             raise SnapshotError(f"{where}.lane={lane} is not a lane id; lane ids: {lane_ids}")
-        controls = _array(entry["controls"], f"{where}.controls")
-        if controls.ndim != 2 or controls.shape[1] != 2:
-            raise SnapshotError(f"{where}.controls has shape {controls.shape}; expected (horizon, 2)")
-        q1 = None if entry.get("q1") is None else _number(entry, "q1", where, positive=True)
-        q2 = None if entry.get("q2") is None else _number(entry, "q2", where, positive=True)
+        controls = _controls(d["controls"], f"{where}.controls")
+        q1 = None if d.get("q1") is None else _number(d, "q1", where, positive=True)
+        q2 = None if d.get("q2") is None else _number(d, "q2", where, positive=True)
         starts[lane] = WarmStart(controls, q1, q2)
     return starts
+
+
+def _candidate_lanes(raw: Any, lane_ids: list[int]) -> tuple[int, ...] | None:
+    if raw is None:
+        return None
+    if not isinstance(raw, list) or not raw:
+        raise SnapshotError(f"candidate_lanes must be a non-empty list of lane ids; got {raw!r:.80}")
+    lanes = tuple(_lane_id(v, f"candidate_lanes[{i}]") for i, v in enumerate(raw))
+    unknown = [v for v in lanes if v not in lane_ids]
+    if unknown:
+        raise SnapshotError(f"candidate_lanes {unknown} are not lane ids; lane ids: {lane_ids}")
+    return lanes
 
 
 def to_snapshot(scene: Scene, config: PlannerConfig | None = None, plan: Plan | None = None,
@@ -252,16 +238,48 @@ def _lane_dict(lane: Lane) -> dict[str, Any]:
     return d
 
 
-def _table(value: Any, where: str) -> dict:
+def _table(value: Any, where: str, allowed: set[str], required: tuple[str, ...] = ()) -> dict:
+    """``value`` when it is a dict of ``allowed`` keys that has the ``required`` ones."""
     if not isinstance(value, dict):
         raise SnapshotError(f"{where} must be a dict; got {type(value).__name__}")
+    unknown = sorted(set(value) - allowed)
+    if unknown:
+        raise SnapshotError(f"unknown key(s) {unknown} in {where}; allowed: {sorted(allowed)}")
+    missing = [key for key in required if key not in value]
+    if missing:
+        raise SnapshotError(f"{where} is missing {', '.join(map(repr, missing))}; it needs "
+                            f"{', '.join(map(repr, required[:-1]))} and {required[-1]!r}")
     return value
 
 
-def _no_unknown(d: dict, allowed: set[str], where: str) -> None:
-    unknown = sorted(set(d) - allowed)
-    if unknown:
-        raise SnapshotError(f"unknown key(s) {unknown} in {where}; allowed: {sorted(allowed)}")
+def _tables(value: Any, name: str, allowed: set[str], required: tuple[str, ...] = (),
+            non_empty: bool = False) -> Iterator[tuple[str, dict]]:
+    """``(where, table)`` of each entry of the snapshot's list ``name`` (``value``), checked by :func:`_table`."""
+    if not isinstance(value, list) or (non_empty and not value):
+        raise SnapshotError(f"snapshot {name!r} must be a {'non-empty ' if non_empty else ''}list of dicts; "
+                            f"got {value!r:.80}")
+    for i, entry in enumerate(value):
+        where = f"{name}[{i}]"
+        yield where, _table(entry, where, allowed, required)
+
+
+def _position(d: dict, where: str) -> tuple[float, float]:
+    """A vehicle's ``x`` and ``y`` [m]."""
+    return _bounded(d, "x", where, MAX_COORDINATE), _bounded(d, "y", where, MAX_COORDINATE)
+
+
+def _size(d: dict, where: str) -> dict[str, float]:
+    """A vehicle's ``length`` and ``width`` [m] (highway-env's by default)."""
+    return {"length": _bounded(d, "length", where, MAX_SIZE, DEFAULT_LENGTH, positive=True),
+            "width": _bounded(d, "width", where, MAX_SIZE, DEFAULT_WIDTH, positive=True)}
+
+
+def _controls(value: Any, where: str) -> np.ndarray:
+    """A control sequence ``(horizon, 2)``."""
+    controls = _array(value, where)
+    if controls.ndim != 2 or controls.shape[1] != 2:
+        raise SnapshotError(f"{where} has shape {controls.shape}; expected (horizon, 2)")
+    return controls
 
 
 def _bounded(d: dict, key: str, where: str, limit: float, default: float | None = None,
