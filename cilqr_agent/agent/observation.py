@@ -24,6 +24,10 @@ from .road import follow_lane, lane_geometry
 from ..planning.scene import EgoState, Lane, ObstacleState, Scene
 from ..planning.snapshot import MAX_COORDINATE, MAX_SPEED
 
+# The lanes' centres are read over the planner's reference window (planner.reference_reach) and a bit more,
+# so that the reference fitted on them lies inside what was read.
+LANE_MARGIN_BEHIND = 10.0  # [m] before the reference's start (REFERENCE_BEHIND behind the ego)
+LANE_MARGIN_AHEAD = 20.0   # [m] beyond the reference's reach
 
 
 @dataclass
@@ -89,9 +93,9 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
     beh = config.behaviour
     lanes = []
     speed_limit = None
-    reach = reference_reach(max(speed, 0.0), beh.desired_speed or 0.0, config) + 20.0
+    reach = reference_reach(max(speed, 0.0), beh.desired_speed or 0.0, config) + LANE_MARGIN_AHEAD
     for index in network.all_side_lanes(ego_index):
-        geo = lane_geometry(network, index, ego_xy, behind=REFERENCE_BEHIND + 10.0, ahead=reach)
+        geo = lane_geometry(network, index, ego_xy, behind=REFERENCE_BEHIND + LANE_MARGIN_BEHIND, ahead=reach)
         lane_id = int(index[2])
         lanes.append(Lane(id=lane_id, center=geo.center, width=geo.width, speed_limit=geo.speed_limit,
                           ends_after=geo.length_ahead if geo.ends else None))

@@ -90,6 +90,7 @@ class LaneSampler:
 
 
 JOIN_FRACTION = 0.75  # a successor must start within this fraction of a lane width of the lane's end
+PREDECESSOR_GAP = 0.5  # [m] a predecessor must end this close to the lane's start (highway-env joins them exactly)
 
 
 def next_lane_index(network, index: LaneIndex) -> LaneIndex | None:
@@ -112,7 +113,7 @@ def next_lane_index(network, index: LaneIndex) -> LaneIndex | None:
 def previous_lane_index(network, index: LaneIndex) -> LaneIndex | None:
     """The lane that ``index`` continues (its end is at this lane's start), or None."""
     start = network.get_lane(index).position(0.0, 0.0)
-    best, best_dist = None, 0.5  # [m] lanes that join are exactly continuous in highway-env
+    best, best_dist = None, PREDECESSOR_GAP
     for _from, to_dict in network.graph.items():
         lanes = to_dict.get(index[0])
         if not lanes:

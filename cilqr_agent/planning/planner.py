@@ -34,7 +34,11 @@ from .scene import Scene, WarmStart
 from .snapshot import parse_snapshot
 from ..core.solver import CILQRSolver, SolveResult, Status
 
-REFERENCE_BEHIND = 20.0  # the reference starts this far behind the ego [m]
+# The reference curve's window along its lane (see reference_reach).
+REFERENCE_BEHIND = 20.0  # [m] the reference starts this far behind the ego
+REACH_MIN_SPEED = 5.0    # [m/s] the reach assumes at least this speed, so a slow ego still looks ahead
+REACH_FACTOR = 1.2       # [-] the reach covers this multiple of the horizon's travel at that speed
+REACH_MARGIN = 20.0      # [m] and this much beyond it
 
 
 @dataclass(frozen=True)
@@ -207,8 +211,10 @@ def total_solve_time(candidates) -> float:
 
 
 def reference_reach(speed: float, desired_speed: float, cfg: PlannerConfig) -> float:
-    """How far ahead of the ego the reference curve must reach [m]."""
-    return max(speed, desired_speed, 5.0) * cfg.horizon * cfg.dt * 1.2 + 20.0
+    """How far ahead of the ego the reference curve must reach [m]: the horizon's travel at the larger of
+    ``speed`` and ``desired_speed`` [m/s] (at least ``REACH_MIN_SPEED``), times ``REACH_FACTOR``, plus
+    ``REACH_MARGIN``."""
+    return max(speed, desired_speed, REACH_MIN_SPEED) * cfg.horizon * cfg.dt * REACH_FACTOR + REACH_MARGIN
 
 
 def best_candidate(candidates: list[Candidate]) -> Candidate:
