@@ -120,7 +120,7 @@ class DrivingBehaviour:
         q1 = r.q1
         if r.max_constraint < -RELAX_MARGIN:
             q1 = max(cfg.barrier.q1, q1 / cfg.barrier.growth)
-        return WarmStart(_shift(r.controls), q1, r.q2)
+        return WarmStart(shift_controls(r.controls), q1, r.q2)
 
     def _choose(self, candidates: list[Candidate], scene: Scene, command: int | None) -> Candidate | None:
         feasible = {c.lane: c for c in candidates if c.result.feasible}
@@ -162,7 +162,7 @@ class DrivingBehaviour:
         if previous is not None and previous.controls.shape == (cfg.horizon, 2):
             try:
                 lane = previous.lane if previous.lane in [l.id for l in scene.lanes] else scene.ego_lane
-                shifted = self.planner.evaluate(scene, lane, _shift(previous.controls))
+                shifted = self.planner.evaluate(scene, lane, shift_controls(previous.controls))
             except Exception:  # noqa: BLE001 - the ladder goes on to braking
                 shifted = None
             if shifted is not None and shifted.result.feasible:
@@ -206,6 +206,7 @@ def _inside_lane(scene: Scene, lane_id: int, cfg: PlannerConfig) -> bool:
     return abs(offset) + half_across + cfg.safety.road_margin <= lane.width / 2
 
 
-def _shift(U: np.ndarray) -> np.ndarray:
-    """Receding horizon: drop the first control, repeat the last."""
+def shift_controls(U: np.ndarray) -> np.ndarray:
+    """The receding-horizon warm start: ``U: (N, 2)`` shifted by one step (the first control dropped), the
+    last control repeated."""
     return np.concatenate([U[1:], U[-1:]], axis=0)

@@ -74,6 +74,7 @@ from ..core.geometry import footprint, rectangles_overlap
 from ..core.problem import Obstacles, Problem
 from ..core.reference import ReferenceCurve, project
 from ..core.solver import CILQRSolver
+from ..planning.behaviour import shift_controls
 
 N_LANES = 4
 LANE_WIDTH = 4.0            # [m]
@@ -217,11 +218,6 @@ def build_problem(scenario: Scenario, config: PlannerConfig, x0: np.ndarray, t: 
     return Problem.build(x0, reference, config, desired_speed=scenario.desired_speed,
                          road=(right - y_ref, left - y_ref), obstacles=predict_obstacles(scenario, t, config),
                          u_prev=u_prev)
-
-
-def shift_controls(U: np.ndarray) -> np.ndarray:
-    """The receding-horizon warm start: ``U: (N, 2)`` shifted by one step, the last control repeated."""
-    return np.vstack([U[1:], U[-1:]])
 
 
 # ---------------------------------------------------------------------------------------------

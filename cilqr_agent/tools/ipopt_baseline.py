@@ -43,6 +43,7 @@ from ..core.costs import V_DES, W_ACC, W_DACC, W_DSTEER, W_OFF, W_POINT, W_STEER
 from ..errors import ProblemError
 from ..core.dynamics import N_CONTROL, N_STATE, P_A, P_B, P_DT, P_HALF_LENGTH, P_SUBSTEPS, P_V_MAX, P_V_MIN
 from ..core.problem import Problem
+from ..planning.behaviour import shift_controls
 
 N_STEP = N_CONTROL + N_STATE   # decision variables per step: u_k, x_{k+1}
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
@@ -211,7 +212,7 @@ class IpoptBaseline:
         last state is the old last one stepped through ``model`` with the repeated control.
         Multipliers (optional) are shifted by one step block the same way.
         """
-        U = np.vstack([result.controls[1:], result.controls[-1:]])
+        U = shift_controls(result.controls)
         X_tail = model.step(result.states[-1], result.controls[-1])
         X = np.vstack([result.states[1:], X_tail[None, :]])
         if not with_multipliers:
