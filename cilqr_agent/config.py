@@ -20,6 +20,11 @@ from typing import Any
 
 from .errors import ConfigError
 
+# Limits shared with the snapshot format and the simulator adapter.
+HORIZON_RANGE = (2, 1000)        # [steps] the planner horizons allowed
+MAX_DT = 5.0                     # [s] the longest planner step allowed
+EGO_SPEED_RANGE = (0.0, 40.0)    # [m/s] the ego's speeds: no reversing, up to highway-env's Vehicle.MAX_SPEED
+
 
 @dataclass(frozen=True)
 class CostWeights:
@@ -54,7 +59,7 @@ class BoundsConfig:
     acceleration: tuple[float, float] = (-5.0, 3.0)   # [m/s^2]
     steering: tuple[float, float] = (-0.25, 0.25)     # front wheel angle, bicycle model [rad]
     yaw_rate: tuple[float, float] = (-0.5, 0.5)       # paper model [rad/s]
-    speed: tuple[float, float] = (0.0, 40.0)          # soft speed limits of the simulator's ego [m/s]
+    speed: tuple[float, float] = EGO_SPEED_RANGE      # soft speed limits of the simulator's ego [m/s]
 
 
 @dataclass(frozen=True)
@@ -225,8 +230,9 @@ def _positive(value: float) -> bool:
 
 
 def _validate(cfg: PlannerConfig) -> None:
-    _check(isinstance(cfg.horizon, int) and 2 <= cfg.horizon <= 1000, "horizon", cfg.horizon, "integer 2..1000")
-    _check(_positive(cfg.dt) and cfg.dt <= 5.0, "dt", cfg.dt, "0 < dt <= 5 [s]")
+    lo, hi = HORIZON_RANGE
+    _check(isinstance(cfg.horizon, int) and lo <= cfg.horizon <= hi, "horizon", cfg.horizon, f"integer {lo}..{hi}")
+    _check(_positive(cfg.dt) and cfg.dt <= MAX_DT, "dt", cfg.dt, f"0 < dt <= {MAX_DT:g} [s]")
     _check(cfg.model in ("bicycle", "paper"), "model", cfg.model, "'bicycle' or 'paper'")
     _check(isinstance(cfg.substeps, int) and 1 <= cfg.substeps <= 100, "substeps", cfg.substeps, "integer 1..100")
     _check(_positive(cfg.ego_length), "ego_length", cfg.ego_length, "> 0 [m]")

@@ -27,6 +27,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from ..config import EGO_SPEED_RANGE
 from ..errors import EnvError
 
 REQUIRED_FEATURES = ("presence", "x", "y", "vx", "vy", "cos_h", "sin_h")
@@ -45,7 +46,7 @@ AGENT_ACTION = {
     "type": "ContinuousAction",
     "acceleration_range": [-5.0, 5.0],       # [m/s^2] highway-env's default
     "steering_range": [-math.pi / 4, math.pi / 4],  # [rad] highway-env's default
-    "speed_range": [0.0, 40.0],              # [m/s] no reversing
+    "speed_range": list(EGO_SPEED_RANGE),    # [m/s] no reversing
     "longitudinal": True,
     "lateral": True,
     "clip": True,

@@ -37,6 +37,7 @@ from typing import TYPE_CHECKING, Any, Iterator
 
 import numpy as np
 
+from ..config import HORIZON_RANGE, MAX_DT
 from ..errors import SnapshotError
 from .modes import Mode
 from .scene import DEFAULT_LENGTH, DEFAULT_WIDTH, EgoState, Lane, ObstacleState, Scene, WarmStart
@@ -64,11 +65,12 @@ def parse_snapshot(snapshot: dict[str, Any]) -> Scene:
     snapshot = _table(snapshot, "snapshot", _TOP_KEYS, required=("ego", "lanes", "ego_lane", "desired_speed"))
     ego = _ego(snapshot["ego"])
     horizon = snapshot.get("horizon")
-    if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, int) or not 2 <= horizon <= 1000):
-        raise SnapshotError(f"snapshot horizon={horizon!r} must be an integer in 2..1000 (planner steps)")
+    lo, hi = HORIZON_RANGE
+    if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, int) or not lo <= horizon <= hi):
+        raise SnapshotError(f"snapshot horizon={horizon!r} must be an integer in {lo}..{hi} (planner steps)")
     dt = snapshot.get("dt")
     if dt is not None:
-        dt = _bounded(snapshot, "dt", "snapshot", 5.0, positive=True)
+        dt = _bounded(snapshot, "dt", "snapshot", MAX_DT, positive=True)
     lanes = _lanes(snapshot["lanes"])
     ids = [lane.id for lane in lanes]
     ego_lane = _lane_id(snapshot["ego_lane"], "ego_lane")
