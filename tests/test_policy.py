@@ -12,7 +12,7 @@ import pytest
 
 from cilqr_agent import CILQRPolicy, EnvError, Plan, make_env, run_episode
 from cilqr_agent.errors import ObservationError
-from cilqr_agent.agent.policy import ActionMap
+from cilqr_agent.agent.actions import ActionMap
 from cilqr_agent.planning.modes import Mode
 
 FAST = "highway-fast-v0"
