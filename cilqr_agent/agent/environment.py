@@ -1,13 +1,16 @@
 """Making highway-env environments that the agent can drive: :func:`make_env`.
 
-The agent needs (``../shared/HIGHWAY_ENV.md`` lists why):
+The agent needs, each against a default of highway-env's:
 
-* a ``Kinematics`` observation with absolute, un-normalised SI features (heading as ``cos_h`` /
-  ``sin_h``, since static obstacles report a NaN heading), ``see_behind`` and enough vehicles;
+* a ``Kinematics`` observation with absolute, un-normalised SI features (``normalize`` would scale
+  them and clip the ego's own x), heading as ``cos_h`` / ``sin_h`` (static obstacles report a NaN
+  heading), ``see_behind`` (otherwise the vehicles more than 10 m behind are left out, which a lane
+  change must see) and enough vehicles;
 * ``ContinuousAction`` with both acceleration and steering, and a ``speed_range`` that forbids
-  reversing;
-* a policy frequency that divides the simulation frequency (each ``env.step`` then runs an integer
-  number of sub-steps with the action held; otherwise highway-env silently runs ``frames = 0``).
+  reversing (the simulator's speed limits are soft, +-40 m/s: full braking would drive backwards);
+* a policy frequency that divides the simulation frequency (each ``env.step`` runs
+  ``int(simulation // policy)`` sub-steps with the action held: a policy faster than the simulation
+  silently runs none).
 
 Several envs compute rewards that assume the discrete meta-actions and the ``MDPVehicle`` ego
 (merge-v0 and roundabout-v0 test ``action in [0, 2]``; two-way-v0 and u-turn-v0 read

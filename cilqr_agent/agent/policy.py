@@ -118,7 +118,8 @@ class CILQRPolicy:
 
     def snapshot_of(self, scene, plan: Plan | None, mode: Mode | None, **meta) -> dict | None:
         """The snapshot of a planning step of this policy from what it kept of it (``last_scene``,
-        ``last_plan``, ``last_mode`` at that step); see :meth:`last_snapshot`."""
+        ``last_plan``, ``last_mode`` at that step), written by :func:`~cilqr_agent.planning.snapshot.to_snapshot`
+        with this policy's config; see :meth:`last_snapshot`."""
         if scene is None or plan is None:
             return None
         return to_snapshot(scene, self.config, plan, mode, **meta)

@@ -1,7 +1,8 @@
 """Predicting the other vehicles over the horizon.
 
-Obstacle ``j`` at step ``k`` sits at its predicted pose at time ``k dt``. A snapshot's own
-``trajectory`` wins; otherwise the obstacle is predicted at constant velocity (the paper's baseline).
+Obstacle ``j`` at step ``k`` sits at its predicted pose at time ``k dt``. An obstacle's own ``trajectory``
+(a snapshot's, or the agent's lane-following prediction) wins; otherwise the obstacle is predicted at
+constant velocity (the paper's baseline).
 """
 
 from __future__ import annotations

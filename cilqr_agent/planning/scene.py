@@ -91,4 +91,4 @@ class Scene:
         for i, lane in enumerate(self.lanes):
             if lane.id == lane_id:
                 return i
-        raise SnapshotError(f"lane id {lane_id!r} is not among the snapshot's lanes {[l.id for l in self.lanes]}")
+        raise SnapshotError(f"lane id {lane_id!r} is not among the scene's lanes {[l.id for l in self.lanes]}")

@@ -24,8 +24,9 @@ Format (world frame, SI units, angles in radians)::
 * Optional ``"warm_starts"``: ``[{"lane": id, "controls": [[a, u2], ...], "q1": 100.0, "q2": 10.0}]``,
   one lane's own start (``horizon`` rows; ``q1``/``q2`` optional), in place of ``previous_controls``
   for that lane; and ``"candidate_lanes"``: the lane ids to solve, in that order (default: the ego's
-  lane and its neighbours). A closed-loop step saved by :meth:`CILQRPolicy.last_snapshot` carries
-  both, so that replaying it reproduces the step's solves exactly.
+  lane and its neighbours). A closed-loop step saved by
+  :meth:`~cilqr_agent.agent.policy.CILQRPolicy.last_snapshot` carries both, so that replaying it
+  reproduces the step's solves exactly.
 * Optional ``"config"`` (the planner config as a nested dict, which :func:`cilqr_agent.plan_snapshot`
   solves with), ``"time"`` and ``"meta"`` (what the step recorded) are kept as they are.
 """
