@@ -20,9 +20,9 @@ import numpy as np
 from ..config import PlannerConfig
 from ..errors import ObservationError
 from ..planning.planner import REFERENCE_BEHIND, reference_reach
-from .road import follow_lane, lane_geometry
 from ..planning.scene import EgoState, Lane, ObstacleState, Scene
 from ..planning.snapshot import MAX_COORDINATE, MAX_SPEED
+from .road import follow_lane, lane_geometry
 
 # The lanes' centres are read over the planner's reference window (planner.reference_reach) and a bit more,
 # so that the reference fitted on them lies inside what was read.

@@ -27,9 +27,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import PlannerConfig
+from ..core.reference import project_on_polyline
 from .modes import Mode
 from .planner import Candidate, Plan, Planner, plan_from_result, total_solve_time
-from ..core.reference import project_on_polyline
 from .scene import Scene, WarmStart
 
 SOFT_VIOLATION = 0.2  # scaled: an ego circle at sqrt(0.8) = 89 % of an ellipse's size from its centre

@@ -27,12 +27,12 @@ import numpy as np
 
 from ..config import PlannerConfig, as_config
 from ..core.dynamics import bicycle_steering, bicycle_yaw_rate
-from .prediction import predict_obstacles
 from ..core.problem import Obstacles, Problem
 from ..core.reference import ReferenceCurve, project_on_polyline
+from ..core.solver import CILQRSolver, SolveResult, Status
+from .prediction import predict_obstacles
 from .scene import Scene, WarmStart
 from .snapshot import parse_snapshot
-from ..core.solver import CILQRSolver, SolveResult, Status
 
 # The reference curve's window along its lane (see reference_reach).
 REFERENCE_BEHIND = 20.0  # [m] the reference starts this far behind the ego

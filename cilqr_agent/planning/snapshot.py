@@ -250,9 +250,14 @@ def _table(value: Any, where: str, allowed: set[str], required: tuple[str, ...] 
         raise SnapshotError(f"unknown key(s) {unknown} in {where}; allowed: {sorted(allowed)}")
     missing = [key for key in required if key not in value]
     if missing:
-        raise SnapshotError(f"{where} is missing {', '.join(map(repr, missing))}; it needs "
-                            f"{', '.join(map(repr, required[:-1]))} and {required[-1]!r}")
+        raise SnapshotError(f"{where} is missing {_listing(missing)}; it needs {_listing(required)}")
     return value
+
+
+def _listing(keys) -> str:
+    """``'a'``, ``'a' and 'b'``, ``'a', 'b' and 'c'``."""
+    names = [repr(k) for k in keys]
+    return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} and {names[-1]}"
 
 
 def _tables(value: Any, name: str, allowed: set[str], required: tuple[str, ...] = (),
