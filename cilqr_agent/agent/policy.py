@@ -26,14 +26,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..planning.behaviour import FALLBACK_BRAKE, PLANNED, DrivingBehaviour
 from ..config import PlannerConfig, as_config
-from .environment import env_timing
 from ..errors import EnvError, ObservationError
-from .observation import scene_from_observation
+from ..planning.behaviour import DrivingBehaviour
+from ..planning.modes import Mode
 from ..planning.planner import Plan
-
-ERROR_BRAKE = "error_brake"
+from ..planning.snapshot import to_snapshot
+from .actions import ActionMap
+from .environment import env_timing
+from .observation import scene_from_observation
 
 
 @dataclass
@@ -41,7 +42,7 @@ class PolicyDiagnostics:
     """Counts over the policy's life (reset with :meth:`CILQRPolicy.reset`)."""
 
     steps: int = 0
-    modes: Counter = field(default_factory=Counter)      # planned / fallback_* / error_brake
+    modes: Counter = field(default_factory=Counter)      # steps per Mode, keyed by its value (a plain string)
     statuses: Counter = field(default_factory=Counter)   # solver status of the chosen plan
     dropped_rows: int = 0                               # observation rows left out (non-finite, absurd)
     errors: list[str] = field(default_factory=list)     # exceptions caught inside planning (last 20)
@@ -50,48 +51,7 @@ class PolicyDiagnostics:
 
     @property
     def fallbacks(self) -> int:
-        return sum(n for mode, n in self.modes.items() if mode != PLANNED)
-
-
-class ActionMap:
-    """Linear map between physical controls and ``ContinuousAction``'s ``[-1, 1]^2`` (highway-env's ``lmap``)."""
-
-    def __init__(self, acceleration_range, steering_range) -> None:
-        self.acc = tuple(map(float, acceleration_range))
-        self.steer = tuple(map(float, steering_range))
-
-    @classmethod
-    def from_env(cls, env) -> "ActionMap":
-        from highway_env.envs.common.action import ContinuousAction
-
-        action_type = env.unwrapped.action_type
-        if not isinstance(action_type, ContinuousAction) or not (action_type.lateral and action_type.longitudinal):
-            raise EnvError(f"the env's action type is {type(action_type).__name__}; the agent needs a "
-                           "ContinuousAction with longitudinal and lateral control (use cilqr_agent.make_env)")
-        return cls(action_type.acceleration_range, action_type.steering_range)
-
-    def to_action(self, acceleration: float, steering: float) -> np.ndarray:
-        """``[a, delta]`` [m/s^2, rad] -> action in ``[-1, 1]^2`` (float32), clipped; a non-finite value
-        becomes a zero control (or the nearest value of its range when 0 is outside it)."""
-        physical = np.array([acceleration, steering], dtype=np.float64)
-        physical = np.where(np.isfinite(physical), physical, 0.0)
-        raw = np.array([_normalise(physical[0], self.acc), _normalise(physical[1], self.steer)])
-        return np.clip(raw, -1.0, 1.0).astype(np.float32)
-
-    def to_controls(self, action) -> np.ndarray:
-        """Action in ``[-1, 1]^2`` -> ``[a, delta]`` as highway-env applies it (clipped first)."""
-        a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
-        return np.array([_denormalise(a[0], self.acc), _denormalise(a[1], self.steer)])
-
-
-def _normalise(value: float, bounds) -> float:
-    lo, hi = bounds
-    return 2.0 * (value - lo) / (hi - lo) - 1.0
-
-
-def _denormalise(value: float, bounds) -> float:
-    lo, hi = bounds
-    return lo + (value + 1.0) * (hi - lo) / 2.0
+        return sum(n for mode, n in self.modes.items() if Mode(mode).is_fallback)
 
 
 class CILQRPolicy:
@@ -109,7 +69,7 @@ class CILQRPolicy:
         self.behaviour = DrivingBehaviour(self.config)
         self.last_plan: Plan | None = None
         self.last_scene = None
-        self.last_mode: str | None = None
+        self.last_mode: Mode | None = None
         self.diagnostics = PolicyDiagnostics()
         self._previous_controls: np.ndarray | None = None
 
@@ -134,10 +94,10 @@ class CILQRPolicy:
             if self.config.behaviour.strict:
                 raise
             diag.errors = (diag.errors + [f"{type(exc).__name__}: {exc}"])[-20:]
-            plan, mode = None, ERROR_BRAKE
+            plan, mode = None, Mode.ERROR_BRAKE
             self.last_scene = None
             controls = np.array([-self.config.behaviour.fallback_deceleration, 0.0])
-        diag.modes[mode] += 1
+        diag.modes[mode.value] += 1
         self.last_plan, self.last_mode = plan, mode
         action = self.action_map.to_action(*controls)
         # What the simulator will apply (after its own clipping), for the next step's rate terms.
@@ -156,22 +116,13 @@ class CILQRPolicy:
         """
         return self.snapshot_of(self.last_scene, self.last_plan, self.last_mode, **meta)
 
-    def snapshot_of(self, scene, plan: Plan | None, mode: str | None, **meta) -> dict | None:
+    def snapshot_of(self, scene, plan: Plan | None, mode: Mode | None, **meta) -> dict | None:
         """The snapshot of a planning step of this policy from what it kept of it (``last_scene``,
-        ``last_plan``, ``last_mode`` at that step); see :meth:`last_snapshot`."""
+        ``last_plan``, ``last_mode`` at that step), written by :func:`~cilqr_agent.planning.snapshot.to_snapshot`
+        with this policy's config; see :meth:`last_snapshot`."""
         if scene is None or plan is None:
             return None
-        snap = scene.to_snapshot()
-        snap["config"] = self.config.to_dict()
-        snap["meta"] = {
-            "mode": mode, "lane": plan.lane, "status": plan.status.value,
-            "first_control": [float(plan.acceleration[0]), float(plan.steering[0])],
-            "candidates": [{"lane": c.lane, "score": float(c.score), "cost": float(c.result.cost),
-                            "status": c.result.status.value, "max_violation": float(c.result.max_violation),
-                            "first_control": c.result.controls[0].tolist()} for c in plan.candidates],
-            **meta,
-        }
-        return snap
+        return to_snapshot(scene, self.config, plan, mode, **meta)
 
     def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
         """Stable-Baselines3's protocol: ``(action, state)``; a true ``episode_start`` resets the policy.
@@ -215,4 +166,4 @@ class CILQRPolicy:
         return config.replace(dt=dt, substeps=substeps, bounds=bounds)
 
 
-__all__ = ["ActionMap", "CILQRPolicy", "ERROR_BRAKE", "FALLBACK_BRAKE", "PolicyDiagnostics"]
+__all__ = ["CILQRPolicy", "PolicyDiagnostics"]

@@ -18,7 +18,8 @@ import numpy as np
 from ..config import PlannerConfig, as_config
 from ..errors import ConfigError
 from ..agent.observation import desired_speed
-from ..agent.policy import ActionMap, CILQRPolicy
+from ..agent.actions import ActionMap
+from ..agent.policy import CILQRPolicy
 
 POLICIES = ("cilqr", "idm", "constant")
 

@@ -35,6 +35,7 @@ from scipy.signal import savgol_filter
 from ..core.geometry import footprint, rectangles_overlap
 from ..planning.modes import Mode
 
+
 @dataclass(frozen=True)
 class ComfortLimits:
     """Bounds of comfortable driving (nuPlan's defaults)."""

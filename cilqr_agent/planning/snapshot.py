@@ -1,4 +1,7 @@
-"""Planning snapshots: everything one planning step sees, as a plain JSON-able dict.
+"""The snapshot format: a :class:`~cilqr_agent.planning.scene.Scene` as a plain JSON-able dict.
+
+:func:`parse_snapshot` validates a dict and returns its scene; :func:`to_snapshot` writes a scene (and
+what a step decided on it) back.
 
 Format (world frame, SI units, angles in radians)::
 
@@ -21,261 +24,208 @@ Format (world frame, SI units, angles in radians)::
 * Optional ``"warm_starts"``: ``[{"lane": id, "controls": [[a, u2], ...], "q1": 100.0, "q2": 10.0}]``,
   one lane's own start (``horizon`` rows; ``q1``/``q2`` optional), in place of ``previous_controls``
   for that lane; and ``"candidate_lanes"``: the lane ids to solve, in that order (default: the ego's
-  lane and its neighbours). A closed-loop step saved by :meth:`CILQRPolicy.last_snapshot` carries
-  both, so that replaying it reproduces the step's solves exactly.
+  lane and its neighbours). A closed-loop step saved by
+  :meth:`~cilqr_agent.agent.policy.CILQRPolicy.last_snapshot` carries both, so that replaying it
+  reproduces the step's solves exactly.
+* Optional ``"config"`` (the planner config as a nested dict, which :func:`cilqr_agent.plan_snapshot`
+  solves with), ``"time"`` and ``"meta"`` (what the step recorded) are kept as they are.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any, Iterator
 
 import numpy as np
 
+from ..config import HORIZON_RANGE, MAX_DT
 from ..errors import SnapshotError
+from .modes import Mode
+from .scene import DEFAULT_LENGTH, DEFAULT_WIDTH, EgoState, Lane, ObstacleState, Scene, WarmStart
 
-DEFAULT_LENGTH = 5.0  # highway-env's Vehicle.LENGTH [m]
-DEFAULT_WIDTH = 2.0   # highway-env's Vehicle.WIDTH [m]
+if TYPE_CHECKING:
+    from ..config import PlannerConfig
+    from .planner import Plan
+
 MAX_COORDINATE = 1e6  # [m] positions beyond this are refused (absurd, and their windows unbounded)
 MAX_SPEED = 100.0     # [m/s] likewise for speeds
 MAX_SIZE = 100.0      # [m] lane widths and vehicle sizes
+DEFAULT_LANE_WIDTH = 4.0  # [m] highway-env's AbstractLane.DEFAULT_WIDTH
 
 _EGO_KEYS = {"x", "y", "heading", "speed", "length", "width"}
 _OBSTACLE_KEYS = {"x", "y", "vx", "vy", "heading", "length", "width", "trajectory", "id"}
 _LANE_KEYS = {"id", "center", "width", "speed_limit", "ends_after"}
 _WARM_KEYS = {"lane", "controls", "q1", "q2"}
+_EXTRA_KEYS = ("config", "time", "meta")  # kept as they are (Scene.extra)
 _TOP_KEYS = {"ego", "obstacles", "lanes", "ego_lane", "desired_speed", "dt", "horizon",
-             "previous_controls", "previous_action", "warm_starts", "candidate_lanes", "config", "time", "meta"}
-
-
-@dataclass(frozen=True)
-class EgoState:
-    x: float        # [m]
-    y: float        # [m]
-    heading: float  # [rad]
-    speed: float    # [m/s]
-    length: float = DEFAULT_LENGTH  # [m]
-    width: float = DEFAULT_WIDTH    # [m]
-
-    @property
-    def state(self) -> np.ndarray:
-        """The solver's state ``[px, py, v, theta]``."""
-        return np.array([self.x, self.y, self.speed, self.heading])
-
-
-@dataclass(frozen=True)
-class ObstacleState:
-    x: float        # [m]
-    y: float        # [m]
-    vx: float       # [m/s]
-    vy: float       # [m/s]
-    heading: float  # [rad]
-    length: float = DEFAULT_LENGTH  # [m]
-    width: float = DEFAULT_WIDTH    # [m]
-    trajectory: np.ndarray | None = None  # (N+1, 3) predicted [x, y, heading], or None
-
-    @property
-    def speed(self) -> float:
-        return math.hypot(self.vx, self.vy)
-
-
-@dataclass(frozen=True)
-class Lane:
-    id: int
-    center: np.ndarray  # (M, 2) centre polyline [m]
-    width: float        # [m]
-    speed_limit: float | None = None  # [m/s]
-    ends_after: float | None = None   # the lane ends this far ahead of the ego [m]; None: it goes on
-
-
-@dataclass(frozen=True)
-class WarmStart:
-    """What a lane's solve starts from: controls ``(N, 2)`` and the barrier's ``q1`` and ``q2`` (None: the config's)."""
-
-    controls: np.ndarray
-    q1: float | None = None
-    q2: float | None = None
-
-
-@dataclass(frozen=True)
-class Scene:
-    """A parsed, validated snapshot."""
-
-    ego: EgoState
-    obstacles: tuple[ObstacleState, ...]
-    lanes: tuple[Lane, ...]
-    ego_lane: int
-    desired_speed: float
-    dt: float | None = None
-    horizon: int | None = None
-    previous_controls: np.ndarray | None = None
-    previous_action: np.ndarray | None = None
-    warm_starts: dict[int, WarmStart] = field(default_factory=dict)  # lane id -> its own start
-    candidate_lanes: tuple[int, ...] | None = None                   # lane ids to solve; None: the planner's
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    def lane_position(self, lane_id: int) -> int:
-        """Index of lane ``lane_id`` in ``lanes`` (the order across the road)."""
-        for i, lane in enumerate(self.lanes):
-            if lane.id == lane_id:
-                return i
-        raise SnapshotError(f"lane id {lane_id!r} is not among the snapshot's lanes {[l.id for l in self.lanes]}")
-
-    def to_snapshot(self) -> dict[str, Any]:
-        """Back to the JSON-able dict format."""
-        snap: dict[str, Any] = {
-            "ego": {k: float(getattr(self.ego, k)) for k in ("x", "y", "heading", "speed", "length", "width")},
-            "obstacles": [],
-            "lanes": [_lane_dict(lane) for lane in self.lanes],
-            "ego_lane": self.ego_lane,
-            "desired_speed": self.desired_speed,
-        }
-        for ob in self.obstacles:
-            entry = {k: float(getattr(ob, k)) for k in ("x", "y", "vx", "vy", "heading", "length", "width")}
-            if ob.trajectory is not None:
-                entry["trajectory"] = ob.trajectory.tolist()
-            snap["obstacles"].append(entry)
-        if self.dt is not None:
-            snap["dt"] = self.dt
-        if self.horizon is not None:
-            snap["horizon"] = self.horizon
-        if self.previous_controls is not None:
-            snap["previous_controls"] = self.previous_controls.tolist()
-        if self.previous_action is not None:
-            snap["previous_action"] = self.previous_action.tolist()
-        if self.warm_starts:
-            snap["warm_starts"] = [_warm_dict(lane, w) for lane, w in self.warm_starts.items()]
-        if self.candidate_lanes is not None:
-            snap["candidate_lanes"] = list(self.candidate_lanes)
-        snap.update(self.extra)
-        return snap
+             "previous_controls", "previous_action", "warm_starts", "candidate_lanes", *_EXTRA_KEYS}
 
 
 def parse_snapshot(snapshot: dict[str, Any]) -> Scene:
     """Validate a snapshot dict and return a :class:`Scene`; malformed input raises :class:`SnapshotError`."""
-    if not isinstance(snapshot, dict):
-        raise SnapshotError(f"a snapshot must be a dict; got {type(snapshot).__name__}")
-    _no_unknown(snapshot, _TOP_KEYS, "snapshot")
-    for key in ("ego", "lanes", "ego_lane", "desired_speed"):
-        if key not in snapshot:
-            raise SnapshotError(f"snapshot is missing the key {key!r}; required: ego, lanes, ego_lane, desired_speed")
-    ego_d = _table(snapshot["ego"], "ego")
-    _no_unknown(ego_d, _EGO_KEYS, "ego")
-    ego = EgoState(
-        x=_bounded(ego_d, "x", "ego", MAX_COORDINATE), y=_bounded(ego_d, "y", "ego", MAX_COORDINATE),
-        heading=_bounded(ego_d, "heading", "ego", MAX_COORDINATE), speed=_bounded(ego_d, "speed", "ego", MAX_SPEED),
-        length=_bounded(ego_d, "length", "ego", MAX_SIZE, DEFAULT_LENGTH, positive=True),
-        width=_bounded(ego_d, "width", "ego", MAX_SIZE, DEFAULT_WIDTH, positive=True))
+    snapshot = _table(snapshot, "snapshot", _TOP_KEYS, required=("ego", "lanes", "ego_lane", "desired_speed"))
+    ego = _ego(snapshot["ego"])
     horizon = snapshot.get("horizon")
-    if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, int) or not 2 <= horizon <= 1000):
-        raise SnapshotError(f"snapshot horizon={horizon!r} must be an integer in 2..1000 (planner steps)")
+    lo, hi = HORIZON_RANGE
+    if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, int) or not lo <= horizon <= hi):
+        raise SnapshotError(f"snapshot horizon={horizon!r} must be an integer in {lo}..{hi} (planner steps)")
     dt = snapshot.get("dt")
     if dt is not None:
-        dt = _bounded(snapshot, "dt", "snapshot", 5.0, positive=True)
-
-    lanes_raw = snapshot["lanes"]
-    if not isinstance(lanes_raw, list) or not lanes_raw:
-        raise SnapshotError(f"snapshot 'lanes' must be a non-empty list; got {lanes_raw!r:.80}")
-    lanes = []
-    for i, lane_d in enumerate(lanes_raw):
-        where = f"lanes[{i}]"
-        lane_d = _table(lane_d, where)
-        _no_unknown(lane_d, _LANE_KEYS, where)
-        if "id" not in lane_d or "center" not in lane_d:
-            raise SnapshotError(f"{where} needs 'id' and 'center'")
-        center = _array(lane_d["center"], f"{where}.center")
-        if center.ndim != 2 or center.shape[1] != 2 or center.shape[0] < 2:
-            raise SnapshotError(f"{where}.center has shape {center.shape}; expected (M >= 2, 2) [m]")
-        if np.abs(center).max() > MAX_COORDINATE:
-            raise SnapshotError(f"{where}.center has coordinates beyond {MAX_COORDINATE:g} m")
-        if not np.any(np.hypot(*np.diff(center, axis=0).T) > 1e-6):
-            raise SnapshotError(f"{where}.center has no two distinct points; a lane centre needs a length [m]")
-        speed_limit = lane_d.get("speed_limit")
-        ends_after = lane_d.get("ends_after")
-        lanes.append(Lane(id=_lane_id(lane_d["id"], f"{where}.id"), center=center,
-                          width=_bounded(lane_d, "width", where, MAX_SIZE, 4.0, positive=True),
-                          speed_limit=None if speed_limit is None else _number(lane_d, "speed_limit", where),
-                          ends_after=None if ends_after is None else _number(lane_d, "ends_after", where)))
+        dt = _bounded(snapshot, "dt", "snapshot", MAX_DT, positive=True)
+    lanes = _lanes(snapshot["lanes"])
     ids = [lane.id for lane in lanes]
-    if len(set(ids)) != len(ids):
-        raise SnapshotError(f"lane ids must be unique; got {ids}")
     ego_lane = _lane_id(snapshot["ego_lane"], "ego_lane")
     if ego_lane not in ids:
         raise SnapshotError(f"ego_lane={ego_lane!r} is not a lane id; lane ids: {ids}")
-
-    obstacles = []
-    obs_raw = snapshot.get("obstacles", [])
-    if not isinstance(obs_raw, list):
-        raise SnapshotError(f"snapshot 'obstacles' must be a list; got {type(obs_raw).__name__}")
-    for i, ob_d in enumerate(obs_raw):
-        where = f"obstacles[{i}]"
-        ob_d = _table(ob_d, where)
-        _no_unknown(ob_d, _OBSTACLE_KEYS, where)
-        vx, vy = _bounded(ob_d, "vx", where, MAX_SPEED, 0.0), _bounded(ob_d, "vy", where, MAX_SPEED, 0.0)
-        default_heading = math.atan2(vy, vx) if math.hypot(vx, vy) > 1e-6 else None
-        if "heading" not in ob_d and default_heading is None:
-            raise SnapshotError(f"{where} has neither a heading nor a non-zero velocity to take it from")
-        trajectory = None
-        if "trajectory" in ob_d:
-            trajectory = _array(ob_d["trajectory"], f"{where}.trajectory")
-            if trajectory.ndim != 2 or trajectory.shape[1] != 3:
-                raise SnapshotError(f"{where}.trajectory has shape {trajectory.shape}; expected (horizon+1, 3) "
-                                    "rows of [x, y, heading]")
-            if horizon is not None and trajectory.shape[0] != horizon + 1:
-                raise SnapshotError(f"{where}.trajectory has {trajectory.shape[0]} rows; expected horizon+1 = {horizon + 1}")
-        obstacles.append(ObstacleState(
-            x=_bounded(ob_d, "x", where, MAX_COORDINATE), y=_bounded(ob_d, "y", where, MAX_COORDINATE), vx=vx, vy=vy,
-            heading=_bounded(ob_d, "heading", where, MAX_COORDINATE, default_heading),
-            length=_bounded(ob_d, "length", where, MAX_SIZE, DEFAULT_LENGTH, positive=True),
-            width=_bounded(ob_d, "width", where, MAX_SIZE, DEFAULT_WIDTH, positive=True), trajectory=trajectory))
-
+    obstacles = _obstacles(snapshot.get("obstacles", []), horizon)
     prev_u = snapshot.get("previous_controls")
     if prev_u is not None:
-        prev_u = _array(prev_u, "previous_controls")
-        if prev_u.ndim != 2 or prev_u.shape[1] != 2:
-            raise SnapshotError(f"previous_controls has shape {prev_u.shape}; expected (horizon, 2)")
+        prev_u = _controls(prev_u, "previous_controls")
     prev_a = snapshot.get("previous_action")
     if prev_a is not None:
         prev_a = _array(prev_a, "previous_action")
         if prev_a.shape != (2,):
             raise SnapshotError(f"previous_action has shape {prev_a.shape}; expected (2,) = [a, u2]")
     warm_starts = _warm_starts(snapshot.get("warm_starts", []), ids)
-    candidate_lanes = snapshot.get("candidate_lanes")
-    if candidate_lanes is not None:
-        if not isinstance(candidate_lanes, list) or not candidate_lanes:
-            raise SnapshotError(f"candidate_lanes must be a non-empty list of lane ids; got {candidate_lanes!r:.80}")
-        candidate_lanes = tuple(_lane_id(v, f"candidate_lanes[{i}]") for i, v in enumerate(candidate_lanes))
-        unknown = [v for v in candidate_lanes if v not in ids]
-        if unknown:
-            raise SnapshotError(f"candidate_lanes {unknown} are not lane ids; lane ids: {ids}")
-    extra = {k: snapshot[k] for k in ("config", "time", "meta") if k in snapshot}
-    return Scene(ego=ego, obstacles=tuple(obstacles), lanes=tuple(lanes), ego_lane=ego_lane,
+    candidate_lanes = _candidate_lanes(snapshot.get("candidate_lanes"), ids)
+    return Scene(ego=ego, obstacles=obstacles, lanes=lanes, ego_lane=ego_lane,
                  desired_speed=_bounded(snapshot, "desired_speed", "snapshot", MAX_SPEED), dt=dt, horizon=horizon,
                  previous_controls=prev_u, previous_action=prev_a, warm_starts=warm_starts,
-                 candidate_lanes=candidate_lanes, extra=extra)
+                 candidate_lanes=candidate_lanes, extra={k: snapshot[k] for k in _EXTRA_KEYS if k in snapshot})
+
+
+def _ego(raw: Any) -> EgoState:
+    d = _table(raw, "ego", _EGO_KEYS)
+    x, y = _position(d, "ego")
+    return EgoState(x=x, y=y, heading=_bounded(d, "heading", "ego", MAX_COORDINATE),
+                    speed=_bounded(d, "speed", "ego", MAX_SPEED), **_size(d, "ego"))
+
+
+def _lanes(raw: Any) -> tuple[Lane, ...]:
+    entries = _tables(raw, "lanes", _LANE_KEYS, ("id", "center"), non_empty=True)
+    lanes = tuple(_lane(d, where) for where, d in entries)
+    ids = [lane.id for lane in lanes]
+    if len(set(ids)) != len(ids):
+        raise SnapshotError(f"lane ids must be unique; got {ids}")
+    return lanes
+
+
+def _lane(d: dict, where: str) -> Lane:
+    center = _array(d["center"], f"{where}.center")
+    if center.ndim != 2 or center.shape[1] != 2 or center.shape[0] < 2:
+        raise SnapshotError(f"{where}.center has shape {center.shape}; expected (M >= 2, 2) [m]")
+    if np.abs(center).max() > MAX_COORDINATE:
+        raise SnapshotError(f"{where}.center has coordinates beyond {MAX_COORDINATE:g} m")
+    if not np.any(np.hypot(*np.diff(center, axis=0).T) > 1e-6):
+        raise SnapshotError(f"{where}.center has no two distinct points; a lane centre needs a length [m]")
+    speed_limit, ends_after = d.get("speed_limit"), d.get("ends_after")
+    return Lane(id=_lane_id(d["id"], f"{where}.id"), center=center,
+                width=_bounded(d, "width", where, MAX_SIZE, DEFAULT_LANE_WIDTH, positive=True),
+                speed_limit=None if speed_limit is None else _number(d, "speed_limit", where),
+                ends_after=None if ends_after is None else _number(d, "ends_after", where))
+
+
+def _obstacles(raw: Any, horizon: int | None) -> tuple[ObstacleState, ...]:
+    return tuple(_obstacle(d, where, horizon) for where, d in _tables(raw, "obstacles", _OBSTACLE_KEYS))
+
+
+def _obstacle(d: dict, where: str, horizon: int | None) -> ObstacleState:
+    vx, vy = _bounded(d, "vx", where, MAX_SPEED, 0.0), _bounded(d, "vy", where, MAX_SPEED, 0.0)
+    default_heading = math.atan2(vy, vx) if math.hypot(vx, vy) > 1e-6 else None
+    if "heading" not in d and default_heading is None:
+        raise SnapshotError(f"{where} has neither a heading nor a non-zero velocity to take it from")
+    trajectory = None
+    if "trajectory" in d:
+        trajectory = _array(d["trajectory"], f"{where}.trajectory")
+        if trajectory.ndim != 2 or trajectory.shape[1] != 3:
+            raise SnapshotError(f"{where}.trajectory has shape {trajectory.shape}; expected (horizon+1, 3) "
+                                "rows of [x, y, heading]")
+        if horizon is not None and trajectory.shape[0] != horizon + 1:
+            raise SnapshotError(f"{where}.trajectory has {trajectory.shape[0]} rows; expected horizon+1 = {horizon + 1}")
+    x, y = _position(d, where)
+    heading = _bounded(d, "heading", where, MAX_COORDINATE, default_heading)
+    return ObstacleState(x=x, y=y, vx=vx, vy=vy, heading=heading, **_size(d, where), trajectory=trajectory)
 
 
 def _warm_starts(raw: Any, lane_ids: list[int]) -> dict[int, WarmStart]:
-    if not isinstance(raw, list):
-        raise SnapshotError(f"warm_starts must be a list of {{lane, controls, q1, q2}} dicts; got {type(raw).__name__}")
     starts = {}
-    for i, entry in enumerate(raw):
-        where = f"warm_starts[{i}]"
-        entry = _table(entry, where)
-        _no_unknown(entry, _WARM_KEYS, where)
-        if "lane" not in entry or "controls" not in entry:
-            raise SnapshotError(f"{where} needs 'lane' and 'controls'")
-        lane = _lane_id(entry["lane"], f"{where}.lane")
+    for where, d in _tables(raw, "warm_starts", _WARM_KEYS, ("lane", "controls")):
+        lane = _lane_id(d["lane"], f"{where}.lane")
         if lane not in lane_ids:
             raise SnapshotError(f"{where}.lane={lane} is not a lane id; lane ids: {lane_ids}")
-        controls = _array(entry["controls"], f"{where}.controls")
-        if controls.ndim != 2 or controls.shape[1] != 2:
-            raise SnapshotError(f"{where}.controls has shape {controls.shape}; expected (horizon, 2)")
-        q1 = None if entry.get("q1") is None else _number(entry, "q1", where, positive=True)
-        q2 = None if entry.get("q2") is None else _number(entry, "q2", where, positive=True)
+        controls = _controls(d["controls"], f"{where}.controls")
+        q1 = None if d.get("q1") is None else _number(d, "q1", where, positive=True)
+        q2 = None if d.get("q2") is None else _number(d, "q2", where, positive=True)
         starts[lane] = WarmStart(controls, q1, q2)
     return starts
+
+
+def _candidate_lanes(raw: Any, lane_ids: list[int]) -> tuple[int, ...] | None:
+    if raw is None:
+        return None
+    if not isinstance(raw, list) or not raw:
+        raise SnapshotError(f"candidate_lanes must be a non-empty list of lane ids; got {raw!r:.80}")
+    lanes = tuple(_lane_id(v, f"candidate_lanes[{i}]") for i, v in enumerate(raw))
+    unknown = [v for v in lanes if v not in lane_ids]
+    if unknown:
+        raise SnapshotError(f"candidate_lanes {unknown} are not lane ids; lane ids: {lane_ids}")
+    return lanes
+
+
+def to_snapshot(scene: Scene, config: PlannerConfig | None = None, plan: Plan | None = None,
+                mode: Mode | None = None, **meta: Any) -> dict[str, Any]:
+    """``scene`` as a snapshot dict (JSON-able), which :func:`parse_snapshot` reads back.
+
+    Args:
+        scene: the scene; its ``extra`` entries (``config``, ``time``, ``meta``) are written as they are.
+        config: the planner config that solved the scene, written as ``config`` (in place of the scene's).
+        plan, mode: what the step decided; ``meta`` then records the mode, the plan's lane, status and
+            first control, and each candidate's lane, score, cost, status, worst violation and first control.
+        meta: further ``meta`` entries (e.g. ``env_id``, ``seed``, ``step``).
+    """
+    snap: dict[str, Any] = {
+        "ego": {k: float(getattr(scene.ego, k)) for k in ("x", "y", "heading", "speed", "length", "width")},
+        "obstacles": [_obstacle_dict(ob) for ob in scene.obstacles],
+        "lanes": [_lane_dict(lane) for lane in scene.lanes],
+        "ego_lane": scene.ego_lane,
+        "desired_speed": scene.desired_speed,
+    }
+    if scene.dt is not None:
+        snap["dt"] = scene.dt
+    if scene.horizon is not None:
+        snap["horizon"] = scene.horizon
+    if scene.previous_controls is not None:
+        snap["previous_controls"] = scene.previous_controls.tolist()
+    if scene.previous_action is not None:
+        snap["previous_action"] = scene.previous_action.tolist()
+    if scene.warm_starts:
+        snap["warm_starts"] = [_warm_dict(lane, w) for lane, w in scene.warm_starts.items()]
+    if scene.candidate_lanes is not None:
+        snap["candidate_lanes"] = list(scene.candidate_lanes)
+    snap.update(scene.extra)
+    if config is not None:
+        snap["config"] = config.to_dict()
+    if plan is not None or meta:
+        snap["meta"] = {**({} if plan is None else _plan_record(plan, mode)), **meta}
+    return snap
+
+
+def _plan_record(plan: Plan, mode: Mode | None) -> dict[str, Any]:
+    """What a step decided, for a snapshot's ``meta`` (a replay compares its re-solves with it)."""
+    return {
+        "mode": None if mode is None else Mode(mode).value, "lane": plan.lane, "status": plan.status.value,
+        "first_control": [float(plan.acceleration[0]), float(plan.steering[0])],
+        "candidates": [{"lane": c.lane, "score": float(c.score), "cost": float(c.result.cost),
+                        "status": c.result.status.value, "max_violation": float(c.result.max_violation),
+                        "first_control": c.result.controls[0].tolist()} for c in plan.candidates],
+    }
+
+
+def _obstacle_dict(ob: ObstacleState) -> dict[str, Any]:
+    d: dict[str, Any] = {k: float(getattr(ob, k)) for k in ("x", "y", "vx", "vy", "heading", "length", "width")}
+    if ob.trajectory is not None:
+        d["trajectory"] = ob.trajectory.tolist()
+    return d
 
 
 def _warm_dict(lane: int, warm: WarmStart) -> dict[str, Any]:
@@ -291,16 +241,53 @@ def _lane_dict(lane: Lane) -> dict[str, Any]:
     return d
 
 
-def _table(value: Any, where: str) -> dict:
+def _table(value: Any, where: str, allowed: set[str], required: tuple[str, ...] = ()) -> dict:
+    """``value`` when it is a dict of ``allowed`` keys that has the ``required`` ones."""
     if not isinstance(value, dict):
         raise SnapshotError(f"{where} must be a dict; got {type(value).__name__}")
+    unknown = sorted(set(value) - allowed)
+    if unknown:
+        raise SnapshotError(f"unknown key(s) {unknown} in {where}; allowed: {sorted(allowed)}")
+    missing = [key for key in required if key not in value]
+    if missing:
+        raise SnapshotError(f"{where} is missing {_listing(missing)}; it needs {_listing(required)}")
     return value
 
 
-def _no_unknown(d: dict, allowed: set[str], where: str) -> None:
-    unknown = sorted(set(d) - allowed)
-    if unknown:
-        raise SnapshotError(f"unknown key(s) {unknown} in {where}; allowed: {sorted(allowed)}")
+def _listing(keys) -> str:
+    """``'a'``, ``'a' and 'b'``, ``'a', 'b' and 'c'``."""
+    names = [repr(k) for k in keys]
+    return names[0] if len(names) == 1 else f"{', '.join(names[:-1])} and {names[-1]}"
+
+
+def _tables(value: Any, name: str, allowed: set[str], required: tuple[str, ...] = (),
+            non_empty: bool = False) -> Iterator[tuple[str, dict]]:
+    """``(where, table)`` of each entry of the snapshot's list ``name`` (``value``), checked by :func:`_table`."""
+    if not isinstance(value, list) or (non_empty and not value):
+        raise SnapshotError(f"snapshot {name!r} must be a {'non-empty ' if non_empty else ''}list of dicts; "
+                            f"got {value!r:.80}")
+    for i, entry in enumerate(value):
+        where = f"{name}[{i}]"
+        yield where, _table(entry, where, allowed, required)
+
+
+def _position(d: dict, where: str) -> tuple[float, float]:
+    """A vehicle's ``x`` and ``y`` [m]."""
+    return _bounded(d, "x", where, MAX_COORDINATE), _bounded(d, "y", where, MAX_COORDINATE)
+
+
+def _size(d: dict, where: str) -> dict[str, float]:
+    """A vehicle's ``length`` and ``width`` [m] (highway-env's by default)."""
+    return {"length": _bounded(d, "length", where, MAX_SIZE, DEFAULT_LENGTH, positive=True),
+            "width": _bounded(d, "width", where, MAX_SIZE, DEFAULT_WIDTH, positive=True)}
+
+
+def _controls(value: Any, where: str) -> np.ndarray:
+    """A control sequence ``(horizon, 2)``."""
+    controls = _array(value, where)
+    if controls.ndim != 2 or controls.shape[1] != 2:
+        raise SnapshotError(f"{where} has shape {controls.shape}; expected (horizon, 2)")
+    return controls
 
 
 def _bounded(d: dict, key: str, where: str, limit: float, default: float | None = None,

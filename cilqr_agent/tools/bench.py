@@ -74,6 +74,7 @@ from ..core.reference import ReferenceCurve, project
 from ..core.solver import CILQRSolver
 from ..evaluation.machine import load_average, machine_facts
 from ..evaluation.report import jsonable
+from ..planning.behaviour import shift_controls
 
 N_LANES = 4
 LANE_WIDTH = 4.0            # [m]
@@ -218,11 +219,6 @@ def build_problem(scenario: Scenario, config: PlannerConfig, x0: np.ndarray, t: 
     return Problem.build(x0, reference, config, desired_speed=scenario.desired_speed,
                          road=(right - y_ref, left - y_ref), obstacles=predict_obstacles(scenario, t, config),
                          u_prev=u_prev)
-
-
-def shift_controls(U: np.ndarray) -> np.ndarray:
-    """The receding-horizon warm start: ``U: (N, 2)`` shifted by one step, the last control repeated."""
-    return np.vstack([U[1:], U[-1:]])
 
 
 # ---------------------------------------------------------------------------------------------
