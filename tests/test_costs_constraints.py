@@ -82,8 +82,8 @@ def _tracking(curve, x, w, scale):
     _, d, th, gx, gy = project(curve.s0, curve.h, curve.coef, x[0], x[1], np.nan)
     lx = np.zeros(4)
     lxx = np.zeros((4, 4))
-    cost = tracking_cost(x, d, th, gx, gy, w, scale, lx, lxx, True)
-    cost_only = tracking_cost(x, d, th, gx, gy, w, scale, np.zeros(4), np.zeros((4, 4)), False)
+    cost = tracking_cost(x, d, th, gx, gy, w, scale, lx, lxx, with_derivatives=True)
+    cost_only = tracking_cost(x, d, th, gx, gy, w, scale, np.zeros(4), np.zeros((4, 4)), with_derivatives=False)
     assert cost_only == cost
     return cost, lx, lxx
 
@@ -143,7 +143,7 @@ def test_control_cost_gradient_and_exact_hessian(first):
         def grads(v):
             lu = np.zeros(2)
             luu = np.zeros((2, 2))
-            return control_cost(v, u_prev, w, first, lu, luu, True), lu, luu
+            return control_cost(v, u_prev, w, first, lu, luu, with_derivatives=True), lu, luu
 
         cost, lu, luu = grads(u)
         expected = w[W_ACC] * u[0] ** 2 + w[W_STEER] * u[1] ** 2
@@ -152,7 +152,7 @@ def test_control_cost_gradient_and_exact_hessian(first):
         assert cost == pytest.approx(expected, rel=1e-12)
         _close(lu, _fd_grad(lambda v: grads(v)[0], u))
         _close(luu, _fd_jac(lambda v: grads(v)[1], u))
-        assert control_cost(u, u_prev, w, first, np.zeros(2), np.zeros((2, 2)), False) == cost
+        assert control_cost(u, u_prev, w, first, np.zeros(2), np.zeros((2, 2)), with_derivatives=False) == cost
 
 
 # --- constraints ---------------------------------------------------------------------------------

@@ -235,9 +235,10 @@ def brute_force_cost(problem, U):
     for k in range(N + 1):
         _, d, th, gx, gy = project(ref.s0, ref.h, ref.coef, X[k, 0], X[k, 1], np.nan)
         scale = w[W_TERMINAL] if k == N else 1.0
-        objective += tracking_cost(X[k], d, th, gx, gy, w, scale, np.zeros(4), np.zeros((4, 4)), False)
+        objective += tracking_cost(X[k], d, th, gx, gy, w, scale, np.zeros(4), np.zeros((4, 4)), with_derivatives=False)
         if k < N:
-            objective += control_cost(U[k], problem.u_prev, w, k == 0, np.zeros(2), np.zeros((2, 2)), False)
+            objective += control_cost(U[k], problem.u_prev, w, k == 0, np.zeros(2), np.zeros((2, 2)),
+                                      with_derivatives=False)
             for i in range(2):
                 for upper in (True, False):
                     c, _ = control_bound(U[k], i, problem.u_min, problem.u_max, upper)

@@ -16,6 +16,10 @@ without adding state).
 Hessians are Gauss-Newton (``2 w J^T J`` for each squared residual with Jacobian ``J``): positive
 semi-definite, which the Riccati pass needs, and equal to the exact Hessian on the control terms and
 on straight references. Gradients are exact.
+
+Every kernel returns the term's value; with ``with_derivatives`` it also adds the term's gradient and
+Hessian into the arrays it is given (``lx, lxx`` or ``lu, luu``), which are left alone otherwise (the
+cost of a trial trajectory needs the values only).
 """
 
 from __future__ import annotations
@@ -30,8 +34,9 @@ N_WEIGHTS = 9
 
 
 @njit
-def tracking_cost(x, d, theta_r, dth_px, dth_py, w, scale, lx, lxx, want):
-    """Offset and tangent-speed terms at state ``x: (4,)``, times ``scale``; adds into lx (4,), lxx (4,4).
+def tracking_cost(x, d, theta_r, dth_px, dth_py, w, scale, lx, lxx, with_derivatives):
+    """Offset and tangent-speed terms at state ``x: (4,)``, times ``scale``; with ``with_derivatives``
+    adds their gradient into ``lx: (4,)`` and Hessian into ``lxx: (4, 4)``.
 
     ``d, theta_r, dth_px, dth_py`` come from :func:`cilqr_agent.core.reference.project` at ``x[:2]``.
     """
@@ -40,7 +45,7 @@ def tracking_cost(x, d, theta_r, dth_px, dth_py, w, scale, lx, lxx, want):
     ce, se = np.cos(e), np.sin(e)
     r_vel = v * ce - w[V_DES]
     cost = scale * (w[W_OFF] * d * d + w[W_VEL] * r_vel * r_vel)
-    if want:
+    if with_derivatives:
         j_d0, j_d1 = -np.sin(theta_r), np.cos(theta_r)
         j_v = (v * se * dth_px, v * se * dth_py, ce, -v * se)
         go = 2.0 * scale * w[W_OFF]
@@ -57,13 +62,14 @@ def tracking_cost(x, d, theta_r, dth_px, dth_py, w, scale, lx, lxx, want):
 
 
 @njit
-def point_cost(x, rx, ry, w, scale, lx, lxx, want):
-    """``w_point |p - r|^2`` towards the time-indexed reference point ``r = (rx, ry)``, times ``scale``."""
+def point_cost(x, rx, ry, w, scale, lx, lxx, with_derivatives):
+    """``w_point |p - r|^2`` towards the time-indexed reference point ``r = (rx, ry)``, times ``scale``;
+    with ``with_derivatives`` adds its gradient and Hessian into ``lx, lxx``."""
     if w[W_POINT] == 0.0:
         return 0.0
     ex, ey = x[0] - rx, x[1] - ry
     g = 2.0 * scale * w[W_POINT]
-    if want:
+    if with_derivatives:
         lx[0] += g * ex
         lx[1] += g * ey
         lxx[0, 0] += g
@@ -72,10 +78,11 @@ def point_cost(x, rx, ry, w, scale, lx, lxx, want):
 
 
 @njit
-def control_cost(u, u_prev, w, first, lu, luu, want):
-    """Comfort terms of control ``u: (2,)``; rate terms against ``u_prev`` when ``first``."""
+def control_cost(u, u_prev, w, first, lu, luu, with_derivatives):
+    """Comfort terms of control ``u: (2,)``; rate terms against ``u_prev`` when ``first``; with
+    ``with_derivatives`` adds their gradient into ``lu: (2,)`` and Hessian into ``luu: (2, 2)``."""
     cost = w[W_ACC] * u[0] * u[0] + w[W_STEER] * u[1] * u[1]
-    if want:
+    if with_derivatives:
         lu[0] += 2.0 * w[W_ACC] * u[0]
         lu[1] += 2.0 * w[W_STEER] * u[1]
         luu[0, 0] += 2.0 * w[W_ACC]
@@ -84,7 +91,7 @@ def control_cost(u, u_prev, w, first, lu, luu, want):
         da = u[0] - u_prev[0]
         ds = u[1] - u_prev[1]
         cost += w[W_DACC] * da * da + w[W_DSTEER] * ds * ds
-        if want:
+        if with_derivatives:
             lu[0] += 2.0 * w[W_DACC] * da
             lu[1] += 2.0 * w[W_DSTEER] * ds
             luu[0, 0] += 2.0 * w[W_DACC]

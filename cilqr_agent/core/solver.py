@@ -138,10 +138,11 @@ def _evaluate(X, U, proj, s0, h, coef, points, w, u_prev, u_min, u_max, road, ha
     for k in range(N + 1):
         scale = w[W_TERMINAL] if k == N else 1.0
         objective += tracking_cost(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], w, scale,
-                                   dummy4, dummy44, False)
-        objective += point_cost(X[k], points[k, 0], points[k, 1], w, scale, dummy4, dummy44, False)
+                                   dummy4, dummy44, with_derivatives=False)
+        objective += point_cost(X[k], points[k, 0], points[k, 1], w, scale, dummy4, dummy44,
+                                with_derivatives=False)
         if k < N:
-            objective += control_cost(U[k], u_prev, w, k == 0, dummy2, dummy22, False)
+            objective += control_cost(U[k], u_prev, w, k == 0, dummy2, dummy22, with_derivatives=False)
             for i in range(2):
                 for upper in (True, False):
                     c, _ = control_bound(U[k], i, u_min, u_max, upper)
@@ -183,11 +184,12 @@ def _quadratize(model_id, mparams, X, U, proj, s0, h, coef, points, w, u_prev, u
     luu[:] = 0.0
     for k in range(N + 1):
         scale = w[W_TERMINAL] if k == N else 1.0
-        tracking_cost(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], w, scale, lx[k], lxx[k], True)
-        point_cost(X[k], points[k, 0], points[k, 1], w, scale, lx[k], lxx[k], True)
+        tracking_cost(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], w, scale, lx[k], lxx[k],
+                      with_derivatives=True)
+        point_cost(X[k], points[k, 0], points[k, 1], w, scale, lx[k], lxx[k], with_derivatives=True)
         if k < N:
             step_jacobians(model_id, mparams, X[k], U[k], A[k], B[k])
-            control_cost(U[k], u_prev, w, k == 0, lu[k], luu[k], True)
+            control_cost(U[k], u_prev, w, k == 0, lu[k], luu[k], with_derivatives=True)
             for i in range(2):
                 for upper in (True, False):
                     c, dc = control_bound(U[k], i, u_min, u_max, upper)

@@ -272,9 +272,9 @@ def evaluate_plan(problem: Problem, U: np.ndarray) -> PlanEvaluation:
         x = X[k]
         s_guess, d, th_r, dth_px, dth_py = project(ref.s0, ref.h, ref.coef, x[0], x[1], s_guess)
         scale = w[W_TERMINAL] if k == N else 1.0
-        objective += tracking_cost(x, d, th_r, dth_px, dth_py, w, scale, lx, lxx, False)
+        objective += tracking_cost(x, d, th_r, dth_px, dth_py, w, scale, lx, lxx, with_derivatives=False)
         if k < N:
-            objective += control_cost(U[k], problem.u_prev, w, k == 0, lu, luu, False)
+            objective += control_cost(U[k], problem.u_prev, w, k == 0, lu, luu, with_derivatives=False)
             for i in range(2):
                 for upper in (True, False):
                     c, _ = control_bound(U[k], i, problem.u_min, problem.u_max, upper)
