@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._jit import njit
+from .dynamics import N_STATE
 
 Z_MAX = 5.0
 Z_NEGLIGIBLE = -40.0  # below this q2 c the barrier (q1 e^-40 ~ 4e-18 q1) is skipped altogether
@@ -56,11 +57,11 @@ def road_constraints(x, d, theta_r, dth_px, dth_py, d_right, d_left, half_length
         d_along = sigma * half_length * ce
         # left edge: d + along + W cos e <= d_left
         c[i] = d + along + half_width * ce - d_left
-        for j in range(4):
+        for j in range(N_STATE):
             g[i, j] = dd[j] + (d_along - half_width * se) * de[j]
         # right edge: d + along - W cos e >= d_right
         c[i + 1] = d_right - (d + along - half_width * ce)
-        for j in range(4):
+        for j in range(N_STATE):
             g[i + 1, j] = -(dd[j] + (d_along + half_width * se) * de[j])
         i += 2
 

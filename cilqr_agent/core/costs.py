@@ -27,6 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._jit import njit
+from .dynamics import N_STATE
 
 # Layout of the float64 weight vector the kernels read.
 W_ACC, W_STEER, W_OFF, W_VEL, V_DES, W_TERMINAL, W_DACC, W_DSTEER, W_POINT = range(9)
@@ -55,8 +56,8 @@ def tracking_cost(x, d, theta_r, dth_px, dth_py, w, scale, lx, lxx, with_derivat
         lx[2] += gv * r_vel * j_v[2]
         lx[3] += gv * r_vel * j_v[3]
         j_d = (j_d0, j_d1, 0.0, 0.0)
-        for i in range(4):
-            for j in range(4):
+        for i in range(N_STATE):
+            for j in range(N_STATE):
                 lxx[i, j] += go * j_d[i] * j_d[j] + gv * j_v[i] * j_v[j]
     return cost
 

@@ -43,8 +43,8 @@ MODEL_IDS = {"bicycle": MODEL_BICYCLE, "paper": MODEL_PAPER, "linear": MODEL_LIN
 # the matrices A (4x4) and B (4x2), row-major.
 P_DT, P_SUBSTEPS, P_HALF_LENGTH, P_V_MIN, P_V_MAX = 0, 1, 2, 3, 4
 P_A = 5
-P_B = P_A + 16
-N_MODEL_PARAMS = P_B + 8
+P_B = P_A + N_STATE * N_STATE
+N_MODEL_PARAMS = P_B + N_STATE * N_CONTROL
 
 
 @njit
@@ -72,10 +72,10 @@ def step_state(model_id, params, px, py, v, th, acc, u2):
     if model_id == MODEL_LINEAR:
         x = (px, py, v, th)
         y = [0.0, 0.0, 0.0, 0.0]
-        for i in range(4):
-            acc_i = params[P_B + 2 * i] * acc + params[P_B + 2 * i + 1] * u2
-            for j in range(4):
-                acc_i += params[P_A + 4 * i + j] * x[j]
+        for i in range(N_STATE):
+            acc_i = params[P_B + N_CONTROL * i] * acc + params[P_B + N_CONTROL * i + 1] * u2
+            for j in range(N_STATE):
+                acc_i += params[P_A + N_STATE * i + j] * x[j]
             y[i] = acc_i
         return y[0], y[1], y[2], y[3]
     substeps = int(params[P_SUBSTEPS])
@@ -94,19 +94,19 @@ def step_state(model_id, params, px, py, v, th, acc, u2):
 @njit
 def step_jacobians(model_id, params, x, u, A, B):
     """A = df/dx (4x4) and B = df/du (4x2) at ``(x, u)``, written into the given arrays."""
-    for i in range(4):
-        for j in range(4):
+    for i in range(N_STATE):
+        for j in range(N_STATE):
             A[i, j] = 1.0 if i == j else 0.0
         B[i, 0] = 0.0
         B[i, 1] = 0.0
     px, py, v, th = x[0], x[1], x[2], x[3]
     acc, u2 = u[0], u[1]
     if model_id == MODEL_LINEAR:
-        for i in range(4):
-            for j in range(4):
-                A[i, j] = params[P_A + 4 * i + j]
-            B[i, 0] = params[P_B + 2 * i]
-            B[i, 1] = params[P_B + 2 * i + 1]
+        for i in range(N_STATE):
+            for j in range(N_STATE):
+                A[i, j] = params[P_A + N_STATE * i + j]
+            B[i, 0] = params[P_B + N_CONTROL * i]
+            B[i, 1] = params[P_B + N_CONTROL * i + 1]
         return
     if model_id == MODEL_PAPER:
         dt = params[P_DT]
@@ -145,12 +145,12 @@ def step_jacobians(model_id, params, x, u, A, B):
         a02, a03 = c * h, -v * s * h
         a12, a13 = s * h, v * c * h
         a32 = sb / half_length * h
-        for j in range(4):
+        for j in range(N_STATE):
             r2, r3 = A[2, j], A[3, j]
             A[0, j] += a02 * r2 + a03 * r3
             A[1, j] += a12 * r2 + a13 * r3
             A[3, j] += a32 * r2
-        for j in range(2):
+        for j in range(N_CONTROL):
             r2, r3 = B[2, j], B[3, j]
             B[0, j] += a02 * r2 + a03 * r3
             B[1, j] += a12 * r2 + a13 * r3
@@ -200,8 +200,9 @@ class VehicleModel:
 
     def __post_init__(self) -> None:
         if self.kind == "linear":
-            if self.A is None or np.shape(self.A) != (4, 4) or self.B is None or np.shape(self.B) != (4, 2):
-                raise ConfigError(f"a linear model needs A of shape (4, 4) and B of shape (4, 2); got "
+            a_shape, b_shape = (N_STATE, N_STATE), (N_STATE, N_CONTROL)
+            if self.A is None or np.shape(self.A) != a_shape or self.B is None or np.shape(self.B) != b_shape:
+                raise ConfigError(f"a linear model needs A of shape {a_shape} and B of shape {b_shape}; got "
                                   f"{None if self.A is None else np.shape(self.A)} and "
                                   f"{None if self.B is None else np.shape(self.B)}")
             # Stored as nested tuples so that the frozen model stays hashable and immutable.
@@ -245,8 +246,8 @@ class VehicleModel:
 
     def jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(A, B)`` with ``A = df/dx: (4, 4)`` and ``B = df/du: (4, 2)`` at ``(x, u)``."""
-        A = np.empty((4, 4))
-        B = np.empty((4, 2))
+        A = np.empty((N_STATE, N_STATE))
+        B = np.empty((N_STATE, N_CONTROL))
         step_jacobians(self.model_id, self.params, _vec(x, N_STATE, "x"), _vec(u, N_CONTROL, "u"), A, B)
         return A, B
 

@@ -31,7 +31,7 @@ from ..config import BarrierConfig, SolverOptions
 from .constraints import (N_ROAD, Z_NEGLIGIBLE, barrier, control_bound, ellipse_constraint, ellipse_value,
                           road_constraints)
 from .costs import W_TERMINAL, control_cost, point_cost, tracking_cost
-from .dynamics import rollout, step_jacobians, step_state
+from .dynamics import N_CONTROL, N_STATE, rollout, step_jacobians, step_state
 from ..errors import ProblemError
 from .problem import Problem
 from .reference import project
@@ -126,12 +126,12 @@ def _evaluate(X, U, proj, s0, h, coef, points, w, u_prev, u_min, u_max, road, ha
     N = U.shape[0]
     reach = np.max(np.abs(offsets)) if offsets.shape[0] else 0.0
     _project_all(X, s0, h, coef, proj)
-    dummy4 = np.empty(4)
-    dummy44 = np.empty((4, 4))
-    dummy2 = np.empty(2)
-    dummy22 = np.empty((2, 2))
+    dummy4 = np.empty(N_STATE)
+    dummy44 = np.empty((N_STATE, N_STATE))
+    dummy2 = np.empty(N_CONTROL)
+    dummy22 = np.empty((N_CONTROL, N_CONTROL))
     croad = np.empty(N_ROAD)
-    groad = np.empty((N_ROAD, 4))
+    groad = np.empty((N_ROAD, N_STATE))
     objective = 0.0
     bar = 0.0
     viol[0] = viol[1] = viol[2] = -np.inf
@@ -143,7 +143,7 @@ def _evaluate(X, U, proj, s0, h, coef, points, w, u_prev, u_min, u_max, road, ha
                                 with_derivatives=False)
         if k < N:
             objective += control_cost(U[k], u_prev, w, k == 0, dummy2, dummy22, with_derivatives=False)
-            for i in range(2):
+            for i in range(N_CONTROL):
                 for upper in (True, False):
                     c, _ = control_bound(U[k], i, u_min, u_max, upper)
                     bar += barrier(c, q1, q2)[0]
@@ -176,8 +176,8 @@ def _quadratize(model_id, mparams, X, U, proj, s0, h, coef, points, w, u_prev, u
     N = U.shape[0]
     reach = np.max(np.abs(offsets)) if offsets.shape[0] else 0.0
     croad = np.empty(N_ROAD)
-    groad = np.empty((N_ROAD, 4))
-    g = np.empty(4)
+    groad = np.empty((N_ROAD, N_STATE))
+    g = np.empty(N_STATE)
     lx[:] = 0.0
     lu[:] = 0.0
     lxx[:] = 0.0
@@ -190,7 +190,7 @@ def _quadratize(model_id, mparams, X, U, proj, s0, h, coef, points, w, u_prev, u
         if k < N:
             step_jacobians(model_id, mparams, X[k], U[k], A[k], B[k])
             control_cost(U[k], u_prev, w, k == 0, lu[k], luu[k], with_derivatives=True)
-            for i in range(2):
+            for i in range(N_CONTROL):
                 for upper in (True, False):
                     c, dc = control_bound(U[k], i, u_min, u_max, upper)
                     _, db, d2b = barrier(c, q1, q2)
@@ -232,9 +232,9 @@ def _far(x, center, axes, reach, q2):
 
 @njit
 def _add_outer(lx, lxx, g, db, d2b):
-    for i in range(4):
+    for i in range(N_STATE):
         lx[i] += db * g[i]
-        for j in range(4):
+        for j in range(N_STATE):
             lxx[i, j] += d2b * g[i] * g[j]
 
 
@@ -244,54 +244,55 @@ def _backward(A, B, lx, lu, lxx, luu, mu, K, kff, dV):
     N = A.shape[0]
     Vx = lx[N].copy()
     Vxx = lxx[N].copy()
-    Qx = np.empty(4)
-    Qu = np.empty(2)
-    Qxx = np.empty((4, 4))
-    Quu = np.empty((2, 2))
-    Qux = np.empty((2, 4))
-    VA = np.empty((4, 4))
-    VB = np.empty((4, 2))
+    Qx = np.empty(N_STATE)
+    Qu = np.empty(N_CONTROL)
+    Qxx = np.empty((N_STATE, N_STATE))
+    Quu = np.empty((N_CONTROL, N_CONTROL))
+    Qux = np.empty((N_CONTROL, N_STATE))
+    VA = np.empty((N_STATE, N_STATE))
+    VB = np.empty((N_STATE, N_CONTROL))
     dV[0] = 0.0
     dV[1] = 0.0
     for k in range(N - 1, -1, -1):
         Ak, Bk = A[k], B[k]
-        for i in range(4):
-            for j in range(4):
+        for i in range(N_STATE):
+            for j in range(N_STATE):
                 acc = 0.0
-                for m in range(4):
+                for m in range(N_STATE):
                     acc += Vxx[i, m] * Ak[m, j]
                 VA[i, j] = acc
-            for j in range(2):
+            for j in range(N_CONTROL):
                 acc = 0.0
-                for m in range(4):
+                for m in range(N_STATE):
                     acc += Vxx[i, m] * Bk[m, j]
                 VB[i, j] = acc
-        for i in range(4):
+        for i in range(N_STATE):
             acc = lx[k, i]
-            for m in range(4):
+            for m in range(N_STATE):
                 acc += Ak[m, i] * Vx[m]
             Qx[i] = acc
-            for j in range(4):
+            for j in range(N_STATE):
                 acc = lxx[k, i, j]
-                for m in range(4):
+                for m in range(N_STATE):
                     acc += Ak[m, i] * VA[m, j]
                 Qxx[i, j] = acc
-        for i in range(2):
+        for i in range(N_CONTROL):
             acc = lu[k, i]
-            for m in range(4):
+            for m in range(N_STATE):
                 acc += Bk[m, i] * Vx[m]
             Qu[i] = acc
-            for j in range(2):
+            for j in range(N_CONTROL):
                 acc = luu[k, i, j]
-                for m in range(4):
+                for m in range(N_STATE):
                     acc += Bk[m, i] * VB[m, j]
                 Quu[i, j] = acc
             Quu[i, i] += mu
-            for j in range(4):
+            for j in range(N_STATE):
                 acc = 0.0
-                for m in range(4):
+                for m in range(N_STATE):
                     acc += Bk[m, i] * VA[m, j]
                 Qux[i, j] = acc
+        # Q_uu is inverted in closed form, as the 2 x 2 matrix it is (N_CONTROL = 2).
         q01 = 0.5 * (Quu[0, 1] + Quu[1, 0])
         det = Quu[0, 0] * Quu[1, 1] - q01 * q01
         if not (Quu[0, 0] > 0.0 and det > 0.0 and np.isfinite(det)):
@@ -299,7 +300,7 @@ def _backward(A, B, lx, lu, lxx, luu, mu, K, kff, dV):
         i00, i11, i01 = Quu[1, 1] / det, Quu[0, 0] / det, -q01 / det
         kff[k, 0] = -(i00 * Qu[0] + i01 * Qu[1])
         kff[k, 1] = -(i01 * Qu[0] + i11 * Qu[1])
-        for j in range(4):
+        for j in range(N_STATE):
             K[k, 0, j] = -(i00 * Qux[0, j] + i01 * Qux[1, j])
             K[k, 1, j] = -(i01 * Qux[0, j] + i11 * Qux[1, j])
         k0, k1 = kff[k, 0], kff[k, 1]
@@ -308,18 +309,18 @@ def _backward(A, B, lx, lu, lxx, luu, mu, K, kff, dV):
         # V_x = Q_x + K^T Q_uu k + K^T Q_u + Q_ux^T k;  V_xx = Q_xx + K^T Q_uu K + K^T Q_ux + Q_ux^T K
         Quu_k0 = Quu[0, 0] * k0 + q01 * k1
         Quu_k1 = q01 * k0 + Quu[1, 1] * k1
-        for i in range(4):
+        for i in range(N_STATE):
             Ki0, Ki1 = K[k, 0, i], K[k, 1, i]
             Vx[i] = (Qx[i] + Ki0 * Quu_k0 + Ki1 * Quu_k1 + Ki0 * Qu[0] + Ki1 * Qu[1]
                      + Qux[0, i] * k0 + Qux[1, i] * k1)
-            for j in range(4):
+            for j in range(N_STATE):
                 Kj0, Kj1 = K[k, 0, j], K[k, 1, j]
                 QuuK0 = Quu[0, 0] * Kj0 + q01 * Kj1
                 QuuK1 = q01 * Kj0 + Quu[1, 1] * Kj1
                 Vxx[i, j] = (Qxx[i, j] + Ki0 * QuuK0 + Ki1 * QuuK1 + Ki0 * Qux[0, j] + Ki1 * Qux[1, j]
                              + Qux[0, i] * Kj0 + Qux[1, i] * Kj1)
-        for i in range(4):
-            for j in range(i + 1, 4):
+        for i in range(N_STATE):
+            for j in range(i + 1, N_STATE):
                 sym = 0.5 * (Vxx[i, j] + Vxx[j, i])
                 Vxx[i, j] = sym
                 Vxx[j, i] = sym
@@ -331,9 +332,9 @@ def _forward(model_id, mparams, X, U, K, kff, alpha, Xn, Un):
     """``u_k = u_bar_k + alpha k_k + K_k (x_k - x_bar_k)`` rolled through the nonlinear model."""
     Xn[0, :] = X[0]
     for k in range(U.shape[0]):
-        for i in range(2):
+        for i in range(N_CONTROL):
             acc = U[k, i] + alpha * kff[k, i]
-            for j in range(4):
+            for j in range(N_STATE):
                 acc += K[k, i, j] * (Xn[k, j] - X[k, j])
             Un[k, i] = acc
         Xn[k + 1, 0], Xn[k + 1, 1], Xn[k + 1, 2], Xn[k + 1, 3] = step_state(
@@ -367,19 +368,19 @@ class _Workspace:
 
     def __init__(self, N: int) -> None:
         self.N = N
-        self.X = np.empty((N + 1, 4))
-        self.Xn = np.empty((N + 1, 4))
-        self.Un = np.empty((N, 2))
+        self.X = np.empty((N + 1, N_STATE))
+        self.Xn = np.empty((N + 1, N_STATE))
+        self.Un = np.empty((N, N_CONTROL))
         self.proj = np.empty((N + 1, 5))
         self.proj_n = np.empty((N + 1, 5))
-        self.A = np.empty((N, 4, 4))
-        self.B = np.empty((N, 4, 2))
-        self.lx = np.empty((N + 1, 4))
-        self.lu = np.empty((N, 2))
-        self.lxx = np.empty((N + 1, 4, 4))
-        self.luu = np.empty((N, 2, 2))
-        self.K = np.empty((N, 2, 4))
-        self.kff = np.empty((N, 2))
+        self.A = np.empty((N, N_STATE, N_STATE))
+        self.B = np.empty((N, N_STATE, N_CONTROL))
+        self.lx = np.empty((N + 1, N_STATE))
+        self.lu = np.empty((N, N_CONTROL))
+        self.lxx = np.empty((N + 1, N_STATE, N_STATE))
+        self.luu = np.empty((N, N_CONTROL, N_CONTROL))
+        self.K = np.empty((N, N_CONTROL, N_STATE))
+        self.kff = np.empty((N, N_CONTROL))
         self.dV = np.empty(2)
         self.viol = np.empty(3)
         self.viol_n = np.empty(3)
@@ -419,8 +420,8 @@ class CILQRSolver:
         N = problem.horizon
         if U0 is not None:
             U = np.array(U0, dtype=np.float64)
-            if U.shape != (N, 2):
-                raise ProblemError(f"U0 has shape {U.shape}; expected ({N}, 2) for horizon N={N}")
+            if U.shape != (N, N_CONTROL):
+                raise ProblemError(f"U0 has shape {U.shape}; expected ({N}, {N_CONTROL}) for horizon N={N}")
         if self._ws is None or self._ws.N != N:
             self._ws = _Workspace(N)
         ws = self._ws
@@ -513,8 +514,8 @@ class CILQRSolver:
         braking, mild acceleration) and a lane change to either side, so that a cold start neither
         begins by driving through a slower car ahead nor only ever finds the basin of following it."""
         N = problem.horizon
-        X, proj, viol = np.empty((N + 1, 4)), np.empty((N + 1, 5)), np.empty(3)
-        best, best_cost = np.zeros((N, 2)), np.inf
+        X, proj, viol = np.empty((N + 1, N_STATE)), np.empty((N + 1, 5)), np.empty(3)
+        best, best_cost = np.zeros((N, N_CONTROL)), np.inf
         for U in self._cold_start_guesses(problem):
             rollout(problem.model.model_id, problem.model.params, problem.x0, U, X)
             if not np.all(np.isfinite(X)):
@@ -533,7 +534,7 @@ class CILQRSolver:
             return min(max(value, lo[i]), hi[i]) if np.isfinite(lo[i]) and np.isfinite(hi[i]) else value
 
         for acc in COLD_START_ACCELERATIONS:
-            U = np.zeros((N, 2))
+            U = np.zeros((N, N_CONTROL))
             U[:, 0] = clip(acc, 0)
             yield U
         speed = problem.x0[2]
@@ -546,7 +547,7 @@ class CILQRSolver:
         for side in (1.0, -1.0):
             yaw_rate = 4.0 * side * COLD_START_LANE_OFFSET / (speed * T * T)
             u2 = yaw_rate if problem.model.kind == "paper" else 2.0 * (problem.model.length / 2) * yaw_rate / speed
-            U = np.zeros((N, 2))
+            U = np.zeros((N, N_CONTROL))
             U[: steps // 2, 1] = clip(u2, 1)
             U[steps // 2: steps, 1] = clip(-u2, 1)
             yield U
@@ -556,9 +557,9 @@ class CILQRSolver:
         t_start = time.perf_counter()
         N = problem.horizon
         U = np.array(U, dtype=np.float64)
-        if U.shape != (N, 2):
-            raise ProblemError(f"U has shape {U.shape}; expected ({N}, 2) for horizon N={N}")
-        X = np.empty((N + 1, 4))
+        if U.shape != (N, N_CONTROL):
+            raise ProblemError(f"U has shape {U.shape}; expected ({N}, {N_CONTROL}) for horizon N={N}")
+        X = np.empty((N + 1, N_STATE))
         rollout(problem.model.model_id, problem.model.params, problem.x0, U, X)
         proj, viol = np.empty((N + 1, 5)), np.empty(3)
         cost, objective = _evaluate(X, U, proj, *self._data(problem), problem.q1, problem.q2, viol)
