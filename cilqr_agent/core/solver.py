@@ -20,6 +20,7 @@ functions; the loop that calls them is Python, so that the time budget can be re
 
 from __future__ import annotations
 
+import collections
 import enum
 import time
 from dataclasses import dataclass
@@ -107,25 +108,68 @@ class SolveResult:
 
 
 # ----------------------------------------------------------------------------------------------
-# Kernels. They share one argument list ("the problem tuple", see CILQRSolver._problem_args).
+# Kernels. Those that read the problem take it as one KernelProblem (built once per solve by
+# kernel_problem), and the barrier's q1, q2 as arguments of their own, since those change during a solve.
+
+KernelProblem = collections.namedtuple("KernelProblem", (
+    "model_id", "model_params", "ref_s0", "ref_h", "ref_coef", "reference_points", "weights",
+    "u_prev", "u_min", "u_max", "d_right", "d_left", "half_length", "half_width",
+    "obstacle_centers", "obstacle_cos_sin", "obstacle_half_axes", "circle_offsets", "circle_reach"))
+KernelProblem.__doc__ = """A :class:`~cilqr_agent.core.problem.Problem` as the numba kernels read it (float64 arrays).
+
+``N`` is the horizon, ``J`` the number of obstacles, ``C`` that of the ego's covering circles, ``K`` the
+reference's spline segments.
+
+Fields:
+    model_id: int, the vehicle model (``dynamics.MODEL_IDS``); model_params: ``(N_MODEL_PARAMS,)``
+        its parameter vector (``VehicleModel.params``).
+    ref_s0, ref_h: float, the reference's first knot and knot spacing [m]; ref_coef: ``(K, 2, 4)`` its
+        spline coefficients (see :class:`~cilqr_agent.core.reference.ReferenceCurve`).
+    reference_points: ``(N+1, 2)`` time-indexed reference points of the ``W_POINT`` term [m].
+    weights: ``(N_WEIGHTS,)`` in the layout of :mod:`cilqr_agent.core.costs`.
+    u_prev, u_min, u_max: ``(N_CONTROL,)`` the previous step's control and the control bounds.
+    d_right, d_left: float, the road edges as offsets from the reference [m] (``-inf, inf``: none).
+    half_length, half_width: float, half the ego's size [m], for the road-edge corners.
+    obstacle_centers: ``(N+1, J, 2)`` predicted ellipse centres [m].
+    obstacle_cos_sin: ``(N+1, J, 2)`` cos and sin of the predicted headings.
+    obstacle_half_axes: ``(N+1, J, 2)`` the ellipses' half axes ``(a, b)`` [m].
+    circle_offsets: ``(C,)`` centres of the ego's covering circles along its heading [m];
+    circle_reach: float, the largest of their distances from the ego's centre [m] (0 without circles).
+"""
+
+
+def kernel_problem(problem: Problem) -> KernelProblem:
+    """The kernels' view of ``problem`` (the arrays are shared with it, not copied)."""
+    ref, obs = problem.reference, problem.obstacles
+    cos_sin = np.ascontiguousarray(np.stack([np.cos(obs.headings), np.sin(obs.headings)], axis=-1))
+    offsets = problem.circle_offsets
+    return KernelProblem(
+        model_id=problem.model.model_id, model_params=problem.model.params,
+        ref_s0=ref.s0, ref_h=ref.h, ref_coef=ref.coef, reference_points=problem.reference_points,
+        weights=problem.weights, u_prev=problem.u_prev, u_min=problem.u_min, u_max=problem.u_max,
+        d_right=float(problem.road[0]), d_left=float(problem.road[1]),
+        half_length=float(problem.ego_half_size[0]), half_width=float(problem.ego_half_size[1]),
+        obstacle_centers=obs.centers, obstacle_cos_sin=cos_sin, obstacle_half_axes=obs.half_axes,
+        circle_offsets=offsets, circle_reach=float(np.max(np.abs(offsets))) if offsets.shape[0] else 0.0)
+
 
 @njit
-def _project_all(X, s0, h, coef, proj):
+def _project_all(prob, X, proj):
     """Project every state's position on the reference; each stage starts from the previous s*."""
     s_guess = np.nan
     for k in range(X.shape[0]):
-        s, d, th, gx, gy = project(s0, h, coef, X[k, 0], X[k, 1], s_guess)
+        s, d, th, gx, gy = project(prob.ref_s0, prob.ref_h, prob.ref_coef, X[k, 0], X[k, 1], s_guess)
         proj[k, 0], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4] = s, d, th, gx, gy
         s_guess = s
 
 
 @njit
-def _evaluate(X, U, proj, s0, h, coef, points, w, u_prev, u_min, u_max, road, half_size,
-              ocent, ohead, oaxes, offsets, q1, q2, viol):
+def _evaluate(prob, X, U, proj, q1, q2, viol):
     """Barrier-augmented cost and objective of ``(X, U)``; fills ``proj`` and ``viol`` (control, road, obstacle)."""
     N = U.shape[0]
-    reach = np.max(np.abs(offsets)) if offsets.shape[0] else 0.0
-    _project_all(X, s0, h, coef, proj)
+    w, points, offsets = prob.weights, prob.reference_points, prob.circle_offsets
+    ocent, ohead, oaxes = prob.obstacle_centers, prob.obstacle_cos_sin, prob.obstacle_half_axes
+    _project_all(prob, X, proj)
     dummy4 = np.empty(N_STATE)
     dummy44 = np.empty((N_STATE, N_STATE))
     dummy2 = np.empty(N_CONTROL)
@@ -142,23 +186,23 @@ def _evaluate(X, U, proj, s0, h, coef, points, w, u_prev, u_min, u_max, road, ha
         objective += point_cost(X[k], points[k, 0], points[k, 1], w, scale, dummy4, dummy44,
                                 with_derivatives=False)
         if k < N:
-            objective += control_cost(U[k], u_prev, w, k == 0, dummy2, dummy22, with_derivatives=False)
+            objective += control_cost(U[k], prob.u_prev, w, k == 0, dummy2, dummy22, with_derivatives=False)
             for i in range(N_CONTROL):
                 for upper in (True, False):
-                    c, _ = control_bound(U[k], i, u_min, u_max, upper)
+                    c, _ = control_bound(U[k], i, prob.u_min, prob.u_max, upper)
                     bar += barrier(c, q1, q2)[0]
                     viol[0] = max(viol[0], c)
         if k == 0:
             continue  # the start state is given: its constraints cannot be acted on
-        if np.isfinite(road[0]) or np.isfinite(road[1]):
-            road_constraints(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], road[0], road[1],
-                             half_size[0], half_size[1], croad, groad)
+        if np.isfinite(prob.d_right) or np.isfinite(prob.d_left):
+            road_constraints(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], prob.d_right, prob.d_left,
+                             prob.half_length, prob.half_width, croad, groad)
             for i in range(N_ROAD):
                 bar += barrier(croad[i], q1, q2)[0]
                 viol[1] = max(viol[1], croad[i])
         ct, st = np.cos(X[k, 3]), np.sin(X[k, 3])
         for j in range(ocent.shape[1]):
-            if _far(X[k], ocent[k, j], oaxes[k, j], reach, q2):
+            if _far(X[k], ocent[k, j], oaxes[k, j], prob.circle_reach, q2):
                 continue
             for m in range(offsets.shape[0]):
                 c = ellipse_value(X[k], ct, st, offsets[m], ocent[k, j, 0], ocent[k, j, 1], ohead[k, j, 0],
@@ -170,11 +214,11 @@ def _evaluate(X, U, proj, s0, h, coef, points, w, u_prev, u_min, u_max, road, ha
 
 
 @njit
-def _quadratize(model_id, mparams, X, U, proj, s0, h, coef, points, w, u_prev, u_min, u_max, road, half_size,
-                ocent, ohead, oaxes, offsets, q1, q2, A, B, lx, lu, lxx, luu):
+def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu):
     """Dynamics Jacobians and the barrier-augmented cost's gradient and Hessian along ``(X, U)``."""
     N = U.shape[0]
-    reach = np.max(np.abs(offsets)) if offsets.shape[0] else 0.0
+    w, points, offsets = prob.weights, prob.reference_points, prob.circle_offsets
+    ocent, ohead, oaxes = prob.obstacle_centers, prob.obstacle_cos_sin, prob.obstacle_half_axes
     croad = np.empty(N_ROAD)
     groad = np.empty((N_ROAD, N_STATE))
     g = np.empty(N_STATE)
@@ -188,25 +232,25 @@ def _quadratize(model_id, mparams, X, U, proj, s0, h, coef, points, w, u_prev, u
                       with_derivatives=True)
         point_cost(X[k], points[k, 0], points[k, 1], w, scale, lx[k], lxx[k], with_derivatives=True)
         if k < N:
-            step_jacobians(model_id, mparams, X[k], U[k], A[k], B[k])
-            control_cost(U[k], u_prev, w, k == 0, lu[k], luu[k], with_derivatives=True)
+            step_jacobians(prob.model_id, prob.model_params, X[k], U[k], A[k], B[k])
+            control_cost(U[k], prob.u_prev, w, k == 0, lu[k], luu[k], with_derivatives=True)
             for i in range(N_CONTROL):
                 for upper in (True, False):
-                    c, dc = control_bound(U[k], i, u_min, u_max, upper)
+                    c, dc = control_bound(U[k], i, prob.u_min, prob.u_max, upper)
                     _, db, d2b = barrier(c, q1, q2)
                     lu[k, i] += db * dc
                     luu[k, i, i] += d2b * dc * dc
         if k == 0:
             continue
-        if np.isfinite(road[0]) or np.isfinite(road[1]):
-            road_constraints(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], road[0], road[1],
-                             half_size[0], half_size[1], croad, groad)
+        if np.isfinite(prob.d_right) or np.isfinite(prob.d_left):
+            road_constraints(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], prob.d_right, prob.d_left,
+                             prob.half_length, prob.half_width, croad, groad)
             for i in range(N_ROAD):
                 _, db, d2b = barrier(croad[i], q1, q2)
                 _add_outer(lx[k], lxx[k], groad[i], db, d2b)
         ct, st = np.cos(X[k, 3]), np.sin(X[k, 3])
         for j in range(ocent.shape[1]):
-            if _far(X[k], ocent[k, j], oaxes[k, j], reach, q2):
+            if _far(X[k], ocent[k, j], oaxes[k, j], prob.circle_reach, q2):
                 continue
             for m in range(offsets.shape[0]):
                 c = ellipse_value(X[k], ct, st, offsets[m], ocent[k, j, 0], ocent[k, j, 1], ohead[k, j, 0],
@@ -328,7 +372,7 @@ def _backward(A, B, lx, lu, lxx, luu, mu, K, kff, dV):
 
 
 @njit
-def _forward(model_id, mparams, X, U, K, kff, alpha, Xn, Un):
+def _forward(prob, X, U, K, kff, alpha, Xn, Un):
     """``u_k = u_bar_k + alpha k_k + K_k (x_k - x_bar_k)`` rolled through the nonlinear model."""
     Xn[0, :] = X[0]
     for k in range(U.shape[0]):
@@ -338,21 +382,18 @@ def _forward(model_id, mparams, X, U, K, kff, alpha, Xn, Un):
                 acc += K[k, i, j] * (Xn[k, j] - X[k, j])
             Un[k, i] = acc
         Xn[k + 1, 0], Xn[k + 1, 1], Xn[k + 1, 2], Xn[k + 1, 3] = step_state(
-            model_id, mparams, Xn[k, 0], Xn[k, 1], Xn[k, 2], Xn[k, 3], Un[k, 0], Un[k, 1])
+            prob.model_id, prob.model_params, Xn[k, 0], Xn[k, 1], Xn[k, 2], Xn[k, 3], Un[k, 0], Un[k, 1])
 
 
 @njit
-def _line_search(model_id, mparams, X, U, K, kff, dV1, dV2, cost, armijo, steps, Xn, Un, proj_n,
-                 s0, h, coef, points, w, u_prev, u_min, u_max, road, half_size, ocent, ohead, oaxes, offsets, q1, q2,
-                 viol_n):
+def _line_search(prob, X, U, K, kff, dV1, dV2, cost, armijo, steps, q1, q2, Xn, Un, proj_n, viol_n):
     """Backtracking on ``alpha = 1, 1/2, ...``: the first step whose true barrier-augmented cost of the
     new trajectory decreases by ``armijo`` times the expected reduction. Returns
     ``(accepted, alpha, cost, objective, expected)``; the new trajectory is left in ``Xn, Un``."""
     alpha = 1.0
     for _ in range(steps):
-        _forward(model_id, mparams, X, U, K, kff, alpha, Xn, Un)
-        new_cost, new_obj = _evaluate(Xn, Un, proj_n, s0, h, coef, points, w, u_prev, u_min, u_max, road, half_size,
-                                      ocent, ohead, oaxes, offsets, q1, q2, viol_n)
+        _forward(prob, X, U, K, kff, alpha, Xn, Un)
+        new_cost, new_obj = _evaluate(prob, Xn, Un, proj_n, q1, q2, viol_n)
         expected = -(alpha * dV1 + alpha * alpha * dV2)
         if np.isfinite(new_cost) and cost - new_cost > armijo * expected:
             return True, alpha, new_cost, new_obj, expected
@@ -425,22 +466,21 @@ class CILQRSolver:
         if self._ws is None or self._ws.N != N:
             self._ws = _Workspace(N)
         ws = self._ws
-        mid, mpar = problem.model.model_id, problem.model.params
         # The barrier scale stays within [q1, q1 growth^max_updates] of the problem, warm start or not.
         q1_max = problem.q1 * bar.growth ** bar.max_updates
         q1 = problem.q1 if q1 is None else float(np.clip(q1, problem.q1, q1_max))
         q2_max = problem.q2 if bar.q2_final is None else max(problem.q2, bar.q2_final)
         q2 = problem.q2 if q2 is None else float(np.clip(q2, problem.q2, q2_max))
-        data = self._data(problem)
+        data = kernel_problem(problem)
 
         def evaluate(X, Uc, proj, viol, q1_):
-            return _evaluate(X, Uc, proj, *data, q1_, q2, viol)
+            return _evaluate(data, X, Uc, proj, q1_, q2, viol)
 
         X = ws.X
         history: list[IterationRecord] = []
         if U0 is None:
             U = self._cold_start(problem, data, q1, q2)
-        rollout(mid, mpar, problem.x0, U, X)
+        rollout(data.model_id, data.model_params, problem.x0, U, X)
         if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U))):
             ws.viol[:] = np.nan
             return self._result(X, U, np.nan, np.nan, ws.viol, 0, Status.NON_FINITE, history, t_start, q1, q2)
@@ -455,7 +495,7 @@ class CILQRSolver:
             if budget is not None and time.perf_counter() - t_start > budget:
                 status = Status.TIME_BUDGET
                 break
-            _quadratize(mid, mpar, X, U, ws.proj, *data, q1, q2, ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu)
+            _quadratize(data, X, U, ws.proj, q1, q2, ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu)
             while not _backward(ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu, mu, ws.K, ws.kff, ws.dV):
                 mu = max(mu * opt.mu_factor, 1e-6)
                 if mu > opt.mu_max:
@@ -470,8 +510,8 @@ class CILQRSolver:
             else:
                 converged = False
                 accepted, alpha, new_cost, new_obj, expected = _line_search(
-                    mid, mpar, X, U, ws.K, ws.kff, dV1, dV2, cost, opt.armijo, opt.line_search_steps,
-                    ws.Xn, ws.Un, ws.proj_n, *data, q1, q2, ws.viol_n)
+                    data, X, U, ws.K, ws.kff, dV1, dV2, cost, opt.armijo, opt.line_search_steps, q1, q2,
+                    ws.Xn, ws.Un, ws.proj_n, ws.viol_n)
             if accepted:
                 relative = (cost - new_cost) / max(abs(cost), 1e-12)
                 # Swap buffers: the accepted trajectory becomes the current one.
@@ -509,7 +549,7 @@ class CILQRSolver:
         ws.X = X
         return self._result(X, U, cost, objective, ws.viol, iterations, status, history, t_start, q1, q2)
 
-    def _cold_start(self, problem: Problem, data: tuple, q1: float, q2: float) -> np.ndarray:
+    def _cold_start(self, problem: Problem, data: KernelProblem, q1: float, q2: float) -> np.ndarray:
         """The best of a few open-loop manoeuvres: constant accelerations (coasting, gentle and firm
         braking, mild acceleration) and a lane change to either side, so that a cold start neither
         begins by driving through a slower car ahead nor only ever finds the basin of following it."""
@@ -520,7 +560,7 @@ class CILQRSolver:
             rollout(problem.model.model_id, problem.model.params, problem.x0, U, X)
             if not np.all(np.isfinite(X)):
                 continue
-            cost, _ = _evaluate(X, U, proj, *data, q1, q2, viol)
+            cost, _ = _evaluate(data, X, U, proj, q1, q2, viol)
             if cost < best_cost:
                 best, best_cost = U, cost
         return best
@@ -562,18 +602,9 @@ class CILQRSolver:
         X = np.empty((N + 1, N_STATE))
         rollout(problem.model.model_id, problem.model.params, problem.x0, U, X)
         proj, viol = np.empty((N + 1, 5)), np.empty(3)
-        cost, objective = _evaluate(X, U, proj, *self._data(problem), problem.q1, problem.q2, viol)
+        cost, objective = _evaluate(kernel_problem(problem), X, U, proj, problem.q1, problem.q2, viol)
         status = Status.EVALUATED if np.isfinite(cost) else Status.NON_FINITE
         return self._result(X, U, cost, objective, viol, 0, status, [], t_start, problem.q1, problem.q2)
-
-    @staticmethod
-    def _data(problem: Problem) -> tuple:
-        """The problem's arrays in the order the kernels take them."""
-        ref, obs = problem.reference, problem.obstacles
-        ohead = np.ascontiguousarray(np.stack([np.cos(obs.headings), np.sin(obs.headings)], axis=-1))
-        return (ref.s0, ref.h, ref.coef, problem.reference_points, problem.weights, problem.u_prev, problem.u_min, problem.u_max,
-                np.array(problem.road, dtype=np.float64), np.array(problem.ego_half_size, dtype=np.float64),
-                obs.centers, ohead, obs.half_axes, problem.circle_offsets)
 
     def _result(self, X, U, cost, objective, viol, iterations, status, history, t_start, q1, q2) -> SolveResult:
         # A violation is how far a scaled constraint exceeds zero; 0 where every one holds; infinite
