@@ -13,9 +13,13 @@ One iteration from controls ``U: (N, 2)`` and their rollout ``X: (N+1, 4)``:
 5. stop on a small relative decrease, the iteration budget or the time budget.
 
 A plan that converges while a constraint is still violated gets a steeper barrier (``q1 *= growth``, at
-most ``max_updates`` times) and the iterations go on. The numerical kernels are nopython numba
-functions; the loop that calls them is Python, so that the time budget can be read between iterations
-(an anytime answer: the accepted iterate is always the best found so far).
+most ``max_updates`` times) and the iterations go on; a feasible one, with ``q2_final`` set, gets a
+sharper barrier (``q2`` doubled, up to ``q2_final``), so that it may ride closer to the constraints
+(:meth:`CILQRSolver._continue_barrier`).
+
+The numerical kernels are nopython numba functions; the loop that calls them is Python, so that the time
+budget can be read between iterations (an anytime answer: the accepted iterate is always the best found
+so far).
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from __future__ import annotations
 import collections
 import enum
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -427,6 +431,24 @@ class _Workspace:
         self.viol_n = np.empty(3)
 
 
+@dataclass
+class _SolveState:
+    """Where a solve stands: the current iterate and its cost, the barrier in force (and how far the
+    continuation may take it), the regularisation and the accepted iterations so far."""
+
+    q1: float                       # barrier scale in force
+    q2: float                       # barrier sharpness in force
+    q1_max: float = np.inf          # how far the continuation may raise them
+    q2_max: float = np.inf
+    X: np.ndarray | None = None     # (N+1, N_STATE) states, the rollout of U
+    U: np.ndarray | None = None     # (N, N_CONTROL) controls
+    cost: float = np.nan            # barrier-augmented cost of (X, U) at (q1, q2)
+    objective: float = np.nan       # the objective alone
+    mu: float = np.nan              # Levenberg-Marquardt regularisation of the next backward pass
+    iterations: int = 0
+    history: list[IterationRecord] = field(default_factory=list)
+
+
 class CILQRSolver:
     """The CILQR solver: options and a reusable workspace; :meth:`solve` is the one entry point.
 
@@ -456,98 +478,105 @@ class CILQRSolver:
         the sharpness within ``[problem.q2, q2_final]``.
         """
         t_start = time.perf_counter()
-        opt, bar = self.options, self.barrier
-        budget = opt.time_budget_s if time_budget_s is None else time_budget_s
+        budget = self.options.time_budget_s if time_budget_s is None else time_budget_s
         N = problem.horizon
-        if U0 is not None:
-            U = np.array(U0, dtype=np.float64)
-            if U.shape != (N, N_CONTROL):
-                raise ProblemError(f"U0 has shape {U.shape}; expected ({N}, {N_CONTROL}) for horizon N={N}")
+        U = None if U0 is None else _checked_controls(U0, N, "U0")
+        ws = self._workspace(N)
+        data = kernel_problem(problem)
+        state = self._initial_state(problem, q1, q2)
+        state.U = self._cold_start(problem, data, state.q1, state.q2) if U is None else U
+        state.X = ws.X
+        rollout(data.model_id, data.model_params, problem.x0, state.U, state.X)
+        if not (np.all(np.isfinite(state.X)) and np.all(np.isfinite(state.U))):
+            ws.viol[:] = np.nan
+            return self._result(state, ws.viol, Status.NON_FINITE, t_start)
+        state.cost, state.objective = _evaluate(data, state.X, state.U, ws.proj, state.q1, state.q2, ws.viol)
+        if not np.isfinite(state.cost):
+            return self._result(state, ws.viol, Status.NON_FINITE, t_start)
+        status = self._iterate(data, state, t_start, budget)
+        ws.X = state.X  # the buffer the last accepted states are in
+        return self._result(state, ws.viol, status, t_start)
+
+    def _workspace(self, N: int) -> _Workspace:
+        """The workspace for horizon ``N``: the last one if it fits, else a new one."""
         if self._ws is None or self._ws.N != N:
             self._ws = _Workspace(N)
-        ws = self._ws
+        return self._ws
+
+    def _initial_state(self, problem: Problem, q1: float | None, q2: float | None) -> _SolveState:
+        """A solve's state before its first iterate: the barrier it starts from (the problem's, or the
+        ``q1, q2`` given, kept within the range the continuation may reach), that range's upper ends
+        and the first regularisation."""
+        bar = self.barrier
         # The barrier scale stays within [q1, q1 growth^max_updates] of the problem, warm start or not.
         q1_max = problem.q1 * bar.growth ** bar.max_updates
         q1 = problem.q1 if q1 is None else float(np.clip(q1, problem.q1, q1_max))
         q2_max = problem.q2 if bar.q2_final is None else max(problem.q2, bar.q2_final)
         q2 = problem.q2 if q2 is None else float(np.clip(q2, problem.q2, q2_max))
-        data = kernel_problem(problem)
+        return _SolveState(q1, q2, q1_max=q1_max, q2_max=q2_max, mu=self.options.mu_init)
 
-        def evaluate(X, Uc, proj, viol, q1_):
-            return _evaluate(data, X, Uc, proj, q1_, q2, viol)
-
-        X = ws.X
-        history: list[IterationRecord] = []
-        if U0 is None:
-            U = self._cold_start(problem, data, q1, q2)
-        rollout(data.model_id, data.model_params, problem.x0, U, X)
-        if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U))):
-            ws.viol[:] = np.nan
-            return self._result(X, U, np.nan, np.nan, ws.viol, 0, Status.NON_FINITE, history, t_start, q1, q2)
-        cost, objective = evaluate(X, U, ws.proj, ws.viol, q1)
-        if not np.isfinite(cost):
-            return self._result(X, U, cost, objective, ws.viol, 0, Status.NON_FINITE, history, t_start, q1, q2)
-
-        mu = opt.mu_init
-        iterations = 0
-        status = Status.MAX_ITERATIONS
-        for _ in range(opt.max_iterations):
+    def _iterate(self, data: KernelProblem, state: _SolveState, t_start: float, budget: float | None) -> Status:
+        """Iterate from ``state`` (updated in place) until convergence at the final barrier, a failure
+        or a budget runs out; returns why it stopped."""
+        for _ in range(self.options.max_iterations):
             if budget is not None and time.perf_counter() - t_start > budget:
-                status = Status.TIME_BUDGET
-                break
-            _quadratize(data, X, U, ws.proj, q1, q2, ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu)
-            while not _backward(ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu, mu, ws.K, ws.kff, ws.dV):
-                mu = max(mu * opt.mu_factor, 1e-6)
-                if mu > opt.mu_max:
-                    break
-            if mu > opt.mu_max:
-                status = Status.NOT_POSITIVE_DEFINITE
-                break
-            dV1, dV2 = ws.dV
-            if -(dV1 + dV2) <= opt.tolerance * 1e-3 * max(abs(cost), 1.0):
-                converged = True  # no descent left to find
-                accepted = False
-            else:
-                converged = False
-                accepted, alpha, new_cost, new_obj, expected = _line_search(
-                    data, X, U, ws.K, ws.kff, dV1, dV2, cost, opt.armijo, opt.line_search_steps, q1, q2,
-                    ws.Xn, ws.Un, ws.proj_n, ws.viol_n)
-            if accepted:
-                relative = (cost - new_cost) / max(abs(cost), 1e-12)
-                # Swap buffers: the accepted trajectory becomes the current one.
-                X, ws.Xn = ws.Xn, X
-                U, ws.Un = ws.Un, U
-                ws.proj, ws.proj_n = ws.proj_n, ws.proj
-                ws.viol, ws.viol_n = ws.viol_n, ws.viol
-                cost, objective = new_cost, new_obj
-                iterations += 1
-                history.append(IterationRecord(iterations, float(cost), alpha, mu, float(expected),
-                                               float(ws.viol.max()), q1, q2))
-                mu = max(mu / opt.mu_factor, opt.mu_min)
-                converged = relative < opt.tolerance
-            elif not converged:
-                mu = max(mu * opt.mu_factor, 1e-6)
-                if mu > opt.mu_max:
-                    status = Status.LINE_SEARCH_FAILED
-                    break
-                continue
-            if converged:
-                if ws.viol.max() > bar.violation_tolerance and q1 * bar.growth <= q1_max * (1 + 1e-12):
-                    # Still inside a constraint: steepen the barrier and keep going.
-                    q1 *= bar.growth
-                    cost, objective = evaluate(X, U, ws.proj, ws.viol, q1)
-                    mu = opt.mu_init
-                    continue
-                if q2 < q2_max and ws.viol.max() <= bar.violation_tolerance:
-                    # Feasible: sharpen the barrier so that the plan may ride closer to the constraints.
-                    q2 = min(2.0 * q2, q2_max)
-                    cost, objective = evaluate(X, U, ws.proj, ws.viol, q1)
-                    mu = opt.mu_init
-                    continue
-                status = Status.CONVERGED
-                break
-        ws.X = X
-        return self._result(X, U, cost, objective, ws.viol, iterations, status, history, t_start, q1, q2)
+                return Status.TIME_BUDGET
+            status = self._iteration(data, state)
+            if status is Status.CONVERGED and self._continue_barrier(data, state):
+                continue  # converged at this barrier, not at the last one: go on with the new barrier
+            if status is not None:
+                return status
+        return Status.MAX_ITERATIONS
+
+    def _iteration(self, data: KernelProblem, state: _SolveState) -> Status | None:
+        """One iteration: quadratise along ``state``, backward pass (``mu`` raised until ``Q_uu`` is
+        positive definite), line search; an accepted step becomes the new ``state``. Returns None to go
+        on, ``CONVERGED`` when no worthwhile decrease is left at this barrier, or why it failed."""
+        opt, ws = self.options, self._ws
+        _quadratize(data, state.X, state.U, ws.proj, state.q1, state.q2, ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu)
+        while state.mu <= opt.mu_max and not _backward(ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu, state.mu,
+                                                       ws.K, ws.kff, ws.dV):
+            state.mu = max(state.mu * opt.mu_factor, 1e-6)
+        if state.mu > opt.mu_max:
+            return Status.NOT_POSITIVE_DEFINITE
+        dV1, dV2 = ws.dV
+        if -(dV1 + dV2) <= opt.tolerance * 1e-3 * max(abs(state.cost), 1.0):
+            return Status.CONVERGED  # no descent left to find
+        accepted, alpha, new_cost, new_obj, expected = _line_search(
+            data, state.X, state.U, ws.K, ws.kff, dV1, dV2, state.cost, opt.armijo, opt.line_search_steps,
+            state.q1, state.q2, ws.Xn, ws.Un, ws.proj_n, ws.viol_n)
+        if not accepted:
+            state.mu = max(state.mu * opt.mu_factor, 1e-6)
+            return Status.LINE_SEARCH_FAILED if state.mu > opt.mu_max else None
+        relative = (state.cost - new_cost) / max(abs(state.cost), 1e-12)
+        # Swap buffers: the accepted trajectory becomes the current one.
+        state.X, ws.Xn = ws.Xn, state.X
+        state.U, ws.Un = ws.Un, state.U
+        ws.proj, ws.proj_n = ws.proj_n, ws.proj
+        ws.viol, ws.viol_n = ws.viol_n, ws.viol
+        state.cost, state.objective = new_cost, new_obj
+        state.iterations += 1
+        state.history.append(IterationRecord(state.iterations, float(state.cost), alpha, state.mu, float(expected),
+                                             float(ws.viol.max()), state.q1, state.q2))
+        state.mu = max(state.mu / opt.mu_factor, opt.mu_min)
+        return Status.CONVERGED if relative < opt.tolerance else None
+
+    def _continue_barrier(self, data: KernelProblem, state: _SolveState) -> bool:
+        """Barrier continuation once the iterations have converged: a plan still inside a constraint gets a
+        steeper barrier (``q1 *= growth``, up to ``q1_max``); a feasible one a sharper barrier (``q2``
+        doubled, up to ``q2_max``), so that it may ride closer to the constraints. The cost is evaluated
+        anew at the new barrier and ``mu`` restarts. False when neither applies: the solve has converged."""
+        bar, ws = self.barrier, self._ws
+        worst = ws.viol.max()
+        if worst > bar.violation_tolerance and state.q1 * bar.growth <= state.q1_max * (1 + 1e-12):
+            state.q1 *= bar.growth
+        elif state.q2 < state.q2_max and worst <= bar.violation_tolerance:
+            state.q2 = min(2.0 * state.q2, state.q2_max)
+        else:
+            return False
+        state.cost, state.objective = _evaluate(data, state.X, state.U, ws.proj, state.q1, state.q2, ws.viol)
+        state.mu = self.options.mu_init
+        return True
 
     def _cold_start(self, problem: Problem, data: KernelProblem, q1: float, q2: float) -> np.ndarray:
         """The best of a few open-loop manoeuvres: constant accelerations (coasting, gentle and firm
@@ -596,27 +625,35 @@ class CILQRSolver:
         """Roll out ``U: (N, 2)`` and report its cost and constraint violations, without optimising."""
         t_start = time.perf_counter()
         N = problem.horizon
-        U = np.array(U, dtype=np.float64)
-        if U.shape != (N, N_CONTROL):
-            raise ProblemError(f"U has shape {U.shape}; expected ({N}, {N_CONTROL}) for horizon N={N}")
+        U = _checked_controls(U, N, "U")
         X = np.empty((N + 1, N_STATE))
         rollout(problem.model.model_id, problem.model.params, problem.x0, U, X)
         proj, viol = np.empty((N + 1, 5)), np.empty(3)
         cost, objective = _evaluate(kernel_problem(problem), X, U, proj, problem.q1, problem.q2, viol)
         status = Status.EVALUATED if np.isfinite(cost) else Status.NON_FINITE
-        return self._result(X, U, cost, objective, viol, 0, status, [], t_start, problem.q1, problem.q2)
+        state = _SolveState(problem.q1, problem.q2, X=X, U=U, cost=cost, objective=objective)
+        return self._result(state, viol, status, t_start)
 
-    def _result(self, X, U, cost, objective, viol, iterations, status, history, t_start, q1, q2) -> SolveResult:
+    def _result(self, state: _SolveState, viol: np.ndarray, status: Status, t_start: float) -> SolveResult:
+        """Pack ``state`` and its constraint values ``viol`` (control, road, obstacle) into a result."""
         # A violation is how far a scaled constraint exceeds zero; 0 where every one holds; infinite
         # where it could not be evaluated (a non-finite trajectory is never feasible).
         v = {name: (max(0.0, float(viol[i])) if not np.isnan(viol[i]) else np.inf)
              for i, name in enumerate(("control", "road", "obstacle"))}
         return SolveResult(
-            states=X.copy(), controls=U.copy(), cost=float(cost), objective=float(objective),
-            max_violation=float(max(v.values())), violations=v, iterations=iterations, status=status,
-            history=tuple(history), solve_time_s=time.perf_counter() - t_start,
-            tolerance=self.barrier.violation_tolerance, max_constraint=float(np.max(viol)), q1=float(q1),
-            q2=float(q2))
+            states=state.X.copy(), controls=state.U.copy(), cost=float(state.cost), objective=float(state.objective),
+            max_violation=float(max(v.values())), violations=v, iterations=state.iterations, status=status,
+            history=tuple(state.history), solve_time_s=time.perf_counter() - t_start,
+            tolerance=self.barrier.violation_tolerance, max_constraint=float(np.max(viol)), q1=float(state.q1),
+            q2=float(state.q2))
+
+
+def _checked_controls(U, N: int, name: str) -> np.ndarray:
+    """``U`` as a float64 copy, checked to be ``(N, N_CONTROL)``."""
+    U = np.array(U, dtype=np.float64)
+    if U.shape != (N, N_CONTROL):
+        raise ProblemError(f"{name} has shape {U.shape}; expected ({N}, {N_CONTROL}) for horizon N={N}")
+    return U
 
 
 def solve(problem: Problem, U0: np.ndarray | None = None, options: SolverOptions | None = None,
