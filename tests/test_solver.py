@@ -19,7 +19,7 @@ from cilqr_agent.core.dynamics import VehicleModel
 from cilqr_agent.errors import ProblemError
 from cilqr_agent.core.problem import Obstacles, Problem
 from cilqr_agent.core.reference import ReferenceCurve, project
-from cilqr_agent.core.solver import CILQRSolver, Status, solve
+from cilqr_agent.core.solver import CILQRSolver, Status
 
 # --- linear-quadratic problem: CILQR = LQR -------------------------------------------------------
 
@@ -328,7 +328,7 @@ def test_solves_are_deterministic():
     solver = CILQRSolver(CFG.solver, CFG.barrier)
     a = solver.solve(problem)
     b = solver.solve(problem)          # same solver, reused workspace
-    c = solve(problem, None, CFG.solver, CFG.barrier)  # fresh solver
+    c = CILQRSolver(CFG.solver, CFG.barrier).solve(problem)  # fresh solver
     for other in (b, c):
         np.testing.assert_array_equal(a.states, other.states)
         np.testing.assert_array_equal(a.controls, other.controls)

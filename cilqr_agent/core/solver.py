@@ -655,8 +655,3 @@ def _checked_controls(U, N: int, name: str) -> np.ndarray:
         raise ProblemError(f"{name} has shape {U.shape}; expected ({N}, {N_CONTROL}) for horizon N={N}")
     return U
 
-
-def solve(problem: Problem, U0: np.ndarray | None = None, options: SolverOptions | None = None,
-          barrier_config: BarrierConfig | None = None) -> SolveResult:
-    """One-off solve with a fresh :class:`CILQRSolver` (keep a solver to reuse its workspace)."""
-    return CILQRSolver(options, barrier_config).solve(problem, U0)
