@@ -200,6 +200,7 @@ class Problem:
 
 CURVE_STEERING_MARGIN = 1.5   # steering bound >= this times what the sharpest bend ahead needs
 MAX_CURVE_STEERING = 0.7      # [rad] and never more than this (highway-env allows pi/4)
+CURVE_LOOK_AHEAD_MIN_SPEED = 5.0  # [m/s] the bends ahead are looked for as far as this speed reaches at least
 
 
 def _steering_bounds_for_curvature(bounds, reference: ReferenceCurve, x0, cfg: PlannerConfig):
@@ -214,7 +215,7 @@ def _steering_bounds_for_curvature(bounds, reference: ReferenceCurve, x0, cfg: P
     if x0.shape != (N_STATE,) or not np.all(np.isfinite(x0)):
         return bounds  # Problem's own checks report the bad start state
     s_ego, _, _ = reference.project(x0[:2])
-    reach = max(float(x0[2]), 5.0) * cfg.horizon * cfg.dt + cfg.ego_length
+    reach = max(float(x0[2]), CURVE_LOOK_AHEAD_MIN_SPEED) * cfg.horizon * cfg.dt + cfg.ego_length
     kappa = reference.max_curvature(s_ego, s_ego + reach)
     # Following curvature kappa at any speed v is a yaw rate of v kappa: the steering for kappa at 1 m/s.
     need = min(CURVE_STEERING_MARGIN * float(bicycle_steering(kappa, 1.0, cfg.ego_length)), MAX_CURVE_STEERING)

@@ -32,6 +32,11 @@ from ..errors import ProblemError
 
 
 MAX_KNOTS = 4096  # knots of one fitted curve at the most
+MIN_SEGMENT = 1e-9  # [m] polyline segments shorter than this are repeated points, dropped
+CHORD_TOLERANCE = 1e-5  # [-] relative chord-versus-arc error below which a polyline's vertices are the knots
+NEWTON_STEPS = 20  # Newton steps of a projection at the most
+NEWTON_STEP_TOLERANCE = 1e-10  # [m] a projection's Newton iteration stops at a step shorter than this
+MIN_SLOPE = 1e-6  # [-] g'(s) below this (past a centre of curvature): the Gauss-Newton slope |c'|^2 instead
 
 
 @njit
@@ -82,11 +87,11 @@ def project(s0, h, coef, px, py, s_guess):
                 s = s0 + i * h
     x, y, dx, dy, ddx, ddy = _eval(s0, h, coef, s)
     gp = 1.0
-    for _ in range(20):
+    for _ in range(NEWTON_STEPS):
         ex, ey = x - px, y - py
         g = ex * dx + ey * dy
         gp = dx * dx + dy * dy + ex * ddx + ey * ddy
-        if gp < 1e-6:  # past a centre of curvature: fall back to the Gauss-Newton step
+        if gp < MIN_SLOPE:  # past a centre of curvature: fall back to the Gauss-Newton step
             gp = dx * dx + dy * dy
         step = -g / gp
         if s0 <= s <= s0 + K * h:  # on the spline, steps of at most one knot; beyond, the line is exact
@@ -96,11 +101,11 @@ def project(s0, h, coef, px, py, s_guess):
                 step = -h
         s += step
         x, y, dx, dy, ddx, ddy = _eval(s0, h, coef, s)
-        if abs(step) < 1e-10:
+        if abs(step) < NEWTON_STEP_TOLERANCE:
             break
     ex, ey = x - px, y - py
     gp = dx * dx + dy * dy + ex * ddx + ey * ddy
-    if gp < 1e-6:
+    if gp < MIN_SLOPE:
         gp = dx * dx + dy * dy
     speed = np.sqrt(dx * dx + dy * dy)
     tx, ty = dx / speed, dy / speed
@@ -142,12 +147,12 @@ def _natural_spline(points, h):
 
 def _uniformly_sampled(P: np.ndarray, seg: np.ndarray, spacing: float) -> bool:
     """Equal segments no longer than ``spacing``, on a polyline gentle enough that a chord is its arc
-    to 1e-5 (relative chord error (h kappa)^2 / 24, with the turning angle per segment as h kappa)."""
+    to ``CHORD_TOLERANCE`` (relative chord error (h kappa)^2 / 24, with the turning angle per segment as h kappa)."""
     if len(seg) < 2 or seg.max() > 1.02 * seg.min() or seg.max() > 1.05 * spacing:
         return False
     d = np.diff(P, axis=0)
     turn = np.abs(np.arctan2(d[:-1, 0] * d[1:, 1] - d[:-1, 1] * d[1:, 0], np.einsum("ij,ij->i", d[:-1], d[1:])))
-    return bool(turn.max() ** 2 / 24.0 < 1e-5)
+    return bool(turn.max() ** 2 / 24.0 < CHORD_TOLERANCE)
 
 
 @dataclass(frozen=True)
@@ -186,8 +191,8 @@ class ReferenceCurve:
         if s_from is not None and s_to is not None and s_to - s_from > MAX_KNOTS * spacing:
             spacing = (s_to - s_from) / MAX_KNOTS  # a very long window: coarser knots, bounded memory
         seg = np.hypot(*np.diff(P, axis=0).T)
-        keep = np.concatenate([[True], seg > 1e-9])
-        P, seg = P[keep], seg[seg > 1e-9]
+        keep = np.concatenate([[True], seg > MIN_SEGMENT])
+        P, seg = P[keep], seg[seg > MIN_SEGMENT]
         if len(P) < 2:
             raise ProblemError("a centre polyline has fewer than two distinct points")
         t = np.concatenate([[0.0], np.cumsum(seg)])

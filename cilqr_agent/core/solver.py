@@ -45,6 +45,13 @@ from .reference import project
 COLD_START_ACCELERATIONS = (0.0, -1.0, -3.0, 1.0)  # [m/s^2] constant controls tried for a cold start
 COLD_START_LANE_OFFSET = 4.0        # [m] sideways shift of the lane-change guesses (one lane)
 COLD_START_LANE_CHANGE_TIME = 3.0   # [s] their duration
+COLD_START_MIN_LANE_CHANGE_SPEED = 1.0  # [m/s] slower than this, no lane-change guesses (its steering grows as 1/v)
+
+MU_FLOOR = 1e-6             # [cost / control^2, as Q_uu] a raised mu is at least this (a raise from mu_min jumps here)
+NO_DESCENT_FRACTION = 1e-3  # [-] converged when the expected decrease is below this times tolerance max(|cost|, 1)
+Q2_SHARPENING = 2.0         # [-] factor of q2 per sharpening step once feasible (up to q2_final)
+Q1_MAX_SLACK = 1e-12        # [-] relative: q1 grown to its ceiling by repeated products may round just above it
+LINE_SEARCH_SHRINK = 0.5    # [-] alpha = 1, 1/2, 1/4, ...
 
 
 class Status(enum.Enum):
@@ -391,9 +398,9 @@ def _forward(prob, X, U, K, kff, alpha, Xn, Un):
 
 @njit
 def _line_search(prob, X, U, K, kff, dV1, dV2, cost, armijo, steps, q1, q2, Xn, Un, proj_n, viol_n):
-    """Backtracking on ``alpha = 1, 1/2, ...``: the first step whose true barrier-augmented cost of the
-    new trajectory decreases by ``armijo`` times the expected reduction. Returns
-    ``(accepted, alpha, cost, objective, expected)``; the new trajectory is left in ``Xn, Un``."""
+    """Backtracking on ``alpha = 1, 1/2, ...`` (``LINE_SEARCH_SHRINK``): the first step whose true
+    barrier-augmented cost of the new trajectory decreases by ``armijo`` times the expected reduction.
+    Returns ``(accepted, alpha, cost, objective, expected)``; the new trajectory is left in ``Xn, Un``."""
     alpha = 1.0
     for _ in range(steps):
         _forward(prob, X, U, K, kff, alpha, Xn, Un)
@@ -401,7 +408,7 @@ def _line_search(prob, X, U, K, kff, dV1, dV2, cost, armijo, steps, q1, q2, Xn, 
         expected = -(alpha * dV1 + alpha * alpha * dV2)
         if np.isfinite(new_cost) and cost - new_cost > armijo * expected:
             return True, alpha, new_cost, new_obj, expected
-        alpha *= 0.5
+        alpha *= LINE_SEARCH_SHRINK
     return False, 0.0, cost, 0.0, 0.0
 
 
@@ -536,17 +543,17 @@ class CILQRSolver:
         _quadratize(data, state.X, state.U, ws.proj, state.q1, state.q2, ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu)
         while state.mu <= opt.mu_max and not _backward(ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu, state.mu,
                                                        ws.K, ws.kff, ws.dV):
-            state.mu = max(state.mu * opt.mu_factor, 1e-6)
+            state.mu = max(state.mu * opt.mu_factor, MU_FLOOR)
         if state.mu > opt.mu_max:
             return Status.NOT_POSITIVE_DEFINITE
         dV1, dV2 = ws.dV
-        if -(dV1 + dV2) <= opt.tolerance * 1e-3 * max(abs(state.cost), 1.0):
+        if -(dV1 + dV2) <= opt.tolerance * NO_DESCENT_FRACTION * max(abs(state.cost), 1.0):
             return Status.CONVERGED  # no descent left to find
         accepted, alpha, new_cost, new_obj, expected = _line_search(
             data, state.X, state.U, ws.K, ws.kff, dV1, dV2, state.cost, opt.armijo, opt.line_search_steps,
             state.q1, state.q2, ws.Xn, ws.Un, ws.proj_n, ws.viol_n)
         if not accepted:
-            state.mu = max(state.mu * opt.mu_factor, 1e-6)
+            state.mu = max(state.mu * opt.mu_factor, MU_FLOOR)
             return Status.LINE_SEARCH_FAILED if state.mu > opt.mu_max else None
         relative = (state.cost - new_cost) / max(abs(state.cost), 1e-12)
         # Swap buffers: the accepted trajectory becomes the current one.
@@ -568,10 +575,10 @@ class CILQRSolver:
         anew at the new barrier and ``mu`` restarts. False when neither applies: the solve has converged."""
         bar, ws = self.barrier, self._ws
         worst = ws.viol.max()
-        if worst > bar.violation_tolerance and state.q1 * bar.growth <= state.q1_max * (1 + 1e-12):
+        if worst > bar.violation_tolerance and state.q1 * bar.growth <= state.q1_max * (1 + Q1_MAX_SLACK):
             state.q1 *= bar.growth
         elif state.q2 < state.q2_max and worst <= bar.violation_tolerance:
-            state.q2 = min(2.0 * state.q2, state.q2_max)
+            state.q2 = min(Q2_SHARPENING * state.q2, state.q2_max)
         else:
             return False
         state.cost, state.objective = _evaluate(data, state.X, state.U, ws.proj, state.q1, state.q2, ws.viol)
@@ -607,7 +614,7 @@ class CILQRSolver:
             U[:, 0] = clip(acc, 0)
             yield U
         speed = problem.x0[2]
-        if problem.model.kind == "linear" or speed < 1.0:
+        if problem.model.kind == "linear" or speed < COLD_START_MIN_LANE_CHANGE_SPEED:
             return
         # A steering (or yaw-rate) doublet over T moves the car sideways by y = v w0 T^2 / 4, with
         # w0 the peak yaw rate; the bicycle needs delta0 = 2 (L/2) w0 / v for it (small angles).
