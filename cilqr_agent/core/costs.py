@@ -6,8 +6,9 @@
     l_N = w_terminal (w_off d^2 + w_vel (v_t - v_des)^2)
 
 and, off by default (``w_point = 0``), the paper's eq. 23, time-indexed reference points ``r_k``:
-``w_point |p_k - r_k|^2`` (times ``w_terminal`` at ``k = N``, like the tracking terms). The paper argues against it (Fig. 2: the points pull the car along the road);
-it is here to show that pull (``scripts/reproduce_paper.py``), not to drive with.
+``w_point |p_k - r_k|^2`` (times ``w_terminal`` at ``k = N``, like the tracking terms). The paper argues
+against it (Fig. 2: the points pull the car along the road); it is here to show that pull
+(:func:`cilqr_agent.scenarios.paper.compare_references`), not to drive with.
 
 plus, at the first stage only, ``w_dacc (a_0 - a_prev)^2 + w_dsteer (u2_0 - u2_prev)^2`` against the
 control applied at the previous planning step (ours: it damps the closed loop's step-to-step jerk

@@ -6,7 +6,7 @@ Notation (shared by the whole solver):
                                      delta [rad] (bicycle) or the yaw rate omega [rad/s] (paper)
     one planner step lasts ``dt`` [s]; the control is held over it (zero-order hold).
 
-Two models sit behind one interface (:class:`VehicleModel`):
+Three models sit behind one interface (:class:`VehicleModel`):
 
 * ``"bicycle"`` -- the model that highway-env 1.12 integrates for its ego under ``ContinuousAction``
   (``Vehicle.step``): a kinematic bicycle with slip angle ``beta = atan(tan(delta) / 2)``, integrated by
