@@ -19,7 +19,7 @@ from cilqr_agent.core.dynamics import VehicleModel
 from cilqr_agent.errors import ProblemError
 from cilqr_agent.core.problem import Obstacles, Problem
 from cilqr_agent.core.reference import ReferenceCurve, project
-from cilqr_agent.core.solver import CILQRSolver, Status
+from cilqr_agent.core.solver import CILQRSolver, KernelProblem, Status, kernel_problem
 
 # --- linear-quadratic problem: CILQR = LQR -------------------------------------------------------
 
@@ -321,6 +321,23 @@ def test_warm_start_converges_in_fewer_iterations():
     assert warm.iterations < cold.iterations
     assert warm.feasible
     assert warm.cost <= cold.cost * (1 + 1e-3)
+
+
+def test_kernel_problem_holds_the_problem_as_documented():
+    """The kernels' bundle: every field named in its docstring, the arrays shared with the problem."""
+    problem = lane_problem(2, PASSING)
+    data = kernel_problem(problem)
+    for name in KernelProblem._fields:
+        assert f"{name}:" in KernelProblem.__doc__ or f"{name}," in KernelProblem.__doc__, name
+    N, J = problem.horizon, problem.obstacles.count
+    assert data.model_id == problem.model.model_id
+    np.testing.assert_array_equal(data.model_params, problem.model.params)
+    assert data.weights is problem.weights and data.obstacle_centers is problem.obstacles.centers
+    assert (data.d_right, data.d_left) == problem.road
+    assert (data.half_length, data.half_width) == problem.ego_half_size
+    assert data.obstacle_cos_sin.shape == (N + 1, J, 2)
+    np.testing.assert_array_equal(data.obstacle_cos_sin[..., 0], np.cos(problem.obstacles.headings))
+    assert data.circle_reach == np.max(np.abs(problem.circle_offsets))
 
 
 def test_solves_are_deterministic():
