@@ -148,6 +148,17 @@ def test_window_and_spacing():
     assert fine.h == pytest.approx(0.5, rel=0.01)
 
 
+def test_window_at_the_tip_of_a_hairpin():
+    """A lane that turns back on itself over 100 km, cut to a short window at its tip: the fine grid that
+    measures the spline's arc length has two equal samples there (no arc between them), and the window
+    widens to one knot spacing instead of giving a zero knot spacing (found by test_robustness)."""
+    P = np.array([[100000.0, 0.0], [0.0, 2.0], [100000.0, 0.0]])
+    s_tip = float(np.hypot(100000.0, 2.0))
+    curve = ReferenceCurve.fit(P, s_from=s_tip - 20.0, s_to=s_tip + 22.4, spacing=2.0)
+    assert curve.h > 0 and np.all(np.isfinite(curve.coef))
+    assert np.all(np.isfinite(curve.project([0.0, 0.0])))
+
+
 def test_duplicate_points_are_ignored():
     P = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 0.0], [20.0, 1.0], [30.0, 3.0]])
     curve = ReferenceCurve.fit(P)

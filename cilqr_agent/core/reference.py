@@ -221,6 +221,10 @@ class ReferenceCurve:
             arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(fine_p, axis=0).T))])
             # Map the window (given on the polyline's chord length) onto the spline's arc length.
             a_lo, a_hi = np.interp([lo, hi], fine_t, arc)
+            if not a_hi > a_lo:
+                # The window lies between two fine samples that coincide (the tip of a hairpin): no arc
+                # length is measured there, so widen it to one knot spacing as the chord window above.
+                a_lo, a_hi = max(0.0, min(a_lo, arc[-1] - spacing)), min(arc[-1], max(a_hi, a_lo + spacing))
             knots_arc = np.linspace(a_lo, a_hi, max(1, int(np.ceil((a_hi - a_lo) / spacing))) + 1)
             pts = through(np.interp(knots_arc, arc, fine_t))
             h = float(knots_arc[1] - knots_arc[0])
