@@ -19,7 +19,7 @@ from cilqr_agent.core.dynamics import VehicleModel
 from cilqr_agent.errors import ProblemError
 from cilqr_agent.core.problem import Obstacles, Problem
 from cilqr_agent.core.reference import ReferenceCurve, project
-from cilqr_agent.core.solver import CILQRSolver, Status, solve
+from cilqr_agent.core.solver import CILQRSolver, KernelProblem, Status, kernel_problem
 
 # --- linear-quadratic problem: CILQR = LQR -------------------------------------------------------
 
@@ -235,9 +235,10 @@ def brute_force_cost(problem, U):
     for k in range(N + 1):
         _, d, th, gx, gy = project(ref.s0, ref.h, ref.coef, X[k, 0], X[k, 1], np.nan)
         scale = w[W_TERMINAL] if k == N else 1.0
-        objective += tracking_cost(X[k], d, th, gx, gy, w, scale, np.zeros(4), np.zeros((4, 4)), False)
+        objective += tracking_cost(X[k], d, th, gx, gy, w, scale, np.zeros(4), np.zeros((4, 4)), with_derivatives=False)
         if k < N:
-            objective += control_cost(U[k], problem.u_prev, w, k == 0, np.zeros(2), np.zeros((2, 2)), False)
+            objective += control_cost(U[k], problem.u_prev, w, k == 0, np.zeros(2), np.zeros((2, 2)),
+                                      with_derivatives=False)
             for i in range(2):
                 for upper in (True, False):
                     c, _ = control_bound(U[k], i, problem.u_min, problem.u_max, upper)
@@ -322,12 +323,29 @@ def test_warm_start_converges_in_fewer_iterations():
     assert warm.cost <= cold.cost * (1 + 1e-3)
 
 
+def test_kernel_problem_holds_the_problem_as_documented():
+    """The kernels' bundle: every field named in its docstring, the arrays shared with the problem."""
+    problem = lane_problem(2, PASSING)
+    data = kernel_problem(problem)
+    for name in KernelProblem._fields:
+        assert f"{name}:" in KernelProblem.__doc__ or f"{name}," in KernelProblem.__doc__, name
+    N, J = problem.horizon, problem.obstacles.count
+    assert data.model_id == problem.model.model_id
+    np.testing.assert_array_equal(data.model_params, problem.model.params)
+    assert data.weights is problem.weights and data.obstacle_centers is problem.obstacles.centers
+    assert (data.d_right, data.d_left) == problem.road
+    assert (data.half_length, data.half_width) == problem.ego_half_size
+    assert data.obstacle_cos_sin.shape == (N + 1, J, 2)
+    np.testing.assert_array_equal(data.obstacle_cos_sin[..., 0], np.cos(problem.obstacles.headings))
+    assert data.circle_reach == np.max(np.abs(problem.circle_offsets))
+
+
 def test_solves_are_deterministic():
     problem = lane_problem(2, PASSING)
     solver = CILQRSolver(CFG.solver, CFG.barrier)
     a = solver.solve(problem)
     b = solver.solve(problem)          # same solver, reused workspace
-    c = solve(problem, None, CFG.solver, CFG.barrier)  # fresh solver
+    c = CILQRSolver(CFG.solver, CFG.barrier).solve(problem)  # fresh solver
     for other in (b, c):
         np.testing.assert_array_equal(a.states, other.states)
         np.testing.assert_array_equal(a.controls, other.controls)

@@ -6,8 +6,9 @@
     l_N = w_terminal (w_off d^2 + w_vel (v_t - v_des)^2)
 
 and, off by default (``w_point = 0``), the paper's eq. 23, time-indexed reference points ``r_k``:
-``w_point |p_k - r_k|^2`` (times ``w_terminal`` at ``k = N``, like the tracking terms). The paper argues against it (Fig. 2: the points pull the car along the road);
-it is here to show that pull (``scripts/reproduce_paper.py``), not to drive with.
+``w_point |p_k - r_k|^2`` (times ``w_terminal`` at ``k = N``, like the tracking terms). The paper argues
+against it (Fig. 2: the points pull the car along the road); it is here to show that pull
+(:func:`cilqr_agent.scenarios.paper.compare_references`), not to drive with.
 
 plus, at the first stage only, ``w_dacc (a_0 - a_prev)^2 + w_dsteer (u2_0 - u2_prev)^2`` against the
 control applied at the previous planning step (ours: it damps the closed loop's step-to-step jerk
@@ -16,6 +17,10 @@ without adding state).
 Hessians are Gauss-Newton (``2 w J^T J`` for each squared residual with Jacobian ``J``): positive
 semi-definite, which the Riccati pass needs, and equal to the exact Hessian on the control terms and
 on straight references. Gradients are exact.
+
+Every kernel returns the term's value; with ``with_derivatives`` it also adds the term's gradient and
+Hessian into the arrays it is given (``lx, lxx`` or ``lu, luu``), which are left alone otherwise (the
+cost of a trial trajectory needs the values only).
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._jit import njit
+from .dynamics import N_STATE
 
 # Layout of the float64 weight vector the kernels read.
 W_ACC, W_STEER, W_OFF, W_VEL, V_DES, W_TERMINAL, W_DACC, W_DSTEER, W_POINT = range(9)
@@ -30,8 +36,9 @@ N_WEIGHTS = 9
 
 
 @njit
-def tracking_cost(x, d, theta_r, dth_px, dth_py, w, scale, lx, lxx, want):
-    """Offset and tangent-speed terms at state ``x: (4,)``, times ``scale``; adds into lx (4,), lxx (4,4).
+def tracking_cost(x, d, theta_r, dth_px, dth_py, w, scale, lx, lxx, with_derivatives):
+    """Offset and tangent-speed terms at state ``x: (4,)``, times ``scale``; with ``with_derivatives``
+    adds their gradient into ``lx: (4,)`` and Hessian into ``lxx: (4, 4)``.
 
     ``d, theta_r, dth_px, dth_py`` come from :func:`cilqr_agent.core.reference.project` at ``x[:2]``.
     """
@@ -40,7 +47,7 @@ def tracking_cost(x, d, theta_r, dth_px, dth_py, w, scale, lx, lxx, want):
     ce, se = np.cos(e), np.sin(e)
     r_vel = v * ce - w[V_DES]
     cost = scale * (w[W_OFF] * d * d + w[W_VEL] * r_vel * r_vel)
-    if want:
+    if with_derivatives:
         j_d0, j_d1 = -np.sin(theta_r), np.cos(theta_r)
         j_v = (v * se * dth_px, v * se * dth_py, ce, -v * se)
         go = 2.0 * scale * w[W_OFF]
@@ -50,20 +57,21 @@ def tracking_cost(x, d, theta_r, dth_px, dth_py, w, scale, lx, lxx, want):
         lx[2] += gv * r_vel * j_v[2]
         lx[3] += gv * r_vel * j_v[3]
         j_d = (j_d0, j_d1, 0.0, 0.0)
-        for i in range(4):
-            for j in range(4):
+        for i in range(N_STATE):
+            for j in range(N_STATE):
                 lxx[i, j] += go * j_d[i] * j_d[j] + gv * j_v[i] * j_v[j]
     return cost
 
 
 @njit
-def point_cost(x, rx, ry, w, scale, lx, lxx, want):
-    """``w_point |p - r|^2`` towards the time-indexed reference point ``r = (rx, ry)``, times ``scale``."""
+def point_cost(x, rx, ry, w, scale, lx, lxx, with_derivatives):
+    """``w_point |p - r|^2`` towards the time-indexed reference point ``r = (rx, ry)``, times ``scale``;
+    with ``with_derivatives`` adds its gradient and Hessian into ``lx, lxx``."""
     if w[W_POINT] == 0.0:
         return 0.0
     ex, ey = x[0] - rx, x[1] - ry
     g = 2.0 * scale * w[W_POINT]
-    if want:
+    if with_derivatives:
         lx[0] += g * ex
         lx[1] += g * ey
         lxx[0, 0] += g
@@ -72,10 +80,11 @@ def point_cost(x, rx, ry, w, scale, lx, lxx, want):
 
 
 @njit
-def control_cost(u, u_prev, w, first, lu, luu, want):
-    """Comfort terms of control ``u: (2,)``; rate terms against ``u_prev`` when ``first``."""
+def control_cost(u, u_prev, w, first, lu, luu, with_derivatives):
+    """Comfort terms of control ``u: (2,)``; rate terms against ``u_prev`` when ``first``; with
+    ``with_derivatives`` adds their gradient into ``lu: (2,)`` and Hessian into ``luu: (2, 2)``."""
     cost = w[W_ACC] * u[0] * u[0] + w[W_STEER] * u[1] * u[1]
-    if want:
+    if with_derivatives:
         lu[0] += 2.0 * w[W_ACC] * u[0]
         lu[1] += 2.0 * w[W_STEER] * u[1]
         luu[0, 0] += 2.0 * w[W_ACC]
@@ -84,7 +93,7 @@ def control_cost(u, u_prev, w, first, lu, luu, want):
         da = u[0] - u_prev[0]
         ds = u[1] - u_prev[1]
         cost += w[W_DACC] * da * da + w[W_DSTEER] * ds * ds
-        if want:
+        if with_derivatives:
             lu[0] += 2.0 * w[W_DACC] * da
             lu[1] += 2.0 * w[W_DSTEER] * ds
             luu[0, 0] += 2.0 * w[W_DACC]

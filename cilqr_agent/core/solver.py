@@ -13,16 +13,21 @@ One iteration from controls ``U: (N, 2)`` and their rollout ``X: (N+1, 4)``:
 5. stop on a small relative decrease, the iteration budget or the time budget.
 
 A plan that converges while a constraint is still violated gets a steeper barrier (``q1 *= growth``, at
-most ``max_updates`` times) and the iterations go on. The numerical kernels are nopython numba
-functions; the loop that calls them is Python, so that the time budget can be read between iterations
-(an anytime answer: the accepted iterate is always the best found so far).
+most ``max_updates`` times) and the iterations go on; a feasible one, with ``q2_final`` set, gets a
+sharper barrier (``q2`` doubled, up to ``q2_final``), so that it may ride closer to the constraints
+(:meth:`CILQRSolver._continue_barrier`).
+
+The numerical kernels are nopython numba functions; the loop that calls them is Python, so that the time
+budget can be read between iterations (an anytime answer: the accepted iterate is always the best found
+so far).
 """
 
 from __future__ import annotations
 
+import collections
 import enum
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -31,7 +36,7 @@ from ..config import BarrierConfig, SolverOptions
 from .constraints import (N_ROAD, Z_NEGLIGIBLE, barrier, control_bound, ellipse_constraint, ellipse_value,
                           road_constraints)
 from .costs import W_TERMINAL, control_cost, point_cost, tracking_cost
-from .dynamics import rollout, step_jacobians, step_state
+from .dynamics import N_CONTROL, N_STATE, rollout, step_jacobians, step_state
 from ..errors import ProblemError
 from .problem import Problem
 from .reference import project
@@ -40,6 +45,13 @@ from .reference import project
 COLD_START_ACCELERATIONS = (0.0, -1.0, -3.0, 1.0)  # [m/s^2] constant controls tried for a cold start
 COLD_START_LANE_OFFSET = 4.0        # [m] sideways shift of the lane-change guesses (one lane)
 COLD_START_LANE_CHANGE_TIME = 3.0   # [s] their duration
+COLD_START_MIN_LANE_CHANGE_SPEED = 1.0  # [m/s] slower than this, no lane-change guesses (its steering grows as 1/v)
+
+MU_FLOOR = 1e-6             # [cost / control^2, as Q_uu] a raised mu is at least this (a raise from mu_min jumps here)
+NO_DESCENT_FRACTION = 1e-3  # [-] converged when the expected decrease is below this times tolerance max(|cost|, 1)
+Q2_SHARPENING = 2.0         # [-] factor of q2 per sharpening step once feasible (up to q2_final)
+Q1_MAX_SLACK = 1e-12        # [-] relative: q1 grown to its ceiling by repeated products may round just above it
+LINE_SEARCH_SHRINK = 0.5    # [-] alpha = 1, 1/2, 1/4, ...
 
 
 class Status(enum.Enum):
@@ -107,57 +119,101 @@ class SolveResult:
 
 
 # ----------------------------------------------------------------------------------------------
-# Kernels. They share one argument list ("the problem tuple", see CILQRSolver._problem_args).
+# Kernels. Those that read the problem take it as one KernelProblem (built once per solve by
+# kernel_problem), and the barrier's q1, q2 as arguments of their own, since those change during a solve.
+
+KernelProblem = collections.namedtuple("KernelProblem", (
+    "model_id", "model_params", "ref_s0", "ref_h", "ref_coef", "reference_points", "weights",
+    "u_prev", "u_min", "u_max", "d_right", "d_left", "half_length", "half_width",
+    "obstacle_centers", "obstacle_cos_sin", "obstacle_half_axes", "circle_offsets", "circle_reach"))
+KernelProblem.__doc__ = """A :class:`~cilqr_agent.core.problem.Problem` as the numba kernels read it (float64 arrays).
+
+``N`` is the horizon, ``J`` the number of obstacles, ``C`` that of the ego's covering circles, ``K`` the
+reference's spline segments.
+
+Fields:
+    model_id: int, the vehicle model (``dynamics.MODEL_IDS``); model_params: ``(N_MODEL_PARAMS,)``
+        its parameter vector (``VehicleModel.params``).
+    ref_s0, ref_h: float, the reference's first knot and knot spacing [m]; ref_coef: ``(K, 2, 4)`` its
+        spline coefficients (see :class:`~cilqr_agent.core.reference.ReferenceCurve`).
+    reference_points: ``(N+1, 2)`` time-indexed reference points of the ``W_POINT`` term [m].
+    weights: ``(N_WEIGHTS,)`` in the layout of :mod:`cilqr_agent.core.costs`.
+    u_prev, u_min, u_max: ``(N_CONTROL,)`` the previous step's control and the control bounds.
+    d_right, d_left: float, the road edges as offsets from the reference [m] (``-inf, inf``: none).
+    half_length, half_width: float, half the ego's size [m], for the road-edge corners.
+    obstacle_centers: ``(N+1, J, 2)`` predicted ellipse centres [m].
+    obstacle_cos_sin: ``(N+1, J, 2)`` cos and sin of the predicted headings.
+    obstacle_half_axes: ``(N+1, J, 2)`` the ellipses' half axes ``(a, b)`` [m].
+    circle_offsets: ``(C,)`` centres of the ego's covering circles along its heading [m];
+    circle_reach: float, the largest of their distances from the ego's centre [m] (0 without circles).
+"""
+
+
+def kernel_problem(problem: Problem) -> KernelProblem:
+    """The kernels' view of ``problem`` (the arrays are shared with it, not copied)."""
+    ref, obs = problem.reference, problem.obstacles
+    cos_sin = np.ascontiguousarray(np.stack([np.cos(obs.headings), np.sin(obs.headings)], axis=-1))
+    offsets = problem.circle_offsets
+    return KernelProblem(
+        model_id=problem.model.model_id, model_params=problem.model.params,
+        ref_s0=ref.s0, ref_h=ref.h, ref_coef=ref.coef, reference_points=problem.reference_points,
+        weights=problem.weights, u_prev=problem.u_prev, u_min=problem.u_min, u_max=problem.u_max,
+        d_right=float(problem.road[0]), d_left=float(problem.road[1]),
+        half_length=float(problem.ego_half_size[0]), half_width=float(problem.ego_half_size[1]),
+        obstacle_centers=obs.centers, obstacle_cos_sin=cos_sin, obstacle_half_axes=obs.half_axes,
+        circle_offsets=offsets, circle_reach=float(np.max(np.abs(offsets))) if offsets.shape[0] else 0.0)
+
 
 @njit
-def _project_all(X, s0, h, coef, proj):
+def _project_all(prob, X, proj):
     """Project every state's position on the reference; each stage starts from the previous s*."""
     s_guess = np.nan
     for k in range(X.shape[0]):
-        s, d, th, gx, gy = project(s0, h, coef, X[k, 0], X[k, 1], s_guess)
+        s, d, th, gx, gy = project(prob.ref_s0, prob.ref_h, prob.ref_coef, X[k, 0], X[k, 1], s_guess)
         proj[k, 0], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4] = s, d, th, gx, gy
         s_guess = s
 
 
 @njit
-def _evaluate(X, U, proj, s0, h, coef, points, w, u_prev, u_min, u_max, road, half_size,
-              ocent, ohead, oaxes, offsets, q1, q2, viol):
+def _evaluate(prob, X, U, proj, q1, q2, viol):
     """Barrier-augmented cost and objective of ``(X, U)``; fills ``proj`` and ``viol`` (control, road, obstacle)."""
     N = U.shape[0]
-    reach = np.max(np.abs(offsets)) if offsets.shape[0] else 0.0
-    _project_all(X, s0, h, coef, proj)
-    dummy4 = np.empty(4)
-    dummy44 = np.empty((4, 4))
-    dummy2 = np.empty(2)
-    dummy22 = np.empty((2, 2))
+    w, points, offsets = prob.weights, prob.reference_points, prob.circle_offsets
+    ocent, ohead, oaxes = prob.obstacle_centers, prob.obstacle_cos_sin, prob.obstacle_half_axes
+    _project_all(prob, X, proj)
+    dummy4 = np.empty(N_STATE)
+    dummy44 = np.empty((N_STATE, N_STATE))
+    dummy2 = np.empty(N_CONTROL)
+    dummy22 = np.empty((N_CONTROL, N_CONTROL))
     croad = np.empty(N_ROAD)
-    groad = np.empty((N_ROAD, 4))
+    groad = np.empty((N_ROAD, N_STATE))
     objective = 0.0
     bar = 0.0
     viol[0] = viol[1] = viol[2] = -np.inf
     for k in range(N + 1):
         scale = w[W_TERMINAL] if k == N else 1.0
         objective += tracking_cost(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], w, scale,
-                                   dummy4, dummy44, False)
-        objective += point_cost(X[k], points[k, 0], points[k, 1], w, scale, dummy4, dummy44, False)
+                                   dummy4, dummy44, with_derivatives=False)
+        objective += point_cost(X[k], points[k, 0], points[k, 1], w, scale, dummy4, dummy44,
+                                with_derivatives=False)
         if k < N:
-            objective += control_cost(U[k], u_prev, w, k == 0, dummy2, dummy22, False)
-            for i in range(2):
+            objective += control_cost(U[k], prob.u_prev, w, k == 0, dummy2, dummy22, with_derivatives=False)
+            for i in range(N_CONTROL):
                 for upper in (True, False):
-                    c, _ = control_bound(U[k], i, u_min, u_max, upper)
+                    c, _ = control_bound(U[k], i, prob.u_min, prob.u_max, upper)
                     bar += barrier(c, q1, q2)[0]
                     viol[0] = max(viol[0], c)
         if k == 0:
             continue  # the start state is given: its constraints cannot be acted on
-        if np.isfinite(road[0]) or np.isfinite(road[1]):
-            road_constraints(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], road[0], road[1],
-                             half_size[0], half_size[1], croad, groad)
+        if np.isfinite(prob.d_right) or np.isfinite(prob.d_left):
+            road_constraints(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], prob.d_right, prob.d_left,
+                             prob.half_length, prob.half_width, croad, groad)
             for i in range(N_ROAD):
                 bar += barrier(croad[i], q1, q2)[0]
                 viol[1] = max(viol[1], croad[i])
         ct, st = np.cos(X[k, 3]), np.sin(X[k, 3])
         for j in range(ocent.shape[1]):
-            if _far(X[k], ocent[k, j], oaxes[k, j], reach, q2):
+            if _far(X[k], ocent[k, j], oaxes[k, j], prob.circle_reach, q2):
                 continue
             for m in range(offsets.shape[0]):
                 c = ellipse_value(X[k], ct, st, offsets[m], ocent[k, j, 0], ocent[k, j, 1], ohead[k, j, 0],
@@ -169,42 +225,43 @@ def _evaluate(X, U, proj, s0, h, coef, points, w, u_prev, u_min, u_max, road, ha
 
 
 @njit
-def _quadratize(model_id, mparams, X, U, proj, s0, h, coef, points, w, u_prev, u_min, u_max, road, half_size,
-                ocent, ohead, oaxes, offsets, q1, q2, A, B, lx, lu, lxx, luu):
+def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu):
     """Dynamics Jacobians and the barrier-augmented cost's gradient and Hessian along ``(X, U)``."""
     N = U.shape[0]
-    reach = np.max(np.abs(offsets)) if offsets.shape[0] else 0.0
+    w, points, offsets = prob.weights, prob.reference_points, prob.circle_offsets
+    ocent, ohead, oaxes = prob.obstacle_centers, prob.obstacle_cos_sin, prob.obstacle_half_axes
     croad = np.empty(N_ROAD)
-    groad = np.empty((N_ROAD, 4))
-    g = np.empty(4)
+    groad = np.empty((N_ROAD, N_STATE))
+    g = np.empty(N_STATE)
     lx[:] = 0.0
     lu[:] = 0.0
     lxx[:] = 0.0
     luu[:] = 0.0
     for k in range(N + 1):
         scale = w[W_TERMINAL] if k == N else 1.0
-        tracking_cost(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], w, scale, lx[k], lxx[k], True)
-        point_cost(X[k], points[k, 0], points[k, 1], w, scale, lx[k], lxx[k], True)
+        tracking_cost(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], w, scale, lx[k], lxx[k],
+                      with_derivatives=True)
+        point_cost(X[k], points[k, 0], points[k, 1], w, scale, lx[k], lxx[k], with_derivatives=True)
         if k < N:
-            step_jacobians(model_id, mparams, X[k], U[k], A[k], B[k])
-            control_cost(U[k], u_prev, w, k == 0, lu[k], luu[k], True)
-            for i in range(2):
+            step_jacobians(prob.model_id, prob.model_params, X[k], U[k], A[k], B[k])
+            control_cost(U[k], prob.u_prev, w, k == 0, lu[k], luu[k], with_derivatives=True)
+            for i in range(N_CONTROL):
                 for upper in (True, False):
-                    c, dc = control_bound(U[k], i, u_min, u_max, upper)
+                    c, dc = control_bound(U[k], i, prob.u_min, prob.u_max, upper)
                     _, db, d2b = barrier(c, q1, q2)
                     lu[k, i] += db * dc
                     luu[k, i, i] += d2b * dc * dc
         if k == 0:
             continue
-        if np.isfinite(road[0]) or np.isfinite(road[1]):
-            road_constraints(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], road[0], road[1],
-                             half_size[0], half_size[1], croad, groad)
+        if np.isfinite(prob.d_right) or np.isfinite(prob.d_left):
+            road_constraints(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], prob.d_right, prob.d_left,
+                             prob.half_length, prob.half_width, croad, groad)
             for i in range(N_ROAD):
                 _, db, d2b = barrier(croad[i], q1, q2)
                 _add_outer(lx[k], lxx[k], groad[i], db, d2b)
         ct, st = np.cos(X[k, 3]), np.sin(X[k, 3])
         for j in range(ocent.shape[1]):
-            if _far(X[k], ocent[k, j], oaxes[k, j], reach, q2):
+            if _far(X[k], ocent[k, j], oaxes[k, j], prob.circle_reach, q2):
                 continue
             for m in range(offsets.shape[0]):
                 c = ellipse_value(X[k], ct, st, offsets[m], ocent[k, j, 0], ocent[k, j, 1], ohead[k, j, 0],
@@ -230,9 +287,9 @@ def _far(x, center, axes, reach, q2):
 
 @njit
 def _add_outer(lx, lxx, g, db, d2b):
-    for i in range(4):
+    for i in range(N_STATE):
         lx[i] += db * g[i]
-        for j in range(4):
+        for j in range(N_STATE):
             lxx[i, j] += d2b * g[i] * g[j]
 
 
@@ -242,54 +299,55 @@ def _backward(A, B, lx, lu, lxx, luu, mu, K, kff, dV):
     N = A.shape[0]
     Vx = lx[N].copy()
     Vxx = lxx[N].copy()
-    Qx = np.empty(4)
-    Qu = np.empty(2)
-    Qxx = np.empty((4, 4))
-    Quu = np.empty((2, 2))
-    Qux = np.empty((2, 4))
-    VA = np.empty((4, 4))
-    VB = np.empty((4, 2))
+    Qx = np.empty(N_STATE)
+    Qu = np.empty(N_CONTROL)
+    Qxx = np.empty((N_STATE, N_STATE))
+    Quu = np.empty((N_CONTROL, N_CONTROL))
+    Qux = np.empty((N_CONTROL, N_STATE))
+    VA = np.empty((N_STATE, N_STATE))
+    VB = np.empty((N_STATE, N_CONTROL))
     dV[0] = 0.0
     dV[1] = 0.0
     for k in range(N - 1, -1, -1):
         Ak, Bk = A[k], B[k]
-        for i in range(4):
-            for j in range(4):
+        for i in range(N_STATE):
+            for j in range(N_STATE):
                 acc = 0.0
-                for m in range(4):
+                for m in range(N_STATE):
                     acc += Vxx[i, m] * Ak[m, j]
                 VA[i, j] = acc
-            for j in range(2):
+            for j in range(N_CONTROL):
                 acc = 0.0
-                for m in range(4):
+                for m in range(N_STATE):
                     acc += Vxx[i, m] * Bk[m, j]
                 VB[i, j] = acc
-        for i in range(4):
+        for i in range(N_STATE):
             acc = lx[k, i]
-            for m in range(4):
+            for m in range(N_STATE):
                 acc += Ak[m, i] * Vx[m]
             Qx[i] = acc
-            for j in range(4):
+            for j in range(N_STATE):
                 acc = lxx[k, i, j]
-                for m in range(4):
+                for m in range(N_STATE):
                     acc += Ak[m, i] * VA[m, j]
                 Qxx[i, j] = acc
-        for i in range(2):
+        for i in range(N_CONTROL):
             acc = lu[k, i]
-            for m in range(4):
+            for m in range(N_STATE):
                 acc += Bk[m, i] * Vx[m]
             Qu[i] = acc
-            for j in range(2):
+            for j in range(N_CONTROL):
                 acc = luu[k, i, j]
-                for m in range(4):
+                for m in range(N_STATE):
                     acc += Bk[m, i] * VB[m, j]
                 Quu[i, j] = acc
             Quu[i, i] += mu
-            for j in range(4):
+            for j in range(N_STATE):
                 acc = 0.0
-                for m in range(4):
+                for m in range(N_STATE):
                     acc += Bk[m, i] * VA[m, j]
                 Qux[i, j] = acc
+        # Q_uu is inverted in closed form, as the 2 x 2 matrix it is (N_CONTROL = 2).
         q01 = 0.5 * (Quu[0, 1] + Quu[1, 0])
         det = Quu[0, 0] * Quu[1, 1] - q01 * q01
         if not (Quu[0, 0] > 0.0 and det > 0.0 and np.isfinite(det)):
@@ -297,7 +355,7 @@ def _backward(A, B, lx, lu, lxx, luu, mu, K, kff, dV):
         i00, i11, i01 = Quu[1, 1] / det, Quu[0, 0] / det, -q01 / det
         kff[k, 0] = -(i00 * Qu[0] + i01 * Qu[1])
         kff[k, 1] = -(i01 * Qu[0] + i11 * Qu[1])
-        for j in range(4):
+        for j in range(N_STATE):
             K[k, 0, j] = -(i00 * Qux[0, j] + i01 * Qux[1, j])
             K[k, 1, j] = -(i01 * Qux[0, j] + i11 * Qux[1, j])
         k0, k1 = kff[k, 0], kff[k, 1]
@@ -306,18 +364,18 @@ def _backward(A, B, lx, lu, lxx, luu, mu, K, kff, dV):
         # V_x = Q_x + K^T Q_uu k + K^T Q_u + Q_ux^T k;  V_xx = Q_xx + K^T Q_uu K + K^T Q_ux + Q_ux^T K
         Quu_k0 = Quu[0, 0] * k0 + q01 * k1
         Quu_k1 = q01 * k0 + Quu[1, 1] * k1
-        for i in range(4):
+        for i in range(N_STATE):
             Ki0, Ki1 = K[k, 0, i], K[k, 1, i]
             Vx[i] = (Qx[i] + Ki0 * Quu_k0 + Ki1 * Quu_k1 + Ki0 * Qu[0] + Ki1 * Qu[1]
                      + Qux[0, i] * k0 + Qux[1, i] * k1)
-            for j in range(4):
+            for j in range(N_STATE):
                 Kj0, Kj1 = K[k, 0, j], K[k, 1, j]
                 QuuK0 = Quu[0, 0] * Kj0 + q01 * Kj1
                 QuuK1 = q01 * Kj0 + Quu[1, 1] * Kj1
                 Vxx[i, j] = (Qxx[i, j] + Ki0 * QuuK0 + Ki1 * QuuK1 + Ki0 * Qux[0, j] + Ki1 * Qux[1, j]
                              + Qux[0, i] * Kj0 + Qux[1, i] * Kj1)
-        for i in range(4):
-            for j in range(i + 1, 4):
+        for i in range(N_STATE):
+            for j in range(i + 1, N_STATE):
                 sym = 0.5 * (Vxx[i, j] + Vxx[j, i])
                 Vxx[i, j] = sym
                 Vxx[j, i] = sym
@@ -325,35 +383,32 @@ def _backward(A, B, lx, lu, lxx, luu, mu, K, kff, dV):
 
 
 @njit
-def _forward(model_id, mparams, X, U, K, kff, alpha, Xn, Un):
+def _forward(prob, X, U, K, kff, alpha, Xn, Un):
     """``u_k = u_bar_k + alpha k_k + K_k (x_k - x_bar_k)`` rolled through the nonlinear model."""
     Xn[0, :] = X[0]
     for k in range(U.shape[0]):
-        for i in range(2):
+        for i in range(N_CONTROL):
             acc = U[k, i] + alpha * kff[k, i]
-            for j in range(4):
+            for j in range(N_STATE):
                 acc += K[k, i, j] * (Xn[k, j] - X[k, j])
             Un[k, i] = acc
         Xn[k + 1, 0], Xn[k + 1, 1], Xn[k + 1, 2], Xn[k + 1, 3] = step_state(
-            model_id, mparams, Xn[k, 0], Xn[k, 1], Xn[k, 2], Xn[k, 3], Un[k, 0], Un[k, 1])
+            prob.model_id, prob.model_params, Xn[k, 0], Xn[k, 1], Xn[k, 2], Xn[k, 3], Un[k, 0], Un[k, 1])
 
 
 @njit
-def _line_search(model_id, mparams, X, U, K, kff, dV1, dV2, cost, armijo, steps, Xn, Un, proj_n,
-                 s0, h, coef, points, w, u_prev, u_min, u_max, road, half_size, ocent, ohead, oaxes, offsets, q1, q2,
-                 viol_n):
-    """Backtracking on ``alpha = 1, 1/2, ...``: the first step whose true barrier-augmented cost of the
-    new trajectory decreases by ``armijo`` times the expected reduction. Returns
-    ``(accepted, alpha, cost, objective, expected)``; the new trajectory is left in ``Xn, Un``."""
+def _line_search(prob, X, U, K, kff, dV1, dV2, cost, armijo, steps, q1, q2, Xn, Un, proj_n, viol_n):
+    """Backtracking on ``alpha = 1, 1/2, ...`` (``LINE_SEARCH_SHRINK``): the first step whose true
+    barrier-augmented cost of the new trajectory decreases by ``armijo`` times the expected reduction.
+    Returns ``(accepted, alpha, cost, objective, expected)``; the new trajectory is left in ``Xn, Un``."""
     alpha = 1.0
     for _ in range(steps):
-        _forward(model_id, mparams, X, U, K, kff, alpha, Xn, Un)
-        new_cost, new_obj = _evaluate(Xn, Un, proj_n, s0, h, coef, points, w, u_prev, u_min, u_max, road, half_size,
-                                      ocent, ohead, oaxes, offsets, q1, q2, viol_n)
+        _forward(prob, X, U, K, kff, alpha, Xn, Un)
+        new_cost, new_obj = _evaluate(prob, Xn, Un, proj_n, q1, q2, viol_n)
         expected = -(alpha * dV1 + alpha * alpha * dV2)
         if np.isfinite(new_cost) and cost - new_cost > armijo * expected:
             return True, alpha, new_cost, new_obj, expected
-        alpha *= 0.5
+        alpha *= LINE_SEARCH_SHRINK
     return False, 0.0, cost, 0.0, 0.0
 
 
@@ -365,22 +420,40 @@ class _Workspace:
 
     def __init__(self, N: int) -> None:
         self.N = N
-        self.X = np.empty((N + 1, 4))
-        self.Xn = np.empty((N + 1, 4))
-        self.Un = np.empty((N, 2))
+        self.X = np.empty((N + 1, N_STATE))
+        self.Xn = np.empty((N + 1, N_STATE))
+        self.Un = np.empty((N, N_CONTROL))
         self.proj = np.empty((N + 1, 5))
         self.proj_n = np.empty((N + 1, 5))
-        self.A = np.empty((N, 4, 4))
-        self.B = np.empty((N, 4, 2))
-        self.lx = np.empty((N + 1, 4))
-        self.lu = np.empty((N, 2))
-        self.lxx = np.empty((N + 1, 4, 4))
-        self.luu = np.empty((N, 2, 2))
-        self.K = np.empty((N, 2, 4))
-        self.kff = np.empty((N, 2))
+        self.A = np.empty((N, N_STATE, N_STATE))
+        self.B = np.empty((N, N_STATE, N_CONTROL))
+        self.lx = np.empty((N + 1, N_STATE))
+        self.lu = np.empty((N, N_CONTROL))
+        self.lxx = np.empty((N + 1, N_STATE, N_STATE))
+        self.luu = np.empty((N, N_CONTROL, N_CONTROL))
+        self.K = np.empty((N, N_CONTROL, N_STATE))
+        self.kff = np.empty((N, N_CONTROL))
         self.dV = np.empty(2)
         self.viol = np.empty(3)
         self.viol_n = np.empty(3)
+
+
+@dataclass
+class _SolveState:
+    """Where a solve stands: the current iterate and its cost, the barrier in force (and how far the
+    continuation may take it), the regularisation and the accepted iterations so far."""
+
+    q1: float                       # barrier scale in force
+    q2: float                       # barrier sharpness in force
+    q1_max: float = np.inf          # how far the continuation may raise them
+    q2_max: float = np.inf
+    X: np.ndarray | None = None     # (N+1, N_STATE) states, the rollout of U
+    U: np.ndarray | None = None     # (N, N_CONTROL) controls
+    cost: float = np.nan            # barrier-augmented cost of (X, U) at (q1, q2)
+    objective: float = np.nan       # the objective alone
+    mu: float = np.nan              # Levenberg-Marquardt regularisation of the next backward pass
+    iterations: int = 0
+    history: list[IterationRecord] = field(default_factory=list)
 
 
 class CILQRSolver:
@@ -412,112 +485,118 @@ class CILQRSolver:
         the sharpness within ``[problem.q2, q2_final]``.
         """
         t_start = time.perf_counter()
-        opt, bar = self.options, self.barrier
-        budget = opt.time_budget_s if time_budget_s is None else time_budget_s
+        budget = self.options.time_budget_s if time_budget_s is None else time_budget_s
         N = problem.horizon
-        if U0 is not None:
-            U = np.array(U0, dtype=np.float64)
-            if U.shape != (N, 2):
-                raise ProblemError(f"U0 has shape {U.shape}; expected ({N}, 2) for horizon N={N}")
+        U = None if U0 is None else _checked_controls(U0, N, "U0")
+        ws = self._workspace(N)
+        data = kernel_problem(problem)
+        state = self._initial_state(problem, q1, q2)
+        state.U = self._cold_start(problem, data, state.q1, state.q2) if U is None else U
+        state.X = ws.X
+        rollout(data.model_id, data.model_params, problem.x0, state.U, state.X)
+        if not (np.all(np.isfinite(state.X)) and np.all(np.isfinite(state.U))):
+            ws.viol[:] = np.nan
+            return self._result(state, ws.viol, Status.NON_FINITE, t_start)
+        state.cost, state.objective = _evaluate(data, state.X, state.U, ws.proj, state.q1, state.q2, ws.viol)
+        if not np.isfinite(state.cost):
+            return self._result(state, ws.viol, Status.NON_FINITE, t_start)
+        status = self._iterate(data, state, t_start, budget)
+        ws.X = state.X  # the buffer the last accepted states are in
+        return self._result(state, ws.viol, status, t_start)
+
+    def _workspace(self, N: int) -> _Workspace:
+        """The workspace for horizon ``N``: the last one if it fits, else a new one."""
         if self._ws is None or self._ws.N != N:
             self._ws = _Workspace(N)
-        ws = self._ws
-        mid, mpar = problem.model.model_id, problem.model.params
+        return self._ws
+
+    def _initial_state(self, problem: Problem, q1: float | None, q2: float | None) -> _SolveState:
+        """A solve's state before its first iterate: the barrier it starts from (the problem's, or the
+        ``q1, q2`` given, kept within the range the continuation may reach), that range's upper ends
+        and the first regularisation."""
+        bar = self.barrier
         # The barrier scale stays within [q1, q1 growth^max_updates] of the problem, warm start or not.
         q1_max = problem.q1 * bar.growth ** bar.max_updates
         q1 = problem.q1 if q1 is None else float(np.clip(q1, problem.q1, q1_max))
         q2_max = problem.q2 if bar.q2_final is None else max(problem.q2, bar.q2_final)
         q2 = problem.q2 if q2 is None else float(np.clip(q2, problem.q2, q2_max))
-        data = self._data(problem)
+        return _SolveState(q1, q2, q1_max=q1_max, q2_max=q2_max, mu=self.options.mu_init)
 
-        def evaluate(X, Uc, proj, viol, q1_):
-            return _evaluate(X, Uc, proj, *data, q1_, q2, viol)
-
-        X = ws.X
-        history: list[IterationRecord] = []
-        if U0 is None:
-            U = self._cold_start(problem, data, q1, q2)
-        rollout(mid, mpar, problem.x0, U, X)
-        if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U))):
-            ws.viol[:] = np.nan
-            return self._result(X, U, np.nan, np.nan, ws.viol, 0, Status.NON_FINITE, history, t_start, q1, q2)
-        cost, objective = evaluate(X, U, ws.proj, ws.viol, q1)
-        if not np.isfinite(cost):
-            return self._result(X, U, cost, objective, ws.viol, 0, Status.NON_FINITE, history, t_start, q1, q2)
-
-        mu = opt.mu_init
-        iterations = 0
-        status = Status.MAX_ITERATIONS
-        for _ in range(opt.max_iterations):
+    def _iterate(self, data: KernelProblem, state: _SolveState, t_start: float, budget: float | None) -> Status:
+        """Iterate from ``state`` (updated in place) until convergence at the final barrier, a failure
+        or a budget runs out; returns why it stopped."""
+        for _ in range(self.options.max_iterations):
             if budget is not None and time.perf_counter() - t_start > budget:
-                status = Status.TIME_BUDGET
-                break
-            _quadratize(mid, mpar, X, U, ws.proj, *data, q1, q2, ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu)
-            while not _backward(ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu, mu, ws.K, ws.kff, ws.dV):
-                mu = max(mu * opt.mu_factor, 1e-6)
-                if mu > opt.mu_max:
-                    break
-            if mu > opt.mu_max:
-                status = Status.NOT_POSITIVE_DEFINITE
-                break
-            dV1, dV2 = ws.dV
-            if -(dV1 + dV2) <= opt.tolerance * 1e-3 * max(abs(cost), 1.0):
-                converged = True  # no descent left to find
-                accepted = False
-            else:
-                converged = False
-                accepted, alpha, new_cost, new_obj, expected = _line_search(
-                    mid, mpar, X, U, ws.K, ws.kff, dV1, dV2, cost, opt.armijo, opt.line_search_steps,
-                    ws.Xn, ws.Un, ws.proj_n, *data, q1, q2, ws.viol_n)
-            if accepted:
-                relative = (cost - new_cost) / max(abs(cost), 1e-12)
-                # Swap buffers: the accepted trajectory becomes the current one.
-                X, ws.Xn = ws.Xn, X
-                U, ws.Un = ws.Un, U
-                ws.proj, ws.proj_n = ws.proj_n, ws.proj
-                ws.viol, ws.viol_n = ws.viol_n, ws.viol
-                cost, objective = new_cost, new_obj
-                iterations += 1
-                history.append(IterationRecord(iterations, float(cost), alpha, mu, float(expected),
-                                               float(ws.viol.max()), q1, q2))
-                mu = max(mu / opt.mu_factor, opt.mu_min)
-                converged = relative < opt.tolerance
-            elif not converged:
-                mu = max(mu * opt.mu_factor, 1e-6)
-                if mu > opt.mu_max:
-                    status = Status.LINE_SEARCH_FAILED
-                    break
-                continue
-            if converged:
-                if ws.viol.max() > bar.violation_tolerance and q1 * bar.growth <= q1_max * (1 + 1e-12):
-                    # Still inside a constraint: steepen the barrier and keep going.
-                    q1 *= bar.growth
-                    cost, objective = evaluate(X, U, ws.proj, ws.viol, q1)
-                    mu = opt.mu_init
-                    continue
-                if q2 < q2_max and ws.viol.max() <= bar.violation_tolerance:
-                    # Feasible: sharpen the barrier so that the plan may ride closer to the constraints.
-                    q2 = min(2.0 * q2, q2_max)
-                    cost, objective = evaluate(X, U, ws.proj, ws.viol, q1)
-                    mu = opt.mu_init
-                    continue
-                status = Status.CONVERGED
-                break
-        ws.X = X
-        return self._result(X, U, cost, objective, ws.viol, iterations, status, history, t_start, q1, q2)
+                return Status.TIME_BUDGET
+            status = self._iteration(data, state)
+            if status is Status.CONVERGED and self._continue_barrier(data, state):
+                continue  # converged at this barrier, not at the last one: go on with the new barrier
+            if status is not None:
+                return status
+        return Status.MAX_ITERATIONS
 
-    def _cold_start(self, problem: Problem, data: tuple, q1: float, q2: float) -> np.ndarray:
+    def _iteration(self, data: KernelProblem, state: _SolveState) -> Status | None:
+        """One iteration: quadratise along ``state``, backward pass (``mu`` raised until ``Q_uu`` is
+        positive definite), line search; an accepted step becomes the new ``state``. Returns None to go
+        on, ``CONVERGED`` when no worthwhile decrease is left at this barrier, or why it failed."""
+        opt, ws = self.options, self._ws
+        _quadratize(data, state.X, state.U, ws.proj, state.q1, state.q2, ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu)
+        while state.mu <= opt.mu_max and not _backward(ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu, state.mu,
+                                                       ws.K, ws.kff, ws.dV):
+            state.mu = max(state.mu * opt.mu_factor, MU_FLOOR)
+        if state.mu > opt.mu_max:
+            return Status.NOT_POSITIVE_DEFINITE
+        dV1, dV2 = ws.dV
+        if -(dV1 + dV2) <= opt.tolerance * NO_DESCENT_FRACTION * max(abs(state.cost), 1.0):
+            return Status.CONVERGED  # no descent left to find
+        accepted, alpha, new_cost, new_obj, expected = _line_search(
+            data, state.X, state.U, ws.K, ws.kff, dV1, dV2, state.cost, opt.armijo, opt.line_search_steps,
+            state.q1, state.q2, ws.Xn, ws.Un, ws.proj_n, ws.viol_n)
+        if not accepted:
+            state.mu = max(state.mu * opt.mu_factor, MU_FLOOR)
+            return Status.LINE_SEARCH_FAILED if state.mu > opt.mu_max else None
+        relative = (state.cost - new_cost) / max(abs(state.cost), 1e-12)
+        # Swap buffers: the accepted trajectory becomes the current one.
+        state.X, ws.Xn = ws.Xn, state.X
+        state.U, ws.Un = ws.Un, state.U
+        ws.proj, ws.proj_n = ws.proj_n, ws.proj
+        ws.viol, ws.viol_n = ws.viol_n, ws.viol
+        state.cost, state.objective = new_cost, new_obj
+        state.iterations += 1
+        state.history.append(IterationRecord(state.iterations, float(state.cost), alpha, state.mu, float(expected),
+                                             float(ws.viol.max()), state.q1, state.q2))
+        state.mu = max(state.mu / opt.mu_factor, opt.mu_min)
+        return Status.CONVERGED if relative < opt.tolerance else None
+
+    def _continue_barrier(self, data: KernelProblem, state: _SolveState) -> bool:
+        """Barrier continuation once the iterations have converged: a plan still inside a constraint gets a
+        steeper barrier (``q1 *= growth``, up to ``q1_max``); a feasible one a sharper barrier (``q2``
+        doubled, up to ``q2_max``), so that it may ride closer to the constraints. The cost is evaluated
+        anew at the new barrier and ``mu`` restarts. False when neither applies: the solve has converged."""
+        bar, ws = self.barrier, self._ws
+        worst = ws.viol.max()
+        if worst > bar.violation_tolerance and state.q1 * bar.growth <= state.q1_max * (1 + Q1_MAX_SLACK):
+            state.q1 *= bar.growth
+        elif state.q2 < state.q2_max and worst <= bar.violation_tolerance:
+            state.q2 = min(Q2_SHARPENING * state.q2, state.q2_max)
+        else:
+            return False
+        state.cost, state.objective = _evaluate(data, state.X, state.U, ws.proj, state.q1, state.q2, ws.viol)
+        state.mu = self.options.mu_init
+        return True
+
+    def _cold_start(self, problem: Problem, data: KernelProblem, q1: float, q2: float) -> np.ndarray:
         """The best of a few open-loop manoeuvres: constant accelerations (coasting, gentle and firm
         braking, mild acceleration) and a lane change to either side, so that a cold start neither
         begins by driving through a slower car ahead nor only ever finds the basin of following it."""
         N = problem.horizon
-        X, proj, viol = np.empty((N + 1, 4)), np.empty((N + 1, 5)), np.empty(3)
-        best, best_cost = np.zeros((N, 2)), np.inf
+        X, proj, viol = np.empty((N + 1, N_STATE)), np.empty((N + 1, 5)), np.empty(3)
+        best, best_cost = np.zeros((N, N_CONTROL)), np.inf
         for U in self._cold_start_guesses(problem):
             rollout(problem.model.model_id, problem.model.params, problem.x0, U, X)
             if not np.all(np.isfinite(X)):
                 continue
-            cost, _ = _evaluate(X, U, proj, *data, q1, q2, viol)
+            cost, _ = _evaluate(data, X, U, proj, q1, q2, viol)
             if cost < best_cost:
                 best, best_cost = U, cost
         return best
@@ -531,11 +610,11 @@ class CILQRSolver:
             return min(max(value, lo[i]), hi[i]) if np.isfinite(lo[i]) and np.isfinite(hi[i]) else value
 
         for acc in COLD_START_ACCELERATIONS:
-            U = np.zeros((N, 2))
+            U = np.zeros((N, N_CONTROL))
             U[:, 0] = clip(acc, 0)
             yield U
         speed = problem.x0[2]
-        if problem.model.kind == "linear" or speed < 1.0:
+        if problem.model.kind == "linear" or speed < COLD_START_MIN_LANE_CHANGE_SPEED:
             return
         # A steering (or yaw-rate) doublet over T moves the car sideways by y = v w0 T^2 / 4, with
         # w0 the peak yaw rate; the bicycle needs delta0 = 2 (L/2) w0 / v for it (small angles).
@@ -544,7 +623,7 @@ class CILQRSolver:
         for side in (1.0, -1.0):
             yaw_rate = 4.0 * side * COLD_START_LANE_OFFSET / (speed * T * T)
             u2 = yaw_rate if problem.model.kind == "paper" else 2.0 * (problem.model.length / 2) * yaw_rate / speed
-            U = np.zeros((N, 2))
+            U = np.zeros((N, N_CONTROL))
             U[: steps // 2, 1] = clip(u2, 1)
             U[steps // 2: steps, 1] = clip(-u2, 1)
             yield U
@@ -553,39 +632,33 @@ class CILQRSolver:
         """Roll out ``U: (N, 2)`` and report its cost and constraint violations, without optimising."""
         t_start = time.perf_counter()
         N = problem.horizon
-        U = np.array(U, dtype=np.float64)
-        if U.shape != (N, 2):
-            raise ProblemError(f"U has shape {U.shape}; expected ({N}, 2) for horizon N={N}")
-        X = np.empty((N + 1, 4))
+        U = _checked_controls(U, N, "U")
+        X = np.empty((N + 1, N_STATE))
         rollout(problem.model.model_id, problem.model.params, problem.x0, U, X)
         proj, viol = np.empty((N + 1, 5)), np.empty(3)
-        cost, objective = _evaluate(X, U, proj, *self._data(problem), problem.q1, problem.q2, viol)
+        cost, objective = _evaluate(kernel_problem(problem), X, U, proj, problem.q1, problem.q2, viol)
         status = Status.EVALUATED if np.isfinite(cost) else Status.NON_FINITE
-        return self._result(X, U, cost, objective, viol, 0, status, [], t_start, problem.q1, problem.q2)
+        state = _SolveState(problem.q1, problem.q2, X=X, U=U, cost=cost, objective=objective)
+        return self._result(state, viol, status, t_start)
 
-    @staticmethod
-    def _data(problem: Problem) -> tuple:
-        """The problem's arrays in the order the kernels take them."""
-        ref, obs = problem.reference, problem.obstacles
-        ohead = np.ascontiguousarray(np.stack([np.cos(obs.headings), np.sin(obs.headings)], axis=-1))
-        return (ref.s0, ref.h, ref.coef, problem.reference_points, problem.weights, problem.u_prev, problem.u_min, problem.u_max,
-                np.array(problem.road, dtype=np.float64), np.array(problem.ego_half_size, dtype=np.float64),
-                obs.centers, ohead, obs.half_axes, problem.circle_offsets)
-
-    def _result(self, X, U, cost, objective, viol, iterations, status, history, t_start, q1, q2) -> SolveResult:
+    def _result(self, state: _SolveState, viol: np.ndarray, status: Status, t_start: float) -> SolveResult:
+        """Pack ``state`` and its constraint values ``viol`` (control, road, obstacle) into a result."""
         # A violation is how far a scaled constraint exceeds zero; 0 where every one holds; infinite
         # where it could not be evaluated (a non-finite trajectory is never feasible).
         v = {name: (max(0.0, float(viol[i])) if not np.isnan(viol[i]) else np.inf)
              for i, name in enumerate(("control", "road", "obstacle"))}
         return SolveResult(
-            states=X.copy(), controls=U.copy(), cost=float(cost), objective=float(objective),
-            max_violation=float(max(v.values())), violations=v, iterations=iterations, status=status,
-            history=tuple(history), solve_time_s=time.perf_counter() - t_start,
-            tolerance=self.barrier.violation_tolerance, max_constraint=float(np.max(viol)), q1=float(q1),
-            q2=float(q2))
+            states=state.X.copy(), controls=state.U.copy(), cost=float(state.cost), objective=float(state.objective),
+            max_violation=float(max(v.values())), violations=v, iterations=state.iterations, status=status,
+            history=tuple(state.history), solve_time_s=time.perf_counter() - t_start,
+            tolerance=self.barrier.violation_tolerance, max_constraint=float(np.max(viol)), q1=float(state.q1),
+            q2=float(state.q2))
 
 
-def solve(problem: Problem, U0: np.ndarray | None = None, options: SolverOptions | None = None,
-          barrier_config: BarrierConfig | None = None) -> SolveResult:
-    """One-off solve with a fresh :class:`CILQRSolver` (keep a solver to reuse its workspace)."""
-    return CILQRSolver(options, barrier_config).solve(problem, U0)
+def _checked_controls(U, N: int, name: str) -> np.ndarray:
+    """``U`` as a float64 copy, checked to be ``(N, N_CONTROL)``."""
+    U = np.array(U, dtype=np.float64)
+    if U.shape != (N, N_CONTROL):
+        raise ProblemError(f"{name} has shape {U.shape}; expected ({N}, {N_CONTROL}) for horizon N={N}")
+    return U
+
