@@ -214,21 +214,20 @@ class ReferenceCurve:
             return cls(s0=float(t[inside][0]), h=h, coef=_natural_spline(pts, h))
         # Chord-length spline through the vertices.
         through = CubicSpline(t, P, bc_type="not-a-knot")
-        if True:  # noqa: SIM108 (kept as a block for the comment)
-            # Arc length of the interpolating spline, measured on a fine grid, then uniform resampling.
-            fine_t = np.linspace(0.0, t[-1], max(200, 20 * len(P)))
-            fine_p = through(fine_t)
-            arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(fine_p, axis=0).T))])
-            # Map the window (given on the polyline's chord length) onto the spline's arc length.
-            a_lo, a_hi = np.interp([lo, hi], fine_t, arc)
-            if not a_hi > a_lo:
-                # The window lies between two fine samples that coincide (the tip of a hairpin): no arc
-                # length is measured there, so widen it to one knot spacing as the chord window above.
-                a_lo, a_hi = max(0.0, min(a_lo, arc[-1] - spacing)), min(arc[-1], max(a_hi, a_lo + spacing))
-            knots_arc = np.linspace(a_lo, a_hi, max(1, int(np.ceil((a_hi - a_lo) / spacing))) + 1)
-            pts = through(np.interp(knots_arc, arc, fine_t))
-            h = float(knots_arc[1] - knots_arc[0])
-            return cls(s0=float(knots_arc[0]), h=h, coef=_natural_spline(pts, h))
+        # Arc length of the interpolating spline, measured on a fine grid, then uniform resampling.
+        fine_t = np.linspace(0.0, t[-1], max(200, 20 * len(P)))
+        fine_p = through(fine_t)
+        arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(fine_p, axis=0).T))])
+        # Map the window (given on the polyline's chord length) onto the spline's arc length.
+        a_lo, a_hi = np.interp([lo, hi], fine_t, arc)
+        if not a_hi > a_lo:
+            # The window lies between two fine samples that coincide (the tip of a hairpin): no arc
+            # length is measured there, so widen it to one knot spacing as the chord window above.
+            a_lo, a_hi = max(0.0, min(a_lo, arc[-1] - spacing)), min(arc[-1], max(a_hi, a_lo + spacing))
+        knots_arc = np.linspace(a_lo, a_hi, max(1, int(np.ceil((a_hi - a_lo) / spacing))) + 1)
+        pts = through(np.interp(knots_arc, arc, fine_t))
+        h = float(knots_arc[1] - knots_arc[0])
+        return cls(s0=float(knots_arc[0]), h=h, coef=_natural_spline(pts, h))
 
     def position(self, s: float) -> np.ndarray:
         """Point ``c(s)`` [m]."""
