@@ -23,6 +23,7 @@ from .errors import ConfigError
 # Limits shared with the snapshot format and the simulator adapter.
 HORIZON_RANGE = (2, 1000)        # [steps] the planner horizons allowed
 MAX_DT = 5.0                     # [s] the longest planner step allowed
+MODELS = ("bicycle_rates", "bicycle", "paper")  # the planner's vehicle models
 EGO_SPEED_RANGE = (0.0, 40.0)    # [m/s] the ego's speeds: no reversing, up to highway-env's Vehicle.MAX_SPEED
 
 
@@ -39,6 +40,11 @@ class CostWeights:
     steering_change: float = 200.0     # on (u2_0 - u2_prev)^2, first stage only
     lateral_acceleration: float = 0.0  # on a_lat^2 ~ (v0^2 delta / L)^2 or (v0 omega)^2 at the start speed
                                        # v0 [1 / (m/s^2)^2]: comfort that tightens with speed
+    jerk: float = 0.2                  # on jerk^2, the rates model's first control [1 / (m/s^3)^2]
+    lateral_jerk: float = 0.2          # on (v0^2 steering_rate / L)^2, the rates model's second control
+                                       # at the start speed v0 [1 / (m/s^3)^2]
+    headway: float = 0.5               # on the shortfall of the gap to the lane's leader below
+                                       # safety.standstill_gap + v * safety.time_headway, squared [1 / m^2]
 
 
 @dataclass(frozen=True)
@@ -50,6 +56,10 @@ class SafetyConfig:
     ego_circles: int = 3         # circles covering the ego's footprint               range: 1..8
     lateral_factor: float = 1.25 # lateral stretch of the ellipse around its rectangle range: (1, 3]
     road_margin: float = 0.1     # the ego's corners keep this far inside the edges  [m]
+    time_headway: float = 1.5    # desired time gap to the leader of the plan's lane (a cost) [s]
+    min_time_headway: float = 1.0  # the time gap's hard floor (a constraint); a gap already shorter
+                                   # must open at the comfort tier's rates, not at once        [s]
+    standstill_gap: float = 2.0  # bumper-to-bumper gap added to both                        [m]
 
 
 @dataclass(frozen=True)
@@ -59,7 +69,28 @@ class BoundsConfig:
     acceleration: tuple[float, float] = (-5.0, 3.0)   # [m/s^2]
     steering: tuple[float, float] = (-0.25, 0.25)     # front wheel angle, bicycle model [rad]
     yaw_rate: tuple[float, float] = (-0.5, 0.5)       # paper model [rad/s]
+    steering_rate: tuple[float, float] = (-1.0, 1.0)  # front wheel angle's rate, rates model [rad/s]
     speed: tuple[float, float] = EGO_SPEED_RANGE      # soft speed limits of the simulator's ego [m/s]
+
+
+@dataclass(frozen=True)
+class LimitsConfig:
+    """Limits of one tier of driving (the ``bicycle_rates`` model), enforced by the barrier on the plan."""
+
+    acceleration: tuple[float, float] = (-3.0, 2.0)  # longitudinal [m/s^2]
+    lateral_acceleration: float = 3.0                # |v^2 sin(beta) / (L/2)|, the bicycle's [m/s^2]
+    jerk: float = 3.0                                # |d a / dt| [m/s^3]
+    lateral_jerk: float = 4.0                        # |v^2 d delta / dt / L| (small angles) [m/s^3]
+
+
+@dataclass(frozen=True)
+class EmergencyLimitsConfig(LimitsConfig):
+    """The emergency tier: the vehicle's own limits, for when no comfortable plan is collision-free."""
+
+    acceleration: tuple[float, float] = (-5.0, 3.0)  # [m/s^2] (the planner's bounds.acceleration)
+    lateral_acceleration: float = 8.0                # [m/s^2]
+    jerk: float = 25.0                               # [m/s^3]
+    lateral_jerk: float = 40.0                       # [m/s^3]
 
 
 @dataclass(frozen=True)
@@ -99,7 +130,12 @@ class BehaviourConfig:
     default_speed_limit: float = 30.0    # [m/s] where a lane has no speed limit
     prediction: str = "lane_following"   # "lane_following" or "constant_velocity"
     lateral_prediction_time: float = 1.0 # [s] a vehicle's current lateral speed lasts this long
-    lane_hold_time: float = 2.0          # [s] after a lane change ends, no new one starts
+    lane_hold_time: float = 3.0          # [s] after a lane change ends, no new one starts
+    lane_change_gain: float = 5.0        # [m] a new lane change must promise this much more progress over
+                                         # the horizon than staying (MOBIL's incentive, as distance)
+    courtesy_deceleration: float = 2.0   # [m/s^2] the new follower may not need to brake harder (MOBIL's b_safe)
+    switch_weight: float = 0.05          # on the squared distance between a candidate plan and the last
+                                         # plan shifted, summed over the horizon [1 / m^2]: consistency
     lane_span: int = 1                   # candidate lanes reach this many lanes across on each side
     target_lane: int | None = None       # a lane-change command: the lane id to reach, then keep; None: free choice
     min_lane_length: float = 40.0        # [m] a target lane must go on this far ahead of the ego
@@ -115,7 +151,8 @@ class PlannerConfig:
 
     horizon: int = 30                  # planner steps N
     dt: float = 0.2                    # planner step = 1 / policy frequency [s]
-    model: str = "bicycle"             # "bicycle" (highway-env's ego) or "paper"
+    model: str = "bicycle_rates"       # "bicycle_rates" (highway-env's ego through jerk and steering
+                                       # rate), "bicycle" (the same car, u = [a, delta]) or "paper"
     substeps: int = 3                  # simulator sub-steps per planner step (bicycle model)
     ego_length: float = 5.0            # [m]
     ego_width: float = 2.0             # [m]
@@ -127,6 +164,9 @@ class PlannerConfig:
     barrier: BarrierConfig = field(default_factory=BarrierConfig)
     solver: SolverOptions = field(default_factory=SolverOptions)
     behaviour: BehaviourConfig = field(default_factory=BehaviourConfig)
+    comfort: LimitsConfig = field(default_factory=LimitsConfig)            # the limits plans keep to
+    emergency: EmergencyLimitsConfig = field(default_factory=EmergencyLimitsConfig)  # when no comfortable
+                                                                                     # plan is collision-free
 
     def __post_init__(self) -> None:
         _validate(self)
@@ -233,7 +273,7 @@ def _validate(cfg: PlannerConfig) -> None:
     lo, hi = HORIZON_RANGE
     _check(isinstance(cfg.horizon, int) and lo <= cfg.horizon <= hi, "horizon", cfg.horizon, f"integer {lo}..{hi}")
     _check(_positive(cfg.dt) and cfg.dt <= MAX_DT, "dt", cfg.dt, f"0 < dt <= {MAX_DT:g} [s]")
-    _check(cfg.model in ("bicycle", "paper"), "model", cfg.model, "'bicycle' or 'paper'")
+    _check(cfg.model in MODELS, "model", cfg.model, " or ".join(repr(m) for m in MODELS))
     _check(isinstance(cfg.substeps, int) and 1 <= cfg.substeps <= 100, "substeps", cfg.substeps, "integer 1..100")
     _check(_positive(cfg.ego_length), "ego_length", cfg.ego_length, "> 0 [m]")
     _check(_positive(cfg.ego_width), "ego_width", cfg.ego_width, "> 0 [m]")
@@ -253,6 +293,18 @@ def _validate(cfg: PlannerConfig) -> None:
         lo, hi = getattr(cfg.bounds, f.name)
         _check(math.isfinite(lo) and math.isfinite(hi) and lo < hi, f"bounds.{f.name}", (lo, hi),
                "finite [low, high] with low < high")
+    for name in ("time_headway", "min_time_headway", "standstill_gap"):
+        value = getattr(s, name)
+        _check(math.isfinite(value) and value >= 0, f"safety.{name}", value, ">= 0")
+    _check(s.min_time_headway <= s.time_headway, "safety.min_time_headway", s.min_time_headway,
+           f"<= safety.time_headway ({s.time_headway}) [s]")
+    for tier in ("comfort", "emergency"):
+        lim = getattr(cfg, tier)
+        lo, hi = lim.acceleration
+        _check(math.isfinite(lo) and math.isfinite(hi) and lo < 0 < hi, f"{tier}.acceleration", (lo, hi),
+               "finite [low, high] with low < 0 < high [m/s^2]")
+        for name in ("lateral_acceleration", "jerk", "lateral_jerk"):
+            _check(_positive(getattr(lim, name)), f"{tier}.{name}", getattr(lim, name), "> 0")
     b = cfg.barrier
     _check(_positive(b.q1), "barrier.q1", b.q1, "> 0")
     _check(_positive(b.q2), "barrier.q2", b.q2, "> 0")
@@ -281,7 +333,8 @@ def _validate(cfg: PlannerConfig) -> None:
     _check(_positive(h.default_speed_limit), "behaviour.default_speed_limit", h.default_speed_limit, "> 0 [m/s]")
     _check(h.prediction in ("lane_following", "constant_velocity"), "behaviour.prediction", h.prediction,
            "'lane_following' or 'constant_velocity'")
-    for name in ("lateral_prediction_time", "lane_hold_time", "min_lane_length"):
+    for name in ("lateral_prediction_time", "lane_hold_time", "min_lane_length", "lane_change_gain",
+                 "courtesy_deceleration", "switch_weight"):
         value = getattr(h, name)
         _check(math.isfinite(value) and value >= 0, f"behaviour.{name}", value, ">= 0")
     _check(isinstance(h.lane_span, int) and 0 <= h.lane_span <= 3, "behaviour.lane_span", h.lane_span, "0..3")

@@ -153,7 +153,7 @@ def test_time_indexed_reference_points_are_the_lq_solution():
 
 # --- driving problems ----------------------------------------------------------------------------
 
-CFG = PlannerConfig()
+CFG = PlannerConfig(model="bicycle")  # the level model; the rates model: tests/test_rates_model.py
 LANES = (0.0, 4.0, 8.0)          # lane centres [m]
 EDGES = (-2.0, 10.0)             # road edges [m]
 EGO = np.array([0.0, 4.0, 25.0, 0.0])
@@ -185,7 +185,7 @@ def assert_true_footprints_clear(problem, result, edges=EDGES):
     and every ego corner between the road edges."""
     obs = problem.obstacles
     for k in range(problem.horizon + 1):
-        x, y, _, heading = result.states[k]
+        x, y, _, heading = result.states[k][:4]
         ego = geometry.footprint(x, y, heading, CFG.ego_length, CFG.ego_width)
         for j in range(obs.count):
             other = geometry.footprint(obs.centers[k, j, 0], obs.centers[k, j, 1], obs.headings[k, j], CAR_L, CAR_W)
@@ -521,7 +521,8 @@ def test_non_finite_obstacle_headings_are_rejected():
 def test_sharpened_barrier_rides_closer_at_lower_cost_and_stays_clear():
     """q2_final: after convergence the barrier sharpens; the plan keeps every true footprint clear
     while its objective drops below the default plan's."""
-    precise = PlannerConfig.from_dict({"barrier": {"q1": 1.0, "q2": 20.0, "max_updates": 2, "q2_final": 640.0}})
+    precise = PlannerConfig.from_dict({"model": "bicycle",
+                                       "barrier": {"q1": 1.0, "q2": 20.0, "max_updates": 2, "q2_final": 640.0}})
     problem = lane_problem(2, PASSING, precise)
     sharp = CILQRSolver(precise.solver, precise.barrier).solve(problem)
     default = CILQRSolver(CFG.solver, CFG.barrier).solve(lane_problem(2, PASSING))

@@ -150,9 +150,10 @@ class CILQRPolicy:
         self._previous_controls = None
 
     def _config_for_env(self, config: PlannerConfig, env) -> PlannerConfig:
-        if config.model != "bicycle":
+        if config.model not in ("bicycle_rates", "bicycle"):
             raise EnvError(f"model={config.model!r} cannot drive highway-env's ego, whose controls are "
-                           "[acceleration, steering]; use model='bicycle' (the 'paper' model is for headless use)")
+                           "[acceleration, steering]; use model='bicycle_rates' or 'bicycle' (the 'paper' model is "
+                           "for headless use)")
         dt, substeps = env_timing(env)
         action_type = env.unwrapped.action_type
         speed_range = action_type.speed_range or (env.unwrapped.vehicle.MIN_SPEED, env.unwrapped.vehicle.MAX_SPEED)
@@ -163,7 +164,14 @@ class CILQRPolicy:
             config.bounds, speed=(float(speed_range[0]), float(speed_range[1])),
             acceleration=(max(lo_a, env_acc[0]), min(hi_a, env_acc[1])),
             steering=(max(lo_s, env_steer[0]), min(hi_s, env_steer[1])))
-        return config.replace(dt=dt, substeps=substeps, bounds=bounds)
+
+        def inside(limits):  # a tier's accelerations inside what the env's action can ask for
+            lo, hi = limits.acceleration
+            return dataclasses.replace(limits, acceleration=(max(lo, bounds.acceleration[0]),
+                                                             min(hi, bounds.acceleration[1])))
+
+        return config.replace(dt=dt, substeps=substeps, bounds=bounds, comfort=inside(config.comfort),
+                              emergency=inside(config.emergency))
 
 
 __all__ = ["CILQRPolicy", "PolicyDiagnostics"]

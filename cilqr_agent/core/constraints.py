@@ -23,11 +23,13 @@ from __future__ import annotations
 import numpy as np
 
 from ._jit import njit
-from .dynamics import N_STATE
+from .dynamics import ACC_LEVEL, N_STATE, PX, PY, STEER_LEVEL, V
 
 Z_MAX = 5.0
 Z_NEGLIGIBLE = -40.0  # below this q2 c the barrier (q1 e^-40 ~ 4e-18 q1) is skipped altogether
 N_ROAD = 4
+N_LEVEL = 6           # the rates model's level constraints: acceleration, steering, lateral acceleration (+, -)
+HEADWAY_SCALE = 1.0   # [m] the headway floor's constraint is its shortfall in metres, as the road edges'
 
 
 @njit
@@ -108,3 +110,52 @@ def control_bound(u, i, u_min, u_max, upper):
     if upper:
         return (u[i] - u_max[i]) / r, 1.0 / r
     return (u_min[i] - u[i]) / r, -1.0 / r
+
+
+@njit
+def lateral_acceleration(v, steer, half_length):
+    """highway-env's bicycle: ``a_lat = v * yaw rate = v^2 sin(beta) / (L/2)``, ``beta = atan(tan(delta) / 2)``;
+    returns ``(a_lat, d a_lat / d v, d a_lat / d delta)``."""
+    tan_d = np.tan(steer)
+    beta = np.arctan(0.5 * tan_d)
+    dbeta = 0.5 * (1.0 + tan_d * tan_d) / (1.0 + 0.25 * tan_d * tan_d)
+    sb = np.sin(beta)
+    return v * v * sb / half_length, 2.0 * v * sb / half_length, v * v * np.cos(beta) * dbeta / half_length
+
+
+@njit
+def level_constraints(x, a_lo, a_hi, a_scale, steer_lo, steer_hi, steer_scale, lat_max, lat_scale, half_length,
+                      c, g):
+    """The rates model's limits on its applied levels, at state ``x: (6,)``, into ``c: (6,)`` and their
+    gradients ``g: (6, 6)``: ``a <= a_hi``, ``a >= a_lo`` (scaled by ``a_scale``), the same for the steering,
+    and ``|a_lat| <= lat_max`` (scaled by ``lat_scale``)."""
+    g[:, :] = 0.0
+    a, d = x[ACC_LEVEL], x[STEER_LEVEL]
+    c[0], g[0, ACC_LEVEL] = (a - a_hi) / a_scale, 1.0 / a_scale
+    c[1], g[1, ACC_LEVEL] = (a_lo - a) / a_scale, -1.0 / a_scale
+    c[2], g[2, STEER_LEVEL] = (d - steer_hi) / steer_scale, 1.0 / steer_scale
+    c[3], g[3, STEER_LEVEL] = (steer_lo - d) / steer_scale, -1.0 / steer_scale
+    lat, dv, dd = lateral_acceleration(x[V], d, half_length)
+    c[4], g[4, V], g[4, STEER_LEVEL] = (lat - lat_max) / lat_scale, dv / lat_scale, dd / lat_scale
+    c[5], g[5, V], g[5, STEER_LEVEL] = (-lat - lat_max) / lat_scale, -dv / lat_scale, -dd / lat_scale
+
+
+@njit
+def lateral_jerk_constraints(v, steer_rate, limit, half_length, upper):
+    """``|v^2 steering_rate / L| <= limit`` (the lateral jerk of a steering change at small angles), one side:
+    returns ``(c, dc/dv, dc/d steering_rate)``, scaled by ``limit``."""
+    sign = 1.0 if upper else -1.0
+    L = 2.0 * half_length
+    return ((sign * v * v * steer_rate / L - limit) / limit, sign * 2.0 * v * steer_rate / (L * limit),
+            sign * v * v / (L * limit))
+
+
+@njit
+def headway_floor(x, s, theta_r, gap_s, min_gap, min_time):
+    """``gap >= min_gap + v min_time`` to the lane's leader, ``gap = gap_s - s`` (see
+    :func:`~cilqr_agent.core.costs.headway_cost`): returns ``(c, dc/dpx, dc/dpy, dc/dv)`` in metres
+    (``HEADWAY_SCALE``); ``c = -inf`` without a leader."""
+    if not np.isfinite(gap_s):
+        return -np.inf, 0.0, 0.0, 0.0
+    c = (min_gap + x[V] * min_time - (gap_s - s)) / HEADWAY_SCALE
+    return c, np.cos(theta_r) / HEADWAY_SCALE, np.sin(theta_r) / HEADWAY_SCALE, min_time / HEADWAY_SCALE

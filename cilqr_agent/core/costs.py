@@ -28,11 +28,14 @@ from __future__ import annotations
 import numpy as np
 
 from ._jit import njit
-from .dynamics import N_STATE
+from .dynamics import ACC_LEVEL, N_STATE, PX, PY, STEER_LEVEL, V
 
-# Layout of the float64 weight vector the kernels read.
-W_ACC, W_STEER, W_OFF, W_VEL, V_DES, W_TERMINAL, W_DACC, W_DSTEER, W_POINT = range(9)
-N_WEIGHTS = 9
+# Layout of the float64 weight vector the kernels read. W_ACC and W_STEER weigh the controls, whatever they
+# are (levels, or the rates model's jerk and steering rate); W_LEVEL_* weigh the rates model's applied
+# levels in its state; the headway term reads its desired gap from S_HEADWAY + v T_HEADWAY.
+(W_ACC, W_STEER, W_OFF, W_VEL, V_DES, W_TERMINAL, W_DACC, W_DSTEER, W_POINT, W_LEVEL_ACC, W_LEVEL_STEER,
+ W_HEADWAY, T_HEADWAY, S_HEADWAY) = range(14)
+N_WEIGHTS = 14
 
 
 @njit
@@ -99,3 +102,42 @@ def control_cost(u, u_prev, w, first, lu, luu, with_derivatives):
             luu[0, 0] += 2.0 * w[W_DACC]
             luu[1, 1] += 2.0 * w[W_DSTEER]
     return cost
+
+
+@njit
+def level_cost(x, w, lx, lxx, with_derivatives):
+    """``w_level_acc a^2 + w_level_steer delta^2`` on the applied levels of the rates model's state ``x: (6,)``."""
+    a, d = x[ACC_LEVEL], x[STEER_LEVEL]
+    if with_derivatives:
+        lx[ACC_LEVEL] += 2.0 * w[W_LEVEL_ACC] * a
+        lx[STEER_LEVEL] += 2.0 * w[W_LEVEL_STEER] * d
+        lxx[ACC_LEVEL, ACC_LEVEL] += 2.0 * w[W_LEVEL_ACC]
+        lxx[STEER_LEVEL, STEER_LEVEL] += 2.0 * w[W_LEVEL_STEER]
+    return w[W_LEVEL_ACC] * a * a + w[W_LEVEL_STEER] * d * d
+
+
+@njit
+def headway_cost(x, s, theta_r, gap_s, w, lx, lxx, with_derivatives):
+    """``w_headway r^2`` with ``r = max(0, s0 + v T - gap)`` the shortfall of the gap to the lane's leader.
+
+    ``gap = gap_s - s``: ``s`` is the ego's arc length on the reference (from the projection) and
+    ``gap_s`` where the gap closes (the leader's rear minus the ego's half length) [m]; NaN: no leader.
+    The arc length moves with the position along the reference's tangent ``theta_r``.
+    """
+    if not np.isfinite(gap_s) or w[W_HEADWAY] == 0.0:
+        return 0.0
+    r = w[S_HEADWAY] + x[V] * w[T_HEADWAY] - (gap_s - s)
+    if r <= 0.0:
+        return 0.0
+    if with_derivatives:
+        g = 2.0 * w[W_HEADWAY]
+        j0, j1, j2 = np.cos(theta_r), np.sin(theta_r), w[T_HEADWAY]
+        lx[PX] += g * r * j0
+        lx[PY] += g * r * j1
+        lx[V] += g * r * j2
+        jac = (j0, j1, j2)
+        idx = (PX, PY, V)
+        for a in range(3):
+            for b in range(3):
+                lxx[idx[a], idx[b]] += g * jac[a] * jac[b]
+    return w[W_HEADWAY] * r * r

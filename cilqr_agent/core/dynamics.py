@@ -1,12 +1,17 @@
 """Vehicle models of the planner, each with analytic Jacobians.
 
 Notation (shared by the whole solver):
-    state   x = [px, py, v, theta]   position [m], speed [m/s], heading [rad] (world frame)
-    control u = [a, u2]              acceleration [m/s^2] and either the front steering angle
-                                     delta [rad] (bicycle) or the yaw rate omega [rad/s] (paper)
+    motion state  x = [px, py, v, theta]   position [m], speed [m/s], heading [rad] (world frame)
+    control       u = [a, u2]              acceleration [m/s^2] and either the front steering angle
+                                           delta [rad] (bicycle) or the yaw rate omega [rad/s] (paper)
     one planner step lasts ``dt`` [s]; the control is held over it (zero-order hold).
 
-Three models sit behind one interface (:class:`VehicleModel`):
+The rates model extends the state by the acceleration and steering being applied and makes their
+rates the controls:
+    state         x = [px, py, v, theta, a, delta]
+    control       u = [jerk, steering rate]  [m/s^3], [rad/s]
+
+Four models sit behind one interface (:class:`VehicleModel`):
 
 * ``"bicycle"`` -- the model that highway-env 1.12 integrates for its ego under ``ContinuousAction``
   (``Vehicle.step``): a kinematic bicycle with slip angle ``beta = atan(tan(delta) / 2)``, integrated by
@@ -16,6 +21,12 @@ Three models sit behind one interface (:class:`VehicleModel`):
 * ``"linear"`` -- ``x' = A x + B u`` with given matrices: the linear-quadratic test bed of the solver.
 * ``"paper"`` -- the model of Chen et al. (ITSC 2017), ``u = [a, omega]``, discretised for a held control:
   ``px' = px + cos(theta) (v dt + a dt^2 / 2)``, likewise ``py``, ``v' = v + a dt``, ``theta' = theta + omega dt``.
+
+* ``"bicycle_rates"`` -- the bicycle above driven through its rates: over a step the applied levels move
+  to ``a' = a + jerk dt`` and ``delta' = delta + steering_rate dt``, and the bicycle integrates the step
+  with ``[a', delta']`` held, exactly as the simulator does with that action. A plan's first step is then
+  what the simulator does when sent ``x_1[4:6]``, and whatever a solve chooses, the action sent changes from
+  the last one by a bounded rate, never by a jump.
 
 The kernels are numba-compiled; :class:`VehicleModel` wraps them for Python callers.
 """
@@ -29,15 +40,19 @@ import numpy as np
 from ._jit import njit
 from ..errors import ConfigError
 
-N_STATE = 4
+N_STATE = 4          # the motion state [px, py, v, theta]: every model's first four state entries
+N_RATES_STATE = 6    # the rates model's state: the motion state, then the applied [a, delta]
 N_CONTROL = 2
 PX, PY, V, THETA = 0, 1, 2, 3
+ACC_LEVEL, STEER_LEVEL = 4, 5   # the rates model's applied acceleration and steering in its state
 ACC, STEER = 0, 1
 
 MODEL_BICYCLE = 0
 MODEL_PAPER = 1
 MODEL_LINEAR = 2
-MODEL_IDS = {"bicycle": MODEL_BICYCLE, "paper": MODEL_PAPER, "linear": MODEL_LINEAR}
+MODEL_RATES = 3
+MODEL_IDS = {"bicycle": MODEL_BICYCLE, "paper": MODEL_PAPER, "linear": MODEL_LINEAR, "bicycle_rates": MODEL_RATES}
+STATE_SIZES = {"bicycle": N_STATE, "paper": N_STATE, "linear": N_STATE, "bicycle_rates": N_RATES_STATE}
 
 # Layout of the float64 parameter vector the kernels read: five scalars, then (linear model only)
 # the matrices A (4x4) and B (4x2), row-major.
@@ -168,12 +183,57 @@ def step_jacobians(model_id, params, x, u, A, B):
 
 
 @njit
+def step(model_id, params, x, u, out):
+    """``out = f(x, u)``: the next state of any model, written into ``out`` (the size of ``x``)."""
+    if model_id == MODEL_RATES:
+        dt = params[P_DT]
+        acc, steer = x[ACC_LEVEL] + u[0] * dt, x[STEER_LEVEL] + u[1] * dt
+        out[0], out[1], out[2], out[3] = step_state(MODEL_BICYCLE, params, x[0], x[1], x[2], x[3], acc, steer)
+        out[ACC_LEVEL], out[STEER_LEVEL] = acc, steer
+        return
+    out[0], out[1], out[2], out[3] = step_state(model_id, params, x[0], x[1], x[2], x[3], u[0], u[1])
+
+
+@njit
+def jacobians(model_id, params, x, u, A, B):
+    """``A = df/dx: (n, n)`` and ``B = df/du: (n, 2)`` of any model at ``(x, u)``, written into the arrays.
+
+    The rates model chains the bicycle's Jacobians ``(A_b, B_b)``, taken at the new levels
+    ``w = x[4:6] + u dt``: ``df/dx = [[A_b, B_b], [0, I]]`` and ``df/du = [[B_b dt], [I dt]]``.
+    """
+    if model_id != MODEL_RATES:
+        step_jacobians(model_id, params, x, u, A, B)
+        return
+    dt = params[P_DT]
+    w = np.empty(N_CONTROL)
+    w[0], w[1] = x[ACC_LEVEL] + u[0] * dt, x[STEER_LEVEL] + u[1] * dt
+    Bb = np.empty((N_STATE, N_CONTROL))
+    A[:, :] = 0.0
+    step_jacobians(MODEL_BICYCLE, params, x, w, A[:N_STATE, :N_STATE], Bb)
+    for i in range(N_STATE):
+        for j in range(N_CONTROL):
+            A[i, N_STATE + j] = Bb[i, j]
+            B[i, j] = Bb[i, j] * dt
+    for j in range(N_CONTROL):
+        for i in range(N_CONTROL):
+            B[N_STATE + i, j] = dt if i == j else 0.0
+        A[N_STATE + j, N_STATE + j] = 1.0
+
+
+@njit
 def rollout(model_id, params, x0, U, X):
-    """Roll the controls ``U: (N, 2)`` from ``x0: (4,)`` into ``X: (N+1, 4)``."""
+    """Roll the controls ``U: (N, 2)`` from ``x0: (n,)`` into ``X: (N+1, n)``."""
     X[0, :] = x0
     for k in range(U.shape[0]):
-        X[k + 1, 0], X[k + 1, 1], X[k + 1, 2], X[k + 1, 3] = step_state(
-            model_id, params, X[k, 0], X[k, 1], X[k, 2], X[k, 3], U[k, 0], U[k, 1])
+        step(model_id, params, X[k], U[k], X[k + 1])
+
+
+def rates_for_levels(levels: np.ndarray, start: np.ndarray, dt: float) -> np.ndarray:
+    """The rates model's controls ``(N, 2)`` that apply the levels ``levels: (N, 2)`` ([a, delta] over each
+    step) starting from the applied levels ``start: (2,)``: ``(levels[k] - levels[k-1]) / dt``."""
+    levels = np.asarray(levels, dtype=np.float64)
+    previous = np.vstack([np.asarray(start, dtype=np.float64)[None, :], levels[:-1]])
+    return (levels - previous) / dt
 
 
 @dataclass(frozen=True)
@@ -181,8 +241,9 @@ class VehicleModel:
     """A discrete-time vehicle model ``x_{k+1} = f(x_k, u_k)`` over one planner step of ``dt`` [s].
 
     Attributes:
-        kind: ``"bicycle"`` (highway-env's ego, ``u = [a, delta]``), ``"paper"`` (``u = [a, omega]``) or
-            ``"linear"`` (``x' = A x + B u`` with the matrices ``A: (4, 4)`` and ``B: (4, 2)`` given).
+        kind: ``"bicycle"`` (highway-env's ego, ``u = [a, delta]``), ``"bicycle_rates"`` (the same car,
+            ``x = [px, py, v, theta, a, delta]``, ``u = [jerk, steering rate]``), ``"paper"``
+            (``u = [a, omega]``) or ``"linear"`` (``x' = A x + B u`` with ``A: (4, 4)`` and ``B: (4, 2)`` given).
         dt: planner step [s].
         substeps: explicit-Euler sub-steps per planner step (bicycle only; highway-env's ``frames``).
         length: vehicle length [m]; the bicycle's wheelbase term is ``length / 2`` as in highway-env.
@@ -224,6 +285,11 @@ class VehicleModel:
         return MODEL_IDS[self.kind]
 
     @property
+    def n_state(self) -> int:
+        """The state's size: 4, or 6 for the rates model."""
+        return STATE_SIZES[self.kind]
+
+    @property
     def params(self) -> np.ndarray:
         p = np.empty(N_MODEL_PARAMS)
         p[P_DT] = self.dt
@@ -239,29 +305,33 @@ class VehicleModel:
         return p
 
     def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """Next state, ``(4,)``, from state ``x: (4,)`` and control ``u: (2,)``."""
-        x = _vec(x, N_STATE, "x")
-        u = _vec(u, N_CONTROL, "u")
-        return np.array(step_state(self.model_id, self.params, x[0], x[1], x[2], x[3], u[0], u[1]))
+        """Next state, ``(n,)``, from state ``x: (n,)`` and control ``u: (2,)``."""
+        x = _vec(x, self.n_state, "x")
+        out = np.empty(self.n_state)
+        step(self.model_id, self.params, x, _vec(u, N_CONTROL, "u"), out)
+        return out
 
     def jacobians(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(A, B)`` with ``A = df/dx: (4, 4)`` and ``B = df/du: (4, 2)`` at ``(x, u)``."""
-        A = np.empty((N_STATE, N_STATE))
-        B = np.empty((N_STATE, N_CONTROL))
-        step_jacobians(self.model_id, self.params, _vec(x, N_STATE, "x"), _vec(u, N_CONTROL, "u"), A, B)
+        """``(A, B)`` with ``A = df/dx: (n, n)`` and ``B = df/du: (n, 2)`` at ``(x, u)``."""
+        n = self.n_state
+        A = np.empty((n, n))
+        B = np.empty((n, N_CONTROL))
+        jacobians(self.model_id, self.params, _vec(x, n, "x"), _vec(u, N_CONTROL, "u"), A, B)
         return A, B
 
     def rollout(self, x0: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """States ``X: (N+1, 4)`` from ``x0: (4,)`` under controls ``U: (N, 2)``."""
+        """States ``X: (N+1, n)`` from ``x0: (n,)`` under controls ``U: (N, 2)``."""
         U = np.ascontiguousarray(U, dtype=np.float64)
         if U.ndim != 2 or U.shape[1] != N_CONTROL:
             raise ValueError(f"U has shape {U.shape}; expected (N, {N_CONTROL})")
-        X = np.empty((U.shape[0] + 1, N_STATE))
-        rollout(self.model_id, self.params, _vec(x0, N_STATE, "x0"), U, X)
+        X = np.empty((U.shape[0] + 1, self.n_state))
+        rollout(self.model_id, self.params, _vec(x0, self.n_state, "x0"), U, X)
         return X
 
     def yaw_rate(self, x: np.ndarray, u: np.ndarray) -> float:
         """Yaw rate [rad/s] that control ``u`` gives at state ``x`` (at the start of the step)."""
+        if self.kind == "bicycle_rates":
+            return float(bicycle_yaw_rate(x[V], x[STEER_LEVEL] + u[1] * self.dt, self.length))
         if self.kind != "bicycle":
             return float(u[1])
         return float(bicycle_yaw_rate(x[V], u[1], self.length))

@@ -2,7 +2,8 @@
 
 Shapes are checked here, once, when the problem is built (never inside the solver's loops).
 
-Notation: ``N`` planner steps, states ``X: (N+1, 4)`` = ``[px, py, v, theta]``, controls ``U: (N, 2)``,
+Notation: ``N`` planner steps, states ``X: (N+1, n)`` = ``[px, py, v, theta]`` (and the applied ``[a, delta]``
+for the rates model, ``n = 6``), controls ``U: (N, 2)``,
 ``J`` obstacles, ``C`` circles covering the ego. Obstacle arrays are given for every state index
 ``k = 0..N`` (the ellipse at step ``k`` sits at the obstacle's predicted pose at time ``k dt``).
 """
@@ -14,8 +15,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import PlannerConfig
-from .costs import N_WEIGHTS, V_DES, W_ACC, W_DACC, W_DSTEER, W_OFF, W_POINT, W_STEER, W_TERMINAL, W_VEL
-from .dynamics import N_CONTROL, N_STATE, VehicleModel, bicycle_steering
+from .constraints import lateral_acceleration
+from .costs import (N_WEIGHTS, S_HEADWAY, T_HEADWAY, V_DES, W_ACC, W_DACC, W_DSTEER, W_HEADWAY, W_LEVEL_ACC,
+                    W_LEVEL_STEER, W_OFF, W_POINT, W_STEER, W_TERMINAL, W_VEL)
+from .dynamics import ACC_LEVEL, N_CONTROL, N_STATE, STEER_LEVEL, V, VehicleModel, bicycle_steering
 from ..errors import ProblemError
 from .geometry import ego_circles, ellipse_half_axes
 from .reference import ReferenceCurve
@@ -80,7 +83,7 @@ class Problem:
 
     Attributes:
         model: the vehicle model (its ``dt`` is the planner step).
-        x0: ``(4,)`` start state.
+        x0: ``(n,)`` start state.
         horizon: ``N``.
         reference: the curve the offset and tangent speed are measured against.
         weights: ``(9,)`` weight vector in the layout of :mod:`cilqr_agent.core.costs`.
@@ -111,12 +114,29 @@ class Problem:
     q2: float
     u_prev: np.ndarray = field(default_factory=lambda: np.zeros(N_CONTROL))
     reference_points: np.ndarray | None = None
+    level_bounds: np.ndarray | None = None
+    level_scales: np.ndarray = field(default_factory=lambda: np.ones(3))
+    steer_bounds: np.ndarray = field(default_factory=lambda: np.array([-np.inf, np.inf]))
+    lateral_jerk: float = np.inf
+    leader_gap_s: np.ndarray | None = None
+    headway_floor: np.ndarray | None = None
+    min_gap: float = 0.0
 
     def __post_init__(self) -> None:
         N = self.horizon
         if not (isinstance(N, (int, np.integer)) and N >= 1):
             raise ProblemError(f"horizon={N!r} must be a positive integer")
-        _shape(self.x0, (N_STATE,), "x0")
+        _shape(self.x0, (self.n_state,), "x0")
+        if self.level_bounds is None:  # no level limits (the other models, or a problem built by hand)
+            object.__setattr__(self, "level_bounds", np.tile([-np.inf, np.inf, np.inf], (N + 1, 1)))
+        for name in ("leader_gap_s", "headway_floor"):
+            value = np.full(N + 1, np.nan if name == "leader_gap_s" else 0.0) if getattr(self, name) is None \
+                else np.ascontiguousarray(getattr(self, name), dtype=np.float64)
+            object.__setattr__(self, name, value)
+            _shape(value, (N + 1,), name)
+        _shape(self.level_bounds, (N + 1, 3), "level_bounds")
+        if not (np.all(self.level_scales > 0) and self.lateral_jerk > 0):
+            raise ProblemError("level_scales and lateral_jerk must be positive")
         _shape(self.weights, (N_WEIGHTS,), "weights")
         points = np.zeros((N + 1, 2)) if self.reference_points is None else self.reference_points
         object.__setattr__(self, "reference_points", np.ascontiguousarray(points, dtype=np.float64))
@@ -142,14 +162,21 @@ class Problem:
         if J and not (np.all(np.isfinite(self.obstacles.half_axes)) and np.all(self.obstacles.half_axes > 0)):
             raise ProblemError("obstacle half_axes must be finite and positive [m]")
 
+    @property
+    def n_state(self) -> int:
+        """The state's size (the model's)."""
+        return self.model.n_state
+
     @classmethod
     def build(cls, x0, reference: ReferenceCurve, config: PlannerConfig | None = None, *,
               desired_speed: float, road: tuple[float, float] = (-np.inf, np.inf),
-              obstacles: Obstacles | None = None, u_prev=None) -> "Problem":
+              obstacles: Obstacles | None = None, u_prev=None, tier: str = "comfort",
+              leader_s=None, leader_length: float = 5.0) -> "Problem":
         """Assemble a problem from a config.
 
         Args:
-            x0: ``(4,)`` start state ``[px, py, v, theta]``.
+            x0: ``(4,)`` start state ``[px, py, v, theta]`` (the rates model appends ``u_prev``, the
+                levels being applied), or the model's whole state.
             reference: the reference curve.
             config: planner config (defaults if None).
             desired_speed: ``v_des`` [m/s].
@@ -157,45 +184,120 @@ class Problem:
                 config's road margin is taken off both.
             obstacles: ellipses over the horizon (see :meth:`Obstacles.from_predictions`).
             u_prev: control applied at the previous step (zeros if None).
+            tier: ``"comfort"`` or ``"emergency"``: which of the config's limits the rates model keeps to.
+            leader_s: ``(N+1,)`` arc length along ``reference`` of the centre of the leader of the plan's lane
+                at each step [m] (NaN where there is none); None: no leader.
+            leader_length: the leader's length [m].
         """
         cfg = config or PlannerConfig()
+        if tier not in ("comfort", "emergency"):
+            raise ProblemError(f"tier={tier!r}; allowed: 'comfort', 'emergency'")
         w = cfg.weights
         weights = np.zeros(N_WEIGHTS)
+        rates = cfg.model == "bicycle_rates"
+        u_prev = np.zeros(N_CONTROL) if u_prev is None else np.asarray(u_prev, dtype=np.float64)
+        x0 = np.asarray(x0, dtype=np.float64)
+        if rates and x0.shape == (N_STATE,):
+            x0 = np.concatenate([x0, u_prev])
         # Lateral acceleration v^2 sin(beta) / (L/2) ~ v^2 delta / L (bicycle) or v omega (paper), with
         # the start speed standing for the horizon's: a steering weight that grows with v^4 (or v^2).
-        v0 = float(np.asarray(x0, dtype=float)[2]) if np.size(x0) == N_STATE else 0.0
+        v0 = float(x0[V]) if x0.ndim == 1 and x0.shape[0] > V else 0.0
         v0 = v0 if np.isfinite(v0) else 0.0
-        lateral_gain = v0 * v0 / cfg.ego_length if cfg.model == "bicycle" else abs(v0)
-        weights[W_ACC] = w.acceleration
-        weights[W_STEER] = w.steering + w.lateral_acceleration * lateral_gain**2
+        lateral_gain = v0 * v0 / cfg.ego_length if cfg.model != "paper" else abs(v0)
         weights[W_OFF], weights[W_VEL], weights[V_DES] = w.offset, w.velocity, float(desired_speed)
-        weights[W_TERMINAL], weights[W_DACC], weights[W_DSTEER] = w.terminal, w.acceleration_change, w.steering_change
+        weights[W_TERMINAL] = w.terminal
+        weights[W_HEADWAY], weights[T_HEADWAY], weights[S_HEADWAY] = (w.headway, cfg.safety.time_headway,
+                                                                       cfg.safety.standstill_gap)
+        if rates:
+            # The controls are jerk and steering rate (lateral jerk ~ v^2 steering_rate / L); the levels
+            # carried in the state take the acceleration and steering weights.
+            weights[W_ACC], weights[W_STEER] = w.jerk, w.lateral_jerk * lateral_gain**2
+            weights[W_LEVEL_ACC] = w.acceleration
+            weights[W_LEVEL_STEER] = w.steering + w.lateral_acceleration * lateral_gain**2
+        else:
+            weights[W_ACC] = w.acceleration
+            weights[W_STEER] = w.steering + w.lateral_acceleration * lateral_gain**2
+            weights[W_DACC], weights[W_DSTEER] = w.acceleration_change, w.steering_change
         if not np.isfinite(desired_speed):
             raise ProblemError(f"desired_speed={desired_speed!r} must be finite [m/s]")
-        second = cfg.bounds.steering if cfg.model == "bicycle" else cfg.bounds.yaw_rate
-        if cfg.model == "bicycle":
-            second = _steering_bounds_for_curvature(second, reference, x0, cfg)
+        second = cfg.bounds.yaw_rate if cfg.model == "paper" else cfg.bounds.steering
+        if cfg.model != "paper":
+            second = _steering_bounds_for_curvature(second, reference, x0[:N_STATE], cfg)
         offsets, _ = ego_circles(cfg.ego_length, cfg.ego_width, cfg.safety.ego_circles)
         margin = cfg.safety.road_margin
         d_right, d_left = float(road[0]) + margin, float(road[1]) - margin
         model = VehicleModel(cfg.model, dt=cfg.dt, substeps=cfg.substeps, length=cfg.ego_length,
                              v_min=cfg.bounds.speed[0], v_max=cfg.bounds.speed[1])
+        limits = getattr(cfg, tier)
+        levels = _level_limits(x0, cfg, limits, second) if rates else {}
+        if rates:
+            u_min = np.array([-limits.jerk, cfg.bounds.steering_rate[0]])
+            u_max = np.array([limits.jerk, cfg.bounds.steering_rate[1]])
+        else:
+            u_min = np.array([cfg.bounds.acceleration[0], second[0]])
+            u_max = np.array([cfg.bounds.acceleration[1], second[1]])
+        gap_s, floor = _headway(x0, reference, cfg, leader_s, leader_length)
         return cls(
             model=model,
-            x0=np.asarray(x0, dtype=np.float64).copy(),
+            x0=x0.copy(),
             horizon=cfg.horizon,
             reference=reference,
             weights=weights,
-            u_min=np.array([cfg.bounds.acceleration[0], second[0]]),
-            u_max=np.array([cfg.bounds.acceleration[1], second[1]]),
+            u_min=u_min,
+            u_max=u_max,
             road=(d_right, d_left),
             obstacles=obstacles if obstacles is not None else Obstacles.none(cfg.horizon),
             circle_offsets=offsets,
             ego_half_size=(cfg.ego_length / 2, cfg.ego_width / 2),
             q1=cfg.barrier.q1,
             q2=cfg.barrier.q2,
-            u_prev=np.zeros(N_CONTROL) if u_prev is None else np.asarray(u_prev, dtype=np.float64),
+            u_prev=u_prev,
+            leader_gap_s=gap_s,
+            headway_floor=floor,
+            min_gap=cfg.safety.standstill_gap,
+            **levels,
         )
+
+
+HEADWAY_RECOVERY_TIME = 3.0  # [s] a time gap shorter than the floor at the start must reach it within this
+
+
+def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader_length: float):
+    """Where the gap to the leader closes at each step, ``(N+1,)`` on the reference's arc length [m] (NaN: no
+    leader), and the time-gap floor per step [s]. A gap already below the floor at the start (the leader cut
+    in, or braked) must open to it within ``HEADWAY_RECOVERY_TIME``, not at once: an impossible constraint would
+    leave no plan at all."""
+    N = cfg.horizon
+    floor = np.full(N + 1, cfg.safety.min_time_headway)
+    if leader_s is None:
+        return np.full(N + 1, np.nan), floor
+    leader_s = np.asarray(leader_s, dtype=np.float64)
+    if leader_s.shape != (N + 1,):
+        raise ProblemError(f"leader_s has shape {leader_s.shape}; expected ({N + 1},)")
+    gap_s = leader_s - 0.5 * (leader_length + cfg.ego_length)
+    if np.isfinite(gap_s[0]) and x0[V] > 0.0:
+        s_ego, _, _ = reference.project(x0[:2])
+        start = (gap_s[0] - s_ego - cfg.safety.standstill_gap) / x0[V]  # the time gap the ego has now [s]
+        if start < floor[0]:
+            t = cfg.dt * np.arange(N + 1)
+            floor = np.minimum(floor, start + (floor[0] - start) * np.clip(t / HEADWAY_RECOVERY_TIME, 0.0, 1.0))
+    return gap_s, floor
+
+
+def _level_limits(x0, cfg: PlannerConfig, limits, steering) -> dict:
+    """The rates model's per-step limits on its levels, as :class:`Problem` fields. Levels already outside
+    a limit at the start (after an emergency) come back inside at the tier's own jerk and lateral jerk."""
+    N = cfg.horizon
+    t = cfg.dt * np.arange(N + 1)
+    a0, delta0 = float(x0[ACC_LEVEL]), float(x0[STEER_LEVEL])
+    lo, hi = limits.acceleration
+    lat0 = abs(float(lateral_acceleration(max(float(x0[V]), 0.0), delta0, cfg.ego_length / 2)[0]))
+    bounds = np.column_stack([np.minimum(lo, a0 + limits.jerk * t), np.maximum(hi, a0 - limits.jerk * t),
+                              np.maximum(limits.lateral_acceleration, lat0 - limits.lateral_jerk * t)])
+    steer = (min(steering[0], delta0), max(steering[1], delta0))
+    return dict(level_bounds=bounds, level_scales=np.array([0.5 * (hi - lo), 0.5 * (steer[1] - steer[0]),
+                                                            limits.lateral_acceleration]),
+                steer_bounds=np.array(steer, dtype=np.float64), lateral_jerk=float(limits.lateral_jerk))
 
 
 CURVE_STEERING_MARGIN = 1.5   # steering bound >= this times what the sharpest bend ahead needs

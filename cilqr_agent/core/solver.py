@@ -33,10 +33,10 @@ import numpy as np
 
 from ._jit import njit
 from ..config import BarrierConfig, SolverOptions
-from .constraints import (N_ROAD, Z_NEGLIGIBLE, barrier, control_bound, ellipse_constraint, ellipse_value,
-                          road_constraints)
-from .costs import W_TERMINAL, control_cost, point_cost, tracking_cost
-from .dynamics import N_CONTROL, N_STATE, rollout, step_jacobians, step_state
+from .constraints import (N_LEVEL, N_ROAD, Z_NEGLIGIBLE, barrier, control_bound, ellipse_constraint, ellipse_value,
+                          headway_floor, lateral_jerk_constraints, level_constraints, road_constraints)
+from .costs import W_TERMINAL, control_cost, headway_cost, level_cost, point_cost, tracking_cost
+from .dynamics import MODEL_RATES, N_CONTROL, N_STATE, STEER, V, jacobians, rollout, step
 from ..errors import ProblemError
 from .problem import Problem
 from .reference import project
@@ -52,6 +52,7 @@ NO_DESCENT_FRACTION = 1e-3  # [-] converged when the expected decrease is below 
 Q2_SHARPENING = 2.0         # [-] factor of q2 per sharpening step once feasible (up to q2_final)
 Q1_MAX_SLACK = 1e-12        # [-] relative: q1 grown to its ceiling by repeated products may round just above it
 LINE_SEARCH_SHRINK = 0.5    # [-] alpha = 1, 1/2, 1/4, ...
+VIOLATION_KINDS = ("control", "road", "obstacle", "comfort", "headway")  # the groups of constraints reported
 
 
 class Status(enum.Enum):
@@ -125,7 +126,8 @@ class SolveResult:
 KernelProblem = collections.namedtuple("KernelProblem", (
     "model_id", "model_params", "ref_s0", "ref_h", "ref_coef", "reference_points", "weights",
     "u_prev", "u_min", "u_max", "d_right", "d_left", "half_length", "half_width",
-    "obstacle_centers", "obstacle_cos_sin", "obstacle_half_axes", "circle_offsets", "circle_reach"))
+    "obstacle_centers", "obstacle_cos_sin", "obstacle_half_axes", "circle_offsets", "circle_reach",
+    "level_bounds", "level_scales", "steer_bounds", "lateral_jerk", "leader_gap_s", "headway_floor", "min_gap"))
 KernelProblem.__doc__ = """A :class:`~cilqr_agent.core.problem.Problem` as the numba kernels read it (float64 arrays).
 
 ``N`` is the horizon, ``J`` the number of obstacles, ``C`` that of the ego's covering circles, ``K`` the
@@ -146,6 +148,12 @@ Fields:
     obstacle_half_axes: ``(N+1, J, 2)`` the ellipses' half axes ``(a, b)`` [m].
     circle_offsets: ``(C,)`` centres of the ego's covering circles along its heading [m];
     circle_reach: float, the largest of their distances from the ego's centre [m] (0 without circles).
+    level_bounds: ``(N+1, 3)`` the rates model's per-step ``[a_min, a_max, a_lat_max]`` [m/s^2];
+        level_scales: ``(3,)`` their constraints' scales; steer_bounds: ``(2,)`` the steering's [rad];
+        lateral_jerk: float, the lateral-jerk limit [m/s^3] (the rates model only).
+    leader_gap_s: ``(N+1,)`` where the gap to the lane's leader closes, in the reference's arc length [m]
+        (NaN: no leader); headway_floor: ``(N+1,)`` the smallest time gap allowed [s]; min_gap: float, the
+        bumper-to-bumper gap added to it [m].
 """
 
 
@@ -161,7 +169,10 @@ def kernel_problem(problem: Problem) -> KernelProblem:
         d_right=float(problem.road[0]), d_left=float(problem.road[1]),
         half_length=float(problem.ego_half_size[0]), half_width=float(problem.ego_half_size[1]),
         obstacle_centers=obs.centers, obstacle_cos_sin=cos_sin, obstacle_half_axes=obs.half_axes,
-        circle_offsets=offsets, circle_reach=float(np.max(np.abs(offsets))) if offsets.shape[0] else 0.0)
+        circle_offsets=offsets, circle_reach=float(np.max(np.abs(offsets))) if offsets.shape[0] else 0.0,
+        level_bounds=problem.level_bounds, level_scales=problem.level_scales, steer_bounds=problem.steer_bounds,
+        lateral_jerk=float(problem.lateral_jerk), leader_gap_s=problem.leader_gap_s,
+        headway_floor=problem.headway_floor, min_gap=float(problem.min_gap))
 
 
 @njit
@@ -181,15 +192,19 @@ def _evaluate(prob, X, U, proj, q1, q2, viol):
     w, points, offsets = prob.weights, prob.reference_points, prob.circle_offsets
     ocent, ohead, oaxes = prob.obstacle_centers, prob.obstacle_cos_sin, prob.obstacle_half_axes
     _project_all(prob, X, proj)
-    dummy4 = np.empty(N_STATE)
-    dummy44 = np.empty((N_STATE, N_STATE))
+    n = X.shape[1]
+    rates = prob.model_id == MODEL_RATES
+    dummy4 = np.empty(n)
+    dummy44 = np.empty((n, n))
     dummy2 = np.empty(N_CONTROL)
     dummy22 = np.empty((N_CONTROL, N_CONTROL))
     croad = np.empty(N_ROAD)
-    groad = np.empty((N_ROAD, N_STATE))
+    groad = np.empty((N_ROAD, n))
+    clevel = np.empty(N_LEVEL)
+    glevel = np.empty((N_LEVEL, n))
     objective = 0.0
     bar = 0.0
-    viol[0] = viol[1] = viol[2] = -np.inf
+    viol[:] = -np.inf
     for k in range(N + 1):
         scale = w[W_TERMINAL] if k == N else 1.0
         objective += tracking_cost(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], w, scale,
@@ -203,8 +218,25 @@ def _evaluate(prob, X, U, proj, q1, q2, viol):
                     c, _ = control_bound(U[k], i, prob.u_min, prob.u_max, upper)
                     bar += barrier(c, q1, q2)[0]
                     viol[0] = max(viol[0], c)
+            if rates:
+                for upper in (True, False):
+                    c, _, _ = lateral_jerk_constraints(X[k, V], U[k, STEER], prob.lateral_jerk, prob.half_length, upper)
+                    bar += barrier(c, q1, q2)[0]
+                    viol[3] = max(viol[3], c)
         if k == 0:
             continue  # the start state is given: its constraints cannot be acted on
+        if rates:
+            objective += level_cost(X[k], w, dummy4, dummy44, with_derivatives=False)
+            _level_constraints(prob, X[k], k, clevel, glevel)
+            for i in range(N_LEVEL):
+                bar += barrier(clevel[i], q1, q2)[0]
+                viol[3] = max(viol[3], clevel[i])
+        gap_s = prob.leader_gap_s[k]
+        if np.isfinite(gap_s):
+            objective += headway_cost(X[k], proj[k, 0], proj[k, 2], gap_s, w, dummy4, dummy44, with_derivatives=False)
+            c, _, _, _ = headway_floor(X[k], proj[k, 0], proj[k, 2], gap_s, prob.min_gap, prob.headway_floor[k])
+            bar += barrier(c, q1, q2)[0]
+            viol[4] = max(viol[4], c)
         if np.isfinite(prob.d_right) or np.isfinite(prob.d_left):
             road_constraints(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], prob.d_right, prob.d_left,
                              prob.half_length, prob.half_width, croad, groad)
@@ -225,25 +257,30 @@ def _evaluate(prob, X, U, proj, q1, q2, viol):
 
 
 @njit
-def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu):
+def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
     """Dynamics Jacobians and the barrier-augmented cost's gradient and Hessian along ``(X, U)``."""
     N = U.shape[0]
+    n = X.shape[1]
+    rates = prob.model_id == MODEL_RATES
     w, points, offsets = prob.weights, prob.reference_points, prob.circle_offsets
     ocent, ohead, oaxes = prob.obstacle_centers, prob.obstacle_cos_sin, prob.obstacle_half_axes
     croad = np.empty(N_ROAD)
-    groad = np.empty((N_ROAD, N_STATE))
-    g = np.empty(N_STATE)
+    groad = np.zeros((N_ROAD, n))  # road_constraints fills the motion state's entries only
+    clevel = np.empty(N_LEVEL)
+    glevel = np.empty((N_LEVEL, n))
+    g = np.zeros(n)
     lx[:] = 0.0
     lu[:] = 0.0
     lxx[:] = 0.0
     luu[:] = 0.0
+    lux[:] = 0.0
     for k in range(N + 1):
         scale = w[W_TERMINAL] if k == N else 1.0
         tracking_cost(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], w, scale, lx[k], lxx[k],
                       with_derivatives=True)
         point_cost(X[k], points[k, 0], points[k, 1], w, scale, lx[k], lxx[k], with_derivatives=True)
         if k < N:
-            step_jacobians(prob.model_id, prob.model_params, X[k], U[k], A[k], B[k])
+            jacobians(prob.model_id, prob.model_params, X[k], U[k], A[k], B[k])
             control_cost(U[k], prob.u_prev, w, k == 0, lu[k], luu[k], with_derivatives=True)
             for i in range(N_CONTROL):
                 for upper in (True, False):
@@ -251,8 +288,32 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu):
                     _, db, d2b = barrier(c, q1, q2)
                     lu[k, i] += db * dc
                     luu[k, i, i] += d2b * dc * dc
+            if rates:
+                for upper in (True, False):
+                    c, gv, gs = lateral_jerk_constraints(X[k, V], U[k, STEER], prob.lateral_jerk, prob.half_length,
+                                                         upper)
+                    _, db, d2b = barrier(c, q1, q2)
+                    lx[k, V] += db * gv
+                    lxx[k, V, V] += d2b * gv * gv
+                    lu[k, STEER] += db * gs
+                    luu[k, STEER, STEER] += d2b * gs * gs
+                    lux[k, STEER, V] += d2b * gs * gv
         if k == 0:
             continue
+        if rates:
+            level_cost(X[k], w, lx[k], lxx[k], with_derivatives=True)
+            _level_constraints(prob, X[k], k, clevel, glevel)
+            for i in range(N_LEVEL):
+                _, db, d2b = barrier(clevel[i], q1, q2)
+                _add_outer(lx[k], lxx[k], glevel[i], db, d2b)
+        gap_s = prob.leader_gap_s[k]
+        if np.isfinite(gap_s):
+            headway_cost(X[k], proj[k, 0], proj[k, 2], gap_s, w, lx[k], lxx[k], with_derivatives=True)
+            c, g0, g1, g2 = headway_floor(X[k], proj[k, 0], proj[k, 2], gap_s, prob.min_gap, prob.headway_floor[k])
+            _, db, d2b = barrier(c, q1, q2)
+            g[:] = 0.0
+            g[0], g[1], g[V] = g0, g1, g2
+            _add_outer(lx[k], lxx[k], g, db, d2b)
         if np.isfinite(prob.d_right) or np.isfinite(prob.d_left):
             road_constraints(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], prob.d_right, prob.d_left,
                              prob.half_length, prob.half_width, croad, groad)
@@ -286,65 +347,78 @@ def _far(x, center, axes, reach, q2):
 
 
 @njit
+def _level_constraints(prob, x, k, c, g):
+    """The rates model's level constraints at step ``k`` (see :func:`level_constraints`)."""
+    b, s = prob.level_bounds[k], prob.level_scales
+    level_constraints(x, b[0], b[1], s[0], prob.steer_bounds[0], prob.steer_bounds[1], s[1], b[2], s[2],
+                      prob.half_length, c, g)
+
+
+@njit
 def _add_outer(lx, lxx, g, db, d2b):
-    for i in range(N_STATE):
+    """``l_x += db g``, ``l_xx += d2b g g^T`` over the entries of ``g`` (the first ones of the state when
+    ``g`` is shorter: a constraint of the motion state only)."""
+    for i in range(g.shape[0]):
+        if g[i] == 0.0:
+            continue
         lx[i] += db * g[i]
-        for j in range(N_STATE):
+        for j in range(g.shape[0]):
             lxx[i, j] += d2b * g[i] * g[j]
 
 
 @njit
-def _backward(A, B, lx, lu, lxx, luu, mu, K, kff, dV):
-    """Riccati pass; gains into ``K: (N, 2, 4)`` and ``kff: (N, 2)``. False if ``Q_uu`` is not PD."""
+def _backward(A, B, lx, lu, lxx, luu, lux, mu, K, kff, dV):
+    """Riccati pass; gains into ``K: (N, 2, n)`` and ``kff: (N, 2)``. False if ``Q_uu`` is not PD."""
     N = A.shape[0]
+    n = A.shape[1]
     Vx = lx[N].copy()
     Vxx = lxx[N].copy()
-    Qx = np.empty(N_STATE)
+    Qx = np.empty(n)
     Qu = np.empty(N_CONTROL)
-    Qxx = np.empty((N_STATE, N_STATE))
+    Qxx = np.empty((n, n))
     Quu = np.empty((N_CONTROL, N_CONTROL))
-    Qux = np.empty((N_CONTROL, N_STATE))
-    VA = np.empty((N_STATE, N_STATE))
-    VB = np.empty((N_STATE, N_CONTROL))
+    Qux = np.empty((N_CONTROL, n))
+    VA = np.empty((n, n))
+    VB = np.empty((n, N_CONTROL))
     dV[0] = 0.0
     dV[1] = 0.0
     for k in range(N - 1, -1, -1):
         Ak, Bk = A[k], B[k]
-        for i in range(N_STATE):
-            for j in range(N_STATE):
+        for i in range(n):
+            for j in range(n):
                 acc = 0.0
-                for m in range(N_STATE):
+                for m in range(n):
                     acc += Vxx[i, m] * Ak[m, j]
                 VA[i, j] = acc
             for j in range(N_CONTROL):
                 acc = 0.0
-                for m in range(N_STATE):
+                for m in range(n):
                     acc += Vxx[i, m] * Bk[m, j]
                 VB[i, j] = acc
-        for i in range(N_STATE):
+        for i in range(n):
             acc = lx[k, i]
-            for m in range(N_STATE):
+            for m in range(n):
                 acc += Ak[m, i] * Vx[m]
             Qx[i] = acc
-            for j in range(N_STATE):
+            for j in range(n):
                 acc = lxx[k, i, j]
-                for m in range(N_STATE):
+                for m in range(n):
                     acc += Ak[m, i] * VA[m, j]
                 Qxx[i, j] = acc
         for i in range(N_CONTROL):
             acc = lu[k, i]
-            for m in range(N_STATE):
+            for m in range(n):
                 acc += Bk[m, i] * Vx[m]
             Qu[i] = acc
             for j in range(N_CONTROL):
                 acc = luu[k, i, j]
-                for m in range(N_STATE):
+                for m in range(n):
                     acc += Bk[m, i] * VB[m, j]
                 Quu[i, j] = acc
             Quu[i, i] += mu
-            for j in range(N_STATE):
-                acc = 0.0
-                for m in range(N_STATE):
+            for j in range(n):
+                acc = lux[k, i, j]
+                for m in range(n):
                     acc += Bk[m, i] * VA[m, j]
                 Qux[i, j] = acc
         # Q_uu is inverted in closed form, as the 2 x 2 matrix it is (N_CONTROL = 2).
@@ -355,7 +429,7 @@ def _backward(A, B, lx, lu, lxx, luu, mu, K, kff, dV):
         i00, i11, i01 = Quu[1, 1] / det, Quu[0, 0] / det, -q01 / det
         kff[k, 0] = -(i00 * Qu[0] + i01 * Qu[1])
         kff[k, 1] = -(i01 * Qu[0] + i11 * Qu[1])
-        for j in range(N_STATE):
+        for j in range(n):
             K[k, 0, j] = -(i00 * Qux[0, j] + i01 * Qux[1, j])
             K[k, 1, j] = -(i01 * Qux[0, j] + i11 * Qux[1, j])
         k0, k1 = kff[k, 0], kff[k, 1]
@@ -364,18 +438,18 @@ def _backward(A, B, lx, lu, lxx, luu, mu, K, kff, dV):
         # V_x = Q_x + K^T Q_uu k + K^T Q_u + Q_ux^T k;  V_xx = Q_xx + K^T Q_uu K + K^T Q_ux + Q_ux^T K
         Quu_k0 = Quu[0, 0] * k0 + q01 * k1
         Quu_k1 = q01 * k0 + Quu[1, 1] * k1
-        for i in range(N_STATE):
+        for i in range(n):
             Ki0, Ki1 = K[k, 0, i], K[k, 1, i]
             Vx[i] = (Qx[i] + Ki0 * Quu_k0 + Ki1 * Quu_k1 + Ki0 * Qu[0] + Ki1 * Qu[1]
                      + Qux[0, i] * k0 + Qux[1, i] * k1)
-            for j in range(N_STATE):
+            for j in range(n):
                 Kj0, Kj1 = K[k, 0, j], K[k, 1, j]
                 QuuK0 = Quu[0, 0] * Kj0 + q01 * Kj1
                 QuuK1 = q01 * Kj0 + Quu[1, 1] * Kj1
                 Vxx[i, j] = (Qxx[i, j] + Ki0 * QuuK0 + Ki1 * QuuK1 + Ki0 * Qux[0, j] + Ki1 * Qux[1, j]
                              + Qux[0, i] * Kj0 + Qux[1, i] * Kj1)
-        for i in range(N_STATE):
-            for j in range(i + 1, N_STATE):
+        for i in range(n):
+            for j in range(i + 1, n):
                 sym = 0.5 * (Vxx[i, j] + Vxx[j, i])
                 Vxx[i, j] = sym
                 Vxx[j, i] = sym
@@ -389,11 +463,10 @@ def _forward(prob, X, U, K, kff, alpha, Xn, Un):
     for k in range(U.shape[0]):
         for i in range(N_CONTROL):
             acc = U[k, i] + alpha * kff[k, i]
-            for j in range(N_STATE):
+            for j in range(X.shape[1]):
                 acc += K[k, i, j] * (Xn[k, j] - X[k, j])
             Un[k, i] = acc
-        Xn[k + 1, 0], Xn[k + 1, 1], Xn[k + 1, 2], Xn[k + 1, 3] = step_state(
-            prob.model_id, prob.model_params, Xn[k, 0], Xn[k, 1], Xn[k, 2], Xn[k, 3], Un[k, 0], Un[k, 1])
+        step(prob.model_id, prob.model_params, Xn[k], Un[k], Xn[k + 1])
 
 
 @njit
@@ -418,24 +491,25 @@ def _line_search(prob, X, U, K, kff, dV1, dV2, cost, armijo, steps, q1, q2, Xn, 
 class _Workspace:
     """Arrays of one horizon length, reused across solves."""
 
-    def __init__(self, N: int) -> None:
-        self.N = N
-        self.X = np.empty((N + 1, N_STATE))
-        self.Xn = np.empty((N + 1, N_STATE))
+    def __init__(self, N: int, n: int) -> None:
+        self.N, self.n = N, n
+        self.X = np.empty((N + 1, n))
+        self.Xn = np.empty((N + 1, n))
         self.Un = np.empty((N, N_CONTROL))
         self.proj = np.empty((N + 1, 5))
         self.proj_n = np.empty((N + 1, 5))
-        self.A = np.empty((N, N_STATE, N_STATE))
-        self.B = np.empty((N, N_STATE, N_CONTROL))
-        self.lx = np.empty((N + 1, N_STATE))
+        self.A = np.empty((N, n, n))
+        self.B = np.empty((N, n, N_CONTROL))
+        self.lx = np.empty((N + 1, n))
         self.lu = np.empty((N, N_CONTROL))
-        self.lxx = np.empty((N + 1, N_STATE, N_STATE))
+        self.lxx = np.empty((N + 1, n, n))
         self.luu = np.empty((N, N_CONTROL, N_CONTROL))
-        self.K = np.empty((N, N_CONTROL, N_STATE))
+        self.lux = np.empty((N, N_CONTROL, n))
+        self.K = np.empty((N, N_CONTROL, n))
         self.kff = np.empty((N, N_CONTROL))
         self.dV = np.empty(2)
-        self.viol = np.empty(3)
-        self.viol_n = np.empty(3)
+        self.viol = np.empty(len(VIOLATION_KINDS))
+        self.viol_n = np.empty(len(VIOLATION_KINDS))
 
 
 @dataclass
@@ -447,7 +521,7 @@ class _SolveState:
     q2: float                       # barrier sharpness in force
     q1_max: float = np.inf          # how far the continuation may raise them
     q2_max: float = np.inf
-    X: np.ndarray | None = None     # (N+1, N_STATE) states, the rollout of U
+    X: np.ndarray | None = None     # (N+1, n) states, the rollout of U
     U: np.ndarray | None = None     # (N, N_CONTROL) controls
     cost: float = np.nan            # barrier-augmented cost of (X, U) at (q1, q2)
     objective: float = np.nan       # the objective alone
@@ -488,7 +562,7 @@ class CILQRSolver:
         budget = self.options.time_budget_s if time_budget_s is None else time_budget_s
         N = problem.horizon
         U = None if U0 is None else _checked_controls(U0, N, "U0")
-        ws = self._workspace(N)
+        ws = self._workspace(N, problem.n_state)
         data = kernel_problem(problem)
         state = self._initial_state(problem, q1, q2)
         state.U = self._cold_start(problem, data, state.q1, state.q2) if U is None else U
@@ -504,10 +578,10 @@ class CILQRSolver:
         ws.X = state.X  # the buffer the last accepted states are in
         return self._result(state, ws.viol, status, t_start)
 
-    def _workspace(self, N: int) -> _Workspace:
-        """The workspace for horizon ``N``: the last one if it fits, else a new one."""
-        if self._ws is None or self._ws.N != N:
-            self._ws = _Workspace(N)
+    def _workspace(self, N: int, n: int) -> _Workspace:
+        """The workspace for horizon ``N`` and state size ``n``: the last one if it fits, else a new one."""
+        if self._ws is None or (self._ws.N, self._ws.n) != (N, n):
+            self._ws = _Workspace(N, n)
         return self._ws
 
     def _initial_state(self, problem: Problem, q1: float | None, q2: float | None) -> _SolveState:
@@ -540,8 +614,9 @@ class CILQRSolver:
         positive definite), line search; an accepted step becomes the new ``state``. Returns None to go
         on, ``CONVERGED`` when no worthwhile decrease is left at this barrier, or why it failed."""
         opt, ws = self.options, self._ws
-        _quadratize(data, state.X, state.U, ws.proj, state.q1, state.q2, ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu)
-        while state.mu <= opt.mu_max and not _backward(ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu, state.mu,
+        _quadratize(data, state.X, state.U, ws.proj, state.q1, state.q2, ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu,
+                    ws.lux)
+        while state.mu <= opt.mu_max and not _backward(ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu, ws.lux, state.mu,
                                                        ws.K, ws.kff, ws.dV):
             state.mu = max(state.mu * opt.mu_factor, MU_FLOOR)
         if state.mu > opt.mu_max:
@@ -590,7 +665,7 @@ class CILQRSolver:
         braking, mild acceleration) and a lane change to either side, so that a cold start neither
         begins by driving through a slower car ahead nor only ever finds the basin of following it."""
         N = problem.horizon
-        X, proj, viol = np.empty((N + 1, N_STATE)), np.empty((N + 1, 5)), np.empty(3)
+        X, proj, viol = np.empty((N + 1, problem.n_state)), np.empty((N + 1, 5)), np.empty(len(VIOLATION_KINDS))
         best, best_cost = np.zeros((N, N_CONTROL)), np.inf
         for U in self._cold_start_guesses(problem):
             rollout(problem.model.model_id, problem.model.params, problem.x0, U, X)
@@ -603,17 +678,34 @@ class CILQRSolver:
 
     @staticmethod
     def _cold_start_guesses(problem: Problem):
+        """Open-loop guesses, written as the levels ``[a, u2]`` held over each step; the rates model drives
+        each towards its levels as fast as its rate bounds allow."""
         N, dt = problem.horizon, problem.model.dt
-        lo, hi = problem.u_min, problem.u_max
+        rates = problem.model.kind == "bicycle_rates"
+        if rates:  # the levels' own bounds
+            lo = np.array([problem.level_bounds[0, 0], problem.steer_bounds[0]])
+            hi = np.array([problem.level_bounds[0, 1], problem.steer_bounds[1]])
+        else:
+            lo, hi = problem.u_min, problem.u_max
 
         def clip(value, i):
             return min(max(value, lo[i]), hi[i]) if np.isfinite(lo[i]) and np.isfinite(hi[i]) else value
 
+        def controls(levels):
+            if not rates:
+                return levels
+            # Rates that follow the levels as fast as the rate bounds allow.
+            U, applied = np.empty_like(levels), problem.x0[N_STATE:].copy()
+            for k in range(N):
+                U[k] = np.clip((levels[k] - applied) / dt, problem.u_min, problem.u_max)
+                applied += U[k] * dt
+            return U
+
         for acc in COLD_START_ACCELERATIONS:
-            U = np.zeros((N, N_CONTROL))
-            U[:, 0] = clip(acc, 0)
-            yield U
-        speed = problem.x0[2]
+            levels = np.zeros((N, N_CONTROL))
+            levels[:, 0] = clip(acc, 0)
+            yield controls(levels)
+        speed = problem.x0[V]
         if problem.model.kind == "linear" or speed < COLD_START_MIN_LANE_CHANGE_SPEED:
             return
         # A steering (or yaw-rate) doublet over T moves the car sideways by y = v w0 T^2 / 4, with
@@ -623,30 +715,30 @@ class CILQRSolver:
         for side in (1.0, -1.0):
             yaw_rate = 4.0 * side * COLD_START_LANE_OFFSET / (speed * T * T)
             u2 = yaw_rate if problem.model.kind == "paper" else 2.0 * (problem.model.length / 2) * yaw_rate / speed
-            U = np.zeros((N, N_CONTROL))
-            U[: steps // 2, 1] = clip(u2, 1)
-            U[steps // 2: steps, 1] = clip(-u2, 1)
-            yield U
+            levels = np.zeros((N, N_CONTROL))
+            levels[: steps // 2, 1] = clip(u2, 1)
+            levels[steps // 2: steps, 1] = clip(-u2, 1)
+            yield controls(levels)
 
     def evaluate(self, problem: Problem, U: np.ndarray) -> SolveResult:
         """Roll out ``U: (N, 2)`` and report its cost and constraint violations, without optimising."""
         t_start = time.perf_counter()
         N = problem.horizon
         U = _checked_controls(U, N, "U")
-        X = np.empty((N + 1, N_STATE))
+        X = np.empty((N + 1, problem.n_state))
         rollout(problem.model.model_id, problem.model.params, problem.x0, U, X)
-        proj, viol = np.empty((N + 1, 5)), np.empty(3)
+        proj, viol = np.empty((N + 1, 5)), np.empty(len(VIOLATION_KINDS))
         cost, objective = _evaluate(kernel_problem(problem), X, U, proj, problem.q1, problem.q2, viol)
         status = Status.EVALUATED if np.isfinite(cost) else Status.NON_FINITE
         state = _SolveState(problem.q1, problem.q2, X=X, U=U, cost=cost, objective=objective)
         return self._result(state, viol, status, t_start)
 
     def _result(self, state: _SolveState, viol: np.ndarray, status: Status, t_start: float) -> SolveResult:
-        """Pack ``state`` and its constraint values ``viol`` (control, road, obstacle) into a result."""
+        """Pack ``state`` and its constraint values ``viol`` (one per ``VIOLATION_KINDS``) into a result."""
         # A violation is how far a scaled constraint exceeds zero; 0 where every one holds; infinite
         # where it could not be evaluated (a non-finite trajectory is never feasible).
         v = {name: (max(0.0, float(viol[i])) if not np.isnan(viol[i]) else np.inf)
-             for i, name in enumerate(("control", "road", "obstacle"))}
+             for i, name in enumerate(VIOLATION_KINDS)}
         return SolveResult(
             states=state.X.copy(), controls=state.U.copy(), cost=float(state.cost), objective=float(state.objective),
             max_violation=float(max(v.values())), violations=v, iterations=state.iterations, status=status,

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import PlannerConfig
+from ..core.dynamics import N_STATE, rates_for_levels
 from ..core.reference import project_on_polyline
 from .modes import Mode
 from .planner import Candidate, Plan, Planner, plan_from_result, total_solve_time
@@ -184,12 +185,22 @@ class DrivingBehaviour:
         heading_error = np.arctan2(np.sin(scene.ego.heading - lane_heading), np.cos(scene.ego.heading - lane_heading))
         k_offset, k_heading = LANE_KEEPING_GAINS
         lo, hi = cfg.bounds.steering
-        controls = np.zeros((cfg.horizon, 2))
-        controls[:, 0] = -cfg.behaviour.fallback_deceleration
-        controls[0, 1] = np.clip(-k_offset * offset - k_heading * heading_error, lo, hi)
+        levels = np.zeros((cfg.horizon, 2))
+        levels[:, 0] = -cfg.behaviour.fallback_deceleration
+        levels[0, 1] = np.clip(-k_offset * offset - k_heading * heading_error, lo, hi)
+        controls = levels_as_controls(levels, own.problem, cfg)
         braking = self.planner.evaluate(scene, own.lane, controls)
         return plan_from_result(braking.result, own.lane, cfg, solve_time_s=total_solve_time(candidates),
                                 candidates=tuple(candidates))
+
+
+def levels_as_controls(levels: np.ndarray, problem, cfg: PlannerConfig) -> np.ndarray:
+    """The model's controls ``(N, 2)`` that apply ``levels: (N, 2)`` ([a, delta] over each step): the levels
+    themselves, or for the rates model the rates from the levels applied last (which may exceed its rate
+    bounds: braking hard at once is what a fallback is for)."""
+    if cfg.model != "bicycle_rates":
+        return levels
+    return rates_for_levels(levels, problem.x0[N_STATE:], cfg.dt)
 
 
 def _inside_lane(scene: Scene, lane_id: int, cfg: PlannerConfig) -> bool:

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import PlannerConfig, as_config
-from ..core.dynamics import bicycle_steering, bicycle_yaw_rate
+from ..core.dynamics import ACC_LEVEL, STEER_LEVEL, THETA, V, bicycle_steering, bicycle_yaw_rate
 from ..core.problem import Obstacles, Problem
 from ..core.reference import ReferenceCurve, project_on_polyline
 from ..core.solver import CILQRSolver, SolveResult, Status
@@ -255,18 +255,22 @@ def plan_snapshot(snapshot: dict, config: PlannerConfig | dict | str | None = No
 
 def plan_from_result(r: SolveResult, lane: int, cfg: PlannerConfig, *, solve_time_s: float,
                      candidates: tuple[Candidate, ...] = ()) -> Plan:
-    """A :class:`Plan` in world-frame quantities from a solver result."""
+    """A :class:`Plan` in world-frame quantities from a solver result: the levels the simulator is to apply
+    over each step (for the rates model, those its state carries after the step)."""
     X, U = r.states, r.controls
-    if cfg.model == "bicycle":
-        steering = U[:, 1].copy()
-        yaw_rate = bicycle_yaw_rate(X[:-1, 2], steering, cfg.ego_length)
+    if cfg.model == "bicycle_rates":
+        acceleration, steering = X[1:, ACC_LEVEL].copy(), X[1:, STEER_LEVEL].copy()
+        yaw_rate = bicycle_yaw_rate(X[:-1, V], steering, cfg.ego_length)
+    elif cfg.model == "bicycle":
+        acceleration, steering = U[:, 0].copy(), U[:, 1].copy()
+        yaw_rate = bicycle_yaw_rate(X[:-1, V], steering, cfg.ego_length)
     else:
-        yaw_rate = U[:, 1].copy()
-        speed = X[:-1, 2]
+        acceleration, yaw_rate = U[:, 0].copy(), U[:, 1].copy()
+        speed = X[:-1, V]
         # Near standstill no steering gives a yaw rate: report straight wheels there.
         steering = bicycle_steering(yaw_rate, np.where(speed > 0.1, speed, np.inf), cfg.ego_length)
     return Plan(
-        t=cfg.dt * np.arange(X.shape[0]), xy=X[:, :2].copy(), heading=X[:, 3].copy(), speed=X[:, 2].copy(),
-        acceleration=U[:, 0].copy(), steering=steering, yaw_rate=yaw_rate, controls=U.copy(), cost=r.cost,
+        t=cfg.dt * np.arange(X.shape[0]), xy=X[:, :2].copy(), heading=X[:, THETA].copy(), speed=X[:, V].copy(),
+        acceleration=acceleration, steering=steering, yaw_rate=yaw_rate, controls=U.copy(), cost=r.cost,
         iterations=r.iterations, status=r.status, solve_time_s=solve_time_s, lane=lane,
         max_violation=r.max_violation, model=cfg.model, candidates=candidates, feasible=r.feasible)

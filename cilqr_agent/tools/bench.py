@@ -634,6 +634,9 @@ def run_bench(horizons=(25, 50, 100), obstacle_counts=(1, 5, 20), *, steps: int 
     t_start = time.perf_counter()
     machine = machine_facts(PACKAGES)  # at the start: the source revision imported, the load before the run
     base = config or PlannerConfig()
+    if base.model == "bicycle_rates":
+        # The IPOPT baseline writes the car with its controls as levels: both solvers plan on that model.
+        base = base.replace(model="bicycle")
     if dt is not None:
         base = base.replace(dt=float(dt))
     if steps < 1:

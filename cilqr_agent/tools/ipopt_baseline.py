@@ -45,6 +45,7 @@ from ..core.dynamics import N_CONTROL, N_STATE, P_A, P_B, P_DT, P_HALF_LENGTH, P
 from ..core.problem import Problem
 from ..planning.behaviour import shift_controls
 
+LEVEL_MODELS = ("bicycle", "paper", "linear")  # the models this baseline writes in CasADi
 N_STEP = N_CONTROL + N_STATE   # decision variables per step: u_k, x_{k+1}
 SUCCESS_STATUSES = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 
@@ -297,6 +298,9 @@ def _parameters(problem: Problem) -> np.ndarray:
     """The parameter vector of ``problem`` in :class:`_ParameterLayout`'s order."""
     if problem.weights[W_POINT] != 0.0:
         raise ProblemError("the IPOPT baseline has no time-indexed reference points: set the W_POINT weight to 0")
+    if problem.model.kind not in LEVEL_MODELS:
+        raise ProblemError(f"the IPOPT baseline models the controls as levels ({', '.join(LEVEL_MODELS)}); the "
+                           f"problem's model is {problem.model.kind!r}: build it with model='bicycle' to compare")
     p0, heading = straight_reference(problem)
     road = [0.0 if not np.isfinite(r) else float(r) for r in problem.road]
     obs = problem.obstacles
