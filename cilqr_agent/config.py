@@ -131,7 +131,7 @@ class BehaviourConfig:
     prediction: str = "lane_following"   # "lane_following" or "constant_velocity"
     lateral_prediction_time: float = 1.0 # [s] a vehicle's current lateral speed lasts this long
     lane_hold_time: float = 3.0          # [s] after a lane change ends, no new one starts
-    lane_change_gain: float = 5.0        # [m] a new lane change must promise this much more progress over
+    lane_change_gain: float = 3.0        # [m] a new lane change must promise this much more progress over
                                          # the horizon than staying (MOBIL's incentive, as distance)
     courtesy_deceleration: float = 2.0   # [m/s^2] the new follower may not need to brake harder (MOBIL's b_safe)
     switch_weight: float = 0.05          # on the squared distance between a candidate plan and the last

@@ -284,6 +284,9 @@ def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader
     return gap_s, floor
 
 
+RECOVERY_RATE_FRACTION = 0.5  # levels outside a tier's limits come back at this fraction of its rate limits
+
+
 def _level_limits(x0, cfg: PlannerConfig, limits, steering) -> dict:
     """The rates model's per-step limits on its levels, as :class:`Problem` fields. Levels already outside
     a limit at the start (after an emergency) come back inside at the tier's own jerk and lateral jerk."""
@@ -292,8 +295,9 @@ def _level_limits(x0, cfg: PlannerConfig, limits, steering) -> dict:
     a0, delta0 = float(x0[ACC_LEVEL]), float(x0[STEER_LEVEL])
     lo, hi = limits.acceleration
     lat0 = abs(float(lateral_acceleration(max(float(x0[V]), 0.0), delta0, cfg.ego_length / 2)[0]))
-    bounds = np.column_stack([np.minimum(lo, a0 + limits.jerk * t), np.maximum(hi, a0 - limits.jerk * t),
-                              np.maximum(limits.lateral_acceleration, lat0 - limits.lateral_jerk * t)])
+    back = RECOVERY_RATE_FRACTION * t  # the way back, at part of the rates (the barrier keeps a margin)
+    bounds = np.column_stack([np.minimum(lo, a0 + limits.jerk * back), np.maximum(hi, a0 - limits.jerk * back),
+                              np.maximum(limits.lateral_acceleration, lat0 - limits.lateral_jerk * back)])
     steer = (min(steering[0], delta0), max(steering[1], delta0))
     return dict(level_bounds=bounds, level_scales=np.array([0.5 * (hi - lo), 0.5 * (steer[1] - steer[0]),
                                                             limits.lateral_acceleration]),

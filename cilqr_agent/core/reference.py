@@ -279,3 +279,36 @@ def project_on_polyline(polyline, xy) -> tuple[float, float, np.ndarray]:
     seg_len = np.sqrt(length2[i])
     cross = (ab[i, 0] * (p[1] - a[i, 1]) - ab[i, 1] * (p[0] - a[i, 0])) / (seg_len if seg_len > 0 else 1.0)
     return float(cum[i] + t[i] * seg_len), float(cross), foot[i].copy()
+
+
+@njit
+def _frenet_kernel(P, cum, points, s, d):
+    for q in range(points.shape[0]):
+        px, py = points[q, 0], points[q, 1]
+        best, best_s, best_d = np.inf, 0.0, 0.0
+        for i in range(P.shape[0] - 1):
+            ax, ay = P[i, 0], P[i, 1]
+            bx, by = P[i + 1, 0] - ax, P[i + 1, 1] - ay
+            length2 = bx * bx + by * by
+            u = ((px - ax) * bx + (py - ay) * by) / length2 if length2 > 0.0 else 0.0
+            u = min(max(u, 0.0), 1.0)
+            fx, fy = ax + u * bx - px, ay + u * by - py
+            dist2 = fx * fx + fy * fy
+            if dist2 < best:
+                seg = np.sqrt(length2)
+                best = dist2
+                best_s = cum[i] + u * seg
+                best_d = (bx * (py - ay) - by * (px - ax)) / (seg if seg > 0.0 else 1.0)
+        s[q], d[q] = best_s, best_d
+
+
+def frenet_on_polyline(polyline, points) -> tuple[np.ndarray, np.ndarray]:
+    """``(s, d)`` of ``points: (..., 2)`` on ``polyline: (M, 2)``: the arc length of the nearest point [m] and
+    the signed offset to the left of the line [m], each of shape ``points.shape[:-1]``."""
+    P = np.ascontiguousarray(polyline, dtype=np.float64)
+    p = np.asarray(points, dtype=np.float64)
+    flat = np.ascontiguousarray(p.reshape(-1, 2))
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(P, axis=0).T))])
+    s, d = np.empty(len(flat)), np.empty(len(flat))
+    _frenet_kernel(P, cum, flat, s, d)
+    return s.reshape(p.shape[:-1]), d.reshape(p.shape[:-1])

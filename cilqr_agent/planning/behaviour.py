@@ -4,14 +4,19 @@ Each step:
 
 1. solve one CILQR per candidate lane (the ego's lane and its neighbours), each warm-started from
    that lane's previous solution shifted by one step (cold when there is none);
-2. keep the collision-free plans (every scaled constraint satisfied), then choose:
-   a lane change in progress is kept while its plan stays acceptable (commitment); a new lane
-   change needs its plan to beat staying by ``lane_change_cost`` (hysteresis) and may start only
-   ``lane_hold_time`` seconds after the last one ended. With a lane-change command
+2. keep the acceptable plans (every scaled constraint satisfied: collision-free, at the comfort limits,
+   keeping the time-gap floor to the lane's leader; and, into another lane, courteous to that lane's
+   follower), then choose: a lane change in progress is kept while its plan stays acceptable
+   (commitment); a new lane change needs its plan to beat staying by ``lane_change_cost`` plus the
+   switch cost (its distance from the last plan over the whole horizon), to promise
+   ``lane_change_gain`` metres more progress than staying, and may start only ``lane_hold_time``
+   seconds after the last one ended. With a lane-change command
    (``behaviour.target_lane``) the candidates are the ego's lane and the next lane towards the
    commanded one, which is taken as soon as its plan is collision-free; once the ego's footprint is
    inside the commanded lane, that lane alone is the road (it follows its front vehicle);
-3. when no plan is acceptable, the fallback ladder: the previous plan shifted by one step if it is
+3. when no comfortable plan is acceptable, the same lanes are solved again at the vehicle's physical
+   limits (the emergency tier, ``Mode.EMERGENCY``);
+4. when no plan is acceptable at all, the fallback ladder: the previous plan shifted by one step if it is
    still collision-free; else the least violating candidate if its violation stays below
    ``SOFT_VIOLATION`` (the margins of the ellipses still keep the footprints apart: the planner's
    best effort to get out of the way); else braking in lane (``fallback_deceleration``, with a
@@ -47,6 +52,7 @@ class Decision:
     target_lane: int
     lane_change: bool            # the plan leaves the ego's lane
     lanes: tuple[int, ...] = ()  # the candidate lanes solved, in order
+    notes: tuple[str, ...] = ()  # why lane changes were not taken (e.g. "lane change deferred: gap ...")
     warm_starts: dict[int, WarmStart] = field(default_factory=dict)  # what their solves started from
     scene: Scene | None = None   # the scene solved (a commanded lane being kept: that lane alone)
 
@@ -95,23 +101,33 @@ class DrivingBehaviour:
                 lanes = [lane for lane in lanes if lane.id in (scene.ego_lane, st.target_lane)]
         warm_used = st.warm
         candidates = self.planner.solve_candidates(scene, lanes, warm_used)
-        st.warm = {c.lane: self._warm_start(c, cfg) for c in candidates if np.all(np.isfinite(c.result.controls))}
-        chosen = self._choose(candidates, scene, command)
+        st.warm = self._warm_starts(candidates, cfg)
+        chosen, mode = self._choose(candidates, scene, command), Mode.PLANNED
+        notes = tuple(c.courtesy.reason for c in candidates if c.courtesy is not None and not c.courtesy.courteous)
+        if chosen is None and cfg.model == "bicycle_rates":
+            # No comfortable plan: the same lanes at the vehicle's own limits, from the comfortable attempts.
+            urgent = self.planner.solve_candidates(scene, lanes, st.warm, tier="emergency")
+            chosen, mode = self._choose(urgent, scene, command), Mode.EMERGENCY
+            if chosen is not None:
+                candidates = urgent
+                st.warm = self._warm_starts(urgent, cfg)
         if chosen is not None:
             plan = self.planner.make_plan(chosen, candidates, scene)
-            mode = Mode.PLANNED
         else:
             plan, mode = self._fallback(scene, candidates, cfg)
-        if plan.lane != scene.ego_lane and mode is Mode.PLANNED:
+        if plan.lane != scene.ego_lane and not mode.is_fallback:
             st.target_lane = plan.lane
-        elif mode is not Mode.PLANNED:
+        elif mode.is_fallback:
             st.target_lane = None
         st.previous = plan
         st.time += cfg.dt
         return Decision(plan=plan, mode=mode, target_lane=plan.lane, lane_change=plan.lane != scene.ego_lane,
-                        lanes=tuple(c.lane for c in candidates),
+                        lanes=tuple(c.lane for c in candidates), notes=notes,
                         warm_starts={c.lane: warm_used[c.lane] for c in candidates if c.lane in warm_used},
                         scene=scene)
+
+    def _warm_starts(self, candidates: list[Candidate], cfg: PlannerConfig) -> dict[int, WarmStart]:
+        return {c.lane: self._warm_start(c, cfg) for c in candidates if np.all(np.isfinite(c.result.controls))}
 
     @staticmethod
     def _warm_start(candidate: Candidate, cfg: PlannerConfig) -> WarmStart:
@@ -124,7 +140,7 @@ class DrivingBehaviour:
         return WarmStart(shift_controls(r.controls), q1, r.q2)
 
     def _choose(self, candidates: list[Candidate], scene: Scene, command: int | None) -> Candidate | None:
-        feasible = {c.lane: c for c in candidates if c.result.feasible}
+        feasible = {c.lane: c for c in candidates if c.acceptable}
         if not feasible:
             return None
         target = self._state.target_lane
@@ -134,7 +150,21 @@ class DrivingBehaviour:
             towards = [c.lane for c in candidates if c.lane != scene.ego_lane and c.lane in feasible]
             if towards:
                 return feasible[towards[0]]  # commanded: move over as soon as a collision-free plan does
-        return min(feasible.values(), key=lambda c: c.score)
+        best = min(feasible.values(), key=lambda c: c.score + self._switch_cost(c))
+        stay = feasible.get(scene.ego_lane)
+        gain = self.config.behaviour.lane_change_gain
+        if stay is not None and best.lane != stay.lane and not best.progress >= stay.progress + gain:
+            return stay  # a new lane change needs a real gain in progress, not only a lower cost
+        return best
+
+    def _switch_cost(self, candidate: Candidate) -> float:
+        """``switch_weight`` times the squared distance between the candidate's positions and the last plan's
+        (shifted by the step), summed over the horizon: a plan that keeps to what was planned is preferred."""
+        previous = self._state.previous
+        xy = candidate.result.states[:, :2]
+        if previous is None or previous.xy.shape != xy.shape:
+            return 0.0
+        return self.config.behaviour.switch_weight * float(np.sum((xy[:-1] - previous.xy[1:]) ** 2))
 
     def _commanded_lane(self, scene: Scene, cfg: PlannerConfig) -> int | None:
         """``behaviour.target_lane`` when the scene has that lane; a road without it gets free lane choice

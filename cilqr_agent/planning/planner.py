@@ -31,7 +31,8 @@ from ..core.problem import Obstacles, Problem
 from ..core.reference import ReferenceCurve, project_on_polyline
 from ..core.solver import CILQRSolver, SolveResult, Status
 from .prediction import predict_obstacles
-from .scene import Scene, WarmStart
+from .scene import DEFAULT_LENGTH, Scene, WarmStart
+from .traffic import Courtesy, LaneTraffic, courtesy, frenet, lane_traffic
 from .snapshot import parse_snapshot
 
 # The reference curve's window along its lane (see reference_reach).
@@ -49,6 +50,14 @@ class Candidate:
     score: float          # cost used to rank candidates (with the lane-change cost)
     result: SolveResult
     problem: Problem
+    tier: str = "comfort"              # the limits it was solved at ("comfort" or "emergency")
+    courtesy: Courtesy | None = None   # for a plan into another lane: what it asks of that lane's follower
+    progress: float = np.nan           # how far it gets along the ego's lane over the horizon [m]
+
+    @property
+    def acceptable(self) -> bool:
+        """Collision-free within its tier's limits, and courteous to the follower of the lane it enters."""
+        return self.result.feasible and (self.courtesy is None or self.courtesy.courteous)
 
 
 @dataclass(frozen=True)
@@ -113,9 +122,10 @@ class Planner:
         candidates = self.solve_candidates(scene, lanes, scene.warm_starts if warm_starts is None else warm_starts)
         return self.make_plan(best_candidate(candidates), candidates, scene)
 
-    def solve_candidates(self, scene: Scene, lanes, warm_starts: dict[int, WarmStart] | None = None
-                         ) -> list[Candidate]:
-        """One CILQR solve per lane in ``lanes`` (in that order); ranked by cost plus the lane-change cost.
+    def solve_candidates(self, scene: Scene, lanes, warm_starts: dict[int, WarmStart] | None = None,
+                         tier: str = "comfort") -> list[Candidate]:
+        """One CILQR solve per lane in ``lanes`` (in that order) at the ``tier``'s limits; ranked by cost plus
+        the lane-change cost. A plan into another lane is judged for courtesy to that lane's follower.
 
         With ``behaviour.step_time_budget_s`` the solves share that budget: each gets what is left of
         it (anytime: a solve cut short returns its best iterate with ``Status.TIME_BUDGET``), and lanes
@@ -131,7 +141,8 @@ class Planner:
             remaining = None if deadline is None else deadline - time.perf_counter()
             if remaining is not None and remaining <= 0.0 and candidates:
                 break  # the step's budget is spent: the lanes solved so far are the candidates
-            problem = self.problem(scene, lane, cfg, obstacles, anchors)
+            traffic = lane_traffic(lane.center, lane.width, scene.ego.state[:2], obstacles.centers)
+            problem = self.problem(scene, lane, cfg, obstacles, anchors, tier=tier, traffic=traffic)
             warm = (warm_starts or {}).get(lane.id)
             U0, q1, q2 = (warm.controls, warm.q1, warm.q2) if warm is not None else (scene.previous_controls, None, None)
             if U0 is not None and np.shape(U0) != (cfg.horizon, 2):
@@ -141,8 +152,28 @@ class Planner:
             result = self.solver.solve(problem, U0, q1=q1, q2=q2, time_budget_s=limit)
             lanes_across = abs(scene.lane_position(lane.id) - scene.lane_position(scene.ego_lane))
             score = result.cost + cfg.lane_change_cost * lanes_across
-            candidates.append(Candidate(lane.id, score, result, problem))
+            kindness = None if lane.id == scene.ego_lane else self._courtesy(scene, lane, traffic, result, cfg)
+            candidates.append(Candidate(lane.id, score, result, problem, tier, kindness,
+                                        self._progress(scene, result)))
         return candidates
+
+    @staticmethod
+    def _courtesy(scene: Scene, lane, traffic: LaneTraffic, result: SolveResult, cfg: PlannerConfig) -> Courtesy:
+        """MOBIL's safety criterion for the follower of ``lane`` along the plan ``result``."""
+        j = traffic.follower
+        follower = scene.obstacles[j] if j is not None else None
+        return courtesy(lane.center, lane.width, result.states[:, :2], result.states[:, V], traffic,
+                        follower.speed if follower else 0.0, ego_length=cfg.ego_length,
+                        follower_length=follower.length if follower else 0.0,
+                        max_deceleration=cfg.behaviour.courtesy_deceleration,
+                        min_headway=cfg.safety.min_time_headway)
+
+    @staticmethod
+    def _progress(scene: Scene, result: SolveResult) -> float:
+        """Arc length gained along the ego's lane by the end of the plan [m]."""
+        lane = scene.lanes[scene.lane_position(scene.ego_lane)]
+        s, _ = frenet(lane.center, result.states[[0, -1], :2])
+        return float(s[1] - s[0])
 
     def evaluate(self, scene: Scene, lane_id: int, controls: np.ndarray) -> Candidate:
         """The outcome of fixed ``controls`` on lane ``lane_id``'s problem, without optimising."""
@@ -152,10 +183,13 @@ class Planner:
         result = self.solver.evaluate(problem, controls)
         return Candidate(lane_id, result.cost, result, problem)
 
-    def problem(self, scene: Scene, lane, cfg: PlannerConfig, obstacles: Obstacles, anchors: dict) -> Problem:
-        """The CILQR problem of following ``lane``: its fitted centre, the road edges, the obstacles.
+    def problem(self, scene: Scene, lane, cfg: PlannerConfig, obstacles: Obstacles, anchors: dict, *,
+                tier: str = "comfort", traffic: LaneTraffic | None = None) -> Problem:
+        """The CILQR problem of following ``lane``: its fitted centre, the road edges, the obstacles, and
+        the time gap to the lane's leader.
 
-        ``anchors`` are :func:`lane_anchors` of the scene (computed once per planning step).
+        ``anchors`` are :func:`lane_anchors` of the scene (computed once per planning step); ``traffic`` is
+        :func:`~cilqr_agent.planning.traffic.lane_traffic` of the lane (computed here when None).
         """
         x0 = scene.ego.state
         s_ego = anchors[lane.id][0]
@@ -163,8 +197,12 @@ class Planner:
         reference = ReferenceCurve.fit(lane.center, s_ego - REFERENCE_BEHIND, s_ego + reach,
                                        spacing=cfg.reference_spacing)
         u_prev = scene.previous_action if scene.previous_action is not None else np.zeros(2)
+        if traffic is None:
+            traffic = lane_traffic(lane.center, lane.width, x0[:2], obstacles.centers)
+        leader_s, leader_length = leader_on_reference(scene, traffic, reference)
         return Problem.build(x0, reference, cfg, desired_speed=scene.desired_speed,
-                             road=road_edges(scene, reference, anchors), obstacles=obstacles, u_prev=u_prev)
+                             road=road_edges(scene, reference, anchors), obstacles=obstacles, u_prev=u_prev,
+                             tier=tier, leader_s=leader_s, leader_length=leader_length)
 
     def candidate_lanes(self, scene: Scene):
         """The ego's lane, then the lanes up to ``behaviour.lane_span`` across on either side that do
@@ -205,6 +243,21 @@ class Planner:
                                     [o.width for o in scene.obstacles], [o.speed for o in scene.obstacles], cfg)
 
 
+def leader_on_reference(scene: Scene, traffic: LaneTraffic, reference: ReferenceCurve):
+    """The lane's leader at each step as an arc length on ``reference`` ``(N+1,)`` (NaN where there is none)
+    and the length of the nearest one [m]: the lane's own arc lengths, shifted to the reference's at the ego
+    (the two measure the same curve)."""
+    steps = traffic.leader.shape[0]
+    has = traffic.leader >= 0
+    if not has.any():
+        return None, DEFAULT_LENGTH
+    s_ref_ego, _, _ = reference.project(scene.ego.state[:2])
+    k = np.arange(steps)
+    leader_s = np.where(has, traffic.s[k, np.maximum(traffic.leader, 0)] - traffic.s_ego + s_ref_ego, np.nan)
+    first = int(traffic.leader[np.argmax(has)])
+    return leader_s, scene.obstacles[first].length
+
+
 def total_solve_time(candidates) -> float:
     """The planning step's solver time: all candidates' solves [s]."""
     return sum(c.result.solve_time_s for c in candidates)
@@ -218,8 +271,8 @@ def reference_reach(speed: float, desired_speed: float, cfg: PlannerConfig) -> f
 
 
 def best_candidate(candidates: list[Candidate]) -> Candidate:
-    """The lowest score among the feasible candidates; the least violating one when none is."""
-    feasible = [c for c in candidates if c.result.feasible]
+    """The lowest score among the acceptable candidates; the least violating one when none is."""
+    feasible = [c for c in candidates if c.acceptable]
     if feasible:
         return min(feasible, key=lambda c: c.score)
     return min(candidates, key=lambda c: (c.result.max_violation, c.score))

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..core.reference import frenet_on_polyline
+
 # highway-env's IDM driver (its IDMVehicle's constants), used to tell how hard a follower would brake.
 IDM_COMFORT_ACCELERATION = 3.0    # [m/s^2] a
 IDM_COMFORT_DECELERATION = 5.0    # [m/s^2] b
@@ -26,26 +28,7 @@ IDM_TIME_WANTED = 1.5             # [s] desired time gap
 IN_LANE_MARGIN = 1.0              # [m] the follower reacts to the ego once its centre is this close to the lane
 
 
-def frenet(polyline: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(s, d)`` of ``points: (..., 2)`` on ``polyline: (M, 2)``: arc length of the nearest point [m] and the
-    signed offset to the left of the line [m], each of shape ``points.shape[:-1]``."""
-    P = np.asarray(polyline, dtype=np.float64)
-    p = np.asarray(points, dtype=np.float64)
-    flat = p.reshape(-1, 2)
-    a, ab = P[:-1], np.diff(P, axis=0)
-    length2 = np.einsum("ij,ij->i", ab, ab)
-    rel = flat[:, None, :] - a[None, :, :]                                   # (Q, M-1, 2)
-    t = np.clip(np.einsum("qij,ij->qi", rel, ab) / np.where(length2 > 0, length2, 1.0), 0.0, 1.0)
-    foot = a[None] + t[..., None] * ab[None]
-    dist2 = np.einsum("qij,qij->qi", flat[:, None, :] - foot, flat[:, None, :] - foot)
-    i = np.argmin(dist2, axis=1)
-    q = np.arange(len(flat))
-    seg = np.sqrt(length2)
-    cum = np.concatenate([[0.0], np.cumsum(seg)])
-    s = cum[i] + t[q, i] * seg[i]
-    cross = ab[i, 0] * rel[q, i, 1] - ab[i, 1] * rel[q, i, 0]
-    d = cross / np.where(seg[i] > 0, seg[i], 1.0)
-    return s.reshape(p.shape[:-1]), d.reshape(p.shape[:-1])
+frenet = frenet_on_polyline  # the Frenet coordinates of points on a lane's centre polyline
 
 
 @dataclass(frozen=True)
@@ -126,6 +109,8 @@ def courtesy(center: np.ndarray, width: float, plan_xy: np.ndarray, plan_speed: 
     entered = np.flatnonzero(np.abs(d_ego) < width / 2 + IN_LANE_MARGIN)
     if not entered.size:
         return Courtesy(True, 0.0, np.inf)
+    if entered[0] == 0:
+        return Courtesy(True, 0.0, np.inf)  # already in the lane: its follower is reacting to the ego
     # As MOBIL judges it, at the moment of the change: the follower then reacts (it is not predicted on).
     k, j = entered[0], traffic.follower
     gap = s_ego[k] - traffic.s[k, j]                              # centre to centre
