@@ -68,6 +68,9 @@ class BoundsConfig:
 
     acceleration: tuple[float, float] = (-5.0, 3.0)   # [m/s^2]
     steering: tuple[float, float] = (-0.25, 0.25)     # front wheel angle, bicycle model [rad]
+    wide_steering: tuple[float, float] = (-0.7, 0.7)  # front wheel angle, rates model [rad]: its lateral-
+                                                      # acceleration limit binds at speed, this one when
+                                                      # manoeuvring slowly (around a stopped car)
     yaw_rate: tuple[float, float] = (-0.5, 0.5)       # paper model [rad/s]
     steering_rate: tuple[float, float] = (-1.0, 1.0)  # front wheel angle's rate, rates model [rad/s]
     speed: tuple[float, float] = EGO_SPEED_RANGE      # soft speed limits of the simulator's ego [m/s]

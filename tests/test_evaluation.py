@@ -304,7 +304,7 @@ def test_a_kept_commanded_lane_replays_too():
     env = ca.make_env("cilqr-lane-change-v0")
     policy = ca.CILQRPolicy(env, {"behaviour": {"target_lane": 1}})
     obs, _ = env.reset(seed=0)
-    for _ in range(40):
+    for _ in range(80):  # the courteous lane change is over by 16 s
         obs, *_ = env.step(policy(obs))
     policy(obs)
     env.close()

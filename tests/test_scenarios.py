@@ -104,9 +104,11 @@ def test_lane_change_waits_for_the_vehicle_beside_then_follows_with_the_time_hea
     assert f["lateral_drift_while_beside_m"] < 0.5
     # ... and its footprint enters the target lane only once that vehicle is clear of it.
     assert f["beside_bumper_gap_at_start_m"] > 2 * runs["lane_change"].config.safety.s_safe
-    # Adaptive cruise at the end: at the front vehicle's speed, at least t_safe behind it.
-    assert f["final_speed_mps"] == pytest.approx(15.0, abs=1.0)
-    assert f["final_time_headway_s"] >= f["t_safe_s"]
+    # Courtesy decides where it merges (here: ahead of the vehicle beside, once that one need not brake
+    # harder than the courtesy limit); wherever it ends, a vehicle ahead in its lane is at least the time-gap
+    # floor away.
+    cfg = runs["lane_change"].config
+    assert f["final_time_headway_s"] is None or f["final_time_headway_s"] >= cfg.safety.min_time_headway
 
 
 @pytest.mark.sim

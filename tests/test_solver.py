@@ -365,8 +365,9 @@ def test_tiny_time_budget_returns_the_best_so_far():
     assert result.status is Status.TIME_BUDGET
     assert np.all(np.isfinite(result.states)) and np.all(np.isfinite(result.controls))
     assert np.isfinite(result.cost)
-    np.testing.assert_array_equal(result.controls, U0)  # no iteration ran: the start is the best
-    np.testing.assert_array_equal(result.states, problem.model.rollout(problem.x0, U0))
+    # No iteration ran: the start is the best of the warm start and the cold manoeuvres.
+    assert result.iterations == 0 and result.cost <= solver.evaluate(problem, U0).cost
+    np.testing.assert_array_equal(result.states, problem.model.rollout(problem.x0, result.controls))
     # The options' budget is used when the call gives none.
     budgeted = CILQRSolver(dataclasses.replace(CFG.solver, time_budget_s=1e-9), CFG.barrier)
     assert budgeted.solve(problem).status is Status.TIME_BUDGET

@@ -163,7 +163,9 @@ class CILQRPolicy:
         bounds = dataclasses.replace(
             config.bounds, speed=(float(speed_range[0]), float(speed_range[1])),
             acceleration=(max(lo_a, env_acc[0]), min(hi_a, env_acc[1])),
-            steering=(max(lo_s, env_steer[0]), min(hi_s, env_steer[1])))
+            steering=(max(lo_s, env_steer[0]), min(hi_s, env_steer[1])),
+            wide_steering=(max(config.bounds.wide_steering[0], env_steer[0]),
+                           min(config.bounds.wide_steering[1], env_steer[1])))
 
         def inside(limits):  # a tier's accelerations inside what the env's action can ask for
             lo, hi = limits.acceleration

@@ -171,7 +171,7 @@ class Problem:
     def build(cls, x0, reference: ReferenceCurve, config: PlannerConfig | None = None, *,
               desired_speed: float, road: tuple[float, float] = (-np.inf, np.inf),
               obstacles: Obstacles | None = None, u_prev=None, tier: str = "comfort",
-              leader_s=None, leader_length: float = 5.0) -> "Problem":
+              leader_s=None, leader_length: float = 5.0, headway_recovery: bool = True) -> "Problem":
         """Assemble a problem from a config.
 
         Args:
@@ -188,6 +188,9 @@ class Problem:
             leader_s: ``(N+1,)`` arc length along ``reference`` of the centre of the leader of the plan's lane
                 at each step [m] (NaN where there is none); None: no leader.
             leader_length: the leader's length [m].
+            headway_recovery: a time gap to the leader already below the floor may recover over
+                ``HEADWAY_RECOVERY_TIME`` (the ego's own lane, where a vehicle cut in); False: the floor holds
+                from the first step (a lane to move into: no cutting in behind its leader).
         """
         cfg = config or PlannerConfig()
         if tier not in ("comfort", "emergency"):
@@ -220,7 +223,7 @@ class Problem:
             weights[W_DACC], weights[W_DSTEER] = w.acceleration_change, w.steering_change
         if not np.isfinite(desired_speed):
             raise ProblemError(f"desired_speed={desired_speed!r} must be finite [m/s]")
-        second = cfg.bounds.yaw_rate if cfg.model == "paper" else cfg.bounds.steering
+        second = {"paper": cfg.bounds.yaw_rate, "bicycle": cfg.bounds.steering}.get(cfg.model, cfg.bounds.wide_steering)
         if cfg.model != "paper":
             second = _steering_bounds_for_curvature(second, reference, x0[:N_STATE], cfg)
         offsets, _ = ego_circles(cfg.ego_length, cfg.ego_width, cfg.safety.ego_circles)
@@ -236,7 +239,7 @@ class Problem:
         else:
             u_min = np.array([cfg.bounds.acceleration[0], second[0]])
             u_max = np.array([cfg.bounds.acceleration[1], second[1]])
-        gap_s, floor = _headway(x0, reference, cfg, leader_s, leader_length)
+        gap_s, floor = _headway(x0, reference, cfg, leader_s, leader_length, headway_recovery)
         return cls(
             model=model,
             x0=x0.copy(),
@@ -262,7 +265,7 @@ class Problem:
 HEADWAY_RECOVERY_TIME = 3.0  # [s] a time gap shorter than the floor at the start must reach it within this
 
 
-def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader_length: float):
+def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader_length: float, recovery: bool):
     """Where the gap to the leader closes at each step, ``(N+1,)`` on the reference's arc length [m] (NaN: no
     leader), and the time-gap floor per step [s]. A gap already below the floor at the start (the leader cut
     in, or braked) must open to it within ``HEADWAY_RECOVERY_TIME``, not at once: an impossible constraint would
@@ -275,7 +278,7 @@ def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader
     if leader_s.shape != (N + 1,):
         raise ProblemError(f"leader_s has shape {leader_s.shape}; expected ({N + 1},)")
     gap_s = leader_s - 0.5 * (leader_length + cfg.ego_length)
-    if np.isfinite(gap_s[0]) and x0[V] > 0.0:
+    if recovery and np.isfinite(gap_s[0]) and x0[V] > 0.0:
         s_ego, _, _ = reference.project(x0[:2])
         start = (gap_s[0] - s_ego - cfg.safety.standstill_gap) / x0[V]  # the time gap the ego has now [s]
         if start < floor[0]:

@@ -25,6 +25,7 @@ so far).
 from __future__ import annotations
 
 import collections
+import itertools
 import enum
 import time
 from dataclasses import dataclass, field
@@ -45,7 +46,9 @@ from .reference import project
 COLD_START_ACCELERATIONS = (0.0, -1.0, -3.0, 1.0)  # [m/s^2] constant controls tried for a cold start
 COLD_START_LANE_OFFSET = 4.0        # [m] sideways shift of the lane-change guesses (one lane)
 COLD_START_LANE_CHANGE_TIME = 3.0   # [s] their duration
-COLD_START_MIN_LANE_CHANGE_SPEED = 1.0  # [m/s] slower than this, no lane-change guesses (its steering grows as 1/v)
+COLD_START_SLOW_ACCELERATION = 1.5  # [m/s^2] below the speed next, the lane-change guesses accelerate ...
+COLD_START_PULL_OUT_STEERING = 0.5  # [rad] ... and steer this much (pulling out from behind a stopped car)
+COLD_START_MIN_LANE_CHANGE_SPEED = 5.0  # [m/s] slower than this, the lane-change guesses gather speed first
 
 MU_FLOOR = 1e-6             # [cost / control^2, as Q_uu] a raised mu is at least this (a raise from mu_min jumps here)
 NO_DESCENT_FRACTION = 1e-3  # [-] converged when the expected decrease is below this times tolerance max(|cost|, 1)
@@ -565,7 +568,9 @@ class CILQRSolver:
         ws = self._workspace(N, problem.n_state)
         data = kernel_problem(problem)
         state = self._initial_state(problem, q1, q2)
-        state.U = self._cold_start(problem, data, state.q1, state.q2) if U is None else U
+        # A non-finite warm start is reported (NON_FINITE below), not silently replaced.
+        finite_warm = U is None or bool(np.all(np.isfinite(U)))
+        state.U = self._cold_start(problem, data, state.q1, state.q2, U) if finite_warm else U
         state.X = ws.X
         rollout(data.model_id, data.model_params, problem.x0, state.U, state.X)
         if not (np.all(np.isfinite(state.X)) and np.all(np.isfinite(state.U))):
@@ -660,14 +665,18 @@ class CILQRSolver:
         state.mu = self.options.mu_init
         return True
 
-    def _cold_start(self, problem: Problem, data: KernelProblem, q1: float, q2: float) -> np.ndarray:
+    def _cold_start(self, problem: Problem, data: KernelProblem, q1: float, q2: float,
+                    warm: np.ndarray | None = None) -> np.ndarray:
         """The best of a few open-loop manoeuvres: constant accelerations (coasting, gentle and firm
         braking, mild acceleration) and a lane change to either side, so that a cold start neither
-        begins by driving through a slower car ahead nor only ever finds the basin of following it."""
+        begins by driving through a slower car ahead nor only ever finds the basin of following it.
+        A warm start ``warm`` is one more guess, kept unless a manoeuvre is better: a warm start that has
+        become poor (the traffic moved, or it is stuck in front of a stopped car) gives way."""
         N = problem.horizon
         X, proj, viol = np.empty((N + 1, problem.n_state)), np.empty((N + 1, 5)), np.empty(len(VIOLATION_KINDS))
         best, best_cost = np.zeros((N, N_CONTROL)), np.inf
-        for U in self._cold_start_guesses(problem):
+        guesses = self._cold_start_guesses(problem)
+        for U in guesses if warm is None else itertools.chain([warm], guesses):
             rollout(problem.model.model_id, problem.model.params, problem.x0, U, X)
             if not np.all(np.isfinite(X)):
                 continue
@@ -706,18 +715,29 @@ class CILQRSolver:
             levels[:, 0] = clip(acc, 0)
             yield controls(levels)
         speed = problem.x0[V]
-        if problem.model.kind == "linear" or speed < COLD_START_MIN_LANE_CHANGE_SPEED:
+        if problem.model.kind == "linear":
             return
         # A steering (or yaw-rate) doublet over T moves the car sideways by y = v w0 T^2 / 4, with
-        # w0 the peak yaw rate; the bicycle needs delta0 = 2 (L/2) w0 / v for it (small angles).
-        steps = max(2, min(N, int(round(COLD_START_LANE_CHANGE_TIME / dt))))
-        T = steps * dt
+        # w0 the peak yaw rate; the bicycle needs delta0 = 2 (L/2) w0 / v for it (small angles). From
+        # (near) standstill, behind a stopped car, the car instead pulls out at a firm steering angle while
+        # it gathers speed, and straightens up over the same distance.
+        slow = speed < COLD_START_MIN_LANE_CHANGE_SPEED
         for side in (1.0, -1.0):
-            yaw_rate = 4.0 * side * COLD_START_LANE_OFFSET / (speed * T * T)
-            u2 = yaw_rate if problem.model.kind == "paper" else 2.0 * (problem.model.length / 2) * yaw_rate / speed
             levels = np.zeros((N, N_CONTROL))
-            levels[: steps // 2, 1] = clip(u2, 1)
-            levels[steps // 2: steps, 1] = clip(-u2, 1)
+            if slow and problem.model.kind == "paper":
+                continue
+            if slow:
+                quarter = max(1, N // 4)
+                levels[:, 0] = clip(COLD_START_SLOW_ACCELERATION, 0)
+                levels[:quarter, 1] = clip(side * COLD_START_PULL_OUT_STEERING, 1)
+                levels[quarter:2 * quarter, 1] = clip(-side * COLD_START_PULL_OUT_STEERING, 1)
+            else:
+                steps = max(2, min(N, int(round(COLD_START_LANE_CHANGE_TIME / dt))))
+                T = steps * dt
+                yaw_rate = 4.0 * side * COLD_START_LANE_OFFSET / (speed * T * T)
+                u2 = yaw_rate if problem.model.kind == "paper" else 2.0 * (problem.model.length / 2) * yaw_rate / speed
+                levels[: steps // 2, 1] = clip(u2, 1)
+                levels[steps // 2: steps, 1] = clip(-u2, 1)
             yield controls(levels)
 
     def evaluate(self, problem: Problem, U: np.ndarray) -> SolveResult:

@@ -36,6 +36,9 @@ from .traffic import Courtesy, LaneTraffic, courtesy, frenet, lane_traffic
 from .snapshot import parse_snapshot
 
 # The reference curve's window along its lane (see reference_reach).
+LEAVING_TIME = 2.0  # [s] a plan into another lane keeps the time gap to its own lane's leader this long
+LEAVING_MIN_SPEED = 2.0  # [m/s] ... when that leader moves at least this fast
+STOPPED_LEADER_CLEARANCE = 8.0  # [m] added to the gap kept behind a leader slower than that (room to pull out)
 REFERENCE_BEHIND = 20.0  # [m] the reference starts this far behind the ego
 REACH_MIN_SPEED = 5.0    # [m/s] the reach assumes at least this speed, so a slow ego still looks ahead
 REACH_FACTOR = 1.2       # [-] the reach covers this multiple of the horizon's travel at that speed
@@ -135,14 +138,16 @@ class Planner:
         obstacles = self._obstacles(scene, cfg)
         anchors = lane_anchors(scene)
         candidates = []
+        own_lane = scene.lanes[scene.lane_position(scene.ego_lane)]
+        own_traffic = lane_traffic(own_lane.center, own_lane.width, scene.ego.state[:2], obstacles.centers, cfg.dt)
         budget = cfg.behaviour.step_time_budget_s
         deadline = None if budget is None else time.perf_counter() + budget
         for lane in lanes:
             remaining = None if deadline is None else deadline - time.perf_counter()
             if remaining is not None and remaining <= 0.0 and candidates:
                 break  # the step's budget is spent: the lanes solved so far are the candidates
-            traffic = lane_traffic(lane.center, lane.width, scene.ego.state[:2], obstacles.centers)
-            problem = self.problem(scene, lane, cfg, obstacles, anchors, tier=tier, traffic=traffic)
+            traffic = lane_traffic(lane.center, lane.width, scene.ego.state[:2], obstacles.centers, cfg.dt)
+            problem = self.problem(scene, lane, cfg, obstacles, anchors, tier=tier, traffic=traffic, own=own_traffic)
             warm = (warm_starts or {}).get(lane.id)
             U0, q1, q2 = (warm.controls, warm.q1, warm.q2) if warm is not None else (scene.previous_controls, None, None)
             if U0 is not None and np.shape(U0) != (cfg.horizon, 2):
@@ -184,12 +189,15 @@ class Planner:
         return Candidate(lane_id, result.cost, result, problem)
 
     def problem(self, scene: Scene, lane, cfg: PlannerConfig, obstacles: Obstacles, anchors: dict, *,
-                tier: str = "comfort", traffic: LaneTraffic | None = None) -> Problem:
+                tier: str = "comfort", traffic: LaneTraffic | None = None,
+                own: LaneTraffic | None = None) -> Problem:
         """The CILQR problem of following ``lane``: its fitted centre, the road edges, the obstacles, and
         the time gap to the lane's leader.
 
-        ``anchors`` are :func:`lane_anchors` of the scene (computed once per planning step); ``traffic`` is
-        :func:`~cilqr_agent.planning.traffic.lane_traffic` of the lane (computed here when None).
+        ``anchors`` are :func:`lane_anchors` of the scene (computed once per planning step); ``traffic`` and
+        ``own`` are :func:`~cilqr_agent.planning.traffic.lane_traffic` of the lane and of the ego's lane (computed
+        here when None). A plan into another lane keeps its time gap to the ego lane's leader too for the first
+        ``LEAVING_TIME`` seconds, while it is still leaving the lane.
         """
         x0 = scene.ego.state
         s_ego = anchors[lane.id][0]
@@ -198,11 +206,26 @@ class Planner:
                                        spacing=cfg.reference_spacing)
         u_prev = scene.previous_action if scene.previous_action is not None else np.zeros(2)
         if traffic is None:
-            traffic = lane_traffic(lane.center, lane.width, x0[:2], obstacles.centers)
+            traffic = lane_traffic(lane.center, lane.width, x0[:2], obstacles.centers, cfg.dt)
         leader_s, leader_length = leader_on_reference(scene, traffic, reference)
+        own_leads = False  # the ego lane's leader binds at the start (a short gap there may recover)
+        if lane.id != scene.ego_lane:
+            if own is None:
+                here = scene.lanes[scene.lane_position(scene.ego_lane)]
+                own = lane_traffic(here.center, here.width, x0[:2], obstacles.centers, cfg.dt)
+            ahead, ahead_length = leader_on_reference(scene, own, reference)
+            if ahead is not None:
+                # A stopped vehicle is steered around, its ellipse keeping the distance, not followed.
+                speeds = np.array([ob.speed for ob in scene.obstacles])[np.maximum(own.leader, 0)]
+                leaving = (cfg.dt * np.arange(cfg.horizon + 1) < LEAVING_TIME) & (speeds >= LEAVING_MIN_SPEED)
+                ahead = np.where(leaving, ahead, np.nan)
+                own_leads = leader_s is None or not ahead[0] > leader_s[0]
+                leader_s = ahead if leader_s is None else np.fmin(leader_s, ahead)
+                leader_length = max(leader_length, ahead_length)
         return Problem.build(x0, reference, cfg, desired_speed=scene.desired_speed,
                              road=road_edges(scene, reference, anchors), obstacles=obstacles, u_prev=u_prev,
-                             tier=tier, leader_s=leader_s, leader_length=leader_length)
+                             tier=tier, leader_s=leader_s, leader_length=leader_length,
+                             headway_recovery=lane.id == scene.ego_lane or own_leads)
 
     def candidate_lanes(self, scene: Scene):
         """The ego's lane, then the lanes up to ``behaviour.lane_span`` across on either side that do
@@ -254,6 +277,9 @@ def leader_on_reference(scene: Scene, traffic: LaneTraffic, reference: Reference
     s_ref_ego, _, _ = reference.project(scene.ego.state[:2])
     k = np.arange(steps)
     leader_s = np.where(has, traffic.s[k, np.maximum(traffic.leader, 0)] - traffic.s_ego + s_ref_ego, np.nan)
+    # Behind a stopped vehicle the ego keeps room to pull out around it later.
+    stopped = np.array([ob.speed < LEAVING_MIN_SPEED for ob in scene.obstacles])[np.maximum(traffic.leader, 0)]
+    leader_s = np.where(has & stopped, leader_s - STOPPED_LEADER_CLEARANCE, leader_s)
     first = int(traffic.leader[np.argmax(has)])
     return leader_s, scene.obstacles[first].length
 

@@ -2,8 +2,8 @@
 change into it is courteous to that follower.
 
 Positions along a lane are Frenet coordinates on its centre polyline: ``s`` the arc length [m] and ``d`` the
-signed offset to the left [m]. A vehicle is *in* a lane when its centre lies within half the lane's width of
-the centre line.
+signed offset to the left [m]. A vehicle is *in* a lane when its centre lies within half the lane's width
+(plus ``LEADER_MARGIN``, for one drifting in) of the centre line.
 
 Courtesy follows MOBIL's safety criterion, with the follower modelled as the IDM driver highway-env's traffic
 is: at the first planned step at which the ego is in the follower's lane, the follower's IDM acceleration
@@ -26,6 +26,8 @@ IDM_COMFORT_DECELERATION = 5.0    # [m/s^2] b
 IDM_DISTANCE_WANTED = 10.0        # [m] jam distance, centre to centre (5 m plus a car length)
 IDM_TIME_WANTED = 1.5             # [s] desired time gap
 IN_LANE_MARGIN = 1.0              # [m] the follower reacts to the ego once its centre is this close to the lane
+DEPARTURE_TIME = 1.0              # [s] a vehicle predicted to leave the lane leads it this long still
+LEADER_MARGIN = 0.75              # [m] a vehicle drifting this far beyond the lane's half width still leads it
 
 
 frenet = frenet_on_polyline  # the Frenet coordinates of points on a lane's centre polyline
@@ -50,12 +52,13 @@ class LaneTraffic:
     s_ego: float
 
 
-def lane_traffic(center: np.ndarray, width: float, ego_xy, obstacle_centers: np.ndarray) -> LaneTraffic:
+def lane_traffic(center: np.ndarray, width: float, ego_xy, obstacle_centers: np.ndarray, dt: float) -> LaneTraffic:
     """The leader at each step and the follower of the lane with centre ``center`` and ``width`` [m].
 
     Args:
         ego_xy: ``(2,)`` the ego's position at the start [m].
         obstacle_centers: ``(N+1, J, 2)`` the obstacles' predicted centres [m].
+        dt: the step between predictions [s].
     """
     centers = np.asarray(obstacle_centers, dtype=np.float64)
     steps, J = centers.shape[:2]
@@ -64,7 +67,11 @@ def lane_traffic(center: np.ndarray, width: float, ego_xy, obstacle_centers: np.
         empty = np.zeros((steps, 0))
         return LaneTraffic(np.full(steps, -1), None, empty, empty, float(s_ego))
     s, d = frenet(center, centers)
-    inside = np.abs(d) < width / 2
+    inside = np.abs(d) < width / 2 + LEADER_MARGIN
+    # A vehicle in the lane now still leads it for DEPARTURE_TIME while it is predicted to leave: it has not
+    # left yet, and a lane change of its own may be called off.
+    departing = np.arange(steps) < max(1, int(round(DEPARTURE_TIME / dt)))
+    inside |= departing[:, None] & inside[0][None, :]
     ahead_at_start = s[0] > s_ego
     candidates = np.where(inside & ahead_at_start[None, :], s, np.inf)
     leader = np.where(np.isfinite(candidates).any(axis=1), np.argmin(candidates, axis=1), -1)
