@@ -43,7 +43,7 @@ class CostWeights:
     jerk: float = 0.2                  # on jerk^2, the rates model's first control [1 / (m/s^3)^2]
     lateral_jerk: float = 0.2          # on (v0^2 steering_rate / L)^2, the rates model's second control
                                        # at the start speed v0 [1 / (m/s^3)^2]
-    headway: float = 0.5               # on the shortfall of the gap to the lane's leader below
+    headway: float = 0.2               # on the shortfall of the gap to the lane's leader below
                                        # safety.standstill_gap + v * safety.time_headway, squared [1 / m^2]
 
 
@@ -134,7 +134,7 @@ class BehaviourConfig:
     prediction: str = "lane_following"   # "lane_following" or "constant_velocity"
     lateral_prediction_time: float = 1.0 # [s] a vehicle's current lateral speed lasts this long
     lane_hold_time: float = 3.0          # [s] after a lane change ends, no new one starts
-    lane_change_gain: float = 3.0        # [m] a new lane change must promise this much more progress over
+    lane_change_gain: float = 1.0        # [m] a new lane change must promise this much more progress over
                                          # the horizon than staying (MOBIL's incentive, as distance)
     courtesy_deceleration: float = 2.0   # [m/s^2] the new follower may not need to brake harder (MOBIL's b_safe)
     switch_weight: float = 0.05          # on the squared distance between a candidate plan and the last

@@ -262,14 +262,17 @@ class Problem:
         )
 
 
-HEADWAY_RECOVERY_TIME = 3.0  # [s] a time gap shorter than the floor at the start must reach it within this
+HEADWAY_RECOVERY_TIME = 3.0  # [s] a time gap found shorter than the floor must reach it within this
 
 
 def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader_length: float, recovery: bool):
     """Where the gap to the leader closes at each step, ``(N+1,)`` on the reference's arc length [m] (NaN: no
-    leader), and the time-gap floor per step [s]. A gap already below the floor at the start (the leader cut
-    in, or braked) must open to it within ``HEADWAY_RECOVERY_TIME``, not at once: an impossible constraint would
-    leave no plan at all."""
+    leader), and the time-gap floor per step [s].
+
+    With ``recovery``, a gap that would be short of the floor at some step even if the ego kept its speed (a
+    leader already close at the start, or one predicted to cut in later) must open to the floor within
+    ``HEADWAY_RECOVERY_TIME`` of that step, not at once: an impossible constraint would leave no plan at all.
+    """
     N = cfg.horizon
     floor = np.full(N + 1, cfg.safety.min_time_headway)
     if leader_s is None:
@@ -278,12 +281,16 @@ def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader
     if leader_s.shape != (N + 1,):
         raise ProblemError(f"leader_s has shape {leader_s.shape}; expected ({N + 1},)")
     gap_s = leader_s - 0.5 * (leader_length + cfg.ego_length)
-    if recovery and np.isfinite(gap_s[0]) and x0[V] > 0.0:
+    if recovery and x0[V] > 0.0:
+        t = cfg.dt * np.arange(N + 1)
         s_ego, _, _ = reference.project(x0[:2])
-        start = (gap_s[0] - s_ego - cfg.safety.standstill_gap) / x0[V]  # the time gap the ego has now [s]
-        if start < floor[0]:
-            t = cfg.dt * np.arange(N + 1)
-            floor = np.minimum(floor, start + (floor[0] - start) * np.clip(t / HEADWAY_RECOVERY_TIME, 0.0, 1.0))
+        # The time gap at each step if the ego kept its speed; where it falls short of the floor, the floor
+        # ramps from it back up to the full floor.
+        kept = (gap_s - (s_ego + x0[V] * t) - cfg.safety.standstill_gap) / x0[V]
+        short = np.flatnonzero(np.isfinite(kept) & (kept < floor[0]))
+        for j in short:
+            ramp = kept[j] + (floor[0] - kept[j]) * np.clip((t - t[j]) / HEADWAY_RECOVERY_TIME, 0.0, 1.0)
+            floor[j:] = np.minimum(floor[j:], ramp[j:])
     return gap_s, floor
 
 

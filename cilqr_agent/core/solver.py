@@ -43,7 +43,7 @@ from .problem import Problem
 from .reference import project
 
 
-COLD_START_ACCELERATIONS = (0.0, -1.0, -3.0, 1.0)  # [m/s^2] constant controls tried for a cold start
+COLD_START_ACCELERATIONS = (0.0, -1.0, -3.0, -5.0, 1.0)  # [m/s^2] constant accelerations tried for a cold start
 COLD_START_LANE_OFFSET = 4.0        # [m] sideways shift of the lane-change guesses (one lane)
 COLD_START_LANE_CHANGE_TIME = 3.0   # [s] their duration
 COLD_START_SLOW_ACCELERATION = 1.5  # [m/s^2] below the speed next, the lane-change guesses accelerate ...
@@ -347,6 +347,16 @@ def _far(x, center, axes, reach, q2):
     dy = x[1] - center[1]
     r = np.sqrt(1.0 - Z_NEGLIGIBLE / q2) * max(axes[0], axes[1]) + reach
     return dx * dx + dy * dy > r * r
+
+
+@njit
+def _follow_levels(levels, applied, lo, hi, dt, U):
+    """The rates model's controls ``U: (N, 2)`` that follow ``levels: (N, 2)`` from the ``applied`` ones as
+    fast as the rate bounds ``[lo, hi]`` allow."""
+    for k in range(levels.shape[0]):
+        for i in range(N_CONTROL):
+            U[k, i] = min(max((levels[k, i] - applied[i]) / dt, lo[i]), hi[i])
+            applied[i] += U[k, i] * dt
 
 
 @njit
@@ -703,11 +713,8 @@ class CILQRSolver:
         def controls(levels):
             if not rates:
                 return levels
-            # Rates that follow the levels as fast as the rate bounds allow.
-            U, applied = np.empty_like(levels), problem.x0[N_STATE:].copy()
-            for k in range(N):
-                U[k] = np.clip((levels[k] - applied) / dt, problem.u_min, problem.u_max)
-                applied += U[k] * dt
+            U = np.empty_like(levels)
+            _follow_levels(levels, problem.x0[N_STATE:].copy(), problem.u_min, problem.u_max, dt, U)
             return U
 
         for acc in COLD_START_ACCELERATIONS:
