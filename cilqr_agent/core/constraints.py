@@ -144,6 +144,8 @@ def level_constraints(x, a_lo, a_hi, a_scale, steer_lo, steer_hi, steer_scale, l
 def lateral_jerk_constraints(v, steer_rate, limit, half_length, upper):
     """``|v^2 steering_rate / L| <= limit`` (the lateral jerk of a steering change at small angles), one side:
     returns ``(c, dc/dv, dc/d steering_rate)``, scaled by ``limit``."""
+    if not np.isfinite(limit):
+        return -np.inf, 0.0, 0.0  # no limit
     sign = 1.0 if upper else -1.0
     L = 2.0 * half_length
     return ((sign * v * v * steer_rate / L - limit) / limit, sign * 2.0 * v * steer_rate / (L * limit),
@@ -152,7 +154,8 @@ def lateral_jerk_constraints(v, steer_rate, limit, half_length, upper):
 
 @njit
 def headway_floor(x, s, theta_r, gap_s, min_gap, min_time):
-    """``gap >= min_gap + v min_time`` to the lane's leader, ``gap = gap_s - s`` (see
+    """``gap >= min_gap + v min_time`` to the lane's leader (``min_gap`` per step: it gives way where a short
+    gap is to recover), ``gap = gap_s - s`` (see
     :func:`~cilqr_agent.core.costs.headway_cost`): returns ``(c, dc/dpx, dc/dpy, dc/dv)`` in metres
     (``HEADWAY_SCALE``); ``c = -inf`` without a leader."""
     if not np.isfinite(gap_s):

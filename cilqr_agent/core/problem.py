@@ -24,6 +24,10 @@ from .geometry import ego_circles, ellipse_half_axes
 from .reference import ReferenceCurve
 
 
+ELLIPSE_RECOVERY_TIME = 2.0     # [s] an ellipse the ego starts inside grows back to its size over this
+ELLIPSE_RECOVERY_SHRINK = 0.95  # it starts this fraction of the size that just touches the ego's circles
+
+
 @dataclass(frozen=True)
 class Obstacles:
     """Obstacle ellipses over the horizon.
@@ -76,6 +80,35 @@ class Obstacles:
         return cls.from_predictions(centers, headings, lengths, widths, speeds, ego_radius=radius,
                                     t_safe=s.t_safe, s_safe=s.s_safe, lateral_factor=s.lateral_factor)
 
+    def around(self, xy, heading: float, config: PlannerConfig, lengths, widths) -> "Obstacles":
+        """The ellipses with those the ego is already inside at the start shrunk to let it out.
+
+        Such an ellipse (a vehicle cut in close, or closes in from behind) would leave no plan feasible; it
+        starts just outside the ego's covering circles instead and grows back to its full size over
+        ``ELLIPSE_RECOVERY_TIME``, never smaller than the obstacle's rectangle grown by a circle's radius
+        (the footprints then still do not touch).
+        """
+        if not self.count:
+            return self
+        offsets, radius = ego_circles(config.ego_length, config.ego_width, config.safety.ego_circles)
+        c, s = np.cos(heading), np.sin(heading)
+        circles = np.asarray(xy, dtype=float)[None, :] + offsets[:, None] * np.array([c, s])[None, :]  # (C, 2)
+        d = circles[:, None, :] - self.centers[0][None, :, :]                                   # (C, J, 2)
+        ch, sh = np.cos(self.headings[0]), np.sin(self.headings[0])
+        along, across = d[..., 0] * ch + d[..., 1] * sh, -d[..., 0] * sh + d[..., 1] * ch
+        q0 = np.min((along / self.half_axes[0, :, 0]) ** 2 + (across / self.half_axes[0, :, 1]) ** 2, axis=0)
+        inside = q0 < 1.0
+        if not inside.any():
+            return self
+        t = config.dt * np.arange(self.centers.shape[0])
+        start = np.sqrt(q0[inside]) * ELLIPSE_RECOVERY_SHRINK
+        factor = start[None, :] + (1.0 - start[None, :]) * np.clip(t / ELLIPSE_RECOVERY_TIME, 0.0, 1.0)[:, None]
+        floor = np.stack([np.asarray(lengths, dtype=float) / 2 + radius, np.asarray(widths, dtype=float) / 2 + radius],
+                         axis=-1)[inside]
+        axes = self.half_axes.copy()
+        axes[:, inside] = np.maximum(axes[:, inside] * factor[..., None], floor[None])
+        return Obstacles(self.centers, self.headings, axes)
+
 
 @dataclass(frozen=True)
 class Problem:
@@ -119,8 +152,8 @@ class Problem:
     steer_bounds: np.ndarray = field(default_factory=lambda: np.array([-np.inf, np.inf]))
     lateral_jerk: float = np.inf
     leader_gap_s: np.ndarray | None = None
-    headway_floor: np.ndarray | None = None
-    min_gap: float = 0.0
+    floor_gap: np.ndarray | None = None
+    floor_time: float = 0.0
 
     def __post_init__(self) -> None:
         N = self.horizon
@@ -129,7 +162,7 @@ class Problem:
         _shape(self.x0, (self.n_state,), "x0")
         if self.level_bounds is None:  # no level limits (the other models, or a problem built by hand)
             object.__setattr__(self, "level_bounds", np.tile([-np.inf, np.inf, np.inf], (N + 1, 1)))
-        for name in ("leader_gap_s", "headway_floor"):
+        for name in ("leader_gap_s", "floor_gap"):
             value = np.full(N + 1, np.nan if name == "leader_gap_s" else 0.0) if getattr(self, name) is None \
                 else np.ascontiguousarray(getattr(self, name), dtype=np.float64)
             object.__setattr__(self, name, value)
@@ -171,7 +204,7 @@ class Problem:
     def build(cls, x0, reference: ReferenceCurve, config: PlannerConfig | None = None, *,
               desired_speed: float, road: tuple[float, float] = (-np.inf, np.inf),
               obstacles: Obstacles | None = None, u_prev=None, tier: str = "comfort",
-              leader_s=None, leader_length: float = 5.0, headway_recovery: bool = True) -> "Problem":
+              leader_s=None, leader_length: float = 5.0, headway_recovery=(0,)) -> "Problem":
         """Assemble a problem from a config.
 
         Args:
@@ -188,9 +221,9 @@ class Problem:
             leader_s: ``(N+1,)`` arc length along ``reference`` of the centre of the leader of the plan's lane
                 at each step [m] (NaN where there is none); None: no leader.
             leader_length: the leader's length [m].
-            headway_recovery: a time gap to the leader already below the floor may recover over
-                ``HEADWAY_RECOVERY_TIME`` (the ego's own lane, where a vehicle cut in); False: the floor holds
-                from the first step (a lane to move into: no cutting in behind its leader).
+            headway_recovery: the steps from which a gap to the leader already short of the floor may
+                recover over ``HEADWAY_RECOVERY_TIME`` (the start and the cut-ins of the ego's own lane); empty:
+                the floor holds throughout (a lane to move into: no cutting in behind its leader).
         """
         cfg = config or PlannerConfig()
         if tier not in ("comfort", "emergency"):
@@ -256,8 +289,8 @@ class Problem:
             q2=cfg.barrier.q2,
             u_prev=u_prev,
             leader_gap_s=gap_s,
-            headway_floor=floor,
-            min_gap=cfg.safety.standstill_gap,
+            floor_gap=floor,
+            floor_time=cfg.safety.min_time_headway,
             **levels,
         )
 
@@ -265,32 +298,35 @@ class Problem:
 HEADWAY_RECOVERY_TIME = 3.0  # [s] a time gap found shorter than the floor must reach it within this
 
 
-def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader_length: float, recovery: bool):
+def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader_length: float, recovery):
     """Where the gap to the leader closes at each step, ``(N+1,)`` on the reference's arc length [m] (NaN: no
-    leader), and the time-gap floor per step [s].
+    leader), and the headway floor's gap per step, ``floor_gap`` in ``gap >= floor_gap + v min_time_headway``
+    [m].
 
-    With ``recovery``, a gap that would be short of the floor at some step even if the ego kept its speed (a
-    leader already close at the start, or one predicted to cut in later) must open to the floor within
-    ``HEADWAY_RECOVERY_TIME`` of that step, not at once: an impossible constraint would leave no plan at all.
+    ``recovery`` lists the steps at which a leader appears (the start, and the steps a new vehicle becomes
+    the leader: a cut-in). Where the gap at such a step, were the ego to keep its speed, falls short of the
+    floor, the floor gives way by that shortfall there and takes it back over ``HEADWAY_RECOVERY_TIME``: an
+    impossible constraint would leave no plan at all, and the gap must still open at once.
     """
     N = cfg.horizon
-    floor = np.full(N + 1, cfg.safety.min_time_headway)
+    floor = np.full(N + 1, cfg.safety.standstill_gap)
     if leader_s is None:
         return np.full(N + 1, np.nan), floor
     leader_s = np.asarray(leader_s, dtype=np.float64)
     if leader_s.shape != (N + 1,):
         raise ProblemError(f"leader_s has shape {leader_s.shape}; expected ({N + 1},)")
     gap_s = leader_s - 0.5 * (leader_length + cfg.ego_length)
-    if recovery and x0[V] > 0.0:
+    steps = [int(j) for j in (recovery or ()) if 0 <= j <= N and np.isfinite(gap_s[j])]
+    if steps:
         t = cfg.dt * np.arange(N + 1)
         s_ego, _, _ = reference.project(x0[:2])
-        # The time gap at each step if the ego kept its speed; where it falls short of the floor, the floor
-        # ramps from it back up to the full floor.
-        kept = (gap_s - (s_ego + x0[V] * t) - cfg.safety.standstill_gap) / x0[V]
-        short = np.flatnonzero(np.isfinite(kept) & (kept < floor[0]))
-        for j in short:
-            ramp = kept[j] + (floor[0] - kept[j]) * np.clip((t - t[j]) / HEADWAY_RECOVERY_TIME, 0.0, 1.0)
-            floor[j:] = np.minimum(floor[j:], ramp[j:])
+        v0 = max(float(x0[V]), 0.0)
+        kept = gap_s - (s_ego + v0 * t)                         # the gap at constant speed [m]
+        for j in steps:
+            shortfall = cfg.safety.standstill_gap + v0 * cfg.safety.min_time_headway - kept[j]
+            if shortfall > 0.0:
+                give = shortfall * (1.0 - np.clip((t - t[j]) / HEADWAY_RECOVERY_TIME, 0.0, 1.0))
+                floor[j:] = np.minimum(floor[j:], cfg.safety.standstill_gap - give[j:])
     return gap_s, floor
 
 

@@ -47,6 +47,7 @@ COLD_START_ACCELERATIONS = (0.0, -1.0, -3.0, -5.0, 1.0)  # [m/s^2] constant acce
 COLD_START_LANE_OFFSET = 4.0        # [m] sideways shift of the lane-change guesses (one lane)
 COLD_START_LANE_CHANGE_TIME = 3.0   # [s] their duration
 COLD_START_SLOW_ACCELERATION = 1.5  # [m/s^2] below the speed next, the lane-change guesses accelerate ...
+COLD_START_RATE_MARGIN = 0.8       # the rates guesses steer at this fraction of the lateral-jerk limit
 COLD_START_PULL_OUT_STEERING = 0.5  # [rad] ... and steer this much (pulling out from behind a stopped car)
 COLD_START_MIN_LANE_CHANGE_SPEED = 5.0  # [m/s] slower than this, the lane-change guesses gather speed first
 
@@ -130,7 +131,7 @@ KernelProblem = collections.namedtuple("KernelProblem", (
     "model_id", "model_params", "ref_s0", "ref_h", "ref_coef", "reference_points", "weights",
     "u_prev", "u_min", "u_max", "d_right", "d_left", "half_length", "half_width",
     "obstacle_centers", "obstacle_cos_sin", "obstacle_half_axes", "circle_offsets", "circle_reach",
-    "level_bounds", "level_scales", "steer_bounds", "lateral_jerk", "leader_gap_s", "headway_floor", "min_gap"))
+    "level_bounds", "level_scales", "steer_bounds", "lateral_jerk", "leader_gap_s", "floor_gap", "floor_time"))
 KernelProblem.__doc__ = """A :class:`~cilqr_agent.core.problem.Problem` as the numba kernels read it (float64 arrays).
 
 ``N`` is the horizon, ``J`` the number of obstacles, ``C`` that of the ego's covering circles, ``K`` the
@@ -155,8 +156,8 @@ Fields:
         level_scales: ``(3,)`` their constraints' scales; steer_bounds: ``(2,)`` the steering's [rad];
         lateral_jerk: float, the lateral-jerk limit [m/s^3] (the rates model only).
     leader_gap_s: ``(N+1,)`` where the gap to the lane's leader closes, in the reference's arc length [m]
-        (NaN: no leader); headway_floor: ``(N+1,)`` the smallest time gap allowed [s]; min_gap: float, the
-        bumper-to-bumper gap added to it [m].
+        (NaN: no leader); floor_gap: ``(N+1,)`` and floor_time: float, the headway floor
+        ``gap >= floor_gap + v floor_time`` [m], [s].
 """
 
 
@@ -175,7 +176,7 @@ def kernel_problem(problem: Problem) -> KernelProblem:
         circle_offsets=offsets, circle_reach=float(np.max(np.abs(offsets))) if offsets.shape[0] else 0.0,
         level_bounds=problem.level_bounds, level_scales=problem.level_scales, steer_bounds=problem.steer_bounds,
         lateral_jerk=float(problem.lateral_jerk), leader_gap_s=problem.leader_gap_s,
-        headway_floor=problem.headway_floor, min_gap=float(problem.min_gap))
+        floor_gap=problem.floor_gap, floor_time=float(problem.floor_time))
 
 
 @njit
@@ -237,7 +238,7 @@ def _evaluate(prob, X, U, proj, q1, q2, viol):
         gap_s = prob.leader_gap_s[k]
         if np.isfinite(gap_s):
             objective += headway_cost(X[k], proj[k, 0], proj[k, 2], gap_s, w, dummy4, dummy44, with_derivatives=False)
-            c, _, _, _ = headway_floor(X[k], proj[k, 0], proj[k, 2], gap_s, prob.min_gap, prob.headway_floor[k])
+            c, _, _, _ = headway_floor(X[k], proj[k, 0], proj[k, 2], gap_s, prob.floor_gap[k], prob.floor_time)
             bar += barrier(c, q1, q2)[0]
             viol[4] = max(viol[4], c)
         if np.isfinite(prob.d_right) or np.isfinite(prob.d_left):
@@ -312,7 +313,7 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
         gap_s = prob.leader_gap_s[k]
         if np.isfinite(gap_s):
             headway_cost(X[k], proj[k, 0], proj[k, 2], gap_s, w, lx[k], lxx[k], with_derivatives=True)
-            c, g0, g1, g2 = headway_floor(X[k], proj[k, 0], proj[k, 2], gap_s, prob.min_gap, prob.headway_floor[k])
+            c, g0, g1, g2 = headway_floor(X[k], proj[k, 0], proj[k, 2], gap_s, prob.floor_gap[k], prob.floor_time)
             _, db, d2b = barrier(c, q1, q2)
             g[:] = 0.0
             g[0], g[1], g[V] = g0, g1, g2
@@ -701,6 +702,7 @@ class CILQRSolver:
         each towards its levels as fast as its rate bounds allow."""
         N, dt = problem.horizon, problem.model.dt
         rates = problem.model.kind == "bicycle_rates"
+        speed = problem.x0[V]
         if rates:  # the levels' own bounds
             lo = np.array([problem.level_bounds[0, 0], problem.steer_bounds[0]])
             hi = np.array([problem.level_bounds[0, 1], problem.steer_bounds[1]])
@@ -713,15 +715,18 @@ class CILQRSolver:
         def controls(levels):
             if not rates:
                 return levels
+            # Steering no faster than the lateral-jerk limit allows at the start speed (with a margin).
+            rate = COLD_START_RATE_MARGIN * problem.lateral_jerk * problem.model.length / max(speed, 1.0) ** 2
+            rate_lo = np.array([problem.u_min[0], max(problem.u_min[1], -rate)])
+            rate_hi = np.array([problem.u_max[0], min(problem.u_max[1], rate)])
             U = np.empty_like(levels)
-            _follow_levels(levels, problem.x0[N_STATE:].copy(), problem.u_min, problem.u_max, dt, U)
+            _follow_levels(levels, problem.x0[N_STATE:].copy(), rate_lo, rate_hi, dt, U)
             return U
 
         for acc in COLD_START_ACCELERATIONS:
             levels = np.zeros((N, N_CONTROL))
             levels[:, 0] = clip(acc, 0)
             yield controls(levels)
-        speed = problem.x0[V]
         if problem.model.kind == "linear":
             return
         # A steering (or yaw-rate) doublet over T moves the car sideways by y = v w0 T^2 / 4, with

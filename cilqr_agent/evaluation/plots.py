@@ -139,9 +139,11 @@ def plot_distributions(records, policies, path: Path, caption: str | None = None
 
 
 def plot_time_series(records, path: Path, caption: str | None = None) -> Path:
-    """Speed, longitudinal and lateral acceleration and longitudinal jerk over time, one line per policy."""
+    """Speed, longitudinal and lateral acceleration, longitudinal jerk and the lateral position over time, one
+    line per policy, with nuPlan's comfort limits; the steps a planner drove in its emergency tier are shaded
+    orange, its fallback steps grey."""
     plt = _pyplot()
-    fig, axes = plt.subplots(4, 1, figsize=(12, 10), sharex=True)
+    fig, axes = plt.subplots(5, 1, figsize=(12, 12), sharex=True)
     for r in records:
         s, color = r.series, POLICY_COLORS.get(r.policy, "k")
         t = np.asarray(s["t"])
@@ -150,20 +152,37 @@ def plot_time_series(records, path: Path, caption: str | None = None) -> Path:
         axes[1].step(t[:-1], s["a_lon"], where="post", color=color)
         axes[2].step(t[:-1], s["a_lat"], where="post", color=color)
         axes[3].step(t[1:-1], s["jerk_lon"], where="post", color=color)
+        axes[4].plot(t, np.asarray(s["xy"])[:, 1], color=color)
+        _shade_modes(axes, t, s.get("modes", []))
     from .metrics import NUPLAN_COMFORT as lim
 
     for ax, bounds in ((axes[1], (lim.a_lon_min, lim.a_lon_max)), (axes[2], (-lim.a_lat_abs, lim.a_lat_abs)),
                        (axes[3], (-lim.jerk_lon_abs, lim.jerk_lon_abs))):
         for b in bounds:
             ax.axhline(b, color="tab:red", lw=0.7, ls="--")
-    for ax, label in zip(axes, ("speed [m/s]", "a_lon [m/s^2]", "a_lat [m/s^2]", "jerk_lon [m/s^3]")):
+    for ax, label in zip(axes, ("speed [m/s]", "a_lon [m/s^2]", "a_lat [m/s^2]", "jerk_lon [m/s^3]",
+                                "y [m] (lane changes)")):
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
+    axes[4].invert_yaxis()  # highway-env draws +y downwards
     axes[0].legend(loc="lower right")
     axes[-1].set_xlabel("t [s]")
-    fig.suptitle("time series (red dashed: nuPlan's comfort limits)")
+    fig.suptitle("time series (red dashed: nuPlan's comfort limits; orange: emergency tier; grey: fallback)")
     fig.tight_layout(rect=(0, 0.02, 1, 1))
     return _save(fig, path, caption)
+
+
+def _shade_modes(axes, t: np.ndarray, modes) -> None:
+    """Shade the steps driven in the emergency tier (orange) and by a fallback (grey) on every axis."""
+    from ..planning.modes import Mode
+
+    for k, mode in enumerate(modes):
+        mode = Mode(mode)
+        if mode is Mode.PLANNED or k + 1 >= len(t):
+            continue
+        color = "tab:orange" if mode is Mode.EMERGENCY else "0.6"
+        for ax in axes:
+            ax.axvspan(t[k], t[k + 1], color=color, alpha=0.25, lw=0)
 
 
 def plot_trajectories(records, env_id: str, env_config: dict | None, seed: int, path: Path,
@@ -190,6 +209,11 @@ def plot_trajectories(records, env_id: str, env_config: dict | None, seed: int, 
                 ax.scatter(others[:, 0], others[:, 1], s=2, color="0.7", zorder=2)
         xy = np.asarray(r.series["xy"])
         sc = ax.scatter(xy[:, 0], xy[:, 1], c=r.series["speed"], s=5, cmap="viridis", vmin=0, vmax=top_speed, zorder=4)
+        urgent = [k for k, mode in enumerate(r.series.get("modes", [])) if mode == "emergency"]
+        if urgent:
+            ax.scatter(xy[urgent, 0], xy[urgent, 1], s=18, facecolors="none", edgecolors="tab:orange", zorder=5,
+                       label="emergency tier")
+            ax.legend(loc="upper right", fontsize=8)
         if r.row["collision"]:
             ax.scatter(*xy[-1], marker="x", s=80, color="tab:red", zorder=6, label="collision")
             ax.legend(loc="upper right", fontsize=8)

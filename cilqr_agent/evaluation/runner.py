@@ -105,6 +105,7 @@ def _series(trace, dt: float) -> dict[str, Any]:
         "a_lat": metrics.lateral_acceleration(ego[:, 2], ego[:, 3], dt),
         "jerk_lon": metrics.longitudinal_jerk(ego[:, 2], dt),
         "xy": ego[:, :2],
+        "modes": [str(mode) for mode in trace.mode],  # per step; empty for drivers that do not plan
         "sampled": list(range(0, len(ego), stride)),
         "others": [np.asarray(trace.others[k]) for k in range(0, len(ego), stride)],
     }

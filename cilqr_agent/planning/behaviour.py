@@ -35,7 +35,7 @@ from ..config import PlannerConfig
 from ..core.dynamics import N_STATE, rates_for_levels
 from ..core.reference import project_on_polyline
 from .modes import Mode
-from .planner import Candidate, Plan, Planner, plan_from_result, total_solve_time
+from .planner import Candidate, Plan, Planner, least_violating, plan_from_result, safety_violation, total_solve_time
 from .scene import Scene, WarmStart
 
 SOFT_VIOLATION = 0.2  # scaled: an ego circle at sqrt(0.8) = 89 % of an ellipse's size from its centre
@@ -111,6 +111,8 @@ class DrivingBehaviour:
             if chosen is not None:
                 candidates = urgent
                 st.warm = self._warm_starts(urgent, cfg)
+            else:
+                candidates = candidates + urgent  # the fallback ladder weighs both tiers' attempts
         if chosen is not None:
             plan = self.planner.make_plan(chosen, candidates, scene)
         else:
@@ -137,7 +139,8 @@ class DrivingBehaviour:
         q1 = r.q1
         if r.max_constraint < -RELAX_MARGIN:
             q1 = max(cfg.barrier.q1, q1 / cfg.barrier.growth)
-        return WarmStart(shift_controls(r.controls), q1, r.q2)
+        # The rates model holds its levels after the horizon (zero rates); the others repeat the last control.
+        return WarmStart(shift_controls(r.controls, hold=cfg.model != "bicycle_rates"), q1, r.q2)
 
     def _choose(self, candidates: list[Candidate], scene: Scene, command: int | None) -> Candidate | None:
         feasible = {c.lane: c for c in candidates if c.acceptable}
@@ -201,8 +204,8 @@ class DrivingBehaviour:
                                         candidates=tuple(candidates)), Mode.FALLBACK_SHIFTED
         finite = [c for c in candidates if np.all(np.isfinite(c.result.controls))]
         if finite:
-            least = min(finite, key=lambda c: (c.result.max_violation, c.score))
-            if least.result.max_violation <= SOFT_VIOLATION:
+            least = min(finite, key=least_violating)
+            if safety_violation(least) <= SOFT_VIOLATION:
                 return self.planner.make_plan(least, candidates, scene), Mode.FALLBACK_BEST_EFFORT
         return self._brake_in_lane(scene, candidates, cfg), Mode.FALLBACK_BRAKE
 
@@ -247,7 +250,7 @@ def _inside_lane(scene: Scene, lane_id: int, cfg: PlannerConfig) -> bool:
     return abs(offset) + half_across + cfg.safety.road_margin <= lane.width / 2
 
 
-def shift_controls(U: np.ndarray) -> np.ndarray:
+def shift_controls(U: np.ndarray, hold: bool = True) -> np.ndarray:
     """The receding-horizon warm start: ``U: (N, 2)`` shifted by one step (the first control dropped), the
-    last control repeated."""
-    return np.concatenate([U[1:], U[-1:]], axis=0)
+    last control repeated (``hold``) or zero (rates: the levels then stay as they are)."""
+    return np.concatenate([U[1:], U[-1:] if hold else np.zeros_like(U[-1:])], axis=0)

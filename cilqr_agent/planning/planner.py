@@ -55,7 +55,7 @@ class Candidate:
     problem: Problem
     tier: str = "comfort"              # the limits it was solved at ("comfort" or "emergency")
     courtesy: Courtesy | None = None   # for a plan into another lane: what it asks of that lane's follower
-    progress: float = np.nan           # how far it gets along the ego's lane over the horizon [m]
+    progress: float = np.nan           # the distance its plan drives over the horizon [m]
 
     @property
     def acceptable(self) -> bool:
@@ -175,10 +175,9 @@ class Planner:
 
     @staticmethod
     def _progress(scene: Scene, result: SolveResult) -> float:
-        """Arc length gained along the ego's lane by the end of the plan [m]."""
-        lane = scene.lanes[scene.lane_position(scene.ego_lane)]
-        s, _ = frenet(lane.center, result.states[[0, -1], :2])
-        return float(s[1] - s[0])
+        """The distance the plan drives over the horizon [m] (its path length: measured along a lane, a plan
+        into the inner lane of a bend would seem to gain what it only cuts)."""
+        return float(np.sum(np.hypot(*np.diff(result.states[:, :2], axis=0).T)))
 
     def evaluate(self, scene: Scene, lane_id: int, controls: np.ndarray) -> Candidate:
         """The outcome of fixed ``controls`` on lane ``lane_id``'s problem, without optimising."""
@@ -208,8 +207,9 @@ class Planner:
         if traffic is None:
             traffic = lane_traffic(lane.center, lane.width, x0[:2], obstacles.centers, cfg.dt)
         leader_s, leader_length = leader_on_reference(scene, traffic, reference)
-        own_leads = False  # the ego lane's leader binds at the start (a short gap there may recover)
+        recovery = leader_changes(traffic.leader)  # in the ego's lane a short gap may recover, not elsewhere
         if lane.id != scene.ego_lane:
+            recovery = []  # no cutting in behind the new lane's leader
             if own is None:
                 here = scene.lanes[scene.lane_position(scene.ego_lane)]
                 own = lane_traffic(here.center, here.width, x0[:2], obstacles.centers, cfg.dt)
@@ -219,13 +219,15 @@ class Planner:
                 speeds = np.array([ob.speed for ob in scene.obstacles])[np.maximum(own.leader, 0)]
                 leaving = (cfg.dt * np.arange(cfg.horizon + 1) < LEAVING_TIME) & (speeds >= LEAVING_MIN_SPEED)
                 ahead = np.where(leaving, ahead, np.nan)
-                own_leads = leader_s is None or not ahead[0] > leader_s[0]
+                # Where the ego lane's leader binds at the start, a short gap to it may recover as in that lane.
+                own_leads = np.isfinite(ahead[0]) and (leader_s is None or not ahead[0] > leader_s[0])
+                recovery = [0] if own_leads else []
                 leader_s = ahead if leader_s is None else np.fmin(leader_s, ahead)
                 leader_length = max(leader_length, ahead_length)
         return Problem.build(x0, reference, cfg, desired_speed=scene.desired_speed,
                              road=road_edges(scene, reference, anchors), obstacles=obstacles, u_prev=u_prev,
                              tier=tier, leader_s=leader_s, leader_length=leader_length,
-                             headway_recovery=lane.id == scene.ego_lane or own_leads)
+                             headway_recovery=recovery)
 
     def candidate_lanes(self, scene: Scene):
         """The ego's lane, then the lanes up to ``behaviour.lane_span`` across on either side that do
@@ -262,8 +264,15 @@ class Planner:
     @staticmethod
     def _obstacles(scene: Scene, cfg: PlannerConfig) -> Obstacles:
         centers, headings = predict_obstacles(scene.obstacles, cfg.horizon, cfg.dt)
-        return Obstacles.for_config(centers, headings, [o.length for o in scene.obstacles],
-                                    [o.width for o in scene.obstacles], [o.speed for o in scene.obstacles], cfg)
+        lengths, widths = [o.length for o in scene.obstacles], [o.width for o in scene.obstacles]
+        ellipses = Obstacles.for_config(centers, headings, lengths, widths, [o.speed for o in scene.obstacles], cfg)
+        return ellipses.around(scene.ego.state[:2], scene.ego.heading, cfg, lengths, widths)
+
+
+def leader_changes(leader: np.ndarray) -> list[int]:
+    """The steps at which a vehicle becomes the leader (the start included): ``leader: (N+1,)`` indices, -1
+    for none."""
+    return [k for k in range(len(leader)) if leader[k] >= 0 and (k == 0 or leader[k] != leader[k - 1])]
 
 
 def leader_on_reference(scene: Scene, traffic: LaneTraffic, reference: ReferenceCurve):
@@ -301,7 +310,19 @@ def best_candidate(candidates: list[Candidate]) -> Candidate:
     feasible = [c for c in candidates if c.acceptable]
     if feasible:
         return min(feasible, key=lambda c: c.score)
-    return min(candidates, key=lambda c: (c.result.max_violation, c.score))
+    return min(candidates, key=least_violating)
+
+
+def safety_violation(candidate: Candidate) -> float:
+    """How far the candidate's plan enters an obstacle's ellipse or leaves the road (scaled), the
+    violations that bear on a collision; comfort and headway shortfalls come after."""
+    v = candidate.result.violations
+    return max(v.get("obstacle", 0.0), v.get("road", 0.0))
+
+
+def least_violating(candidate: Candidate) -> tuple[float, float, float]:
+    """Ranking key of candidates none of which is acceptable: safety first, then everything, then cost."""
+    return safety_violation(candidate), candidate.result.max_violation, candidate.score
 
 
 def lane_anchors(scene: Scene) -> dict[int, tuple[float, np.ndarray]]:
