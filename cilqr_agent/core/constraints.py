@@ -7,6 +7,10 @@ Each constraint is scaled to a comparable size so that one pair of barrier param
   lateral offsets from the reference curve. A corner's offset is ``d + sigma L sin(e) +- W cos(e)``
   with ``e = theta - theta_r``, ``L, W`` half the ego's length and width and ``sigma = +-1`` for the
   front and rear corners (the road is taken as straight across the car's length);
+* the rates model's levels, scaled by their ranges: the applied acceleration and steering inside their
+  bounds, and the bicycle's lateral acceleration ``v^2 sin(beta) / (L/2)`` inside its limit; its lateral
+  jerk ``v^2 steering_rate / L`` inside its own (a constraint of state and control);
+* the headway floor, in metres: ``gap >= min_gap + v min_time`` to the plan lane's leader;
 * obstacles, unitless: ``c = 1 - q`` with ``q = (dl / a)^2 + (dt / b)^2`` for each circle that
   covers the ego (centre ``offset`` metres ahead of the ego's centre along its heading), where
   ``(dl, dt)`` is the circle centre in the obstacle's frame and ``a, b`` the ellipse's half axes,

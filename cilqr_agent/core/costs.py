@@ -1,6 +1,9 @@
 """The paper's objective, per stage, with gradients and Hessians (eq. 20-23 and Section III-C).
 
-    l_k = w_acc a^2 + w_steer u2^2                       comfort (u2: steering angle or yaw rate)
+    l_k = w_acc u1^2 + w_steer u2^2                      on the controls: [a, steering angle or yaw rate],
+                                                         or the rates model's [jerk, steering rate]
+        + w_level_acc a^2 + w_level_steer delta^2        the rates model's applied levels (in its state)
+        + w_headway max(0, s0 + v T - gap)^2             the time gap to the plan lane's leader
         + w_off d(p)^2                                   offset to the reference curve
         + w_vel (v cos(theta - theta_r) - v_des)^2       speed along the curve's tangent
     l_N = w_terminal (w_off d^2 + w_vel (v_t - v_des)^2)
@@ -40,8 +43,8 @@ N_WEIGHTS = 14
 
 @njit
 def tracking_cost(x, d, theta_r, dth_px, dth_py, w, scale, lx, lxx, with_derivatives):
-    """Offset and tangent-speed terms at state ``x: (4,)``, times ``scale``; with ``with_derivatives``
-    adds their gradient into ``lx: (4,)`` and Hessian into ``lxx: (4, 4)``.
+    """Offset and tangent-speed terms at state ``x: (n,)`` (its motion entries), times ``scale``; with ``with_derivatives``
+    adds their gradient into ``lx: (n,)`` and Hessian into ``lxx: (n, n)``.
 
     ``d, theta_r, dth_px, dth_py`` come from :func:`cilqr_agent.core.reference.project` at ``x[:2]``.
     """

@@ -119,7 +119,7 @@ class Problem:
         x0: ``(n,)`` start state.
         horizon: ``N``.
         reference: the curve the offset and tangent speed are measured against.
-        weights: ``(9,)`` weight vector in the layout of :mod:`cilqr_agent.core.costs`.
+        weights: ``(N_WEIGHTS,)`` weight vector in the layout of :mod:`cilqr_agent.core.costs`.
         u_min, u_max: ``(2,)`` control bounds.
         road: ``(d_right, d_left)`` lateral offsets of the drivable edges from the reference [m],
             already shrunk by the ego's road margin; ``(-inf, inf)`` for none.
@@ -127,7 +127,8 @@ class Problem:
         circle_offsets: ``(C,)`` centres of the ego's covering circles along its heading [m].
         ego_half_size: ``(half length, half width)`` of the ego [m], for the road-edge corners.
         q1, q2: barrier parameters.
-        u_prev: ``(2,)`` control applied at the previous planning step (for the rate terms).
+        u_prev: ``(2,)`` the levels ``[a, u2]`` applied at the previous planning step (the level models'
+            first-step change terms; the rates model's start levels, ``x0[4:6]``).
         reference_points: ``(N+1, 2)`` time-indexed reference points for the ``W_POINT`` term (the paper's
             eq. 23, off unless that weight is set; zeros by default) [m].
     """

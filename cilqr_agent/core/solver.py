@@ -1,6 +1,6 @@
 """Constrained iterative LQR (Chen, Zhan, Tomizuka, ITSC 2017), compiled with numba.
 
-One iteration from controls ``U: (N, 2)`` and their rollout ``X: (N+1, 4)``:
+One iteration from controls ``U: (N, 2)`` and their rollout ``X: (N+1, n)`` (``n`` the model's state size):
 
 1. linearise the dynamics (``A_k, B_k``) and quadratise the cost (Gauss-Newton);
 2. linearise every constraint and shape it by the barrier ``b = q1 exp(q2 c)``:
@@ -90,11 +90,12 @@ class SolveResult:
     """What :meth:`CILQRSolver.solve` returns.
 
     Attributes:
-        states: ``(N+1, 4)``; controls: ``(N, 2)``.
+        states: ``(N+1, n)``; controls: ``(N, 2)``.
         cost: barrier-augmented cost at the end (with the final ``q1``).
         objective: the objective alone (the paper's four terms and ours), without barrier terms.
         max_violation: ``max(0, c)`` over every scaled constraint of the horizon (0: all satisfied);
-            ``violations`` splits it into ``control``, ``road`` and ``obstacle``.
+            ``violations`` splits it by ``VIOLATION_KINDS``: ``control``, ``road``, ``obstacle``, ``comfort``
+            (the rates model's level and lateral-jerk limits) and ``headway`` (the time-gap floor, in metres).
         iterations: accepted iterations; status: why it stopped; history: per-iteration records.
         solve_time_s: wall-clock time of the solve [s].
         tolerance: largest violation still called feasible.
@@ -564,7 +565,8 @@ class CILQRSolver:
 
     def solve(self, problem: Problem, U0: np.ndarray | None = None, *,
               time_budget_s: float | None = None, q1: float | None = None, q2: float | None = None) -> SolveResult:
-        """Solve ``problem`` from the initial controls ``U0: (N, 2)``; None is a cold start from the best of
+        """Solve ``problem`` from the initial controls ``U0: (N, 2)`` (kept unless one of the cold manoeuvres
+        starts better; a non-finite ``U0`` is reported as ``NON_FINITE``); None is a cold start from the best of
         a few open-loop manoeuvres (constant accelerations, a lane change to either side).
 
         ``time_budget_s`` overrides the options' budget for this call. ``q1`` starts the barrier at

@@ -70,7 +70,8 @@ class Plan:
     Attributes:
         t: ``(N+1,)`` times [s]; xy: ``(N+1, 2)`` [m]; heading: ``(N+1,)`` [rad]; speed: ``(N+1,)`` [m/s].
         acceleration, steering, yaw_rate: ``(N,)`` per step [m/s^2], [rad], [rad/s].
-        controls: ``(N, 2)`` the solver's controls (``[a, delta]`` or ``[a, omega]`` by model).
+        controls: ``(N, 2)`` the solver's controls (``[jerk, steering rate]``, ``[a, delta]`` or ``[a, omega]``
+            by model); acceleration and steering are always the levels to apply over each step.
         cost: the chosen solve's barrier-augmented cost; iterations; status; solve_time_s: the whole
             planning step's solve time (all candidates) [s]; lane: the target lane id.
         max_violation: ``max(0, c)`` over the plan's scaled constraints (0: all hold).

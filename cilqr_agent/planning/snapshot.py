@@ -19,8 +19,9 @@ Format (world frame, SI units, angles in radians)::
   (highway-env's 5 m x 2 m; heading from the velocity). ``dt`` and ``horizon`` are optional (config).
 * An obstacle may carry ``"trajectory": [[x, y, heading], ...]`` with ``horizon + 1`` rows, its
   predicted poses at ``k dt``; otherwise it is predicted at constant velocity.
-* Optional ``"previous_controls"`` (``(horizon, 2)``) warm-starts the solver and
-  ``"previous_action"`` (``[a, u2]``) is the control applied last (for the rate terms).
+* Optional ``"previous_controls"`` (``(horizon, 2)``, the model's controls: rates for the rates model)
+  warm-starts the solver and ``"previous_action"`` (``[a, u2]``) is the levels applied last (the rates
+  model starts from them).
 * Optional ``"warm_starts"``: ``[{"lane": id, "controls": [[a, u2], ...], "q1": 100.0, "q2": 10.0}]``,
   one lane's own start (``horizon`` rows; ``q1``/``q2`` optional), in place of ``previous_controls``
   for that lane; and ``"candidate_lanes"``: the lane ids to solve, in that order (default: the ego's

@@ -27,6 +27,8 @@ IDM_DISTANCE_WANTED = 10.0        # [m] jam distance, centre to centre (5 m plus
 IDM_TIME_WANTED = 1.5             # [s] desired time gap
 IN_LANE_MARGIN = 1.0              # [m] the follower reacts to the ego once its centre is this close to the lane
 DEPARTURE_TIME = 1.0              # [s] a vehicle predicted to leave the lane leads it this long still
+ALONG_TOLERANCE = 5.0             # [m] a vehicle's arc length along the lane may drift from its path by this ...
+ALONG_FRACTION = 0.2              # ... plus this fraction of the path
 LEADER_MARGIN = 0.75              # [m] a vehicle drifting this far beyond the lane's half width still leads it
 
 
@@ -73,7 +75,11 @@ def lane_traffic(center: np.ndarray, width: float, ego_xy, obstacle_centers: np.
     departing = np.arange(steps) < max(1, int(round(DEPARTURE_TIME / dt)))
     inside |= departing[:, None] & inside[0][None, :]
     ahead_at_start = s[0] > s_ego
-    candidates = np.where(inside & ahead_at_start[None, :], s, np.inf)
+    # A prediction whose arc length along the lane jumps (it projects onto another part of a winding lane,
+    # e.g. across a racetrack's infield) is not a vehicle moving along the lane.
+    driven = np.concatenate([np.zeros((1, J)), np.cumsum(np.hypot(*np.diff(centers, axis=0).transpose(2, 0, 1)), axis=0)])
+    along = np.abs((s - s[0][None, :]) - driven) <= ALONG_TOLERANCE + ALONG_FRACTION * driven
+    candidates = np.where(inside & along & ahead_at_start[None, :] & (s > s_ego), s, np.inf)
     leader = np.where(np.isfinite(candidates).any(axis=1), np.argmin(candidates, axis=1), -1)
     behind = inside[0] & ~ahead_at_start
     follower = int(np.argmax(np.where(behind, s[0], -np.inf))) if behind.any() else None
