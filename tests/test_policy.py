@@ -124,8 +124,10 @@ def test_short_episode_gives_valid_actions_and_plans(env):
         # the plan starts at the ego, and the action is the plan's first control
         ego = env.unwrapped.vehicle
         np.testing.assert_allclose(plan.xy[0], ego.position, atol=1e-6)
-        np.testing.assert_allclose(policy.action_map.to_controls(action),
-                                   [plan.acceleration[0], plan.steering[0]], atol=1e-5)
+        # The plan's first levels, inside the action's ranges (the barrier may leave a level a hair outside).
+        am = policy.action_map
+        expected = [np.clip(plan.acceleration[0], *am.acc), np.clip(plan.steering[0], *am.steer)]
+        np.testing.assert_allclose(am.to_controls(action), expected, atol=1e-5)
         obs, reward, terminated, truncated, _ = env.step(action)
         assert np.isfinite(reward)
         if terminated or truncated:

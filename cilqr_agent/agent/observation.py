@@ -13,11 +13,13 @@ successions (racetrack segments, the merge ramp). Vehicle sizes are highway-env'
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..config import PlannerConfig
+from ..core.reference import frenet_on_polyline
 from ..errors import ObservationError
 from ..planning.planner import REFERENCE_BEHIND, reference_reach
 from ..planning.scene import EgoState, Lane, ObstacleState, Scene
@@ -103,6 +105,7 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
         if tuple(index) == ego_index:
             speed_limit = geo.speed_limit
     desired = desired_speed(beh, speed_limit)
+    lanes = _mind_the_seams(lanes, int(ego_index[2]), ego_xy)
 
     obstacles = []
     for row in rows[1:]:
@@ -134,6 +137,29 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
                   desired_speed=float(desired), dt=config.dt, horizon=config.horizon,
                   previous_action=None if previous_action is None else np.asarray(previous_action, dtype=float))
     return scene, info
+
+
+SEAM_TOLERANCE = 0.01  # [m] adjacent lanes whose edges part by more than this leave a strip that is off the road
+
+
+def _mind_the_seams(lanes: list[Lane], ego_lane: int, ego_xy) -> list[Lane]:
+    """The lanes without those beside the ego's whose edges part from its own ahead: highway-env counts the
+    strip between as off the road (and ends some episodes there), so near such a seam the ego keeps to its
+    own lane, neither changing lanes nor cutting across the strip."""
+    own = next((lane for lane in lanes if lane.id == ego_lane), None)
+    if own is None:
+        return lanes
+    (s_ego,), _ = frenet_on_polyline(own.center, np.asarray(ego_xy, dtype=float)[None])
+    kept = []
+    for lane in lanes:
+        if lane.id != ego_lane:
+            s, d = frenet_on_polyline(own.center, lane.center)
+            apart = np.abs(d) - 0.5 * (own.width + lane.width)
+            beside = (s > s_ego - REFERENCE_BEHIND) & (np.abs(d) < own.width + lane.width)
+            if np.any(beside & (apart > SEAM_TOLERANCE)):
+                continue
+        kept.append(lane)
+    return kept
 
 
 def _heading(row, col) -> float:

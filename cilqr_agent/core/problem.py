@@ -80,13 +80,14 @@ class Obstacles:
         return cls.from_predictions(centers, headings, lengths, widths, speeds, ego_radius=radius,
                                     t_safe=s.t_safe, s_safe=s.s_safe, lateral_factor=s.lateral_factor)
 
-    def around(self, xy, heading: float, config: PlannerConfig, lengths, widths) -> "Obstacles":
+    def around(self, xy, heading: float, config: PlannerConfig, lengths, widths, moving=None) -> "Obstacles":
         """The ellipses with those the ego is already inside at the start shrunk to let it out.
 
         Such an ellipse (a vehicle cut in close, or closes in from behind) would leave no plan feasible; it
         starts just outside the ego's covering circles instead and grows back to its full size over
         ``ELLIPSE_RECOVERY_TIME``, never smaller than the obstacle's rectangle grown by a circle's radius
-        (the footprints then still do not touch).
+        (the footprints then still do not touch). An obstacle that does not move (``moving`` False) keeps its
+        shrunk ellipse: the ego, which does not reverse, could not make room for it to grow.
         """
         if not self.count:
             return self
@@ -102,7 +103,9 @@ class Obstacles:
             return self
         t = config.dt * np.arange(self.centers.shape[0])
         start = np.sqrt(q0[inside]) * ELLIPSE_RECOVERY_SHRINK
-        factor = start[None, :] + (1.0 - start[None, :]) * np.clip(t / ELLIPSE_RECOVERY_TIME, 0.0, 1.0)[:, None]
+        grows = np.ones(self.count, dtype=bool) if moving is None else np.asarray(moving, dtype=bool)
+        ramp = np.clip(t / ELLIPSE_RECOVERY_TIME, 0.0, 1.0)[:, None] * grows[inside][None, :]
+        factor = start[None, :] + (1.0 - start[None, :]) * ramp
         floor = np.stack([np.asarray(lengths, dtype=float) / 2 + radius, np.asarray(widths, dtype=float) / 2 + radius],
                          axis=-1)[inside]
         axes = self.half_axes.copy()

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import SnapshotError
+from ..planning.modes import Mode
 from ..planning.planner import Plan, Planner
 from ..planning.snapshot import parse_snapshot
 
@@ -35,8 +36,9 @@ class Replay:
 
     @property
     def reproduces(self) -> bool:
-        """Every recorded candidate was solved again to the same first control (1e-9)."""
-        recorded = self.recorded.get("candidates", [])
+        """Every recorded candidate of the replayed tier was solved again to the same first control (1e-9)."""
+        tier = "emergency" if self.plan.candidates and self.plan.candidates[0].tier == "emergency" else "comfort"
+        recorded = [c for c in self.recorded.get("candidates", []) if c.get("tier", "comfort") == tier]
         return bool(recorded) and len(self.control_difference) == len(recorded) and \
             all(d <= 1e-9 for d in self.control_difference.values())
 
@@ -55,12 +57,15 @@ def replay(snapshot: dict[str, Any] | str | Path, config=None) -> Replay:
     """Re-solve a snapshot (a dict or a JSON file) with its own config (or ``config``)."""
     snap = snapshot if isinstance(snapshot, dict) else load_snapshot(snapshot)
     scene = parse_snapshot(snap)
-    plan = Planner(config if config is not None else snap.get("config")).plan(scene)
     recorded = dict(snap.get("meta") or {})
+    # The tier the step's plan came from: a step that went on to the emergency tier replays that tier.
+    tiers = {entry.get("tier", "comfort") for entry in recorded.get("candidates", [])}
+    tier = "emergency" if recorded.get("mode") == Mode.EMERGENCY or tiers == {"emergency"} else "comfort"
+    plan = Planner(config if config is not None else snap.get("config")).plan(scene, tier=tier)
     replayed = {c.lane: c.result.controls[0] for c in plan.candidates}
     difference = {}
     for entry in recorded.get("candidates", []):
-        if entry["lane"] in replayed:
+        if entry["lane"] in replayed and entry.get("tier", "comfort") == tier:
             difference[entry["lane"]] = float(np.max(np.abs(replayed[entry["lane"]] - np.asarray(entry["first_control"]))))
     return Replay(plan=plan, snapshot=snap, recorded=recorded, control_difference=difference)
 

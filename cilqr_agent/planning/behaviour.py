@@ -106,10 +106,11 @@ class DrivingBehaviour:
         notes = tuple(c.courtesy.reason for c in candidates if c.courtesy is not None and not c.courtesy.courteous)
         if chosen is None and cfg.model == "bicycle_rates":
             # No comfortable plan: the same lanes at the vehicle's own limits, from the comfortable attempts.
-            urgent = self.planner.solve_candidates(scene, lanes, st.warm, tier="emergency")
+            urgent_warm = st.warm
+            urgent = self.planner.solve_candidates(scene, lanes, urgent_warm, tier="emergency")
             chosen, mode = self._choose(urgent, scene, command), Mode.EMERGENCY
             if chosen is not None:
-                candidates = urgent
+                candidates, warm_used = urgent, urgent_warm  # (what the step's snapshot replays)
                 st.warm = self._warm_starts(urgent, cfg)
             else:
                 candidates = candidates + urgent  # the fallback ladder weighs both tiers' attempts

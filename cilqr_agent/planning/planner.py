@@ -112,7 +112,7 @@ class Planner:
         self.config = as_config(config)
         self.solver = CILQRSolver(self.config.solver, self.config.barrier)
 
-    def plan(self, scene: Scene, warm_starts: dict[int, WarmStart] | None = None) -> Plan:
+    def plan(self, scene: Scene, warm_starts: dict[int, WarmStart] | None = None, tier: str = "comfort") -> Plan:
         """Solve every candidate lane of ``scene`` and return the best plan (headless planning).
 
         ``warm_starts`` maps a lane id to a :class:`WarmStart` (default: the scene's own); the scene's
@@ -123,7 +123,8 @@ class Planner:
             lanes = [scene.lanes[scene.lane_position(i)] for i in scene.candidate_lanes]
         else:
             lanes = self.candidate_lanes(scene)
-        candidates = self.solve_candidates(scene, lanes, scene.warm_starts if warm_starts is None else warm_starts)
+        candidates = self.solve_candidates(scene, lanes, scene.warm_starts if warm_starts is None else warm_starts,
+                                           tier=tier)
         return self.make_plan(best_candidate(candidates), candidates, scene)
 
     def solve_candidates(self, scene: Scene, lanes, warm_starts: dict[int, WarmStart] | None = None,
@@ -207,14 +208,14 @@ class Planner:
         u_prev = scene.previous_action if scene.previous_action is not None else np.zeros(2)
         if traffic is None:
             traffic = lane_traffic(lane.center, lane.width, x0[:2], obstacles.centers, cfg.dt)
-        leader_s, leader_length = leader_on_reference(scene, traffic, reference)
+        leader_s, leader_length = leader_on_reference(scene, traffic, reference, cfg.safety.standstill_gap)
         recovery = leader_changes(traffic.leader)  # in the ego's lane a short gap may recover, not elsewhere
         if lane.id != scene.ego_lane:
             recovery = []  # no cutting in behind the new lane's leader
             if own is None:
                 here = scene.lanes[scene.lane_position(scene.ego_lane)]
                 own = lane_traffic(here.center, here.width, x0[:2], obstacles.centers, cfg.dt)
-            ahead, ahead_length = leader_on_reference(scene, own, reference)
+            ahead, ahead_length = leader_on_reference(scene, own, reference, cfg.safety.standstill_gap)
             if ahead is not None:
                 # A stopped vehicle is steered around, its ellipse keeping the distance, not followed.
                 speeds = np.array([ob.speed for ob in scene.obstacles])[np.maximum(own.leader, 0)]
@@ -267,7 +268,8 @@ class Planner:
         centers, headings = predict_obstacles(scene.obstacles, cfg.horizon, cfg.dt)
         lengths, widths = [o.length for o in scene.obstacles], [o.width for o in scene.obstacles]
         ellipses = Obstacles.for_config(centers, headings, lengths, widths, [o.speed for o in scene.obstacles], cfg)
-        return ellipses.around(scene.ego.state[:2], scene.ego.heading, cfg, lengths, widths)
+        moving = [o.speed >= LEAVING_MIN_SPEED for o in scene.obstacles]
+        return ellipses.around(scene.ego.state[:2], scene.ego.heading, cfg, lengths, widths, moving)
 
 
 def leader_changes(leader: np.ndarray) -> list[int]:
@@ -276,7 +278,7 @@ def leader_changes(leader: np.ndarray) -> list[int]:
     return [k for k in range(len(leader)) if leader[k] >= 0 and (k == 0 or leader[k] != leader[k - 1])]
 
 
-def leader_on_reference(scene: Scene, traffic: LaneTraffic, reference: ReferenceCurve):
+def leader_on_reference(scene: Scene, traffic: LaneTraffic, reference: ReferenceCurve, standstill_gap: float = 0.0):
     """The lane's leader at each step as an arc length on ``reference`` ``(N+1,)`` (NaN where there is none)
     and the length of the nearest one [m]: the lane's own arc lengths, shifted to the reference's at the ego
     (the two measure the same curve)."""
@@ -287,9 +289,14 @@ def leader_on_reference(scene: Scene, traffic: LaneTraffic, reference: Reference
     s_ref_ego, _, _ = reference.project(scene.ego.state[:2])
     k = np.arange(steps)
     leader_s = np.where(has, traffic.s[k, np.maximum(traffic.leader, 0)] - traffic.s_ego + s_ref_ego, np.nan)
-    # Behind a stopped vehicle the ego keeps room to pull out around it later.
-    stopped = np.array([ob.speed < LEAVING_MIN_SPEED for ob in scene.obstacles])[np.maximum(traffic.leader, 0)]
-    leader_s = np.where(has & stopped, leader_s - STOPPED_LEADER_CLEARANCE, leader_s)
+    # Behind a stopped vehicle the ego keeps room to pull out around it later (no more than it has now: it
+    # cannot back away).
+    j = np.maximum(traffic.leader, 0)
+    stopped = np.array([ob.speed < LEAVING_MIN_SPEED for ob in scene.obstacles])[j]
+    lengths = np.array([ob.length for ob in scene.obstacles])[j]
+    room = traffic.s[0, j] - traffic.s_ego - 0.5 * (lengths + scene.ego.length) - standstill_gap
+    clearance = np.clip(room, 0.0, STOPPED_LEADER_CLEARANCE)
+    leader_s = np.where(has & stopped, leader_s - clearance, leader_s)
     first = int(traffic.leader[np.argmax(has)])
     return leader_s, scene.obstacles[first].length
 

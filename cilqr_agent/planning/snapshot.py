@@ -216,7 +216,7 @@ def _plan_record(plan: Plan, mode: Mode | None) -> dict[str, Any]:
     return {
         "mode": None if mode is None else Mode(mode).value, "lane": plan.lane, "status": plan.status.value,
         "first_control": [float(plan.acceleration[0]), float(plan.steering[0])],
-        "candidates": [{"lane": c.lane, "score": float(c.score), "cost": float(c.result.cost),
+        "candidates": [{"lane": c.lane, "tier": c.tier, "score": float(c.score), "cost": float(c.result.cost),
                         "status": c.result.status.value, "max_violation": float(c.result.max_violation),
                         "first_control": c.result.controls[0].tolist()} for c in plan.candidates],
     }
