@@ -57,8 +57,8 @@ class SafetyConfig:
     lateral_factor: float = 1.25 # lateral stretch of the ellipse around its rectangle range: (1, 3]
     road_margin: float = 0.1     # the ego's corners keep this far inside the edges  [m]
     time_headway: float = 1.5    # desired time gap to the leader of the plan's lane (a cost) [s]
-    min_time_headway: float = 1.0  # the time gap's hard floor (a constraint); a gap already shorter
-                                   # must open at the comfort tier's rates, not at once        [s]
+    min_time_headway: float = 1.0  # the time gap's hard floor (a constraint); in the ego's own lane it
+                                   # gives way where braking at the tier's limits could not keep it [s]
     standstill_gap: float = 2.0  # bumper-to-bumper gap added to both                        [m]
 
 

@@ -13,7 +13,6 @@ successions (racetrack segments, the merge ramp). Vehicle sizes are highway-env'
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np

@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._jit import njit
-from .dynamics import ACC_LEVEL, N_STATE, PX, PY, STEER_LEVEL, V
+from .dynamics import ACC_LEVEL, N_STATE, STEER_LEVEL, V
 
 Z_MAX = 5.0
 Z_NEGLIGIBLE = -40.0  # below this q2 c the barrier (q1 e^-40 ~ 4e-18 q1) is skipped altogether

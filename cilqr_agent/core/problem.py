@@ -208,7 +208,7 @@ class Problem:
     def build(cls, x0, reference: ReferenceCurve, config: PlannerConfig | None = None, *,
               desired_speed: float, road: tuple[float, float] = (-np.inf, np.inf),
               obstacles: Obstacles | None = None, u_prev=None, tier: str = "comfort",
-              leader_s=None, leader_length: float = 5.0, headway_recovery=(0,)) -> "Problem":
+              leader_s=None, leader_length: float = 5.0, headway_recovery: bool = True) -> "Problem":
         """Assemble a problem from a config.
 
         Args:
@@ -225,9 +225,9 @@ class Problem:
             leader_s: ``(N+1,)`` arc length along ``reference`` of the centre of the leader of the plan's lane
                 at each step [m] (NaN where there is none); None: no leader.
             leader_length: the leader's length [m].
-            headway_recovery: the steps from which a gap to the leader already short of the floor may
-                recover over ``HEADWAY_RECOVERY_TIME`` (the start and the cut-ins of the ego's own lane); empty:
-                the floor holds throughout (a lane to move into: no cutting in behind its leader).
+            headway_recovery: the floor to the leader gives way where braking at the tier's limits could not
+                keep it (the ego's own lane: a close leader, a cut-in); False: it holds throughout (a lane to
+                move into: no cutting in behind its leader).
         """
         cfg = config or PlannerConfig()
         if tier not in ("comfort", "emergency"):
@@ -276,7 +276,7 @@ class Problem:
         else:
             u_min = np.array([cfg.bounds.acceleration[0], second[0]])
             u_max = np.array([cfg.bounds.acceleration[1], second[1]])
-        gap_s, floor = _headway(x0, reference, cfg, leader_s, leader_length, headway_recovery)
+        gap_s, floor = _headway(x0, reference, cfg, leader_s, leader_length, headway_recovery, limits)
         return cls(
             model=model,
             x0=x0.copy(),
@@ -299,18 +299,19 @@ class Problem:
         )
 
 
-HEADWAY_RECOVERY_TIME = 3.0  # [s] a time gap found shorter than the floor must reach it within this
 
 
-def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader_length: float, recovery):
+def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader_length: float, recovery,
+             limits) -> tuple[np.ndarray, np.ndarray]:
     """Where the gap to the leader closes at each step, ``(N+1,)`` on the reference's arc length [m] (NaN: no
     leader), and the headway floor's gap per step, ``floor_gap`` in ``gap >= floor_gap + v min_time_headway``
     [m].
 
-    ``recovery`` lists the steps at which a leader appears (the start, and the steps a new vehicle becomes
-    the leader: a cut-in). Where the gap at such a step, were the ego to keep its speed, falls short of the
-    floor, the floor gives way by that shortfall there and takes it back over ``HEADWAY_RECOVERY_TIME``: an
-    impossible constraint would leave no plan at all, and the gap must still open at once.
+    With ``recovery`` (the ego's own lane), the floor gives way where even braking at once at the tier's
+    ``limits`` (its deceleration, reached at its jerk) would leave the gap short of it: a leader already
+    close, or one predicted to cut in. The plan then brakes as hard as the tier allows, and the floor holds
+    again once that braking has opened the gap; an impossible constraint would leave no plan at all.
+    Without it (a lane to move into) the floor holds throughout: no cutting in behind its leader.
     """
     N = cfg.horizon
     floor = np.full(N + 1, cfg.safety.standstill_gap)
@@ -320,20 +321,22 @@ def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader
     if leader_s.shape != (N + 1,):
         raise ProblemError(f"leader_s has shape {leader_s.shape}; expected ({N + 1},)")
     gap_s = leader_s - 0.5 * (leader_length + cfg.ego_length)
-    steps = [int(j) for j in (recovery or ()) if 0 <= j <= N and np.isfinite(gap_s[j])]
-    if steps:
-        t = cfg.dt * np.arange(N + 1)
-        s_ego, _, _ = reference.project(x0[:2])
-        v0 = max(float(x0[V]), 0.0)
-        kept = gap_s - (s_ego + v0 * t)                         # the gap at constant speed [m]
-        for j in steps:
-            shortfall = cfg.safety.standstill_gap + v0 * cfg.safety.min_time_headway - kept[j]
-            if shortfall > 0.0:
-                give = shortfall * (1.0 - np.clip((t - t[j]) / HEADWAY_RECOVERY_TIME, 0.0, 1.0))
-                floor[j:] = np.minimum(floor[j:], cfg.safety.standstill_gap - give[j:])
+    if recovery:
+        s, _, _ = reference.project(x0[:2])
+        v, a = max(float(x0[V]), 0.0), float(x0[ACC_LEVEL]) if x0.shape[0] > ACC_LEVEL else 0.0
+        braking = np.empty(N + 1)          # the gap that braking at once would leave, minus what the floor needs
+        for k in range(N + 1):
+            braking[k] = gap_s[k] - s - (cfg.safety.standstill_gap + v * cfg.safety.min_time_headway)
+            a = max(a - limits.jerk * cfg.dt, limits.acceleration[0])
+            s += v * cfg.dt
+            v = max(v + a * cfg.dt, 0.0)
+        short = np.isfinite(braking) & (braking < FLOOR_MARGIN)
+        floor[short] += braking[short] - FLOOR_MARGIN  # room for the barrier's margin: braking at the limits
+                                                      # exactly is the edge of what the tier allows
     return gap_s, floor
 
 
+FLOOR_MARGIN = 1.0  # [m] the floor's give-way exceeds what braking at the tier's limits leaves short by this
 RECOVERY_RATE_FRACTION = 0.5  # levels outside a tier's limits come back at this fraction of its rate limits
 
 

@@ -35,7 +35,7 @@ from ..config import PlannerConfig
 from ..core.dynamics import N_STATE, rates_for_levels
 from ..core.reference import project_on_polyline
 from .modes import Mode
-from .planner import Candidate, Plan, Planner, least_violating, plan_from_result, safety_violation, total_solve_time
+from .planner import Candidate, Plan, Planner, plan_from_result, total_solve_time
 from .scene import Scene, WarmStart
 
 SOFT_VIOLATION = 0.2  # scaled: an ego circle at sqrt(0.8) = 89 % of an ellipse's size from its centre
@@ -113,7 +113,7 @@ class DrivingBehaviour:
                 candidates, warm_used = urgent, urgent_warm  # (what the step's snapshot replays)
                 st.warm = self._warm_starts(urgent, cfg)
             else:
-                candidates = candidates + urgent  # the fallback ladder weighs both tiers' attempts
+                pass
         if chosen is not None:
             plan = self.planner.make_plan(chosen, candidates, scene)
         else:
@@ -205,8 +205,8 @@ class DrivingBehaviour:
                                         candidates=tuple(candidates)), Mode.FALLBACK_SHIFTED
         finite = [c for c in candidates if np.all(np.isfinite(c.result.controls))]
         if finite:
-            least = min(finite, key=least_violating)
-            if safety_violation(least) <= SOFT_VIOLATION:
+            least = min(finite, key=lambda c: (c.result.max_violation, c.score))
+            if least.result.max_violation <= SOFT_VIOLATION:
                 return self.planner.make_plan(least, candidates, scene), Mode.FALLBACK_BEST_EFFORT
         return self._brake_in_lane(scene, candidates, cfg), Mode.FALLBACK_BRAKE
 

@@ -32,7 +32,7 @@ from ..core.reference import ReferenceCurve, project_on_polyline
 from ..core.solver import CILQRSolver, SolveResult, Status
 from .prediction import predict_obstacles
 from .scene import DEFAULT_LENGTH, Scene, WarmStart
-from .traffic import Courtesy, LaneTraffic, courtesy, frenet, lane_traffic
+from .traffic import Courtesy, LaneTraffic, courtesy, lane_traffic
 from .snapshot import parse_snapshot
 
 # The reference curve's window along its lane (see reference_reach).
@@ -209,9 +209,9 @@ class Planner:
         if traffic is None:
             traffic = lane_traffic(lane.center, lane.width, x0[:2], obstacles.centers, cfg.dt)
         leader_s, leader_length = leader_on_reference(scene, traffic, reference, cfg.safety.standstill_gap)
-        recovery = leader_changes(traffic.leader)  # in the ego's lane a short gap may recover, not elsewhere
+        recovery = True  # in the ego's own lane a short gap may take braking to reopen, not elsewhere
         if lane.id != scene.ego_lane:
-            recovery = []  # no cutting in behind the new lane's leader
+            recovery = False  # no cutting in behind the new lane's leader
             if own is None:
                 here = scene.lanes[scene.lane_position(scene.ego_lane)]
                 own = lane_traffic(here.center, here.width, x0[:2], obstacles.centers, cfg.dt)
@@ -223,7 +223,7 @@ class Planner:
                 ahead = np.where(leaving, ahead, np.nan)
                 # Where the ego lane's leader binds at the start, a short gap to it may recover as in that lane.
                 own_leads = np.isfinite(ahead[0]) and (leader_s is None or not ahead[0] > leader_s[0])
-                recovery = [0] if own_leads else []
+                recovery = bool(own_leads)
                 leader_s = ahead if leader_s is None else np.fmin(leader_s, ahead)
                 leader_length = max(leader_length, ahead_length)
         return Problem.build(x0, reference, cfg, desired_speed=scene.desired_speed,
@@ -272,12 +272,6 @@ class Planner:
         return ellipses.around(scene.ego.state[:2], scene.ego.heading, cfg, lengths, widths, moving)
 
 
-def leader_changes(leader: np.ndarray) -> list[int]:
-    """The steps at which a vehicle becomes the leader (the start included): ``leader: (N+1,)`` indices, -1
-    for none."""
-    return [k for k in range(len(leader)) if leader[k] >= 0 and (k == 0 or leader[k] != leader[k - 1])]
-
-
 def leader_on_reference(scene: Scene, traffic: LaneTraffic, reference: ReferenceCurve, standstill_gap: float = 0.0):
     """The lane's leader at each step as an arc length on ``reference`` ``(N+1,)`` (NaN where there is none)
     and the length of the nearest one [m]: the lane's own arc lengths, shifted to the reference's at the ego
@@ -318,19 +312,7 @@ def best_candidate(candidates: list[Candidate]) -> Candidate:
     feasible = [c for c in candidates if c.acceptable]
     if feasible:
         return min(feasible, key=lambda c: c.score)
-    return min(candidates, key=least_violating)
-
-
-def safety_violation(candidate: Candidate) -> float:
-    """How far the candidate's plan enters an obstacle's ellipse or leaves the road (scaled), the
-    violations that bear on a collision; comfort and headway shortfalls come after."""
-    v = candidate.result.violations
-    return max(v.get("obstacle", 0.0), v.get("road", 0.0))
-
-
-def least_violating(candidate: Candidate) -> tuple[float, float, float]:
-    """Ranking key of candidates none of which is acceptable: safety first, then everything, then cost."""
-    return safety_violation(candidate), candidate.result.max_violation, candidate.score
+    return min(candidates, key=lambda c: (c.result.max_violation, c.score))
 
 
 def lane_anchors(scene: Scene) -> dict[int, tuple[float, np.ndarray]]:

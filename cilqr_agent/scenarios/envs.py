@@ -26,7 +26,6 @@ import copy
 import math
 
 import numpy as np
-from highway_env import utils
 from highway_env.envs.common.abstract import AbstractEnv
 from highway_env.road.lane import CircularLane, LineType, StraightLane
 from highway_env.road.road import Road, RoadNetwork
