@@ -206,6 +206,19 @@ class Planner:
         reference = ReferenceCurve.fit(lane.center, s_ego - REFERENCE_BEHIND, s_ego + reach,
                                        spacing=cfg.reference_spacing)
         u_prev = scene.previous_action if scene.previous_action is not None else np.zeros(2)
+        leader_s, leader_length, recovery = self._leader(scene, lane, cfg, obstacles, reference, traffic, own)
+        return Problem.build(x0, reference, cfg, desired_speed=scene.desired_speed,
+                             road=road_edges(scene, reference, anchors), obstacles=obstacles, u_prev=u_prev,
+                             tier=tier, leader_s=leader_s, leader_length=leader_length,
+                             headway_recovery=recovery)
+
+    @staticmethod
+    def _leader(scene: Scene, lane, cfg: PlannerConfig, obstacles: Obstacles, reference: ReferenceCurve,
+                traffic: LaneTraffic | None, own: LaneTraffic | None):
+        """The leader the plan along ``lane`` keeps its time gap to: ``(leader_s, leader_length, recovery)``,
+        its arc length on ``reference`` per step (None: no leader), its length [m], and whether a short gap to
+        it may take braking to reopen (:meth:`Problem.build`'s ``headway_recovery``)."""
+        x0 = scene.ego.state
         if traffic is None:
             traffic = lane_traffic(lane.center, lane.width, x0[:2], obstacles.centers, cfg.dt)
         leader_s, leader_length = leader_on_reference(scene, traffic, reference, cfg.safety.standstill_gap)
@@ -226,10 +239,7 @@ class Planner:
                 recovery = bool(own_leads)
                 leader_s = ahead if leader_s is None else np.fmin(leader_s, ahead)
                 leader_length = max(leader_length, ahead_length)
-        return Problem.build(x0, reference, cfg, desired_speed=scene.desired_speed,
-                             road=road_edges(scene, reference, anchors), obstacles=obstacles, u_prev=u_prev,
-                             tier=tier, leader_s=leader_s, leader_length=leader_length,
-                             headway_recovery=recovery)
+        return leader_s, leader_length, recovery
 
     def candidate_lanes(self, scene: Scene):
         """The ego's lane, then the lanes up to ``behaviour.lane_span`` across on either side that do
