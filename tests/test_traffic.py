@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from cilqr_agent.planning.traffic import courtesy, frenet, idm_acceleration, lane_traffic
+from cilqr_agent.core.reference import frenet_on_polyline as frenet
+from cilqr_agent.planning.traffic import courtesy, idm_acceleration, lane_traffic
 
 LANE = np.array([[-100.0, 4.0], [500.0, 4.0]])   # a straight lane centred on y = 4
 WIDTH = 4.0

@@ -29,6 +29,7 @@ from .road import follow_lane, lane_geometry
 # so that the reference fitted on them lies inside what was read.
 LANE_MARGIN_BEHIND = 10.0  # [m] before the reference's start (REFERENCE_BEHIND behind the ego)
 LANE_MARGIN_AHEAD = 20.0   # [m] beyond the reference's reach
+SEAM_TOLERANCE = 0.01      # [m] adjacent lanes whose edges part by more than this leave a strip that is off the road
 
 
 @dataclass
@@ -138,13 +139,10 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
     return scene, info
 
 
-SEAM_TOLERANCE = 0.01  # [m] adjacent lanes whose edges part by more than this leave a strip that is off the road
-
-
 def _mind_the_seams(lanes: list[Lane], ego_lane: int, ego_xy) -> list[Lane]:
-    """The lanes without those beside the ego's whose edges part from its own ahead: highway-env counts the
-    strip between as off the road (and ends some episodes there), so near such a seam the ego keeps to its
-    own lane, neither changing lanes nor cutting across the strip."""
+    """The lanes without those beside the ego's whose edges part from its own anywhere from the reference's
+    start on: highway-env counts the strip between as off the road (and ends some episodes there), so near
+    such a seam the ego keeps to its own lane, neither changing lanes nor cutting across the strip."""
     own = next((lane for lane in lanes if lane.id == ego_lane), None)
     if own is None:
         return lanes

@@ -228,12 +228,26 @@ def rollout(model_id, params, x0, U, X):
         step(model_id, params, X[k], U[k], X[k + 1])
 
 
-def rates_for_levels(levels: np.ndarray, start: np.ndarray, dt: float) -> np.ndarray:
-    """The rates model's controls ``(N, 2)`` that apply the levels ``levels: (N, 2)`` ([a, delta] over each
-    step) starting from the applied levels ``start: (2,)``: ``(levels[k] - levels[k-1]) / dt``."""
-    levels = np.asarray(levels, dtype=np.float64)
-    previous = np.vstack([np.asarray(start, dtype=np.float64)[None, :], levels[:-1]])
-    return (levels - previous) / dt
+@njit
+def follow_levels(levels, applied, lo, hi, dt, U):
+    """The rates model's controls ``U: (N, 2)`` that follow ``levels: (N, 2)`` ([a, delta] over each step)
+    from the levels ``applied: (2,)`` (updated in place) as fast as the rate bounds ``[lo, hi]`` allow."""
+    for k in range(levels.shape[0]):
+        for i in range(N_CONTROL):
+            U[k, i] = min(max((levels[k, i] - applied[i]) / dt, lo[i]), hi[i])
+            applied[i] += U[k, i] * dt
+
+
+def rates_for_levels(levels: np.ndarray, start: np.ndarray, dt: float, lo=None, hi=None) -> np.ndarray:
+    """The rates model's controls ``(N, 2)`` that apply the levels ``levels: (N, 2)`` starting from the applied
+    levels ``start: (2,)``, ``(levels[k] - levels[k-1]) / dt``, or as close as the rate bounds ``lo, hi:
+    (2,)`` allow (None: unbounded)."""
+    levels = np.ascontiguousarray(levels, dtype=np.float64)
+    lo = np.full(N_CONTROL, -np.inf) if lo is None else np.asarray(lo, dtype=np.float64)
+    hi = np.full(N_CONTROL, np.inf) if hi is None else np.asarray(hi, dtype=np.float64)
+    U = np.empty_like(levels)
+    follow_levels(levels, np.array(start, dtype=np.float64), lo, hi, dt, U)
+    return U
 
 
 @dataclass(frozen=True)

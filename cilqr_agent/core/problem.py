@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import PlannerConfig
-from .constraints import lateral_acceleration
+from .constraints import ellipse_value, lateral_acceleration
 from .costs import (N_WEIGHTS, S_HEADWAY, T_HEADWAY, V_DES, W_ACC, W_DACC, W_DSTEER, W_HEADWAY, W_LEVEL_ACC,
                     W_LEVEL_STEER, W_OFF, W_POINT, W_STEER, W_TERMINAL, W_VEL)
 from .dynamics import ACC_LEVEL, N_CONTROL, N_STATE, STEER_LEVEL, V, VehicleModel, bicycle_steering
@@ -92,12 +92,13 @@ class Obstacles:
         if not self.count:
             return self
         offsets, radius = ego_circles(config.ego_length, config.ego_width, config.safety.ego_circles)
-        c, s = np.cos(heading), np.sin(heading)
-        circles = np.asarray(xy, dtype=float)[None, :] + offsets[:, None] * np.array([c, s])[None, :]  # (C, 2)
-        d = circles[:, None, :] - self.centers[0][None, :, :]                                   # (C, J, 2)
-        ch, sh = np.cos(self.headings[0]), np.sin(self.headings[0])
-        along, across = d[..., 0] * ch + d[..., 1] * sh, -d[..., 0] * sh + d[..., 1] * ch
-        q0 = np.min((along / self.half_axes[0, :, 0]) ** 2 + (across / self.half_axes[0, :, 1]) ** 2, axis=0)
+        x = np.array([xy[0], xy[1], 0.0, heading])
+        ct, st = np.cos(heading), np.sin(heading)
+        centers, axes0 = self.centers[0], self.half_axes[0]
+        # The ellipse constraint c = 1 - q of each obstacle at the start, for its nearest ego circle.
+        q0 = np.array([1.0 - max(ellipse_value(x, ct, st, offset, centers[j, 0], centers[j, 1], np.cos(self.headings[0, j]),
+                                               np.sin(self.headings[0, j]), axes0[j, 0], axes0[j, 1])
+                                 for offset in offsets) for j in range(self.count)])
         inside = q0 < 1.0
         if not inside.any():
             return self
@@ -299,6 +300,7 @@ class Problem:
         )
 
 
+FLOOR_MARGIN = 1.0  # [m] the floor's give-way exceeds what braking at the tier's limits leaves short by this
 
 
 def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader_length: float, recovery,
@@ -336,13 +338,13 @@ def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader
     return gap_s, floor
 
 
-FLOOR_MARGIN = 1.0  # [m] the floor's give-way exceeds what braking at the tier's limits leaves short by this
 RECOVERY_RATE_FRACTION = 0.5  # levels outside a tier's limits come back at this fraction of its rate limits
 
 
 def _level_limits(x0, cfg: PlannerConfig, limits, steering) -> dict:
     """The rates model's per-step limits on its levels, as :class:`Problem` fields. Levels already outside
-    a limit at the start (after an emergency) come back inside at the tier's own jerk and lateral jerk."""
+    a limit at the start (after an emergency) come back inside at ``RECOVERY_RATE_FRACTION`` of the tier's
+    jerk and lateral jerk."""
     N = cfg.horizon
     t = cfg.dt * np.arange(N + 1)
     a0, delta0 = float(x0[ACC_LEVEL]), float(x0[STEER_LEVEL])

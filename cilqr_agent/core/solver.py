@@ -37,7 +37,7 @@ from ..config import BarrierConfig, SolverOptions
 from .constraints import (N_LEVEL, N_ROAD, Z_NEGLIGIBLE, barrier, control_bound, ellipse_constraint, ellipse_value,
                           headway_floor, lateral_jerk_constraints, level_constraints, road_constraints)
 from .costs import W_TERMINAL, control_cost, headway_cost, level_cost, point_cost, tracking_cost
-from .dynamics import MODEL_RATES, N_CONTROL, N_STATE, STEER, V, jacobians, rollout, step
+from .dynamics import MODEL_RATES, N_CONTROL, N_STATE, STEER, V, jacobians, rates_for_levels, rollout, step
 from ..errors import ProblemError
 from .problem import Problem
 from .reference import project
@@ -46,10 +46,10 @@ from .reference import project
 COLD_START_ACCELERATIONS = (0.0, -1.0, -3.0, -5.0, 1.0)  # [m/s^2] constant accelerations tried for a cold start
 COLD_START_LANE_OFFSET = 4.0        # [m] sideways shift of the lane-change guesses (one lane)
 COLD_START_LANE_CHANGE_TIME = 3.0   # [s] their duration
-COLD_START_SLOW_ACCELERATION = 1.5  # [m/s^2] below the speed next, the lane-change guesses accelerate ...
-COLD_START_RATE_MARGIN = 0.8       # the rates guesses steer at this fraction of the lateral-jerk limit
+COLD_START_MIN_LANE_CHANGE_SPEED = 5.0  # [m/s] slower than this, the lane-change guesses gather speed first:
+COLD_START_SLOW_ACCELERATION = 1.5  # [m/s^2] ... they accelerate at this ...
 COLD_START_PULL_OUT_STEERING = 0.5  # [rad] ... and steer this much (pulling out from behind a stopped car)
-COLD_START_MIN_LANE_CHANGE_SPEED = 5.0  # [m/s] slower than this, the lane-change guesses gather speed first
+COLD_START_RATE_MARGIN = 0.8        # [-] the rates model's guesses steer at this fraction of the lateral-jerk limit
 
 MU_FLOOR = 1e-6             # [cost / control^2, as Q_uu] a raised mu is at least this (a raise from mu_min jumps here)
 NO_DESCENT_FRACTION = 1e-3  # [-] converged when the expected decrease is below this times tolerance max(|cost|, 1)
@@ -57,6 +57,7 @@ Q2_SHARPENING = 2.0         # [-] factor of q2 per sharpening step once feasible
 Q1_MAX_SLACK = 1e-12        # [-] relative: q1 grown to its ceiling by repeated products may round just above it
 LINE_SEARCH_SHRINK = 0.5    # [-] alpha = 1, 1/2, 1/4, ...
 VIOLATION_KINDS = ("control", "road", "obstacle", "comfort", "headway")  # the groups of constraints reported
+VIOL_CONTROL, VIOL_ROAD, VIOL_OBSTACLE, VIOL_COMFORT, VIOL_HEADWAY = range(len(VIOLATION_KINDS))  # their places in ``viol``
 
 
 class Status(enum.Enum):
@@ -192,7 +193,8 @@ def _project_all(prob, X, proj):
 
 @njit
 def _evaluate(prob, X, U, proj, q1, q2, viol):
-    """Barrier-augmented cost and objective of ``(X, U)``; fills ``proj`` and ``viol`` (control, road, obstacle)."""
+    """Barrier-augmented cost and objective of ``(X, U)``; fills ``proj`` and ``viol`` (the largest constraint
+    value of each of ``VIOLATION_KINDS``)."""
     N = U.shape[0]
     w, points, offsets = prob.weights, prob.reference_points, prob.circle_offsets
     ocent, ohead, oaxes = prob.obstacle_centers, prob.obstacle_cos_sin, prob.obstacle_half_axes
@@ -222,12 +224,12 @@ def _evaluate(prob, X, U, proj, q1, q2, viol):
                 for upper in (True, False):
                     c, _ = control_bound(U[k], i, prob.u_min, prob.u_max, upper)
                     bar += barrier(c, q1, q2)[0]
-                    viol[0] = max(viol[0], c)
+                    viol[VIOL_CONTROL] = max(viol[VIOL_CONTROL], c)
             if rates:
                 for upper in (True, False):
                     c, _, _ = lateral_jerk_constraints(X[k, V], U[k, STEER], prob.lateral_jerk, prob.half_length, upper)
                     bar += barrier(c, q1, q2)[0]
-                    viol[3] = max(viol[3], c)
+                    viol[VIOL_COMFORT] = max(viol[VIOL_COMFORT], c)
         if k == 0:
             continue  # the start state is given: its constraints cannot be acted on
         if rates:
@@ -235,19 +237,19 @@ def _evaluate(prob, X, U, proj, q1, q2, viol):
             _level_constraints(prob, X[k], k, clevel, glevel)
             for i in range(N_LEVEL):
                 bar += barrier(clevel[i], q1, q2)[0]
-                viol[3] = max(viol[3], clevel[i])
+                viol[VIOL_COMFORT] = max(viol[VIOL_COMFORT], clevel[i])
         gap_s = prob.leader_gap_s[k]
         if np.isfinite(gap_s):
             objective += headway_cost(X[k], proj[k, 0], proj[k, 2], gap_s, w, dummy4, dummy44, with_derivatives=False)
             c, _, _, _ = headway_floor(X[k], proj[k, 0], proj[k, 2], gap_s, prob.floor_gap[k], prob.floor_time)
             bar += barrier(c, q1, q2)[0]
-            viol[4] = max(viol[4], c)
+            viol[VIOL_HEADWAY] = max(viol[VIOL_HEADWAY], c)
         if np.isfinite(prob.d_right) or np.isfinite(prob.d_left):
             road_constraints(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], prob.d_right, prob.d_left,
                              prob.half_length, prob.half_width, croad, groad)
             for i in range(N_ROAD):
                 bar += barrier(croad[i], q1, q2)[0]
-                viol[1] = max(viol[1], croad[i])
+                viol[VIOL_ROAD] = max(viol[VIOL_ROAD], croad[i])
         ct, st = np.cos(X[k, 3]), np.sin(X[k, 3])
         for j in range(ocent.shape[1]):
             if _far(X[k], ocent[k, j], oaxes[k, j], prob.circle_reach, q2):
@@ -255,7 +257,7 @@ def _evaluate(prob, X, U, proj, q1, q2, viol):
             for m in range(offsets.shape[0]):
                 c = ellipse_value(X[k], ct, st, offsets[m], ocent[k, j, 0], ocent[k, j, 1], ohead[k, j, 0],
                                   ohead[k, j, 1], oaxes[k, j, 0], oaxes[k, j, 1])
-                viol[2] = max(viol[2], c)
+                viol[VIOL_OBSTACLE] = max(viol[VIOL_OBSTACLE], c)
                 if q2 * c > Z_NEGLIGIBLE:
                     bar += barrier(c, q1, q2)[0]
     return objective + bar, objective
@@ -349,16 +351,6 @@ def _far(x, center, axes, reach, q2):
     dy = x[1] - center[1]
     r = np.sqrt(1.0 - Z_NEGLIGIBLE / q2) * max(axes[0], axes[1]) + reach
     return dx * dx + dy * dy > r * r
-
-
-@njit
-def _follow_levels(levels, applied, lo, hi, dt, U):
-    """The rates model's controls ``U: (N, 2)`` that follow ``levels: (N, 2)`` from the ``applied`` ones as
-    fast as the rate bounds ``[lo, hi]`` allow."""
-    for k in range(levels.shape[0]):
-        for i in range(N_CONTROL):
-            U[k, i] = min(max((levels[k, i] - applied[i]) / dt, lo[i]), hi[i])
-            applied[i] += U[k, i] * dt
 
 
 @njit
@@ -721,9 +713,7 @@ class CILQRSolver:
             rate = COLD_START_RATE_MARGIN * problem.lateral_jerk * problem.model.length / max(speed, 1.0) ** 2
             rate_lo = np.array([problem.u_min[0], max(problem.u_min[1], -rate)])
             rate_hi = np.array([problem.u_max[0], min(problem.u_max[1], rate)])
-            U = np.empty_like(levels)
-            _follow_levels(levels, problem.x0[N_STATE:].copy(), rate_lo, rate_hi, dt, U)
-            return U
+            return rates_for_levels(levels, problem.x0[N_STATE:], dt, rate_lo, rate_hi)
 
         for acc in COLD_START_ACCELERATIONS:
             levels = np.zeros((N, N_CONTROL))

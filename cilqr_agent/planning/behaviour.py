@@ -35,7 +35,7 @@ from ..config import PlannerConfig
 from ..core.dynamics import N_STATE, rates_for_levels
 from ..core.reference import project_on_polyline
 from .modes import Mode
-from .planner import Candidate, Plan, Planner, plan_from_result, total_solve_time
+from .planner import Candidate, Plan, Planner, least_violating, plan_from_result, total_solve_time
 from .scene import Scene, WarmStart
 
 SOFT_VIOLATION = 0.2  # scaled: an ego circle at sqrt(0.8) = 89 % of an ellipse's size from its centre
@@ -48,7 +48,7 @@ class Decision:
     """What one behaviour step decided."""
 
     plan: Plan
-    mode: Mode                   # PLANNED or one of the FALLBACK_* modes
+    mode: Mode                   # PLANNED, EMERGENCY or one of the FALLBACK_* modes
     target_lane: int
     lane_change: bool            # the plan leaves the ego's lane
     lanes: tuple[int, ...] = ()  # the candidate lanes solved, in order
@@ -112,8 +112,6 @@ class DrivingBehaviour:
             if chosen is not None:
                 candidates, warm_used = urgent, urgent_warm  # (what the step's snapshot replays)
                 st.warm = self._warm_starts(urgent, cfg)
-            else:
-                pass
         if chosen is not None:
             plan = self.planner.make_plan(chosen, candidates, scene)
         else:
@@ -205,7 +203,7 @@ class DrivingBehaviour:
                                         candidates=tuple(candidates)), Mode.FALLBACK_SHIFTED
         finite = [c for c in candidates if np.all(np.isfinite(c.result.controls))]
         if finite:
-            least = min(finite, key=lambda c: (c.result.max_violation, c.score))
+            least = min(finite, key=least_violating)
             if least.result.max_violation <= SOFT_VIOLATION:
                 return self.planner.make_plan(least, candidates, scene), Mode.FALLBACK_BEST_EFFORT
         return self._brake_in_lane(scene, candidates, cfg), Mode.FALLBACK_BRAKE

@@ -35,10 +35,10 @@ from .scene import DEFAULT_LENGTH, Scene, WarmStart
 from .traffic import Courtesy, LaneTraffic, courtesy, lane_traffic
 from .snapshot import parse_snapshot
 
-# The reference curve's window along its lane (see reference_reach).
 LEAVING_TIME = 2.0  # [s] a plan into another lane keeps the time gap to its own lane's leader this long
 LEAVING_MIN_SPEED = 2.0  # [m/s] ... when that leader moves at least this fast
 STOPPED_LEADER_CLEARANCE = 8.0  # [m] added to the gap kept behind a leader slower than that (room to pull out)
+# The reference curve's window along its lane (see reference_reach).
 REFERENCE_BEHIND = 20.0  # [m] the reference starts this far behind the ego
 REACH_MIN_SPEED = 5.0    # [m/s] the reach assumes at least this speed, so a slow ego still looks ahead
 REACH_FACTOR = 1.2       # [-] the reach covers this multiple of the horizon's travel at that speed
@@ -148,7 +148,8 @@ class Planner:
             remaining = None if deadline is None else deadline - time.perf_counter()
             if remaining is not None and remaining <= 0.0 and candidates:
                 break  # the step's budget is spent: the lanes solved so far are the candidates
-            traffic = lane_traffic(lane.center, lane.width, scene.ego.state[:2], obstacles.centers, cfg.dt)
+            traffic = own_traffic if lane.id == scene.ego_lane else \
+                lane_traffic(lane.center, lane.width, scene.ego.state[:2], obstacles.centers, cfg.dt)
             problem = self.problem(scene, lane, cfg, obstacles, anchors, tier=tier, traffic=traffic, own=own_traffic)
             warm = (warm_starts or {}).get(lane.id)
             U0, q1, q2 = (warm.controls, warm.q1, warm.q2) if warm is not None else (scene.previous_controls, None, None)
@@ -291,11 +292,10 @@ def leader_on_reference(scene: Scene, traffic: LaneTraffic, reference: Reference
     if not has.any():
         return None, DEFAULT_LENGTH
     s_ref_ego, _, _ = reference.project(scene.ego.state[:2])
-    k = np.arange(steps)
-    leader_s = np.where(has, traffic.s[k, np.maximum(traffic.leader, 0)] - traffic.s_ego + s_ref_ego, np.nan)
+    j = np.maximum(traffic.leader, 0)  # the leader at each step (any obstacle where there is none: masked)
+    leader_s = np.where(has, traffic.s[np.arange(steps), j] - traffic.s_ego + s_ref_ego, np.nan)
     # Behind a stopped vehicle the ego keeps room to pull out around it later (no more than it has now: it
     # cannot back away).
-    j = np.maximum(traffic.leader, 0)
     stopped = np.array([ob.speed < LEAVING_MIN_SPEED for ob in scene.obstacles])[j]
     lengths = np.array([ob.length for ob in scene.obstacles])[j]
     room = traffic.s[0, j] - traffic.s_ego - 0.5 * (lengths + scene.ego.length) - standstill_gap
@@ -322,7 +322,12 @@ def best_candidate(candidates: list[Candidate]) -> Candidate:
     feasible = [c for c in candidates if c.acceptable]
     if feasible:
         return min(feasible, key=lambda c: c.score)
-    return min(candidates, key=lambda c: (c.result.max_violation, c.score))
+    return min(candidates, key=least_violating)
+
+
+def least_violating(candidate: Candidate) -> tuple[float, float]:
+    """The ranking of candidates none of which is acceptable: the smaller violation, then the lower score."""
+    return candidate.result.max_violation, candidate.score
 
 
 def lane_anchors(scene: Scene) -> dict[int, tuple[float, np.ndarray]]:

@@ -32,8 +32,6 @@ ALONG_FRACTION = 0.2              # ... plus this fraction of the path
 LEADER_MARGIN = 0.75              # [m] a vehicle drifting this far beyond the lane's half width still leads it
 
 
-frenet = frenet_on_polyline  # the Frenet coordinates of points on a lane's centre polyline
-
 
 @dataclass(frozen=True)
 class LaneTraffic:
@@ -64,11 +62,11 @@ def lane_traffic(center: np.ndarray, width: float, ego_xy, obstacle_centers: np.
     """
     centers = np.asarray(obstacle_centers, dtype=np.float64)
     steps, J = centers.shape[:2]
-    (s_ego,), _ = frenet(center, np.asarray(ego_xy, dtype=np.float64)[None])
+    (s_ego,), _ = frenet_on_polyline(center, np.asarray(ego_xy, dtype=np.float64)[None])
     if J == 0:
         empty = np.zeros((steps, 0))
         return LaneTraffic(np.full(steps, -1), None, empty, empty, float(s_ego))
-    s, d = frenet(center, centers)
+    s, d = frenet_on_polyline(center, centers)
     inside = np.abs(d) < width / 2 + LEADER_MARGIN
     # A vehicle in the lane now still leads it for DEPARTURE_TIME while it is predicted to leave: it has not
     # left yet, and a lane change of its own may be called off.
@@ -118,7 +116,7 @@ def courtesy(center: np.ndarray, width: float, plan_xy: np.ndarray, plan_speed: 
     """
     if traffic.follower is None:
         return Courtesy(True, 0.0, np.inf)
-    s_ego, d_ego = frenet(center, plan_xy)
+    s_ego, d_ego = frenet_on_polyline(center, plan_xy)
     entered = np.flatnonzero(np.abs(d_ego) < width / 2 + IN_LANE_MARGIN)
     if not entered.size:
         return Courtesy(True, 0.0, np.inf)
