@@ -79,6 +79,19 @@ class DrivingBehaviour:
     def reset(self) -> None:
         self._state = _State()
 
+    def command(self, *, target_lane: int | None, desired_speed: float | None) -> PlannerConfig:
+        """A command for the next steps, as ``behaviour.target_lane`` and ``behaviour.desired_speed`` would give
+        it (the lane to reach then keep, None: free choice; the speed to aim for [m/s], None: the lane's limit),
+        changed between steps (a reinforcement-learning policy's meta actions). Returns the config in force."""
+        beh = self.config.behaviour
+        if (target_lane, desired_speed) != (beh.target_lane, beh.desired_speed):
+            if target_lane != beh.target_lane:
+                self._state.keeping_lane = self._state.warned_target = False  # a new lane to reach
+            self.config = self.config.replace(behaviour=dataclasses.replace(
+                beh, target_lane=target_lane, desired_speed=desired_speed))
+            self.planner.config = self.config
+        return self.config
+
     def step(self, scene: Scene) -> Decision:
         st = self._state
         cfg = self.planner.scene_config(scene)

@@ -182,13 +182,14 @@ class Planner:
         into the inner lane of a bend would seem to gain what it only cuts)."""
         return float(np.sum(np.hypot(*np.diff(result.states[:, :2], axis=0).T)))
 
-    def evaluate(self, scene: Scene, lane_id: int, controls: np.ndarray) -> Candidate:
-        """The outcome of fixed ``controls`` on lane ``lane_id``'s problem, without optimising."""
+    def evaluate(self, scene: Scene, lane_id: int, controls: np.ndarray, tier: str = "comfort") -> Candidate:
+        """The outcome of fixed ``controls`` on lane ``lane_id``'s problem at the ``tier``'s limits, without
+        optimising."""
         cfg = self.scene_config(scene)
         lane = scene.lanes[scene.lane_position(lane_id)]
-        problem = self.problem(scene, lane, cfg, self._obstacles(scene, cfg), lane_anchors(scene))
+        problem = self.problem(scene, lane, cfg, self._obstacles(scene, cfg), lane_anchors(scene), tier=tier)
         result = self.solver.evaluate(problem, controls)
-        return Candidate(lane_id, result.cost, result, problem)
+        return Candidate(lane_id, result.cost, result, problem, tier)
 
     def problem(self, scene: Scene, lane, cfg: PlannerConfig, obstacles: Obstacles, anchors: dict, *,
                 tier: str = "comfort", traffic: LaneTraffic | None = None,
