@@ -63,7 +63,8 @@ def desired_speed(behaviour, speed_limit: float | None) -> float:
     return float(behaviour.speed_limit_factor * (speed_limit if speed_limit else behaviour.default_speed_limit))
 
 
-def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None) -> tuple[Scene, SceneInfo]:
+def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None,
+                           features=None) -> tuple[Scene, SceneInfo]:
     """Build the planning scene of one step.
 
     Args:
@@ -71,11 +72,12 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
         env: the (unwrapped) highway-env environment, for its road network and features.
         config: planner config (horizon, dt, behaviour).
         previous_action: the ``[a, u2]`` control applied at the previous step, or None.
+        features: the observation's columns; None: those of the env's own observation type.
 
     Raises:
         ObservationError: the ego row is missing, not present, or not finite.
     """
-    features = list(env.observation_type.features)
+    features = list(env.observation_type.features if features is None else features)
     rows = read_rows(obs, features)
     col = {name: features.index(name) for name in ("presence", "x", "y", "vx", "vy", "cos_h", "sin_h")}
     info = SceneInfo()

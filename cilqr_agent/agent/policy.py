@@ -28,7 +28,7 @@ import numpy as np
 
 from ..config import PlannerConfig, as_config
 from ..errors import EnvError, ObservationError
-from ..planning.behaviour import DrivingBehaviour
+from ..planning.behaviour import Decision, DrivingBehaviour
 from ..planning.modes import Mode
 from ..planning.planner import Plan
 from ..planning.snapshot import to_snapshot
@@ -60,27 +60,38 @@ class CILQRPolicy:
     Args:
         env: an environment made with :func:`cilqr_agent.make_env` (any wrappers around it).
         config: a :class:`PlannerConfig`, a nested dict, a TOML path, or None (defaults).
+        observer: a highway-env ``Kinematics`` observation type of the env (absolute, SI features) that the
+            policy reads on every call instead of the observation it is given; None: the env's own
+            observation. The wrappers of :mod:`cilqr_agent.wrappers` pass their own, so that the env's
+            observation stays whatever its user configured.
     """
 
-    def __init__(self, env, config: PlannerConfig | dict | str | None = None) -> None:
+    def __init__(self, env, config: PlannerConfig | dict | str | None = None, observer=None) -> None:
         self.env = env
+        self.observer = observer
         self.action_map = ActionMap.from_env(env)
         self.config = self._config_for_env(as_config(config), env)
         self.behaviour = DrivingBehaviour(self.config)
         self.last_plan: Plan | None = None
         self.last_scene = None
         self.last_mode: Mode | None = None
+        self.last_decision: Decision | None = None
         self.diagnostics = PolicyDiagnostics()
         self._previous_controls: np.ndarray | None = None
 
-    def __call__(self, obs) -> np.ndarray:
+    def __call__(self, obs=None) -> np.ndarray:
         t0 = time.perf_counter()
         diag = self.diagnostics
         diag.steps += 1
+        self.last_decision = None
         try:
-            scene, info = scene_from_observation(obs, self.env.unwrapped, self.config, self._previous_controls)
+            features = None
+            if self.observer is not None:
+                obs, features = self.observer.observe(), self.observer.features
+            scene, info = scene_from_observation(obs, self.env.unwrapped, self.config, self._previous_controls,
+                                                 features=features)
             diag.dropped_rows += info.dropped
-            decision = self.behaviour.step(scene)
+            decision = self.last_decision = self.behaviour.step(scene)
             plan = decision.plan
             controls = np.array([plan.acceleration[0], plan.steering[0]])
             if not np.all(np.isfinite(controls)):
@@ -104,6 +115,16 @@ class CILQRPolicy:
         self._previous_controls = self.action_map.to_controls(action)
         diag.step_times_s.append(time.perf_counter() - t0)
         return action
+
+    def command(self, *, target_lane: int | None, desired_speed: float | None) -> None:
+        """Set the lane to reach then keep (None: free choice) and the speed to aim for [m/s] (None: the lane's
+        limit) from the next call on: ``behaviour.target_lane`` and ``behaviour.desired_speed``, per step."""
+        self.config = self.behaviour.command(target_lane=target_lane, desired_speed=desired_speed)
+
+    def applied(self, action) -> None:
+        """Tell the policy that the env was sent ``action`` (in ``[-1, 1]^2``) instead of its own (a safety
+        shield's choice, a user's override): the next step starts from the controls the simulator applies."""
+        self._previous_controls = self.action_map.to_controls(action)
 
     def last_snapshot(self, **meta) -> dict | None:
         """The last planning step as a snapshot dict (JSON-able; see :mod:`cilqr_agent.planning.snapshot`), or None
@@ -146,6 +167,7 @@ class CILQRPolicy:
         self.last_plan = None
         self.last_scene = None
         self.last_mode = None
+        self.last_decision = None
         self.diagnostics = PolicyDiagnostics()
         self._previous_controls = None
 
