@@ -1,6 +1,6 @@
 """The package's folders are its layers: each module imports only its own layer and the ones before it.
 
-    config / errors / _version  ->  core  ->  planning  ->  agent  ->  evaluation  ->  scenarios, tools  ->  cli
+    config / errors / _version  ->  core  ->  planning  ->  agent  ->  evaluation, wrappers  ->  scenarios, tools  ->  cli
 
 The imports are read from the source (ast), lazy ones inside functions included, so a backward import
 fails here before it can grow into a cycle. The lower layers are also kept free of the simulator and of
@@ -18,7 +18,7 @@ import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "cilqr_agent"
 RANK = {"_version": 0, "config": 0, "errors": 0, "core": 1, "planning": 2, "agent": 3, "evaluation": 4,
-        "scenarios": 5, "tools": 5, "presets": 5, "cli": 6}
+        "wrappers": 4, "scenarios": 5, "tools": 5, "presets": 5, "cli": 6}
 # Third-party packages a layer may not import, because the layer must work without them.
 FORBIDDEN = {"core": {"highway_env", "gymnasium", "matplotlib"},
              "planning": {"highway_env", "gymnasium", "matplotlib"}}

@@ -1,0 +1,183 @@
+"""``SafetyShield``: any policy proposes highway-env's continuous ``[acceleration, steering]``; unsafe proposals
+are replaced by the closest safe plan's first control.
+
+    >>> env = SafetyShield(cilqr_agent.make_env("highway-fast-v0"))
+    >>> obs, info = env.reset(seed=0)
+    >>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    >>> info["shield"]["intervened"], info["shield"]["sent"]
+
+Each step:
+
+1. the planner plans as it would drive (:class:`~cilqr_agent.agent.policy.CILQRPolicy` on its own observer):
+   its plan's levels ``[a, delta]`` per step are a continuation that keeps every constraint;
+2. the check: the proposal held over the first step, then that continuation, rolled through the kinematic
+   bicycle that highway-env integrates for its ego (``model="bicycle"``, the env's sub-steps), against the
+   planner's predicted obstacle ellipses, the road edges and the time-gap floor over the whole horizon (at
+   the tier of the planner's step). A proposal that passes is sent as it is;
+3. otherwise a CILQR solve on the same problems whose cost is the planner's own plus the deviation of the
+   first control from the proposal (``tracking_weight`` per squared unit of the action's ``[-1, 1]`` range, as
+   the first-stage change terms against the proposal), warm-started from the rollout of step 2, on the plan's
+   lane and the ego's: the feasible plan of lowest cost gives the first control sent;
+4. when no such plan is feasible, the planner's own action is sent (its plan, an emergency plan or its
+   fallback).
+
+``info["shield"]`` records the proposal, what was sent, whether it intervened (the sent action differs from the
+proposal) and why; :attr:`SafetyShield.intervention_rate` is the share of steps it intervened in.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gymnasium as gym
+import numpy as np
+
+from ..config import PlannerConfig
+from ..errors import ConfigError, EnvError
+from ..planning.modes import Mode
+from ..planning.planner import Planner
+from ..planning.scene import WarmStart
+from .base import PlannerWrapper
+
+SAFETY_KINDS = ("obstacle", "road", "headway")  # the constraints a proposal must keep over the horizon
+SAME_ACTION = 1e-4  # [-] sent and proposed actions closer than this (in [-1, 1] units) are the same
+DEFAULT_TRACKING_WEIGHT = 1000.0  # on the squared deviation from the proposal, in [-1, 1] action units
+REFUSED, REPAIRED = (220, 40, 40), (40, 120, 230)  # colours of the drawn proposal rollout and its repair
+
+
+class SafetyShield(PlannerWrapper):
+    """Checks each proposed continuous action over the planner's horizon; replaces the unsafe ones.
+
+    Args:
+        env: a highway-env env with ``ContinuousAction`` (longitudinal and lateral), as ``gymnasium.make`` or
+            :func:`cilqr_agent.make_env` returns it; its observation is left to its user.
+        config: the planner's config (:class:`~cilqr_agent.PlannerConfig`, dict, TOML path or None).
+        tracking_weight: weight of the squared deviation of the sent action from the proposal [-].
+        draw_plans: draw the plans (and a refused proposal's rollout) on the env's rendered frames.
+    """
+
+    def __init__(self, env: gym.Env, config: PlannerConfig | dict | str | None = None, *,
+                 tracking_weight: float = DEFAULT_TRACKING_WEIGHT, draw_plans: bool = True) -> None:
+        super().__init__(env, config, draw_plans=draw_plans)
+        from highway_env.envs.common.action import ContinuousAction
+
+        action_type = self.base.action_type
+        if not (isinstance(action_type, ContinuousAction) and action_type.longitudinal and action_type.lateral):
+            raise EnvError(f"SafetyShield needs the env's ContinuousAction with longitudinal and lateral control "
+                           f"([acceleration, steering]); the env has {type(action_type).__name__}. Configure "
+                           "{'action': {'type': 'ContinuousAction'}} (or use cilqr_agent.make_env), or use "
+                           "PlannerActions for meta actions")
+        if isinstance(tracking_weight, bool) or not (isinstance(tracking_weight, (int, float))
+                                                     and np.isfinite(tracking_weight) and tracking_weight > 0):
+            raise ConfigError(f"tracking_weight={tracking_weight!r} must be a number > 0 (e.g. "
+                              f"{DEFAULT_TRACKING_WEIGHT:g})")
+        self.tracking_weight = float(tracking_weight)
+        self.checker: Planner | None = None
+        self.steps = self.interventions = 0                  # over the wrapper's life
+        self.episode_steps = self.episode_interventions = 0  # since the last reset
+        self._refused: np.ndarray | None = None
+        self._repaired: np.ndarray | None = None
+
+    @property
+    def intervention_rate(self) -> float:
+        """Share of the steps (over the wrapper's life) whose proposal was replaced; NaN before any step."""
+        return self.interventions / self.steps if self.steps else float("nan")
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._start_planner()
+        self.checker = Planner(self._checker_config())
+        self.episode_steps = self.episode_interventions = 0
+        self._refused = self._repaired = None
+        return obs, info
+
+    def step(self, action):
+        verdict = self.shield(action)
+        obs, reward, terminated, truncated, info = self.env.step(verdict["sent"])
+        self.policy.applied(verdict["sent"])
+        self.steps += 1
+        self.episode_steps += 1
+        self.interventions += verdict["intervened"]
+        self.episode_interventions += verdict["intervened"]
+        info = dict(info)
+        info["shield"] = {**verdict, "intervention_rate": self.episode_interventions / self.episode_steps}
+        return obs, reward, terminated, truncated, info
+
+    # --- the shield --------------------------------------------------------------------------
+
+    def shield(self, action) -> dict:
+        """The verdict on a proposed action: ``proposed``, ``sent`` (float32 in ``[-1, 1]^2``), ``intervened``,
+        ``reason``, ``violations`` (of the check, by kind) and the planner's ``mode``."""
+        if self.policy is None:
+            raise EnvError("SafetyShield.step before reset(): call env.reset() first")
+        raw = np.asarray(action, dtype=np.float64).reshape(-1)
+        if raw.shape != (2,):
+            raise EnvError(f"action {action!r} has {raw.size} value(s); the env takes [acceleration, steering] "
+                           "in [-1, 1]")
+        own = self.policy()  # the planner's step: its plan is the continuation the check needs
+        plan, scene, mode = self.policy.last_plan, self.policy.last_scene, self.policy.last_mode
+        self._refused = self._repaired = None
+        verdict = {"proposed": raw.astype(np.float32), "mode": str(mode), "violations": {}}
+        if not np.all(np.isfinite(raw)):
+            return {**verdict, **self._decide(raw, own, "non-finite proposal: the planner's own action")}
+        proposal = np.clip(raw, -1.0, 1.0).astype(np.float32)  # what highway-env's clip applies
+        if plan is None or scene is None:
+            return {**verdict, **self._decide(proposal, own, "no plan to check against (planning failed): the "
+                                                              "planner's braking action")}
+        tier = "emergency" if mode is Mode.EMERGENCY else "comfort"
+        scene = dataclasses.replace(scene, previous_action=self.policy.action_map.to_controls(proposal))
+        rollout = np.column_stack([plan.acceleration, plan.steering])
+        rollout[0] = self.policy.action_map.to_controls(proposal)
+        check = self.checker.evaluate(scene, plan.lane, rollout, tier=tier)
+        violations = {kind: check.result.violations[kind] for kind in SAFETY_KINDS}
+        verdict["violations"] = violations
+        if all(v <= check.result.tolerance for v in violations.values()):
+            return {**verdict, "sent": proposal, "intervened": False, "reason": "safe over the horizon"}
+        self._refused = check.result.states[:, :2]
+        lanes = [scene.lanes[scene.lane_position(plan.lane)]]
+        if plan.lane != scene.ego_lane:
+            lanes.append(scene.lanes[scene.lane_position(scene.ego_lane)])
+        repairs = self.checker.solve_candidates(scene, lanes, {lane.id: WarmStart(rollout) for lane in lanes},
+                                                tier=tier)
+        feasible = [c for c in repairs if c.result.feasible and np.all(np.isfinite(c.result.controls[0]))]
+        if feasible:
+            best = min(feasible, key=lambda c: c.result.cost)
+            self._repaired = best.result.states[:, :2]
+            sent = self.policy.action_map.to_action(*best.result.controls[0])
+            return {**verdict, **self._decide(proposal, sent, f"unsafe ({_worst(violations)}): the closest safe "
+                                                              f"plan's first control (lane {best.lane})")}
+        return {**verdict, **self._decide(proposal, own, f"unsafe ({_worst(violations)}), no safe plan near it: "
+                                                         f"the planner's own action ({mode})")}
+
+    @staticmethod
+    def _decide(proposal: np.ndarray, sent: np.ndarray, reason: str) -> dict:
+        sent = np.asarray(sent, dtype=np.float32)
+        same = bool(np.all(np.isfinite(proposal)) and np.max(np.abs(sent - proposal)) <= SAME_ACTION)
+        return {"sent": sent, "intervened": not same, "reason": reason if not same else f"{reason} (the proposal)"}
+
+    def _checker_config(self) -> PlannerConfig:
+        """The policy's config on the simulator's own bicycle (levels as controls, the env's whole action
+        ranges), with the deviation of the first control from the proposal as its first-stage change terms."""
+        cfg = self.policy.config
+        amap = self.policy.action_map
+        half_acc, half_steer = 0.5 * (amap.acc[1] - amap.acc[0]), 0.5 * (amap.steer[1] - amap.steer[0])
+        weights = dataclasses.replace(cfg.weights, acceleration_change=self.tracking_weight / half_acc**2,
+                                      steering_change=self.tracking_weight / half_steer**2)
+        bounds = dataclasses.replace(cfg.bounds, acceleration=amap.acc, steering=amap.steer)
+        return cfg.replace(model="bicycle", weights=weights, bounds=bounds)
+
+    def drawing_overlay(self):
+        paths = []
+        if self._refused is not None:
+            paths.append((self._refused, REFUSED))
+        if self._repaired is not None:
+            paths.append((self._repaired, REPAIRED))
+        return paths, (f"shield: {self.episode_interventions}/{self.episode_steps} interventions",)
+
+
+def _worst(violations: dict) -> str:
+    kind = max(violations, key=violations.get)
+    return f"{kind} violated by {violations[kind]:.3g}"
+
+
+__all__ = ["SafetyShield"]
