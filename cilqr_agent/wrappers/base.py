@@ -36,7 +36,7 @@ def highway_base(env):
     return base
 
 
-class PlannerWrapper(gym.Wrapper):
+class PlannerWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """A gymnasium wrapper whose steps the CILQR planner drives (or checks): ``policy`` after the first reset.
 
     ``last_plan`` is the planner's last plan; with ``draw_plans`` and a ``render_mode``, it is drawn on every
@@ -44,9 +44,11 @@ class PlannerWrapper(gym.Wrapper):
     """
 
     def __init__(self, env: gym.Env, config: PlannerConfig | dict | str | None = None, *,
-                 draw_plans: bool = True) -> None:
+                 draw_plans: bool = True, **arguments) -> None:
         self.base = highway_base(env)
-        super().__init__(env)
+        # (recorded so that gymnasium can make the wrapped env again from its spec, as its env checker does)
+        gym.utils.RecordConstructorArgs.__init__(self, config=config, draw_plans=draw_plans, **arguments)
+        gym.Wrapper.__init__(self, env)
         self.config = as_config(config)
         self.policy: CILQRPolicy | None = None
         self.draw_plans = bool(draw_plans)

@@ -67,7 +67,8 @@ class PlannerActions(PlannerWrapper):
         if actions not in ACTION_KINDS:
             raise ConfigError(f"actions={actions!r}; allowed: 'discrete' (Discrete(5): LANE_LEFT, IDLE, LANE_RIGHT, "
                               "FASTER, SLOWER) or 'continuous' (Box [target lane offset, desired speed])")
-        super().__init__(env, config, draw_plans=draw_plans)
+        super().__init__(env, config, draw_plans=draw_plans, actions=actions, target_speeds=target_speeds,
+                         speed_range=speed_range)
         self.actions = actions
         user_action = copy.deepcopy(self.base.config["action"])
         if target_speeds is None and user_action.get("type") == "DiscreteMetaAction":

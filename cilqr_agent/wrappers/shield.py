@@ -8,18 +8,24 @@ are replaced by the closest safe plan's first control.
 
 Each step:
 
-1. the planner plans as it would drive (:class:`~cilqr_agent.agent.policy.CILQRPolicy` on its own observer):
-   its plan's levels ``[a, delta]`` per step are a continuation that keeps every constraint;
-2. the check: the proposal held over the first step, then that continuation, rolled through the kinematic
-   bicycle that highway-env integrates for its ego (``model="bicycle"``, the env's sub-steps), against the
-   planner's predicted obstacle ellipses, the road edges and the time-gap floor over the whole horizon (at
-   the tier of the planner's step). A proposal that passes is sent as it is;
-3. otherwise a CILQR solve on the same problems whose cost is the planner's own plus the deviation of the
-   first control from the proposal (``tracking_weight`` per squared unit of the action's ``[-1, 1]`` range, as
-   the first-stage change terms against the proposal), warm-started from the rollout of step 2, on the plan's
-   lane and the ego's: the feasible plan of lowest cost gives the first control sent;
-4. when no such plan is feasible, the planner's own action is sent (its plan, an emergency plan or its
-   fallback).
+1. the planner plans as it would drive (:class:`~cilqr_agent.agent.policy.CILQRPolicy` on its own observer;
+   by default on the bicycle model, see ``config``): its plan's levels ``[a, delta]`` per step are a
+   continuation that keeps every constraint;
+2. the quick check: the proposal held over the first step, then that continuation open loop, rolled through
+   the kinematic bicycle that highway-env integrates for its ego (``model="bicycle"``, the env's sub-steps),
+   against the planner's predicted obstacle ellipses, the road edges and the time-gap floor over the whole
+   horizon (at the tier of the planner's step) and the planner's steering bound (``bounds.steering``: at
+   speed, highway-env's kinematic ego turns at any rate asked, which no plan should count on to recover). A
+   proposal that passes is sent as it is;
+3. the full check, since an open-loop continuation drifts once the first step differs: a CILQR solve on the
+   same problems (the plan's lane and the ego's) with the first control pinned to the proposal by a stiff
+   tracking term (``PIN_WEIGHT``), warm-started from that rollout. A feasible plan that starts with the
+   proposal means the proposal is safe: it is sent as it is;
+4. otherwise the repair: the same solve with ``tracking_weight`` on the deviation of the first control from the
+   proposal (per squared unit of the action's ``[-1, 1]`` range; the first-stage change terms of the bicycle
+   problem, against the proposal), so the planner's objective and the constraints trade against it; the
+   feasible plan of lowest cost gives the first control sent;
+5. when no such plan is feasible, the planner's own action is sent (its plan, or its fallback).
 
 ``info["shield"]`` records the proposal, what was sent, whether it intervened (the sent action differs from the
 proposal) and why; :attr:`SafetyShield.intervention_rate` is the share of steps it intervened in.
@@ -39,9 +45,11 @@ from ..planning.planner import Planner
 from ..planning.scene import WarmStart
 from .base import PlannerWrapper
 
-SAFETY_KINDS = ("obstacle", "road", "headway")  # the constraints a proposal must keep over the horizon
+CHECKED_KINDS = ("control", "obstacle", "road", "headway")  # what a proposal's plan must keep over the horizon
 SAME_ACTION = 1e-4  # [-] sent and proposed actions closer than this (in [-1, 1] units) are the same
 DEFAULT_TRACKING_WEIGHT = 1000.0  # on the squared deviation from the proposal, in [-1, 1] action units
+PIN_WEIGHT = 1e6          # the check's: the first control stays within ~1e-5 of the proposal
+PINNED_TOLERANCE = 1e-3   # [-] a pinned plan whose first control is this close to the proposal starts with it
 REFUSED, REPAIRED = (220, 40, 40), (40, 120, 230)  # colours of the drawn proposal rollout and its repair
 
 
@@ -53,12 +61,16 @@ class SafetyShield(PlannerWrapper):
             :func:`cilqr_agent.make_env` returns it; its observation is left to its user.
         config: the planner's config (:class:`~cilqr_agent.PlannerConfig`, dict, TOML path or None).
         tracking_weight: weight of the squared deviation of the sent action from the proposal [-].
+            None: the defaults on ``model="bicycle"`` (levels as controls): a proposal may leave the acceleration
+            and steering anywhere in the action's range, where the rates model could only unwind them at its jerk
+            limits, so the shield's own plans are those of the simulator's bicycle.
         draw_plans: draw the plans (and a refused proposal's rollout) on the env's rendered frames.
     """
 
     def __init__(self, env: gym.Env, config: PlannerConfig | dict | str | None = None, *,
                  tracking_weight: float = DEFAULT_TRACKING_WEIGHT, draw_plans: bool = True) -> None:
-        super().__init__(env, config, draw_plans=draw_plans)
+        super().__init__(env, PlannerConfig(model="bicycle") if config is None else config, draw_plans=draw_plans,
+                         tracking_weight=tracking_weight)
         from highway_env.envs.common.action import ContinuousAction
 
         action_type = self.base.action_type
@@ -72,7 +84,8 @@ class SafetyShield(PlannerWrapper):
             raise ConfigError(f"tracking_weight={tracking_weight!r} must be a number > 0 (e.g. "
                               f"{DEFAULT_TRACKING_WEIGHT:g})")
         self.tracking_weight = float(tracking_weight)
-        self.checker: Planner | None = None
+        self.checker: Planner | None = None  # solves tracking the proposal (the repair)
+        self.pinner: Planner | None = None   # solves with the first control pinned to the proposal (the check)
         self.steps = self.interventions = 0                  # over the wrapper's life
         self.episode_steps = self.episode_interventions = 0  # since the last reset
         self._refused: np.ndarray | None = None
@@ -86,7 +99,8 @@ class SafetyShield(PlannerWrapper):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
         self._start_planner()
-        self.checker = Planner(self._checker_config())
+        self.checker = Planner(self._checker_config(self.tracking_weight))
+        self.pinner = Planner(self._checker_config(PIN_WEIGHT))
         self.episode_steps = self.episode_interventions = 0
         self._refused = self._repaired = None
         return obs, info
@@ -129,25 +143,33 @@ class SafetyShield(PlannerWrapper):
         rollout = np.column_stack([plan.acceleration, plan.steering])
         rollout[0] = self.policy.action_map.to_controls(proposal)
         check = self.checker.evaluate(scene, plan.lane, rollout, tier=tier)
-        violations = {kind: check.result.violations[kind] for kind in SAFETY_KINDS}
+        violations = {kind: check.result.violations[kind] for kind in CHECKED_KINDS}
         verdict["violations"] = violations
-        if all(v <= check.result.tolerance for v in violations.values()):
-            return {**verdict, "sent": proposal, "intervened": False, "reason": "safe over the horizon"}
+        if check.result.feasible:
+            return {**verdict, "sent": proposal, "intervened": False,
+                    "reason": "safe over the horizon (held one step, then the planner's plan)"}
         self._refused = check.result.states[:, :2]
         lanes = [scene.lanes[scene.lane_position(plan.lane)]]
         if plan.lane != scene.ego_lane:
             lanes.append(scene.lanes[scene.lane_position(scene.ego_lane)])
-        repairs = self.checker.solve_candidates(scene, lanes, {lane.id: WarmStart(rollout) for lane in lanes},
-                                                tier=tier)
-        feasible = [c for c in repairs if c.result.feasible and np.all(np.isfinite(c.result.controls[0]))]
-        if feasible:
-            best = min(feasible, key=lambda c: c.result.cost)
-            self._repaired = best.result.states[:, :2]
-            sent = self.policy.action_map.to_action(*best.result.controls[0])
-            return {**verdict, **self._decide(proposal, sent, f"unsafe ({_worst(violations)}): the closest safe "
-                                                              f"plan's first control (lane {best.lane})")}
+        warm = {lane.id: WarmStart(rollout) for lane in lanes}
+        # Is there a safe plan that starts with the proposal? (The rollout above keeps the plan's later levels
+        # open loop, which drifts once the first step differs.) The first control pinned by a stiff tracking term.
+        pinned = _best_feasible(self.pinner.solve_candidates(scene, lanes, warm, tier=tier))
+        if pinned is not None and np.max(np.abs(self._action(pinned) - proposal)) <= PINNED_TOLERANCE:
+            self._refused, self._repaired = None, pinned.result.states[:, :2]
+            return {**verdict, "sent": proposal, "intervened": False,
+                    "reason": f"safe: a plan that starts with it keeps every constraint (lane {pinned.lane})"}
+        repair = _best_feasible(self.checker.solve_candidates(scene, lanes, warm, tier=tier))
+        if repair is not None:
+            self._repaired = repair.result.states[:, :2]
+            return {**verdict, **self._decide(proposal, self._action(repair), f"unsafe ({_worst(violations)}): the "
+                                              f"closest safe plan's first control (lane {repair.lane})")}
         return {**verdict, **self._decide(proposal, own, f"unsafe ({_worst(violations)}), no safe plan near it: "
                                                          f"the planner's own action ({mode})")}
+
+    def _action(self, candidate) -> np.ndarray:
+        return self.policy.action_map.to_action(*candidate.result.controls[0])
 
     @staticmethod
     def _decide(proposal: np.ndarray, sent: np.ndarray, reason: str) -> dict:
@@ -155,15 +177,16 @@ class SafetyShield(PlannerWrapper):
         same = bool(np.all(np.isfinite(proposal)) and np.max(np.abs(sent - proposal)) <= SAME_ACTION)
         return {"sent": sent, "intervened": not same, "reason": reason if not same else f"{reason} (the proposal)"}
 
-    def _checker_config(self) -> PlannerConfig:
-        """The policy's config on the simulator's own bicycle (levels as controls, the env's whole action
-        ranges), with the deviation of the first control from the proposal as its first-stage change terms."""
+    def _checker_config(self, tracking_weight: float) -> PlannerConfig:
+        """The policy's config on the simulator's own bicycle (levels as controls: the env's acceleration range,
+        the planner's steering bound, so that what the check accepts the planner can recover from), with the
+        deviation of the first control from the proposal as its first-stage change terms."""
         cfg = self.policy.config
         amap = self.policy.action_map
         half_acc, half_steer = 0.5 * (amap.acc[1] - amap.acc[0]), 0.5 * (amap.steer[1] - amap.steer[0])
-        weights = dataclasses.replace(cfg.weights, acceleration_change=self.tracking_weight / half_acc**2,
-                                      steering_change=self.tracking_weight / half_steer**2)
-        bounds = dataclasses.replace(cfg.bounds, acceleration=amap.acc, steering=amap.steer)
+        weights = dataclasses.replace(cfg.weights, acceleration_change=tracking_weight / half_acc**2,
+                                      steering_change=tracking_weight / half_steer**2)
+        bounds = dataclasses.replace(cfg.bounds, acceleration=amap.acc)
         return cfg.replace(model="bicycle", weights=weights, bounds=bounds)
 
     def drawing_overlay(self):
@@ -173,6 +196,12 @@ class SafetyShield(PlannerWrapper):
         if self._repaired is not None:
             paths.append((self._repaired, REPAIRED))
         return paths, (f"shield: {self.episode_interventions}/{self.episode_steps} interventions",)
+
+
+def _best_feasible(candidates):
+    """The feasible candidate of lowest cost (None when none is)."""
+    feasible = [c for c in candidates if c.result.feasible and np.all(np.isfinite(c.result.controls[0]))]
+    return min(feasible, key=lambda c: c.result.cost) if feasible else None
 
 
 def _worst(violations: dict) -> str:
