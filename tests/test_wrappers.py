@@ -301,3 +301,21 @@ def test_nothing_is_installed_when_nothing_renders():
     env.step(1)
     assert EnvViewer.agent_display is before and env._drawing is None
     env.close()
+
+
+def test_a_window_shows_the_agent_panel_and_windows_opened_before_keep_working(offscreen):
+    from highway_env.envs.common.graphics import EnvViewer
+
+    before = EnvViewer.agent_display
+    other = highway(render_mode="human")  # a window of another env, opened before any drawing
+    other.reset(seed=0)
+    env = PlannerActions(highway(render_mode="human"))
+    env.reset(seed=0)
+    env.step(1)
+    viewer = env.unwrapped.viewer
+    assert viewer.agent_surface is not None
+    assert viewer.screen.get_size()[1] == 2 * env.unwrapped.config["screen_height"]  # the status panel below
+    other.step(1)  # renders under the installed hook without highway-env's agent-surface assertion
+    other.close()
+    env.close()
+    assert EnvViewer.agent_display is before

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-ELLIPSE_EVERY = 5        # an obstacle's ellipse is drawn every this many planner steps
+ELLIPSE_EVERY = 10       # an obstacle's ellipse is drawn every this many planner steps
 ELLIPSE_POINTS = 16      # points around each ellipse
 CHOSEN = (40, 200, 60)
 CANDIDATE = (150, 150, 150)
@@ -97,10 +97,14 @@ class _Dispatcher:
         from highway_env.envs.common.graphics import EnvViewer
 
         cls.drawings.add(drawing)
+        viewer = getattr(drawing.env, "viewer", None)
+        if viewer is not None and not viewer.offscreen and viewer.agent_surface is None:
+            viewer.extend_display()  # its window gets the agent panel (the status text)
         if EnvViewer.agent_display is not cls._display:
             cls.previous = EnvViewer.agent_display
-            # Set on the class, not through set_agent_display(): that would double the height of an open window.
+            # Set on the class, not through set_agent_display(), which would double the height of one open window.
             EnvViewer.agent_display = cls._display
+            _give_agent_surfaces(EnvViewer)
 
     @classmethod
     def remove(cls, drawing: PlanDrawing) -> None:
@@ -117,6 +121,18 @@ class _Dispatcher:
                 drawing.draw(agent_surface, sim_surface)
         if _Dispatcher.previous is not None:
             _Dispatcher.previous(agent_surface, sim_surface)
+
+
+def _give_agent_surfaces(viewer_class) -> None:
+    """Windows opened before a callback was installed have no agent surface, and highway-env asserts on one
+    once a callback is set: give each a surface of its own (blitted beside the window, so nothing shows)."""
+    import gc
+
+    import pygame
+
+    for viewer in [o for o in gc.get_objects() if isinstance(o, viewer_class)]:
+        if not viewer.offscreen and viewer.agent_surface is None:
+            viewer.agent_surface = pygame.Surface((viewer.config["screen_width"], viewer.config["screen_height"]))
 
 
 def _chosen_candidate(plan):

@@ -87,6 +87,7 @@ class PlannerActions(PlannerWrapper):
         self.base.__class__ = continuous_reward_class(type(self.base))
         _scale_time_limits(env, self.repeat)
         self.target_lane: int | None = None
+        self.last_report: dict | None = None  # the last step's info["planner"]
         self.speed_index = 0
         self.desired_speed = float(self.target_speeds[0])
 
@@ -103,9 +104,9 @@ class PlannerActions(PlannerWrapper):
         self.speed_index = int(np.argmin(np.abs(self.target_speeds - self.base.vehicle.speed)))
         self.desired_speed = float(self.target_speeds[self.speed_index])
         info = dict(info)
-        info["planner"] = {"asked": None, "target_lane": lane, "desired_speed": self.desired_speed, "lane": lane,
-                           "done": "reset", "mode": None, "modes": {}, "lane_change": False, "deferred": False,
-                           "notes": []}
+        info["planner"] = self.last_report = {
+            "asked": None, "target_lane": lane, "desired_speed": self.desired_speed, "lane": lane, "done": "reset",
+            "mode": None, "modes": {}, "lane_change": False, "deferred": False, "notes": []}
         return obs, info
 
     def step(self, action):
@@ -122,8 +123,15 @@ class PlannerActions(PlannerWrapper):
             if terminated or truncated:
                 break
         info = dict(info)
-        info["planner"] = self._report(asked, note, modes, changing)
+        info["planner"] = self.last_report = self._report(asked, note, modes, changing)
         return obs, float(np.mean(rewards)), terminated, truncated, info
+
+    def drawing_overlay(self):
+        report = self.last_report
+        if report is None:
+            return [], ()
+        return [], (f"asked {report['asked']}: target lane {report['target_lane']} at {report['desired_speed']:g} m/s",
+                    report["done"], f"mode {report['mode']}")
 
     # --- commands ----------------------------------------------------------------------------
 
