@@ -6,6 +6,7 @@ The package is layered; each folder imports only the ones before it:
 * :mod:`cilqr_agent.planning`: scenes and their snapshot format, prediction, the planner, the behaviour;
 * :mod:`cilqr_agent.agent`: the simulator adapter (``make_env``, observation -> scene, ``CILQRPolicy``);
 * :mod:`cilqr_agent.evaluation`: episodes, metrics, evaluation over seeds, plots;
+* :mod:`cilqr_agent.wrappers`: the planner beneath reinforcement learning (``PlannerActions``, ``SafetyShield``);
 * :mod:`cilqr_agent.scenarios` and :mod:`cilqr_agent.tools`: the paper's cases, the benchmark.
 
 Importing the package does not import highway-env; the first ``make_env`` does.
@@ -23,14 +24,17 @@ from .planning.scene import EgoState, Lane, ObstacleState, Scene
 from .planning.snapshot import parse_snapshot, to_snapshot
 from .agent.environment import make_env
 from .agent.policy import CILQRPolicy
+from .agent.drawing import draw_plans
 from .evaluation.episode import EpisodeResult, run_episode
 from .evaluation.runner import Evaluation, evaluate
+from .wrappers import PlannerActions, SafetyShield
 from . import scenarios  # noqa: F401  (registers the paper's scenario env ids with gymnasium)
 
 __all__ = [
     "BarrierConfig", "BehaviourConfig", "BoundsConfig", "CILQRPolicy", "CILQRSolver", "CilqrError", "ConfigError",
     "CostWeights", "EgoState", "EnvError", "EpisodeResult", "Evaluation", "Lane", "ObservationError",
-    "ObstacleState", "Obstacles", "Plan", "Planner", "PlannerConfig", "Problem", "ProblemError", "ReferenceCurve",
-    "SafetyConfig", "Scene", "SnapshotError", "SolveResult", "SolverOptions", "Status", "__version__", "evaluate",
-    "make_env", "parse_snapshot", "plan_snapshot", "run_episode", "to_snapshot",
+    "ObstacleState", "Obstacles", "Plan", "Planner", "PlannerActions", "PlannerConfig", "Problem", "ProblemError",
+    "ReferenceCurve", "SafetyConfig", "SafetyShield", "Scene", "SnapshotError", "SolveResult", "SolverOptions",
+    "Status", "__version__", "draw_plans", "evaluate", "make_env", "parse_snapshot", "plan_snapshot", "run_episode",
+    "to_snapshot",
 ]
