@@ -151,6 +151,7 @@ def test_rewards_that_read_the_discrete_action_still_work_under_the_planner():
     ({"actions": "meta"}, ConfigError, ["actions='meta'", "'discrete'", "'continuous'"]),
     ({"target_speeds": [30, 20]}, ConfigError, ["target_speeds=[30, 20]", "ascending"]),
     ({"actions": "continuous", "speed_range": (10, 5)}, ConfigError, ["speed_range=(10, 5)", "low < high"]),
+    ({"config": {"horizonn": 30}}, ConfigError, ["'horizonn'", "allowed"]),
 ])
 def test_bad_wrapper_arguments_are_named_with_what_is_allowed(kwargs, error, words):
     with pytest.raises(error) as info:
