@@ -17,8 +17,9 @@ beneath the wrapper. Random policies draw from ``numpy.random.default_rng(seed)`
 * ``shield``: ``SafetyShield(make_env(ENV))`` (5 Hz, ContinuousAction; the Kinematics observation that the
   CILQR proposer reads) with uniformly random actions in ``[-1, 1]^2``, or a ``CILQRPolicy``'s own actions as
   the proposals (told what was sent, as its next step starts from it).
-* ``drawing``: ``PlannerActions(gym.make(ENV, render_mode="rgb_array"))``: the wall time of the drawing callback
-  against that of a rendered step (``env.step`` plus ``env.render``) and of ``env.render`` alone.
+* ``drawing``: what ``cilqr-agent run --video`` renders (``make_env(ENV, render_mode="rgb_array")``, a
+  ``CILQRPolicy`` and ``draw_plans``): the wall time of the drawing callback against that of a rendered step
+  (the policy, ``env.step`` and ``env.render``) and of ``env.render`` alone.
 """
 
 from __future__ import annotations
@@ -119,10 +120,8 @@ def _episode(env, seed: int, start, record) -> list[float]:
 
 
 def run_drawing(args) -> dict:
-    import highway_env  # noqa: F401
-
+    import cilqr_agent as ca
     from cilqr_agent.agent import drawing as drawing_module
-    from cilqr_agent.wrappers import PlannerActions
 
     draw_times = []
     original = drawing_module.PlanDrawing.draw
@@ -133,30 +132,31 @@ def run_drawing(args) -> dict:
         draw_times.append(time.perf_counter() - t0)
 
     drawing_module.PlanDrawing.draw = timed
-    env = PlannerActions(gym.make(args.env, render_mode="rgb_array"))
-    step_times, render_times, frames = [], [], 0
-    rng = np.random.default_rng(0)
+    env = ca.make_env(args.env, render_mode="rgb_array")  # what `cilqr-agent run --video` renders
+    policy = ca.CILQRPolicy(env)
+    drawing = ca.draw_plans(env, policy)
+    step_times, render_times = [], []
     for seed in args.seeds:
-        env.reset(seed=seed)
+        obs, _ = env.reset(seed=seed)
+        policy.reset()
         done = False
         while not done:
             t0 = time.perf_counter()
-            _, _, terminated, truncated, _ = env.step(int(rng.integers(env.action_space.n)))
+            obs, _, terminated, truncated, _ = env.step(policy(obs))
             t1 = time.perf_counter()
             env.render()
-            t2 = time.perf_counter()
             step_times.append(t1 - t0)
-            render_times.append(t2 - t1)
-            frames += 1
+            render_times.append(time.perf_counter() - t1)
             done = terminated or truncated
+    drawing.close()
     env.close()
     drawing_module.PlanDrawing.draw = original
-    draw = float(np.mean(draw_times))
+    draw, render = float(np.mean(draw_times)), float(np.mean(render_times))
     rendered_step = float(np.mean(np.add(step_times, render_times)))
-    summary = {"name": f"drawing-{args.env}", "frames": frames, "draw_ms": 1e3 * draw,
-               "render_ms": 1e3 * float(np.mean(render_times)), "rendered_step_ms": 1e3 * rendered_step,
-               "draw_share_of_rendered_step": draw / rendered_step,
-               "draw_share_of_render": draw / float(np.mean(render_times)), "seeds": args.seeds}
+    summary = {"name": f"drawing-{args.env}", "frames": len(render_times), "draw_ms": 1e3 * draw,
+               "draw_ms_p95": 1e3 * float(np.percentile(draw_times, 95)), "render_ms": 1e3 * render,
+               "rendered_step_ms": 1e3 * rendered_step, "draw_share_of_rendered_step": draw / rendered_step,
+               "draw_share_of_render": draw / render, "seeds": args.seeds}
     return _write(summary, [], args)
 
 
