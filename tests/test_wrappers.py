@@ -139,12 +139,23 @@ def test_a_time_limit_counts_the_wrappers_policy_steps():
 def test_rewards_that_read_the_discrete_action_still_work_under_the_planner():
     import highway_env  # noqa: F401
 
-    env = PlannerActions(gym.make("merge-v0", config={"duration": 3}))  # merge's reward tests action in [0, 2]
+    env = PlannerActions(gym.make("merge-v0"))  # merge's reward tests action in [0, 2]
     env.reset(seed=0)
     for action in (1, 0):
         _, reward, _, _, info = env.step(action)
         assert np.isfinite(reward) and "rewards" in info
     env.close()
+
+
+def test_an_env_of_make_env_is_not_patched_twice():
+    from cilqr_agent.agent.environment import continuous_reward_class
+
+    env = ca.make_env("merge-v0")
+    patched = type(env.unwrapped)
+    wrapped = PlannerActions(env)
+    assert type(wrapped.unwrapped) is patched and continuous_reward_class(patched) is patched
+    assert wrapped.repeat == 1  # make_env's 5 Hz already
+    wrapped.close()
 
 
 @pytest.mark.parametrize("kwargs, error, words", [

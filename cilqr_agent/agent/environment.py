@@ -171,6 +171,8 @@ def continuous_reward_class(env_class: type) -> type:
     The patch has to live on the class: highway-env's ``__init__`` already calls ``reset()``, which
     computes the rewards once.
     """
+    if env_class in _PATCHED_CLASSES.values():
+        return env_class  # patched already (an env of make_env's, wrapped again)
     if env_class in _PATCHED_CLASSES or not hasattr(env_class, "_rewards"):
         return _PATCHED_CLASSES.get(env_class, env_class)
 
