@@ -1,6 +1,6 @@
 """The ``cilqr-agent`` command line: one entry point with sub-commands, each with ``--help``.
 
-    cilqr-agent run --env highway-fast-v0 --seed 0 [--config FILE] [--video PATH] [--plot PATH]
+    cilqr-agent run --env highway-fast-v0 --seed 0 [--config FILE] [--video PATH [--no-draw-plans]] [--plot PATH]
     cilqr-agent plan SNAPSHOT.json [--config FILE]
     cilqr-agent bench [--horizons 25,50,100] [--obstacles 1,5,20]
     cilqr-agent soak --env highway-fast-v0:200 --env highway-v0:20
@@ -27,7 +27,8 @@ def _run(args) -> int:
 
     env, env_config, config = _env_and_config(args)
     result = run_episode(env, args.seed, config=config, env_config=env_config, video=args.video,
-                         plot=args.plot, max_duration=args.duration, progress=args.progress)
+                         plot=args.plot, max_duration=args.duration, progress=args.progress,
+                         draw_plans=not args.no_draw_plans)
     print(format_summary(result.summary))
     if args.json:
         print(json.dumps(jsonable(result.summary), allow_nan=False))
@@ -171,6 +172,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", parents=[scenario, seed, planner], help="one closed-loop episode with a printed summary")
     p.add_argument("--video", default=None, metavar="DIR", help="write an MP4 of the episode into this folder "
                    "(needs moviepy: pip install 'cilqr-agent[video]')")
+    p.add_argument("--no-draw-plans", action="store_true", help="a --video without the plans, candidates and "
+                   "obstacle ellipses drawn on its frames")
     p.add_argument("--plot", default=None, help="write a trajectory plot (PNG) to this path")
     p.add_argument("--progress", action="store_true", help="print a line per simulated second")
     p.add_argument("--json", action="store_true", help="also print the summary as JSON")

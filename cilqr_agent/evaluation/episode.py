@@ -19,6 +19,7 @@ from . import metrics
 from .._version import __version__
 from ..config import PlannerConfig, as_config
 from .drivers import make_driver
+from ..agent.drawing import draw_plans as plans_drawing
 from ..agent.environment import make_env
 from .failures import FailureCapture
 from ..core.geometry import footprint
@@ -66,7 +67,8 @@ def run_episode(env_id: str = "highway-fast-v0", seed: int = 0, config: PlannerC
                 env_config: dict | None = None, *, policy: str = "cilqr",
                 constant_controls: tuple[float, float] = (0.0, 0.0), video: str | Path | None = None,
                 plot: str | Path | None = None, max_duration: float | None = None, progress: bool = False,
-                capture_steps_before: int | None = None, capture_max_events: int = 20) -> EpisodeResult:
+                capture_steps_before: int | None = None, capture_max_events: int = 20,
+                draw_plans: bool = True) -> EpisodeResult:
     """Drive one episode.
 
     Args:
@@ -84,19 +86,26 @@ def run_episode(env_id: str = "highway-fast-v0", seed: int = 0, config: PlannerC
         capture_steps_before: with ``cilqr``, keep the planning snapshots of this many steps before
             every collision and every fallback (and of that step itself) in ``result.failures``.
         capture_max_events: at most this many captured events per episode (the count of all is kept).
+        draw_plans: with a video and ``cilqr``, draw the plans, the other candidates and the obstacle ellipses
+            on its frames (see :func:`cilqr_agent.agent.drawing.draw_plans`).
     """
     cfg = as_config(config)
     env = make_env(env_id, env_config, render_mode="rgb_array" if video else None)
     if video:
         env = _record_video(env, Path(video), f"{env_id}-seed{seed}", fps=env.unwrapped.config["policy_frequency"])
+    drawing = None
     try:
         driver = make_driver(policy, env, cfg, constant_controls)
+        if video and draw_plans and driver.plans:
+            drawing = plans_drawing(env, driver.policy)
         capture = None
         if capture_steps_before is not None and driver.plans:
             capture = FailureCapture(capture_steps_before, capture_max_events, env_id=env_id, seed=seed,
                                      package_version=__version__)
         return _drive(env, env_id, seed, driver, max_duration, plot, progress, capture)
     finally:
+        if drawing is not None:
+            drawing.close()
         env.close()
 
 
