@@ -45,6 +45,10 @@ class CostWeights:
                                        # at the start speed v0 [1 / (m/s^3)^2]
     headway: float = 0.2               # on the shortfall of the gap to the lane's leader below
                                        # safety.standstill_gap + v * safety.time_headway, squared [1 / m^2]
+    beyond_comfort: float = 20.0       # the emergency tier (rates model): on how far a, |a_lat|, |jerk| and
+                                       # |lateral jerk| go past the comfort limits, squared
+                                       # [1 / (m/s^2)^2, 1 / (m/s^3)^2]: it uses the vehicle's extra room
+                                       # only as far as it must
 
 
 @dataclass(frozen=True)

@@ -3,6 +3,9 @@
     l_k = w_acc u1^2 + w_steer u2^2                      on the controls: [a, steering angle or yaw rate],
                                                          or the rates model's [jerk, steering rate]
         + w_level_acc a^2 + w_level_steer delta^2        the rates model's applied levels (in its state)
+        + w_beyond (excess of a, |a_lat|, |jerk|, |lateral jerk| over the comfort limits)^2
+                                                         the rates model's emergency tier: it uses the
+                                                         vehicle's extra room only as far as it must
         + w_headway max(0, s0 + v T - gap)^2             the time gap to the plan lane's leader
         + w_off d(p)^2                                   offset to the reference curve
         + w_vel (v cos(theta - theta_r) - v_des)^2       speed along the curve's tangent
@@ -31,14 +34,18 @@ from __future__ import annotations
 import numpy as np
 
 from ._jit import njit
+from .constraints import lateral_acceleration
 from .dynamics import ACC_LEVEL, N_STATE, PX, PY, STEER_LEVEL, V
 
 # Layout of the float64 weight vector the kernels read. W_ACC and W_STEER weigh the controls, whatever they
 # are (levels, or the rates model's jerk and steering rate); W_LEVEL_* weigh the rates model's applied
-# levels in its state; the headway term reads its desired gap from S_HEADWAY + v T_HEADWAY.
+# levels in its state; the headway term reads its desired gap from S_HEADWAY + v T_HEADWAY. W_BEYOND weighs
+# how far the emergency tier's levels and rates go past the comfort limits COMFORT_* (zero in the comfort
+# tier); LATERAL_GAIN (v0^2 / L) turns a steering rate into a lateral jerk, and HALF_LENGTH is L / 2.
 (W_ACC, W_STEER, W_OFF, W_VEL, V_DES, W_TERMINAL, W_DACC, W_DSTEER, W_POINT, W_LEVEL_ACC, W_LEVEL_STEER,
- W_HEADWAY, T_HEADWAY, S_HEADWAY) = range(14)
-N_WEIGHTS = 14
+ W_HEADWAY, T_HEADWAY, S_HEADWAY, W_BEYOND, COMFORT_A_LO, COMFORT_A_HI, COMFORT_LAT, COMFORT_JERK,
+ COMFORT_LAT_JERK, LATERAL_GAIN, HALF_LENGTH) = range(22)
+N_WEIGHTS = 22
 
 
 @njit
@@ -86,6 +93,19 @@ def point_cost(x, rx, ry, w, scale, lx, lxx, with_derivatives):
 
 
 @njit
+def _beyond(value, gain, limit, weight, i, lu, luu, with_derivatives):
+    """``weight max(0, |value| - limit)^2`` for control ``i`` (``value = gain u_i``), into ``lu, luu``."""
+    over = abs(value) - limit
+    if over <= 0.0:
+        return 0.0
+    if with_derivatives:
+        j = gain if value > 0.0 else -gain
+        lu[i] += 2.0 * weight * over * j
+        luu[i, i] += 2.0 * weight * j * j
+    return weight * over * over
+
+
+@njit
 def control_cost(u, u_prev, w, first, lu, luu, with_derivatives):
     """Comfort terms of control ``u: (2,)``; rate terms against ``u_prev`` when ``first``; with
     ``with_derivatives`` adds their gradient into ``lu: (2,)`` and Hessian into ``luu: (2, 2)``."""
@@ -95,6 +115,10 @@ def control_cost(u, u_prev, w, first, lu, luu, with_derivatives):
         lu[1] += 2.0 * w[W_STEER] * u[1]
         luu[0, 0] += 2.0 * w[W_ACC]
         luu[1, 1] += 2.0 * w[W_STEER]
+    if w[W_BEYOND] > 0.0:
+        cost += _beyond(u[0], 1.0, w[COMFORT_JERK], w[W_BEYOND], 0, lu, luu, with_derivatives)
+        cost += _beyond(u[1] * w[LATERAL_GAIN], w[LATERAL_GAIN], w[COMFORT_LAT_JERK], w[W_BEYOND], 1, lu, luu,
+                        with_derivatives)
     if first:
         da = u[0] - u_prev[0]
         ds = u[1] - u_prev[1]
@@ -109,14 +133,39 @@ def control_cost(u, u_prev, w, first, lu, luu, with_derivatives):
 
 @njit
 def level_cost(x, w, lx, lxx, with_derivatives):
-    """``w_level_acc a^2 + w_level_steer delta^2`` on the applied levels of the rates model's state ``x: (6,)``."""
+    """``w_level_acc a^2 + w_level_steer delta^2`` on the applied levels of the rates model's state ``x: (6,)``,
+    and (``W_BEYOND > 0``) the squared excess of ``a`` and of the bicycle's ``|a_lat|`` over the comfort limits."""
     a, d = x[ACC_LEVEL], x[STEER_LEVEL]
     if with_derivatives:
         lx[ACC_LEVEL] += 2.0 * w[W_LEVEL_ACC] * a
         lx[STEER_LEVEL] += 2.0 * w[W_LEVEL_STEER] * d
         lxx[ACC_LEVEL, ACC_LEVEL] += 2.0 * w[W_LEVEL_ACC]
         lxx[STEER_LEVEL, STEER_LEVEL] += 2.0 * w[W_LEVEL_STEER]
-    return w[W_LEVEL_ACC] * a * a + w[W_LEVEL_STEER] * d * d
+    cost = w[W_LEVEL_ACC] * a * a + w[W_LEVEL_STEER] * d * d
+    wb = w[W_BEYOND]
+    if wb > 0.0:
+        over = max(a - w[COMFORT_A_HI], w[COMFORT_A_LO] - a, 0.0)  # the limits straddle 0: one side at most
+        if over > 0.0:
+            sign = 1.0 if a > w[COMFORT_A_HI] else -1.0
+            cost += wb * over * over
+            if with_derivatives:
+                lx[ACC_LEVEL] += 2.0 * wb * over * sign
+                lxx[ACC_LEVEL, ACC_LEVEL] += 2.0 * wb
+        lat, dv, dd = lateral_acceleration(x[V], d, w[HALF_LENGTH])
+        over = abs(lat) - w[COMFORT_LAT]
+        if over > 0.0:
+            sign = 1.0 if lat > 0.0 else -1.0
+            jv, jd = sign * dv, sign * dd
+            cost += wb * over * over
+            if with_derivatives:
+                g = 2.0 * wb
+                lx[V] += g * over * jv
+                lx[STEER_LEVEL] += g * over * jd
+                lxx[V, V] += g * jv * jv
+                lxx[V, STEER_LEVEL] += g * jv * jd
+                lxx[STEER_LEVEL, V] += g * jv * jd
+                lxx[STEER_LEVEL, STEER_LEVEL] += g * jd * jd
+    return cost
 
 
 @njit

@@ -15,9 +15,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import PlannerConfig
-from .constraints import ellipse_value, lateral_acceleration
-from .costs import (N_WEIGHTS, S_HEADWAY, T_HEADWAY, V_DES, W_ACC, W_DACC, W_DSTEER, W_HEADWAY, W_LEVEL_ACC,
-                    W_LEVEL_STEER, W_OFF, W_POINT, W_STEER, W_TERMINAL, W_VEL)
+from .constraints import lateral_acceleration
+from .costs import (COMFORT_A_HI, COMFORT_A_LO, COMFORT_JERK, COMFORT_LAT, COMFORT_LAT_JERK, HALF_LENGTH,
+                    LATERAL_GAIN, N_WEIGHTS, S_HEADWAY, T_HEADWAY, V_DES, W_ACC, W_BEYOND, W_DACC, W_DSTEER,
+                    W_HEADWAY, W_LEVEL_ACC, W_LEVEL_STEER, W_OFF, W_POINT, W_STEER, W_TERMINAL, W_VEL)
 from .dynamics import ACC_LEVEL, N_CONTROL, N_STATE, STEER_LEVEL, V, VehicleModel, bicycle_steering
 from ..errors import ProblemError
 from .geometry import ego_circles, ellipse_half_axes
@@ -80,38 +81,75 @@ class Obstacles:
         return cls.from_predictions(centers, headings, lengths, widths, speeds, ego_radius=radius,
                                     t_safe=s.t_safe, s_safe=s.s_safe, lateral_factor=s.lateral_factor)
 
-    def around(self, xy, heading: float, config: PlannerConfig, lengths, widths, moving=None) -> "Obstacles":
-        """The ellipses with those the ego is already inside at the start shrunk to let it out.
+    def around(self, path_xy, path_heading, config: PlannerConfig, lengths, widths, moving=None) -> "Obstacles":
+        """The ellipses, with those the ego cannot keep out of shrunk to let it.
 
-        Such an ellipse (a vehicle cut in close, or closes in from behind) would leave no plan feasible; it
-        starts just outside the ego's covering circles instead and grows back to its full size over
-        ``ELLIPSE_RECOVERY_TIME``, never smaller than the obstacle's rectangle grown by a circle's radius
-        (the footprints then still do not touch). An obstacle that does not move (``moving`` False) keeps its
-        shrunk ellipse: the ego, which does not reverse, could not make room for it to grow.
+        ``path_xy: (N+1, 2)``, ``path_heading: (N+1,)`` are the ego's poses along its lane while it brakes at once,
+        comfortably (:func:`comfortable_braking`); the first is where it is now.
+
+        * An ellipse of a moving obstacle ahead of the ego that this path enters (a vehicle cut in close, or one
+          predicted to cut in) is shrunk at each step to ``ELLIPSE_RECOVERY_SHRINK`` of the size that just
+          touches the ego's circles there: comfortable braking keeps out of it, and the ellipse is back to its
+          size where that braking has opened the gap. The speed-grown margin is what gives way, never the
+          obstacle's rectangle grown by a circle's radius: where comfortable braking cannot keep out of that,
+          the comfort tier has no plan and the emergency tier brakes harder (or the fallback ladder takes over).
+        * Any other ellipse the ego is already inside (a vehicle closing in from behind or beside, a stopped one)
+          starts just outside the ego's circles and grows back to its size over ``ELLIPSE_RECOVERY_TIME``;
+          that of an obstacle that does not move (``moving`` False) stays shrunk: the ego, which does not
+          reverse, could not make room for it to grow. A stopped obstacle ahead is passed or stopped behind
+          with its whole margin, not braked up to.
         """
         if not self.count:
             return self
+        path_xy, path_heading = np.asarray(path_xy, dtype=float), np.asarray(path_heading, dtype=float)
         offsets, radius = ego_circles(config.ego_length, config.ego_width, config.safety.ego_circles)
-        x = np.array([xy[0], xy[1], 0.0, heading])
-        ct, st = np.cos(heading), np.sin(heading)
-        centers, axes0 = self.centers[0], self.half_axes[0]
-        # The ellipse constraint c = 1 - q of each obstacle at the start, for its nearest ego circle.
-        q0 = np.array([1.0 - max(ellipse_value(x, ct, st, offset, centers[j, 0], centers[j, 1], np.cos(self.headings[0, j]),
-                                               np.sin(self.headings[0, j]), axes0[j, 0], axes0[j, 1])
-                                 for offset in offsets) for j in range(self.count)])
-        inside = q0 < 1.0
-        if not inside.any():
-            return self
-        t = config.dt * np.arange(self.centers.shape[0])
-        start = np.sqrt(q0[inside]) * ELLIPSE_RECOVERY_SHRINK
+        q = self._ego_inside(path_xy, path_heading, offsets)  # (N+1, J): < 1 where the path is inside
         grows = np.ones(self.count, dtype=bool) if moving is None else np.asarray(moving, dtype=bool)
-        ramp = np.clip(t / ELLIPSE_RECOVERY_TIME, 0.0, 1.0)[:, None] * grows[inside][None, :]
-        factor = start[None, :] + (1.0 - start[None, :]) * ramp
+        ahead = grows & (np.cos(path_heading[0]) * (self.centers[0, :, 0] - path_xy[0, 0]) +
+                         np.sin(path_heading[0]) * (self.centers[0, :, 1] - path_xy[0, 1]) > 0.0)
+        factor = np.ones_like(q)
+        factor[:, ahead] = np.where(q[:, ahead] < 1.0, np.sqrt(q[:, ahead]) * ELLIPSE_RECOVERY_SHRINK, 1.0)
+        inside = ~ahead & (q[0] < 1.0)
+        if inside.any():
+            t = config.dt * np.arange(self.centers.shape[0])
+            start = np.sqrt(q[0, inside]) * ELLIPSE_RECOVERY_SHRINK
+            ramp = np.clip(t / ELLIPSE_RECOVERY_TIME, 0.0, 1.0)[:, None] * grows[inside][None, :]
+            factor[:, inside] = start[None, :] + (1.0 - start[None, :]) * ramp
+        if np.all(factor >= 1.0):
+            return self
         floor = np.stack([np.asarray(lengths, dtype=float) / 2 + radius, np.asarray(widths, dtype=float) / 2 + radius],
-                         axis=-1)[inside]
-        axes = self.half_axes.copy()
-        axes[:, inside] = np.maximum(axes[:, inside] * factor[..., None], floor[None])
-        return Obstacles(self.centers, self.headings, axes)
+                         axis=-1)
+        axes = np.maximum(self.half_axes * factor[..., None], floor[None])
+        return Obstacles(self.centers, self.headings, np.minimum(axes, self.half_axes))
+
+    def _ego_inside(self, path_xy, path_heading, offsets) -> np.ndarray:
+        """``q`` of each ellipse at each step for the ego's circle nearest its centre, ``(N+1, J)``: below 1 where
+        the ego at ``path_xy[k]`` is inside ellipse ``j`` of step ``k`` (the constraint is ``1 - q <= 0``)."""
+        along = np.stack([np.cos(path_heading), np.sin(path_heading)], axis=-1)              # (N+1, 2)
+        circles = path_xy[:, None, :] + np.asarray(offsets)[None, :, None] * along[:, None, :]  # (N+1, C, 2)
+        d = circles[:, None, :, :] - self.centers[:, :, None, :]                             # (N+1, J, C, 2)
+        ch, sh = np.cos(self.headings)[..., None], np.sin(self.headings)[..., None]
+        dl = (ch * d[..., 0] + sh * d[..., 1]) / self.half_axes[..., 0:1]
+        dt = (-sh * d[..., 0] + ch * d[..., 1]) / self.half_axes[..., 1:2]
+        return np.min(dl * dl + dt * dt, axis=-1)
+
+
+def comfortable_braking(speed: float, acceleration: float, cfg: PlannerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Distance driven and speed ``(N+1,)`` each when braking at once at the comfort limits: the acceleration
+    falls from ``acceleration`` at the comfort jerk to the comfort deceleration, down to a standstill (the level
+    models, which have no jerk: at ``bounds.acceleration``, at once)."""
+    if cfg.model == "bicycle_rates":
+        lowest, jerk = cfg.comfort.acceleration[0], cfg.comfort.jerk
+    else:
+        lowest, jerk, acceleration = cfg.bounds.acceleration[0], np.inf, 0.0
+    s, v, a = 0.0, max(float(speed), 0.0), float(acceleration)
+    dist, speeds = np.empty(cfg.horizon + 1), np.empty(cfg.horizon + 1)
+    for k in range(cfg.horizon + 1):
+        dist[k], speeds[k] = s, v
+        a = max(a - jerk * cfg.dt, lowest)
+        s += v * cfg.dt
+        v = max(v + a * cfg.dt, 0.0)
+    return dist, speeds
 
 
 @dataclass(frozen=True)
@@ -226,9 +264,10 @@ class Problem:
             leader_s: ``(N+1,)`` arc length along ``reference`` of the centre of the leader of the plan's lane
                 at each step [m] (NaN where there is none); None: no leader.
             leader_length: the leader's length [m].
-            headway_recovery: the floor to the leader gives way where braking at the tier's limits could not
-                keep it (the ego's own lane: a close leader, a cut-in); False: it holds throughout (a lane to
-                move into: no cutting in behind its leader).
+            headway_recovery: where the floor to the leader gives way if braking at the comfort limits could not
+                keep it: True (every step: the ego's own lane, a close leader, a cut-in), False (none: a lane to
+                move into, no cutting in behind its leader), or an ``(N+1,)`` bool array per step (a stopped
+                leader keeps its whole floor: the room to pull out around it is braked for, not given away).
         """
         cfg = config or PlannerConfig()
         if tier not in ("comfort", "emergency"):
@@ -255,6 +294,13 @@ class Problem:
             weights[W_ACC], weights[W_STEER] = w.jerk, w.lateral_jerk * lateral_gain**2
             weights[W_LEVEL_ACC] = w.acceleration
             weights[W_LEVEL_STEER] = w.steering + w.lateral_acceleration * lateral_gain**2
+            if tier == "emergency":
+                c = cfg.comfort
+                weights[W_BEYOND] = w.beyond_comfort
+                weights[COMFORT_A_LO], weights[COMFORT_A_HI] = c.acceleration
+                weights[COMFORT_LAT], weights[COMFORT_JERK], weights[COMFORT_LAT_JERK] = (
+                    c.lateral_acceleration, c.jerk, c.lateral_jerk)
+                weights[LATERAL_GAIN], weights[HALF_LENGTH] = lateral_gain, cfg.ego_length / 2
         else:
             weights[W_ACC] = w.acceleration
             weights[W_STEER] = w.steering + w.lateral_acceleration * lateral_gain**2
@@ -277,7 +323,7 @@ class Problem:
         else:
             u_min = np.array([cfg.bounds.acceleration[0], second[0]])
             u_max = np.array([cfg.bounds.acceleration[1], second[1]])
-        gap_s, floor = _headway(x0, reference, cfg, leader_s, leader_length, headway_recovery, limits)
+        gap_s, floor = _headway(x0, reference, cfg, leader_s, leader_length, headway_recovery)
         return cls(
             model=model,
             x0=x0.copy(),
@@ -300,20 +346,22 @@ class Problem:
         )
 
 
-FLOOR_MARGIN = 1.0  # [m] the floor's give-way exceeds what braking at the tier's limits leaves short by this
+FLOOR_MARGIN = 1.0  # [m] the floor's give-way exceeds what comfortable braking leaves short by this
 
 
-def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader_length: float, recovery,
-             limits) -> tuple[np.ndarray, np.ndarray]:
+def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader_length: float,
+             recovery) -> tuple[np.ndarray, np.ndarray]:
     """Where the gap to the leader closes at each step, ``(N+1,)`` on the reference's arc length [m] (NaN: no
     leader), and the headway floor's gap per step, ``floor_gap`` in ``gap >= floor_gap + v min_time_headway``
     [m].
 
-    With ``recovery`` (the ego's own lane), the floor gives way where even braking at once at the tier's
-    ``limits`` (its deceleration, reached at its jerk) would leave the gap short of it: a leader already
-    close, or one predicted to cut in. The plan then brakes as hard as the tier allows, and the floor holds
-    again once that braking has opened the gap; an impossible constraint would leave no plan at all.
-    Without it (a lane to move into) the floor holds throughout: no cutting in behind its leader.
+    Where ``recovery`` holds (the ego's own lane, behind a moving leader), the floor gives way where even braking at once, comfortably
+    (:func:`comfortable_braking`), would leave the gap short of it: a leader already close, or one predicted to
+    cut in. The plan then brakes that hard, and the floor holds again once that braking has opened the
+    gap; an impossible constraint would leave no plan at all. It gives way in both tiers alike, so that an
+    emergency is a plan that would otherwise collide, not one that keeps a time gap.
+    Elsewhere the floor holds: no cutting in behind the leader of a lane to move into, and behind a stopped
+    leader the room to pull out around it later is braked for.
     """
     N = cfg.horizon
     floor = np.full(N + 1, cfg.safety.standstill_gap)
@@ -323,18 +371,19 @@ def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader
     if leader_s.shape != (N + 1,):
         raise ProblemError(f"leader_s has shape {leader_s.shape}; expected ({N + 1},)")
     gap_s = leader_s - 0.5 * (leader_length + cfg.ego_length)
-    if recovery:
-        s, _, _ = reference.project(x0[:2])
-        v, a = max(float(x0[V]), 0.0), float(x0[ACC_LEVEL]) if x0.shape[0] > ACC_LEVEL else 0.0
-        braking = np.empty(N + 1)          # the gap that braking at once would leave, minus what the floor needs
-        for k in range(N + 1):
-            braking[k] = gap_s[k] - s - (cfg.safety.standstill_gap + v * cfg.safety.min_time_headway)
-            a = max(a - limits.jerk * cfg.dt, limits.acceleration[0])
-            s += v * cfg.dt
-            v = max(v + a * cfg.dt, 0.0)
-        short = np.isfinite(braking) & (braking < FLOOR_MARGIN)
+    recovery = np.asarray(recovery, dtype=bool)
+    if recovery.shape not in ((), (N + 1,)):
+        raise ProblemError(f"headway_recovery has shape {recovery.shape}; expected a bool or ({N + 1},)")
+    recovery = np.broadcast_to(recovery, (N + 1,))
+    if recovery.any():
+        s0, _, _ = reference.project(x0[:2])
+        a0 = float(x0[ACC_LEVEL]) if x0.shape[0] > ACC_LEVEL else 0.0
+        dist, speeds = comfortable_braking(float(x0[V]), a0, cfg)
+        # The gap that braking at once would leave, minus what the floor needs.
+        braking = gap_s - (s0 + dist) - (cfg.safety.standstill_gap + speeds * cfg.safety.min_time_headway)
+        short = recovery & np.isfinite(braking) & (braking < FLOOR_MARGIN)
         floor[short] += braking[short] - FLOOR_MARGIN  # room for the barrier's margin: braking at the limits
-                                                      # exactly is the edge of what the tier allows
+                                                      # exactly is the edge of what the comfort tier allows
     return gap_s, floor
 
 

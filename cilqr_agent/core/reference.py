@@ -281,6 +281,19 @@ def project_on_polyline(polyline, xy) -> tuple[float, float, np.ndarray]:
     return float(cum[i] + t[i] * seg_len), float(cross), foot[i].copy()
 
 
+def points_on_polyline(polyline, s) -> tuple[np.ndarray, np.ndarray]:
+    """The points ``(..., 2)`` at arc lengths ``s`` along a polyline ``(M, 2)`` and the headings of their segments
+    [rad]; beyond either end the end segment goes on straight."""
+    P = np.asarray(polyline, dtype=np.float64)
+    s = np.asarray(s, dtype=np.float64)
+    seg = np.diff(P, axis=0)
+    length = np.hypot(seg[:, 0], seg[:, 1])
+    cum = np.concatenate([[0.0], np.cumsum(length)])
+    i = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
+    u = (s - cum[i]) / np.where(length[i] > 0, length[i], 1.0)
+    return P[i] + u[..., None] * seg[i], np.arctan2(seg[i, 1], seg[i, 0])
+
+
 @njit
 def _frenet_kernel(P, cum, points, s, d):
     for q in range(points.shape[0]):

@@ -17,9 +17,9 @@ Each step:
 3. when no comfortable plan is acceptable, the same lanes are solved again at the vehicle's physical
    limits (the emergency tier, ``Mode.EMERGENCY``);
 4. when no plan is acceptable at all, the fallback ladder: the previous plan shifted by one step if it is
-   still collision-free; else the least violating candidate if its violation stays below
-   ``SOFT_VIOLATION`` (the margins of the ellipses still keep the footprints apart: the planner's
-   best effort to get out of the way); else braking in lane (``fallback_deceleration``, with a
+   still collision-free; else the least violating plan of either tier if its violation stays below
+   ``SOFT_VIOLATION`` (the margins of the ellipses still keep the footprints apart, or an emergency plan
+   overshoots a limit of the vehicle's by a little: the planner's best effort); else braking in lane (``fallback_deceleration``, with a
    lane-keeping steering law).
 """
 
@@ -104,10 +104,12 @@ class DrivingBehaviour:
         st.warm = self._warm_starts(candidates, cfg)
         chosen, mode = self._choose(candidates, scene, command), Mode.PLANNED
         notes = tuple(c.courtesy.reason for c in candidates if c.courtesy is not None and not c.courtesy.courteous)
+        attempts = candidates  # every plan solved this step, for the fallback ladder
         if chosen is None and cfg.model == "bicycle_rates":
             # No comfortable plan: the same lanes at the vehicle's own limits, from the comfortable attempts.
             urgent_warm = st.warm
             urgent = self.planner.solve_candidates(scene, lanes, urgent_warm, tier="emergency")
+            attempts = candidates + urgent
             chosen, mode = self._choose(urgent, scene, command), Mode.EMERGENCY
             if chosen is not None:
                 candidates, warm_used = urgent, urgent_warm  # (what the step's snapshot replays)
@@ -115,7 +117,7 @@ class DrivingBehaviour:
         if chosen is not None:
             plan = self.planner.make_plan(chosen, candidates, scene)
         else:
-            plan, mode = self._fallback(scene, candidates, cfg)
+            plan, mode = self._fallback(scene, attempts, cfg)
         if plan.lane != scene.ego_lane and not mode.is_fallback:
             st.target_lane = plan.lane
         elif mode.is_fallback:

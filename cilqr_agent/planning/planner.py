@@ -27,8 +27,8 @@ import numpy as np
 
 from ..config import PlannerConfig, as_config
 from ..core.dynamics import ACC_LEVEL, STEER_LEVEL, THETA, V, bicycle_steering, bicycle_yaw_rate
-from ..core.problem import Obstacles, Problem
-from ..core.reference import ReferenceCurve, project_on_polyline
+from ..core.problem import Obstacles, Problem, comfortable_braking
+from ..core.reference import ReferenceCurve, points_on_polyline, project_on_polyline
 from ..core.solver import CILQRSolver, SolveResult, Status
 from .prediction import predict_obstacles
 from .scene import DEFAULT_LENGTH, Scene, WarmStart
@@ -223,7 +223,8 @@ class Planner:
         if traffic is None:
             traffic = lane_traffic(lane.center, lane.width, x0[:2], obstacles.centers, cfg.dt)
         leader_s, leader_length = leader_on_reference(scene, traffic, reference, cfg.safety.standstill_gap)
-        recovery = True  # in the ego's own lane a short gap may take braking to reopen, not elsewhere
+        # In the ego's own lane a short gap to a moving leader may take braking to reopen; not elsewhere.
+        recovery = leader_moves(scene, traffic)
         if lane.id != scene.ego_lane:
             recovery = False  # no cutting in behind the new lane's leader
             if own is None:
@@ -237,7 +238,7 @@ class Planner:
                 ahead = np.where(leaving, ahead, np.nan)
                 # Where the ego lane's leader binds at the start, a short gap to it may recover as in that lane.
                 own_leads = np.isfinite(ahead[0]) and (leader_s is None or not ahead[0] > leader_s[0])
-                recovery = bool(own_leads)
+                recovery = leader_moves(scene, own) if own_leads else False
                 leader_s = ahead if leader_s is None else np.fmin(leader_s, ahead)
                 leader_length = max(leader_length, ahead_length)
         return leader_s, leader_length, recovery
@@ -276,11 +277,35 @@ class Planner:
 
     @staticmethod
     def _obstacles(scene: Scene, cfg: PlannerConfig) -> Obstacles:
+        """The predicted ellipses, those the ego cannot keep out of by braking comfortably shrunk to what that
+        braking keeps (:meth:`Obstacles.around`). Both tiers plan around these: the emergency tier, which may
+        brake harder, then has room left where the comfort tier had too little."""
         centers, headings = predict_obstacles(scene.obstacles, cfg.horizon, cfg.dt)
         lengths, widths = [o.length for o in scene.obstacles], [o.width for o in scene.obstacles]
         ellipses = Obstacles.for_config(centers, headings, lengths, widths, [o.speed for o in scene.obstacles], cfg)
         moving = [o.speed >= LEAVING_MIN_SPEED for o in scene.obstacles]
-        return ellipses.around(scene.ego.state[:2], scene.ego.heading, cfg, lengths, widths, moving)
+        path_xy, path_heading = braking_path(scene, cfg)
+        return ellipses.around(path_xy, path_heading, cfg, lengths, widths, moving)
+
+
+def braking_path(scene: Scene, cfg: PlannerConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The ego's poses ``(N+1, 2)``, headings ``(N+1,)`` while it brakes at once, comfortably
+    (:func:`~cilqr_agent.core.problem.comfortable_braking`), along its lane at its present offset from the
+    centre."""
+    a0 = float(scene.previous_action[0]) if scene.previous_action is not None else 0.0
+    dist, _ = comfortable_braking(scene.ego.speed, a0, cfg)
+    center = scene.lanes[scene.lane_position(scene.ego_lane)].center
+    s0, offset, _ = project_on_polyline(center, scene.ego.state[:2])
+    xy, heading = points_on_polyline(center, s0 + dist)
+    normal = np.stack([-np.sin(heading), np.cos(heading)], axis=-1)
+    return xy + offset * normal, heading
+
+
+def leader_moves(scene: Scene, traffic: LaneTraffic) -> np.ndarray:
+    """``(N+1,)`` whether the lane's leader at each step moves at ``LEAVING_MIN_SPEED`` or faster (False where
+    there is none)."""
+    speeds = np.array([ob.speed for ob in scene.obstacles] or [0.0])
+    return (traffic.leader >= 0) & (speeds[np.maximum(traffic.leader, 0)] >= LEAVING_MIN_SPEED)
 
 
 def leader_on_reference(scene: Scene, traffic: LaneTraffic, reference: ReferenceCurve, standstill_gap: float = 0.0):
