@@ -10,12 +10,15 @@ import numpy as np
 import pytest
 
 from cilqr_agent import CILQRSolver, PlannerConfig, Problem, ReferenceCurve, Status
-from cilqr_agent.core.constraints import (headway_floor, lateral_acceleration, lateral_jerk_constraints,
-                                          level_constraints)
-from cilqr_agent.core.costs import N_WEIGHTS, S_HEADWAY, T_HEADWAY, W_HEADWAY, W_LEVEL_ACC, W_LEVEL_STEER, \
-    headway_cost, level_cost
+from cilqr_agent.core.constraints import (ellipse_value, headway_floor, lateral_acceleration,
+                                          lateral_jerk_constraints, level_constraints)
+from cilqr_agent.core.costs import (COMFORT_A_HI, COMFORT_A_LO, COMFORT_JERK, COMFORT_LAT, COMFORT_LAT_JERK,
+                                    HALF_LENGTH, LATERAL_GAIN, N_WEIGHTS, S_HEADWAY, T_HEADWAY, W_BEYOND, W_HEADWAY,
+                                    W_LEVEL_ACC, W_LEVEL_STEER, control_cost, headway_cost, level_cost)
 from cilqr_agent.core.dynamics import VehicleModel, rates_for_levels
-from cilqr_agent.core.problem import Obstacles
+from cilqr_agent.core.geometry import ego_circles
+from cilqr_agent.core.problem import Obstacles, comfortable_braking
+from cilqr_agent.errors import ProblemError
 
 RATES = PlannerConfig()  # the default model
 assert RATES.model == "bicycle_rates"
@@ -143,7 +146,7 @@ def test_headway_cost_and_floor_gradients_along_a_curved_reference():
     c, g0, g1, g2 = headway_floor(x, s, th, gap_s, 2.0, 1.0)
     assert c == pytest.approx(2.0 + 20.0 - 25.0, abs=1e-6)
     floor = lambda z: np.array([headway_floor(z, *s_theta(z), gap_s, 2.0, 1.0)[0]])
-    np.testing.assert_allclose([g0, g1, 0.0, g2 if False else 0.0][:2], _fd(floor, x)[0][:2], rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose([g0, g1], _fd(floor, x)[0][:2], rtol=1e-4, atol=1e-6)
     assert g2 == pytest.approx(1.0)
     assert headway_floor(x, s, th, np.nan, 2.0, 1.0)[0] == -np.inf
 
@@ -239,3 +242,155 @@ def test_levels_outside_the_comfort_limits_are_brought_back_at_comfort_rates():
     assert problem.level_bounds[0, 0] == -5.0 and problem.level_bounds[-1, 0] == -3.0  # back within 2.7 s
     result = CILQRSolver(RATES.solver, RATES.barrier).solve(problem)
     assert result.feasible and result.states[0, 4] == -5.0
+
+
+# --- the emergency tier's cost beyond the comfort limits ------------------------------------------
+
+def _beyond_weights(v0=25.0):
+    w = np.zeros(N_WEIGHTS)
+    w[W_BEYOND] = 20.0
+    w[COMFORT_A_LO], w[COMFORT_A_HI], w[COMFORT_LAT], w[COMFORT_JERK], w[COMFORT_LAT_JERK] = -3.0, 2.0, 3.0, 3.0, 4.0
+    w[LATERAL_GAIN], w[HALF_LENGTH] = v0 * v0 / 5.0, 2.5
+    return w
+
+
+@pytest.mark.parametrize("a, delta", [(-4.2, 0.05), (2.6, -0.04), (-1.0, 0.01), (-3.5, 0.0)])
+def test_beyond_comfort_level_terms_values_and_gradients(a, delta):
+    """The squared excess of a and |a_lat| over the comfort limits: its value by hand, its gradient against
+    central differences, and a Gauss-Newton Hessian that is exact on a and positive semi-definite."""
+    w = _beyond_weights()
+    x = np.array([0.0, 0.0, 25.0, 0.0, a, delta])
+    lat = lateral_acceleration(25.0, delta, 2.5)[0]
+    over_a = max(a - 2.0, -3.0 - a, 0.0)
+    expected = 20.0 * (over_a ** 2 + max(abs(lat) - 3.0, 0.0) ** 2)
+    lx, lxx = np.zeros(6), np.zeros((6, 6))
+    assert level_cost(x, w, lx, lxx, with_derivatives=True) == pytest.approx(expected, rel=1e-12)
+    cost = lambda z: level_cost(z, w, np.zeros(6), np.zeros((6, 6)), with_derivatives=False)
+    np.testing.assert_allclose(lx, _fd(cost, x), rtol=1e-5, atol=1e-6)
+    assert lxx[4, 4] == pytest.approx(40.0 if over_a > 0 else 0.0)
+    assert np.linalg.eigvalsh(lxx).min() >= -1e-9
+
+
+@pytest.mark.parametrize("u", [[-6.0, 0.05], [4.0, -0.04], [1.0, 0.01]])
+def test_beyond_comfort_rate_terms_values_and_gradients(u):
+    """The squared excess of |jerk| and of the lateral jerk ``v0^2 steering rate / L`` over the comfort limits."""
+    w = _beyond_weights()
+    u = np.array(u)
+    expected = 20.0 * (max(abs(u[0]) - 3.0, 0.0) ** 2 + max(abs(125.0 * u[1]) - 4.0, 0.0) ** 2)
+    lu, luu = np.zeros(2), np.zeros((2, 2))
+    assert control_cost(u, np.zeros(2), w, False, lu, luu, with_derivatives=True) == pytest.approx(expected)
+    cost = lambda z: control_cost(z, np.zeros(2), w, False, np.zeros(2), np.zeros((2, 2)), with_derivatives=False)
+    np.testing.assert_allclose(lu, _fd(cost, u), rtol=1e-5, atol=1e-6)
+
+
+def test_the_comfort_tier_has_no_cost_beyond_comfort_and_the_emergency_tier_has():
+    assert _problem([], tier="comfort").weights[W_BEYOND] == 0.0
+    emergency = _problem([], tier="emergency").weights
+    assert emergency[W_BEYOND] == RATES.weights.beyond_comfort > 0
+    assert (emergency[COMFORT_A_LO], emergency[COMFORT_A_HI]) == RATES.comfort.acceleration
+
+
+def test_an_emergency_plan_brakes_no_harder_than_it_must():
+    """A stopped car 100 m ahead at 25 m/s: the emergency tier stops in time either way; the cost beyond the
+    comfort limits brakes no harder and ramps the braking in at a fraction of the jerk the tier allows."""
+    solver = CILQRSolver(RATES.solver, RATES.barrier)
+    plain = RATES.replace(weights=dataclasses.replace(RATES.weights, beyond_comfort=0.0))
+    gentle = solver.solve(_problem([(100.0, 4.0, 0.0)], edges=(2.0, 6.0), tier="emergency"))
+    harsh = solver.solve(_problem([(100.0, 4.0, 0.0)], cfg=plain, edges=(2.0, 6.0), tier="emergency"))
+    assert gentle.feasible and harsh.feasible
+    assert gentle.states[:, 4].min() >= harsh.states[:, 4].min()
+    assert np.abs(gentle.controls[:, 0]).max() < 0.5 * np.abs(harsh.controls[:, 0]).max()
+
+
+# --- safety margins that give way to comfortable braking ----------------------------------------
+
+def _braking_path(v0, a0=0.0, cfg=RATES, y=4.0):
+    dist, speeds = comfortable_braking(v0, a0, cfg)
+    return np.column_stack([EGO[0] + dist, np.full(len(dist), y)]), np.zeros(len(dist)), speeds
+
+
+def test_comfortable_braking_ramps_in_at_the_comfort_jerk_and_stops():
+    dist, speeds = comfortable_braking(25.0, 1.0, RATES)
+    a = np.diff(speeds) / RATES.dt
+    c = RATES.comfort
+    assert dist[0] == 0.0 and speeds[0] == 25.0 and speeds[-1] >= 0.0
+    assert a[0] == pytest.approx(1.0 - c.jerk * RATES.dt)  # from +1 m/s^2, down at the comfort jerk ...
+    moving = speeds[1:] > 0
+    assert a[moving].min() == pytest.approx(c.acceleration[0])  # ... to the comfort deceleration
+    np.testing.assert_allclose(np.diff(dist), speeds[:-1] * RATES.dt)
+    level = RATES.replace(model="bicycle")
+    a_level = np.diff(comfortable_braking(25.0, 1.0, level)[1]) / level.dt
+    assert a_level[0] == pytest.approx(level.bounds.acceleration[0])  # no jerk in the level models
+
+
+def _ellipses(cars, cfg=RATES):
+    t = cfg.dt * np.arange(cfg.horizon + 1)
+    centers = np.stack([np.column_stack([x + v * t, np.full(len(t), y)]) for x, y, v in cars], axis=1)
+    return Obstacles.for_config(centers, np.zeros(centers.shape[:2]), [5.0] * len(cars), [2.0] * len(cars),
+                                [v for _, _, v in cars], cfg)
+
+
+def test_the_ellipse_of_a_vehicle_cut_in_ahead_gives_way_to_comfortable_braking_and_no_further():
+    """A car cut in 18 m ahead at 18 m/s (the ego at 25 m/s), one in the next lane, one that has stopped ahead
+    further on: only the cut-in's ellipse shrinks, just enough that braking at the comfort limits keeps out of it
+    with a margin, back to its size once that braking opens the gap, never below its rectangle grown by a circle."""
+    full = _ellipses([(18.0, 4.0, 18.0), (10.0, 8.0, 25.0), (150.0, 4.0, 0.0)])
+    path, heading, _ = _braking_path(25.0)
+    offsets, radius = ego_circles(RATES.ego_length, RATES.ego_width, RATES.safety.ego_circles)
+    q_full = full._ego_inside(path, heading, offsets)
+    assert (q_full[:, 0] < 1.0).any() and (q_full[:, 0] >= 1.0).any()  # the path enters the cut-in's, then leaves it
+    assert (q_full[:, 1] >= 1.0).all()
+    shrunk = full.around(path, heading, RATES, [5.0] * 3, [2.0] * 3, moving=[True, True, False])
+    q = shrunk._ego_inside(path, heading, offsets)
+    floor = np.array([2.5 + radius, 1.0 + radius])
+    at_floor = np.any(np.isclose(shrunk.half_axes[:, 0], floor), axis=-1)
+    margin = np.minimum(q_full[:, 0], 1.0 / 0.95 ** 2)  # (where the path was just outside, the ellipse is unchanged)
+    assert (~at_floor).sum() > 5 and (q[~at_floor, 0] >= margin[~at_floor] - 1e-9).all()  # kept out, with the margin
+    assert (q[:, 0] >= 1.0).all()  # (where an axis is at its floor the margin is less, never negative here)
+    assert (shrunk.half_axes[:, 0] >= floor - 1e-12).all()
+    np.testing.assert_array_equal(shrunk.half_axes[q_full[:, 0] >= 1.0, 0], full.half_axes[q_full[:, 0] >= 1.0, 0])
+    np.testing.assert_array_equal(shrunk.half_axes[:, 1:], full.half_axes[:, 1:])  # the others keep theirs
+
+
+def test_an_ellipse_the_ego_starts_inside_of_behind_it_grows_back_and_a_stopped_ones_stays_shrunk():
+    full = _ellipses([(-12.0, 4.0, 30.0), (7.0, 5.0, 0.0)])
+    path, heading, _ = _braking_path(0.0)  # standing still: the path stays where the ego is
+    shrunk = full.around(path, heading, RATES, [5.0] * 2, [2.0] * 2, moving=[True, False])
+    offsets, _ = ego_circles(RATES.ego_length, RATES.ego_width, RATES.safety.ego_circles)
+    q0 = shrunk._ego_inside(path[:1], heading[:1], offsets)[0]
+    assert q0 == pytest.approx(np.full(2, 1 / 0.95 ** 2))  # each starts just outside the ego's circles
+    steps = int(round(2.0 / RATES.dt))  # ELLIPSE_RECOVERY_TIME
+    np.testing.assert_allclose(shrunk.half_axes[steps:, 0], full.half_axes[steps:, 0])  # the one behind grows back
+    np.testing.assert_allclose(shrunk.half_axes[:, 1], np.broadcast_to(shrunk.half_axes[0, 1], (RATES.horizon + 1, 2)))
+
+
+def test_ego_inside_is_the_constraint_kernel_q():
+    ellipses = _ellipses([(12.0, 5.0, 20.0), (-8.0, 2.0, 30.0)])
+    path, heading, _ = _braking_path(22.0)
+    heading = np.linspace(0.0, 0.2, len(heading))
+    offsets, _ = ego_circles(RATES.ego_length, RATES.ego_width, RATES.safety.ego_circles)
+    q = ellipses._ego_inside(path, heading, offsets)
+    for k in (0, 7, 30):
+        for j in range(2):
+            x = np.array([path[k, 0], path[k, 1], 0.0, heading[k]])
+            c, h = ellipses.centers[k, j], ellipses.headings[k, j]
+            values = [1.0 - ellipse_value(x, np.cos(heading[k]), np.sin(heading[k]), o, c[0], c[1], np.cos(h), np.sin(h),
+                                          *ellipses.half_axes[k, j]) for o in offsets]
+            assert q[k, j] == pytest.approx(min(values), rel=1e-12)
+
+
+def test_the_headway_floor_gives_way_only_where_recovery_is_allowed():
+    """A leader 20 m ahead at 20 m/s (the ego at 25): comfortable braking cannot keep 2 m + 1 s at first, so the
+    floor gives way there; per step, where recovery is not allowed (a stopped leader) it holds."""
+    leader = (20.0 + 5.0, 20.0)  # centre to centre
+    gives = _problem([], edges=(2.0, 6.0), leader=leader)
+    assert gives.floor_gap[0] < RATES.safety.standstill_gap
+    N = RATES.horizon
+    ref = ReferenceCurve.fit([[-100.0, 4.0], [1000.0, 4.0]])
+    leader_s = 100.0 + leader[0] + leader[1] * RATES.dt * np.arange(N + 1)
+    held = Problem.build(EGO, ref, RATES, desired_speed=25.0, road=(-2.0, 2.0), leader_s=leader_s,
+                         headway_recovery=np.arange(N + 1) >= 5)
+    np.testing.assert_array_equal(held.floor_gap[:5], RATES.safety.standstill_gap)
+    np.testing.assert_allclose(held.floor_gap[5:], gives.floor_gap[5:])
+    with pytest.raises(ProblemError, match="headway_recovery has shape"):
+        Problem.build(EGO, ref, RATES, desired_speed=25.0, leader_s=leader_s, headway_recovery=np.ones(3, bool))

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from cilqr_agent.errors import ProblemError
-from cilqr_agent.core.reference import ReferenceCurve, project
+from cilqr_agent.core.reference import ReferenceCurve, points_on_polyline, project
 
 R_ARC = 50.0
 CENTRE = np.array([0.0, R_ARC])
@@ -177,3 +177,10 @@ def test_duplicate_points_are_ignored():
 def test_bad_polylines_raise_problem_error(bad, pattern):
     with pytest.raises(ProblemError, match=pattern):
         ReferenceCurve.fit(bad)
+
+
+def test_points_on_polyline_walk_its_segments_and_go_on_straight_beyond_its_ends():
+    P = np.array([[0.0, 0.0], [10.0, 0.0], [10.0, 10.0]])
+    xy, heading = points_on_polyline(P, [-1.0, 5.0, 10.0, 15.0, 25.0])
+    np.testing.assert_allclose(xy, [[-1.0, 0.0], [5.0, 0.0], [10.0, 0.0], [10.0, 5.0], [10.0, 15.0]])
+    np.testing.assert_allclose(heading, [0.0, 0.0, np.pi / 2, np.pi / 2, np.pi / 2])
