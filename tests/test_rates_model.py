@@ -381,7 +381,8 @@ def test_ego_inside_is_the_constraint_kernel_q():
 
 def test_the_headway_floor_gives_way_only_where_recovery_is_allowed():
     """A leader 20 m ahead at 20 m/s (the ego at 25): comfortable braking cannot keep 2 m + 1 s at first, so the
-    floor gives way there; per step, where recovery is not allowed (a stopped leader) it holds."""
+    floor gives way there; where recovery is not allowed it holds; where the leader is stopped it gives way only
+    to braking at the vehicle's limits (less), the same in both tiers."""
     leader = (20.0 + 5.0, 20.0)  # centre to centre
     gives = _problem([], edges=(2.0, 6.0), leader=leader)
     assert gives.floor_gap[0] < RATES.safety.standstill_gap
@@ -392,5 +393,10 @@ def test_the_headway_floor_gives_way_only_where_recovery_is_allowed():
                          headway_recovery=np.arange(N + 1) >= 5)
     np.testing.assert_array_equal(held.floor_gap[:5], RATES.safety.standstill_gap)
     np.testing.assert_allclose(held.floor_gap[5:], gives.floor_gap[5:])
+    for tier in ("comfort", "emergency"):
+        behind_stopped = Problem.build(EGO, ref, RATES, desired_speed=25.0, road=(-2.0, 2.0), leader_s=leader_s,
+                                       tier=tier, leader_stopped=np.ones(N + 1, bool))
+        assert (behind_stopped.floor_gap >= gives.floor_gap).all()
+        assert (behind_stopped.floor_gap[1:5] > gives.floor_gap[1:5]).all()  # harder braking opens the gap sooner
     with pytest.raises(ProblemError, match="headway_recovery has shape"):
         Problem.build(EGO, ref, RATES, desired_speed=25.0, leader_s=leader_s, headway_recovery=np.ones(3, bool))

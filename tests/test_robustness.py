@@ -4,6 +4,7 @@ inside the action space; never a crash inside the control loop, never a NaN acti
 from __future__ import annotations
 
 import json
+import dataclasses
 import warnings
 
 import numpy as np
@@ -253,3 +254,16 @@ def test_fallback_ladder_brakes_when_nothing_is_acceptable(env):
     assert policy.last_mode != Mode.PLANNED
     if policy.last_mode == Mode.FALLBACK_BRAKE:
         assert policy.action_map.to_controls(action)[0] < 0.0
+
+
+def test_a_lane_change_candidate_is_acceptable_only_if_its_plan_ends_in_its_lane():
+    """Behind a slower car the plan into each neighbour lane is judged by where it ends: a plan that only runs
+    between the lanes (past the slow car on the far side of the ego's lane, say) is no lane change."""
+    ego = {"x": 0.0, "y": 4.0, "heading": 0.0, "speed": 25.0}
+    plan = _plan_quietly(_snapshot(ego, [{"x": 30.0, "y": 4.0, "vx": 15.0, "vy": 0.0}]))
+    changes = [c for c in plan.candidates if c.lane != 1]
+    assert changes
+    for c in changes:
+        _, d, _ = c.problem.reference.project(c.result.states[-1, :2])
+        assert c.arrives == (abs(d) <= 2.0)  # the snapshot's lanes are 4 m wide
+        assert not dataclasses.replace(c, arrives=False).acceptable

@@ -135,11 +135,18 @@ class Obstacles:
 
 
 def comfortable_braking(speed: float, acceleration: float, cfg: PlannerConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Distance driven and speed ``(N+1,)`` each when braking at once at the comfort limits: the acceleration
-    falls from ``acceleration`` at the comfort jerk to the comfort deceleration, down to a standstill (the level
-    models, which have no jerk: at ``bounds.acceleration``, at once)."""
+    """Distance driven and speed ``(N+1,)`` each when braking at once at the comfort limits (see
+    :func:`braking`)."""
+    return braking(speed, acceleration, cfg, "comfort")
+
+
+def braking(speed: float, acceleration: float, cfg: PlannerConfig, tier: str) -> tuple[np.ndarray, np.ndarray]:
+    """Distance driven and speed ``(N+1,)`` each when braking at once at a ``tier``'s limits: the acceleration
+    falls from ``acceleration`` at the tier's jerk to its deceleration, down to a standstill (the level models,
+    which have no jerk: at ``bounds.acceleration``, at once)."""
     if cfg.model == "bicycle_rates":
-        lowest, jerk = cfg.comfort.acceleration[0], cfg.comfort.jerk
+        limits = getattr(cfg, tier)
+        lowest, jerk = limits.acceleration[0], limits.jerk
     else:
         lowest, jerk, acceleration = cfg.bounds.acceleration[0], np.inf, 0.0
     s, v, a = 0.0, max(float(speed), 0.0), float(acceleration)
@@ -247,7 +254,8 @@ class Problem:
     def build(cls, x0, reference: ReferenceCurve, config: PlannerConfig | None = None, *,
               desired_speed: float, road: tuple[float, float] = (-np.inf, np.inf),
               obstacles: Obstacles | None = None, u_prev=None, tier: str = "comfort",
-              leader_s=None, leader_length: float = 5.0, headway_recovery: bool = True) -> "Problem":
+              leader_s=None, leader_length: float = 5.0, headway_recovery=True,
+              leader_stopped=None) -> "Problem":
         """Assemble a problem from a config.
 
         Args:
@@ -264,10 +272,14 @@ class Problem:
             leader_s: ``(N+1,)`` arc length along ``reference`` of the centre of the leader of the plan's lane
                 at each step [m] (NaN where there is none); None: no leader.
             leader_length: the leader's length [m].
-            headway_recovery: where the floor to the leader gives way if braking at the comfort limits could not
-                keep it: True (every step: the ego's own lane, a close leader, a cut-in), False (none: a lane to
-                move into, no cutting in behind its leader), or an ``(N+1,)`` bool array per step (a stopped
-                leader keeps its whole floor: the room to pull out around it is braked for, not given away).
+            headway_recovery: where the floor to the leader gives way if braking at once could not keep it: True
+                (every step: the ego's own lane, a close leader, a cut-in), False (none: a lane to move into, no
+                cutting in behind its leader), or an ``(N+1,)`` bool array per step.
+            leader_stopped: ``(N+1,)`` bool, where the leader stands still (None: nowhere). In both tiers alike
+                (the emergency tier must be the looser), the floor gives way to braking at the comfort limits
+                behind a moving leader (an emergency is then a plan that would otherwise collide, not one that
+                keeps a time gap), and only to braking at the vehicle's own limits behind a stopped one (the
+                room to pull out around it is braked for, as hard as it takes).
         """
         cfg = config or PlannerConfig()
         if tier not in ("comfort", "emergency"):
@@ -323,7 +335,7 @@ class Problem:
         else:
             u_min = np.array([cfg.bounds.acceleration[0], second[0]])
             u_max = np.array([cfg.bounds.acceleration[1], second[1]])
-        gap_s, floor = _headway(x0, reference, cfg, leader_s, leader_length, headway_recovery)
+        gap_s, floor = _headway(x0, reference, cfg, leader_s, leader_length, headway_recovery, leader_stopped)
         return cls(
             model=model,
             x0=x0.copy(),
@@ -346,22 +358,22 @@ class Problem:
         )
 
 
-FLOOR_MARGIN = 1.0  # [m] the floor's give-way exceeds what comfortable braking leaves short by this
+FLOOR_MARGIN = 1.0  # [m] the floor's give-way exceeds what braking at once leaves short by this
 
 
-def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader_length: float,
-             recovery) -> tuple[np.ndarray, np.ndarray]:
+def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader_length: float, recovery,
+             stopped) -> tuple[np.ndarray, np.ndarray]:
     """Where the gap to the leader closes at each step, ``(N+1,)`` on the reference's arc length [m] (NaN: no
     leader), and the headway floor's gap per step, ``floor_gap`` in ``gap >= floor_gap + v min_time_headway``
     [m].
 
-    Where ``recovery`` holds (the ego's own lane, behind a moving leader), the floor gives way where even braking at once, comfortably
-    (:func:`comfortable_braking`), would leave the gap short of it: a leader already close, or one predicted to
-    cut in. The plan then brakes that hard, and the floor holds again once that braking has opened the
-    gap; an impossible constraint would leave no plan at all. It gives way in both tiers alike, so that an
-    emergency is a plan that would otherwise collide, not one that keeps a time gap.
-    Elsewhere the floor holds: no cutting in behind the leader of a lane to move into, and behind a stopped
-    leader the room to pull out around it later is braked for.
+    Where ``recovery`` holds (the ego's own lane), the floor gives way where even braking at once would leave
+    the gap short of it: a leader already close, or one predicted to cut in. The braking is at the comfort
+    limits behind a moving leader and at the vehicle's own (the emergency tier's) behind a ``stopped`` one, in
+    both tiers (see :meth:`Problem.build`).
+    The plan then brakes that hard, and the floor holds again once that braking has opened the gap; an
+    impossible constraint would leave no plan at all. Elsewhere the floor holds: no cutting in behind the leader
+    of a lane to move into.
     """
     N = cfg.horizon
     floor = np.full(N + 1, cfg.safety.standstill_gap)
@@ -370,21 +382,28 @@ def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader
     leader_s = np.asarray(leader_s, dtype=np.float64)
     if leader_s.shape != (N + 1,):
         raise ProblemError(f"leader_s has shape {leader_s.shape}; expected ({N + 1},)")
+    recovery = _per_step(recovery, N, "headway_recovery")
+    stopped = _per_step(False if stopped is None else stopped, N, "leader_stopped")
     gap_s = leader_s - 0.5 * (leader_length + cfg.ego_length)
-    recovery = np.asarray(recovery, dtype=bool)
-    if recovery.shape not in ((), (N + 1,)):
-        raise ProblemError(f"headway_recovery has shape {recovery.shape}; expected a bool or ({N + 1},)")
-    recovery = np.broadcast_to(recovery, (N + 1,))
     if recovery.any():
         s0, _, _ = reference.project(x0[:2])
         a0 = float(x0[ACC_LEVEL]) if x0.shape[0] > ACC_LEVEL else 0.0
-        dist, speeds = comfortable_braking(float(x0[V]), a0, cfg)
+        comfort, hardest = (braking(float(x0[V]), a0, cfg, t) for t in ("comfort", "emergency"))
+        dist, speeds = (np.where(stopped, h, c) for h, c in zip(hardest, comfort))
         # The gap that braking at once would leave, minus what the floor needs.
-        braking = gap_s - (s0 + dist) - (cfg.safety.standstill_gap + speeds * cfg.safety.min_time_headway)
-        short = recovery & np.isfinite(braking) & (braking < FLOOR_MARGIN)
-        floor[short] += braking[short] - FLOOR_MARGIN  # room for the barrier's margin: braking at the limits
-                                                      # exactly is the edge of what the comfort tier allows
+        short_by = gap_s - (s0 + dist) - (cfg.safety.standstill_gap + speeds * cfg.safety.min_time_headway)
+        short = recovery & np.isfinite(short_by) & (short_by < FLOOR_MARGIN)
+        floor[short] += short_by[short] - FLOOR_MARGIN  # room for the barrier's margin: braking at the limits
+                                                        # exactly is the edge of what they allow
     return gap_s, floor
+
+
+def _per_step(flags, N: int, name: str) -> np.ndarray:
+    """A bool or an ``(N+1,)`` bool array as ``(N+1,)``."""
+    flags = np.asarray(flags, dtype=bool)
+    if flags.shape not in ((), (N + 1,)):
+        raise ProblemError(f"{name} has shape {flags.shape}; expected a bool or ({N + 1},)")
+    return np.broadcast_to(flags, (N + 1,))
 
 
 RECOVERY_RATE_FRACTION = 0.5  # levels outside a tier's limits come back at this fraction of its rate limits

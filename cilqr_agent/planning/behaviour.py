@@ -103,7 +103,7 @@ class DrivingBehaviour:
         candidates = self.planner.solve_candidates(scene, lanes, warm_used)
         st.warm = self._warm_starts(candidates, cfg)
         chosen, mode = self._choose(candidates, scene, command), Mode.PLANNED
-        notes = tuple(c.courtesy.reason for c in candidates if c.courtesy is not None and not c.courtesy.courteous)
+        notes = _deferrals(candidates)
         attempts = candidates  # every plan solved this step, for the fallback ladder
         if chosen is None and cfg.model == "bicycle_rates":
             # No comfortable plan: the same lanes at the vehicle's own limits, from the comfortable attempts.
@@ -226,6 +226,17 @@ class DrivingBehaviour:
         braking = self.planner.evaluate(scene, own.lane, controls)
         return plan_from_result(braking.result, own.lane, cfg, solve_time_s=total_solve_time(candidates),
                                 candidates=tuple(candidates))
+
+
+def _deferrals(candidates: list[Candidate]) -> tuple[str, ...]:
+    """Why lane changes were not taken: the courtesy check's reasons, and plans that do not reach their lane."""
+    notes = []
+    for c in candidates:
+        if c.courtesy is not None and not c.courtesy.courteous:
+            notes.append(c.courtesy.reason)
+        elif not c.arrives:
+            notes.append(f"lane change to lane {c.lane} deferred: its plan does not reach the lane")
+    return tuple(notes)
 
 
 def levels_as_controls(levels: np.ndarray, problem, cfg: PlannerConfig) -> np.ndarray:

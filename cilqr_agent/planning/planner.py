@@ -56,11 +56,13 @@ class Candidate:
     tier: str = "comfort"              # the limits it was solved at ("comfort" or "emergency")
     courtesy: Courtesy | None = None   # for a plan into another lane: what it asks of that lane's follower
     progress: float = np.nan           # the distance its plan drives over the horizon [m]
+    arrives: bool = True               # for a plan into another lane: it ends inside that lane
 
     @property
     def acceptable(self) -> bool:
-        """Collision-free within its tier's limits, and courteous to the follower of the lane it enters."""
-        return self.result.feasible and (self.courtesy is None or self.courtesy.courteous)
+        """Collision-free within its tier's limits, and, into another lane, ends there and is courteous to the
+        follower of that lane."""
+        return self.result.feasible and self.arrives and (self.courtesy is None or self.courtesy.courteous)
 
 
 @dataclass(frozen=True)
@@ -160,9 +162,13 @@ class Planner:
             result = self.solver.solve(problem, U0, q1=q1, q2=q2, time_budget_s=limit)
             lanes_across = abs(scene.lane_position(lane.id) - scene.lane_position(scene.ego_lane))
             score = result.cost + cfg.lane_change_cost * lanes_across
-            kindness = None if lane.id == scene.ego_lane else self._courtesy(scene, lane, traffic, result, cfg)
+            changing = lane.id != scene.ego_lane
+            kindness = self._courtesy(scene, lane, traffic, result, cfg) if changing else None
+            # A plan into another lane that ends elsewhere (between lanes, or past a slow car on the far side of
+            # the ego's lane) is no lane change into that lane, however cheap.
+            arrives = not changing or abs(problem.reference.project(result.states[-1, :2])[1]) <= lane.width / 2
             candidates.append(Candidate(lane.id, score, result, problem, tier, kindness,
-                                        self._progress(scene, result)))
+                                        self._progress(scene, result), arrives))
         return candidates
 
     @staticmethod
@@ -207,24 +213,26 @@ class Planner:
         reference = ReferenceCurve.fit(lane.center, s_ego - REFERENCE_BEHIND, s_ego + reach,
                                        spacing=cfg.reference_spacing)
         u_prev = scene.previous_action if scene.previous_action is not None else np.zeros(2)
-        leader_s, leader_length, recovery = self._leader(scene, lane, cfg, obstacles, reference, traffic, own)
+        leader_s, leader_length, recovery, stopped = self._leader(scene, lane, cfg, obstacles, reference, traffic,
+                                                                  own)
         return Problem.build(x0, reference, cfg, desired_speed=scene.desired_speed,
                              road=road_edges(scene, reference, anchors), obstacles=obstacles, u_prev=u_prev,
                              tier=tier, leader_s=leader_s, leader_length=leader_length,
-                             headway_recovery=recovery)
+                             headway_recovery=recovery, leader_stopped=stopped)
 
     @staticmethod
     def _leader(scene: Scene, lane, cfg: PlannerConfig, obstacles: Obstacles, reference: ReferenceCurve,
                 traffic: LaneTraffic | None, own: LaneTraffic | None):
-        """The leader the plan along ``lane`` keeps its time gap to: ``(leader_s, leader_length, recovery)``,
-        its arc length on ``reference`` per step (None: no leader), its length [m], and whether a short gap to
-        it may take braking to reopen (:meth:`Problem.build`'s ``headway_recovery``)."""
+        """The leader the plan along ``lane`` keeps its time gap to: ``(leader_s, leader_length, recovery,
+        stopped)``, its arc length on ``reference`` per step (None: no leader), its length [m], whether a short
+        gap to it may take braking to reopen and where it stands still (:meth:`Problem.build`'s
+        ``headway_recovery`` and ``leader_stopped``)."""
         x0 = scene.ego.state
         if traffic is None:
             traffic = lane_traffic(lane.center, lane.width, x0[:2], obstacles.centers, cfg.dt)
         leader_s, leader_length = leader_on_reference(scene, traffic, reference, cfg.safety.standstill_gap)
-        # In the ego's own lane a short gap to a moving leader may take braking to reopen; not elsewhere.
-        recovery = leader_moves(scene, traffic)
+        # In the ego's own lane a short gap to the leader may take braking to reopen; not elsewhere.
+        recovery, stopped = True, leader_stopped(scene, traffic)
         if lane.id != scene.ego_lane:
             recovery = False  # no cutting in behind the new lane's leader
             if own is None:
@@ -233,15 +241,16 @@ class Planner:
             ahead, ahead_length = leader_on_reference(scene, own, reference, cfg.safety.standstill_gap)
             if ahead is not None:
                 # A stopped vehicle is steered around, its ellipse keeping the distance, not followed.
-                speeds = np.array([ob.speed for ob in scene.obstacles])[np.maximum(own.leader, 0)]
-                leaving = (cfg.dt * np.arange(cfg.horizon + 1) < LEAVING_TIME) & (speeds >= LEAVING_MIN_SPEED)
+                stopped_ahead = leader_stopped(scene, own)
+                leaving = (cfg.dt * np.arange(cfg.horizon + 1) < LEAVING_TIME) & ~stopped_ahead
                 ahead = np.where(leaving, ahead, np.nan)
                 # Where the ego lane's leader binds at the start, a short gap to it may recover as in that lane.
                 own_leads = np.isfinite(ahead[0]) and (leader_s is None or not ahead[0] > leader_s[0])
-                recovery = leader_moves(scene, own) if own_leads else False
+                recovery = bool(own_leads)
+                stopped = stopped_ahead if own_leads else stopped
                 leader_s = ahead if leader_s is None else np.fmin(leader_s, ahead)
                 leader_length = max(leader_length, ahead_length)
-        return leader_s, leader_length, recovery
+        return leader_s, leader_length, recovery, stopped
 
     def candidate_lanes(self, scene: Scene):
         """The ego's lane, then the lanes up to ``behaviour.lane_span`` across on either side that do
@@ -301,11 +310,11 @@ def braking_path(scene: Scene, cfg: PlannerConfig) -> tuple[np.ndarray, np.ndarr
     return xy + offset * normal, heading
 
 
-def leader_moves(scene: Scene, traffic: LaneTraffic) -> np.ndarray:
-    """``(N+1,)`` whether the lane's leader at each step moves at ``LEAVING_MIN_SPEED`` or faster (False where
+def leader_stopped(scene: Scene, traffic: LaneTraffic) -> np.ndarray:
+    """``(N+1,)`` whether the lane's leader at each step moves slower than ``LEAVING_MIN_SPEED`` (False where
     there is none)."""
     speeds = np.array([ob.speed for ob in scene.obstacles] or [0.0])
-    return (traffic.leader >= 0) & (speeds[np.maximum(traffic.leader, 0)] >= LEAVING_MIN_SPEED)
+    return (traffic.leader >= 0) & (speeds[np.maximum(traffic.leader, 0)] < LEAVING_MIN_SPEED)
 
 
 def leader_on_reference(scene: Scene, traffic: LaneTraffic, reference: ReferenceCurve, standstill_gap: float = 0.0):
