@@ -19,8 +19,8 @@ Each step:
 4. when no plan is acceptable at all, the fallback ladder: the previous plan shifted by one step if it is
    still collision-free; else the least violating plan of either tier if its violation stays below
    ``SOFT_VIOLATION`` (the margins of the ellipses still keep the footprints apart, or an emergency plan
-   overshoots a limit of the vehicle's by a little: the planner's best effort); else braking in lane (``fallback_deceleration``, with a
-   lane-keeping steering law).
+   overshoots a limit of the vehicle's by a little: the planner's best effort); else braking in lane
+   (``fallback_deceleration``, with a lane-keeping steering law).
 """
 
 from __future__ import annotations

@@ -286,9 +286,9 @@ class Planner:
 
     @staticmethod
     def _obstacles(scene: Scene, cfg: PlannerConfig) -> Obstacles:
-        """The predicted ellipses, those the ego cannot keep out of by braking comfortably shrunk to what that
-        braking keeps (:meth:`Obstacles.around`). Both tiers plan around these: the emergency tier, which may
-        brake harder, then has room left where the comfort tier had too little."""
+        """The predicted ellipses; those the ego could not keep out of by braking comfortably are shrunk to what
+        that braking keeps (:meth:`Obstacles.around`). Both tiers plan around these: the emergency tier, which
+        may brake harder, then has room left where the comfort tier had too little."""
         centers, headings = predict_obstacles(scene.obstacles, cfg.horizon, cfg.dt)
         lengths, widths = [o.length for o in scene.obstacles], [o.width for o in scene.obstacles]
         ellipses = Obstacles.for_config(centers, headings, lengths, widths, [o.speed for o in scene.obstacles], cfg)
