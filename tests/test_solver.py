@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from cilqr_agent.core import geometry
+from cilqr_agent.core._jit import drop_stale_caches
 from cilqr_agent.config import PlannerConfig, SolverOptions
 from cilqr_agent.core.constraints import barrier, control_bound, ellipse_constraint, road_constraints
 from cilqr_agent.core.costs import (N_WEIGHTS, V_DES, W_ACC, W_DACC, W_DSTEER, W_OFF, W_POINT, W_STEER, W_TERMINAL,
@@ -536,3 +537,22 @@ def test_sharpened_barrier_rides_closer_at_lower_cost_and_stays_clear():
         assert cur.q2 >= prev.q2
         if (cur.q1, cur.q2) == (prev.q1, prev.q2):
             assert cur.cost <= prev.cost
+
+
+def test_kernel_caches_are_dropped_when_any_source_of_the_folder_changes(tmp_path):
+    """numba checks a cached kernel against its own file only; a change to a kernel it calls in another file
+    must drop the caches too."""
+    (tmp_path / "costs.py").write_text("x = 1\n")
+    (tmp_path / "solver.py").write_text("y = 2\n")
+    cache = tmp_path / "__pycache__"
+    cache.mkdir()
+    (cache / "solver.f-1.py311.nbi").write_text("old")
+    (cache / "solver.cpython-311.pyc").write_text("bytecode")
+    assert drop_stale_caches(tmp_path)  # no stamp yet: the caches may be of any sources
+    assert not (cache / "solver.f-1.py311.nbi").exists() and (cache / "solver.cpython-311.pyc").exists()
+    (cache / "solver.f-1.py311.nbi").write_text("new")
+    assert not drop_stale_caches(tmp_path)  # the same sources: kept
+    assert (cache / "solver.f-1.py311.nbi").exists()
+    (tmp_path / "costs.py").write_text("x = 3\n")  # only the other file changed
+    assert drop_stale_caches(tmp_path)
+    assert not (cache / "solver.f-1.py311.nbi").exists()
