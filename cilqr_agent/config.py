@@ -62,7 +62,8 @@ class SafetyConfig:
     road_margin: float = 0.1     # the ego's corners keep this far inside the edges  [m]
     time_headway: float = 1.5    # desired time gap to the leader of the plan's lane (a cost) [s]
     min_time_headway: float = 1.0  # the time gap's hard floor (a constraint); in the ego's own lane it
-                                   # gives way where braking at the tier's limits could not keep it [s]
+                                   # gives way where braking at the comfort limits (the vehicle's, behind
+                                   # a stopped leader) could not keep it [s]
     standstill_gap: float = 2.0  # bumper-to-bumper gap added to both                        [m]
 
 
