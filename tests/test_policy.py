@@ -238,8 +238,26 @@ def test_unreadable_observation_brakes(env):
     assert np.all(np.isfinite(action)) and env.action_space.contains(action)
     assert policy.last_mode == Mode.ERROR_BRAKE
     assert "ObservationError" in policy.diagnostics.errors[0]
-    action = policy(obs[:, :3])  # wrong shape
-    assert np.all(np.isfinite(action)) and policy.diagnostics.modes[Mode.ERROR_BRAKE] == 2
+
+
+def test_an_observation_of_the_wrong_shape_or_features_raises_outside_strict_mode(env):
+    policy = CILQRPolicy(env)  # not strict
+    obs, _ = env.reset(seed=0)
+    with pytest.raises(ObservationError, match=r"shape \(\d+, 3\); expected \(vehicles, 7\)"):
+        policy(obs[:, :3])
+    assert policy.diagnostics.steps == 0 and not policy.diagnostics.modes  # not counted as a planning step
+    # the agent's action, but highway-env's own default observation: normalised, relative, without cos_h / sin_h
+    from cilqr_agent.agent.environment import AGENT_ACTION, REQUIRED_FEATURES
+
+    plain = gym.make(FAST, config={"action": AGENT_ACTION, "policy_frequency": 5})
+    with pytest.raises(ObservationError, match=r"lack \['cos_h', 'sin_h'\].*cilqr_agent.make_env"):
+        CILQRPolicy(plain)(plain.reset(seed=0)[0])
+    plain.close()
+    scaled = gym.make(FAST, config={"action": AGENT_ACTION, "policy_frequency": 5,
+                                    "observation": {"type": "Kinematics", "features": list(REQUIRED_FEATURES)}})
+    with pytest.raises(ObservationError, match=r"normalize=True, absolute=False.*cilqr_agent.make_env"):
+        CILQRPolicy(scaled)(scaled.reset(seed=0)[0])
+    scaled.close()
 
 
 def test_strict_config_raises(env, monkeypatch):

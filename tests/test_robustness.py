@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import dataclasses
+import os
 import warnings
 
 import numpy as np
@@ -43,9 +44,13 @@ def _observation_strategy(shape):
     return st.one_of(good, other_shapes)
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# A short run in CI; HYPOTHESIS_PROFILE=fuzz (tests/conftest.py) runs the profile's 10,000 examples.
+OBSERVATION_EXAMPLES = settings.get_profile("fuzz").max_examples if os.environ.get("HYPOTHESIS_PROFILE") == "fuzz" else 60
+
+
+@settings(max_examples=OBSERVATION_EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data())
-def test_any_observation_gives_a_finite_action_inside_the_space(env, data):
+def test_any_observation_gives_a_finite_action_inside_the_space_or_a_shape_error(env, data):
     policy = CILQRPolicy(env)
     base, _ = env.reset(seed=0)
     obs = data.draw(st.one_of(
@@ -53,19 +58,22 @@ def test_any_observation_gives_a_finite_action_inside_the_space(env, data):
         # a real observation with some entries replaced by wild values
         hnp.arrays(np.bool_, base.shape).flatmap(
             lambda mask: hnp.arrays(np.float64, base.shape, elements=wild).map(lambda v: np.where(mask, v, base)))))
+    readable = obs.ndim == 2 and obs.shape[0] >= 1 and obs.shape[1] == base.shape[1]
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)  # no overflow or invalid-value warnings either
-        action = policy(obs)
+        if not readable:  # the wrong shape is the env's configuration: the documented error, in any mode
+            with pytest.raises(ca.ObservationError, match="shape"):
+                policy(obs)
+            return
+        action = policy(obs)  # any values in the right shape are data faults: the fallback answers them
     assert action.dtype == np.float32 and action.shape == (2,)
     assert np.all(np.isfinite(action)) and env.action_space.contains(action)
 
 
-def test_a_non_numeric_observation_is_an_observation_error_in_strict_mode(env):
-    strict = CILQRPolicy(env, {"behaviour": {"strict": True}})
-    with pytest.raises(ca.ObservationError, match="not a numeric array"):
-        strict([["a", "b"]])
-    lenient = CILQRPolicy(env)
-    assert env.action_space.contains(lenient([["a", "b"]])) and lenient.last_mode == Mode.ERROR_BRAKE
+def test_a_non_numeric_observation_is_an_observation_error_in_every_mode(env):
+    for behaviour in ({"strict": True}, {"strict": False}):
+        with pytest.raises(ca.ObservationError, match="not a numeric array"):
+            CILQRPolicy(env, {"behaviour": behaviour})([["a", "b"]])
 
 
 def test_bad_rows_are_left_out_and_counted(env):

@@ -2,8 +2,17 @@
 
 Rows of the ``Kinematics`` observation (absolute, SI units) hold the ego (row 0) and the other
 vehicles; columns follow ``env.unwrapped.observation_type.features``. Rows with ``presence = 0`` are
-padding. Static obstacles have no heading (NaN) but finite ``cos_h`` / ``sin_h``. A row with a
-non-finite position or speed, or an absurd value, is left out and counted (``SceneInfo.dropped``).
+padding. Static obstacles have no heading (NaN) but finite ``cos_h`` / ``sin_h``.
+
+Two kinds of bad input, treated apart:
+
+* structural (the env is configured wrong): an observation that is not a ``(vehicles, features)`` numeric
+  array, or an env whose observation lacks the features the agent reads or is normalised / relative. These
+  raise :class:`ObservationError` (:func:`observation_features`, :func:`read_rows`), and the policy lets them
+  through whatever ``behaviour.strict`` says: no step can be planned on such an env.
+* data faults (one step's values): a row with a non-finite position or speed, or an absurd value, is left
+  out and counted (``SceneInfo.dropped``); an unusable ego row raises :class:`ObservationError`, which the
+  policy answers with its fallback (braking) unless strict.
 
 Lanes come from the road network, not from the observation: the ego's road's lanes (in their id
 order across the road), each as a centre polyline over the horizon's reach that follows lane
@@ -23,6 +32,7 @@ from ..errors import ObservationError
 from ..planning.planner import REFERENCE_BEHIND, reference_reach
 from ..planning.scene import EgoState, Lane, ObstacleState, Scene
 from ..planning.snapshot import MAX_COORDINATE, MAX_SPEED
+from .environment import REQUIRED_FEATURES
 from .road import follow_lane, lane_geometry
 
 # The lanes' centres are read over the planner's reference window (planner.reference_reach) and a bit more,
@@ -42,8 +52,29 @@ class SceneInfo:
     out_of_range: int = 0       # rows beyond the perception range
 
 
+def observation_features(env) -> list[str]:
+    """The features of the (unwrapped) ``env``'s ``Kinematics`` observation, in column order.
+
+    Raises:
+        ObservationError: they lack one the agent reads, or the observation is normalised or relative.
+    """
+    obs_type = env.observation_type
+    features = list(getattr(obs_type, "features", None) or [])
+    missing = [name for name in REQUIRED_FEATURES if name not in features]
+    if missing:
+        raise ObservationError(f"the env's observation features {features} lack {missing}; the agent reads "
+                               f"{list(REQUIRED_FEATURES)}: make the env with cilqr_agent.make_env, or add them to "
+                               "its observation.features")
+    if getattr(obs_type, "normalize", False) or not getattr(obs_type, "absolute", True):
+        raise ObservationError(f"the env's observation has normalize={getattr(obs_type, 'normalize', None)!r}, "
+                               f"absolute={getattr(obs_type, 'absolute', None)!r}; the agent reads absolute SI values "
+                               "(normalize=False, absolute=True): make the env with cilqr_agent.make_env")
+    return features
+
+
 def read_rows(obs, features) -> np.ndarray:
-    """The observation as a float array ``(V, F)``, checked against the feature list."""
+    """The observation as a float array ``(V, F)``, checked against the feature list (a structural
+    :class:`ObservationError` otherwise)."""
     try:
         arr = np.asarray(obs, dtype=np.float64)
     except (TypeError, ValueError):
@@ -73,9 +104,10 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
         previous_action: the ``[a, u2]`` control applied at the previous step, or None.
 
     Raises:
-        ObservationError: the ego row is missing, not present, or not finite.
+        ObservationError: structural (see :func:`observation_features`, :func:`read_rows`), or the ego row
+            is not present, not finite or absurd (a data fault).
     """
-    features = list(env.observation_type.features)
+    features = observation_features(env)
     rows = read_rows(obs, features)
     col = {name: features.index(name) for name in ("presence", "x", "y", "vx", "vy", "cos_h", "sin_h")}
     info = SceneInfo()

@@ -12,9 +12,12 @@ works through gymnasium wrappers and across resets. The planner's ``dt`` and sub
 env's policy and simulation frequencies; its speed limits from the action's ``speed_range`` and its
 steering bound is kept inside the env's steering range.
 
-Anything that goes wrong inside planning (an unreadable observation, a solver failure, an
-exception) ends in braking in lane: the action is always finite and inside the action space, and
-``diagnostics`` counts what happened. With ``behaviour.strict = true`` the error is raised instead.
+Anything that goes wrong inside planning (an unusable ego row, a solver failure, an exception) ends in
+braking in lane: the action is always finite and inside the action space, and ``diagnostics`` counts what
+happened. With ``behaviour.strict = true`` the error is raised instead. An observation the agent cannot
+read at all (not a ``(vehicles, features)`` array, or an env whose observation lacks the features it needs)
+is the env's configuration, not one step's bad luck: it raises :class:`ObservationError` in every mode,
+since braking for ever with the reason hidden in the diagnostics would help no one.
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ from ..planning.planner import Plan
 from ..planning.snapshot import to_snapshot
 from .actions import ActionMap
 from .environment import env_timing
-from .observation import scene_from_observation
+from .observation import observation_features, read_rows, scene_from_observation
 
 
 @dataclass
@@ -75,10 +78,12 @@ class CILQRPolicy:
 
     def __call__(self, obs) -> np.ndarray:
         t0 = time.perf_counter()
+        # Structural errors raise in every mode (see the module's docstring); only data faults fall back.
+        rows = read_rows(obs, observation_features(self.env.unwrapped))
         diag = self.diagnostics
         diag.steps += 1
         try:
-            scene, info = scene_from_observation(obs, self.env.unwrapped, self.config, self._previous_controls)
+            scene, info = scene_from_observation(rows, self.env.unwrapped, self.config, self._previous_controls)
             diag.dropped_rows += info.dropped
             decision = self.behaviour.step(scene)
             plan = decision.plan
