@@ -85,6 +85,15 @@ def test_unregistered_id_is_rejected_clearly():
         make_env("NoSuchHighway-v0")
 
 
+def test_a_module_qualified_id_imports_the_module_that_registers_it():
+    """gymnasium's "module:env-id": how a worker process gets an env registered outside the package."""
+    env = make_env("fault_env:cilqr-test-faulty-v0", {"vehicles_count": 3})
+    assert type(env.unwrapped).__name__ == "FaultyHighway"
+    env.close()
+    with pytest.raises(EnvError, match="cannot import 'no_such_module'.*is it on the Python path"):
+        make_env("no_such_module:Some-v0")
+
+
 # --- the made env ----------------------------------------------------------------------------
 
 

@@ -145,8 +145,17 @@ def make_env(env_id: str, config: dict[str, Any] | None = None, render_mode: str
 
     if not isinstance(env_id, str):
         raise EnvError(f"env_id must be a string such as 'highway-v0'; got {env_id!r}")
+    module, _, name = env_id.rpartition(":")
+    if module:  # gymnasium's "module:env-id": importing the module registers the id (in any worker process)
+        import importlib
+
+        try:
+            importlib.import_module(module)
+        except ModuleNotFoundError as exc:
+            raise EnvError(f"env id {env_id!r}: cannot import {module!r} ({exc}), the module that should register "
+                           f"{name!r}; is it on the Python path?") from None
     try:
-        spec = gym.spec(env_id)
+        spec = gym.spec(name)
     except gym.error.Error as exc:
         raise EnvError(f"env id {env_id!r} is not registered with gymnasium ({exc}); highway-env ids include "
                        "'highway-v0', 'highway-fast-v0', 'merge-v0', 'racetrack-v0'") from None
