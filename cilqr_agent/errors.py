@@ -28,3 +28,7 @@ class ObservationError(CilqrError, ValueError):
 
 class EnvError(CilqrError, ValueError):
     """An environment id or environment configuration cannot be used by the agent."""
+
+
+class RunLogError(CilqrError, ValueError):
+    """An evaluation's run log is missing, unreadable, or belongs to another run than the one resumed."""
