@@ -5,7 +5,8 @@
     cilqr-agent bench [--horizons 25,50,100] [--obstacles 1,5,20]
     cilqr-agent soak --env highway-fast-v0:200 --env highway-v0:20
     cilqr-agent evaluate --env highway-v0 --seeds 0-49 --policy cilqr --policy idm --policy constant \
-        --workers 2 --out results/eval-highway [--config FILE]
+        --workers 2 --out results/eval-highway [--config FILE] [--resume]
+    cilqr-agent report results/eval-highway         # CSV, summary, table, plots again from the run log
     cilqr-agent replay SNAPSHOT.json [--plot PATH]
     cilqr-agent run --preset lane_change            # a scenario preset of envs/
     cilqr-agent paper --out results/paper           # the paper's cases: figures
@@ -15,10 +16,15 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 from pathlib import Path
 
 DEFAULT_ENV = "highway-fast-v0"  # of run and evaluate without --env or --preset
+# Exit statuses besides 0 (all went well) and 1 (an unexpected exception, with its traceback):
+EXIT_BAD_INPUT = 2          # a bad argument or input file (argparse's usage errors too): the message says what
+EXIT_EPISODES_FAILED = 3    # evaluate / report: the run finished, but some episodes failed (rows with status failed)
+EXIT_INTERRUPTED = 130      # evaluate: Ctrl-C; what finished is written, and the message says how to resume
 
 
 def _run(args) -> int:
@@ -56,22 +62,65 @@ def _plan(args) -> int:
 
 def _evaluate(args) -> int:
     from .evaluation.drivers import POLICIES
-    from .evaluation.runner import evaluate
+    from .evaluation.runner import EvaluationInterrupted, evaluate
 
     env, env_config, config = _env_and_config(args)
     out = args.out or f"results/eval-{args.preset and Path(args.preset).stem or env}"
-    evaluation = evaluate(env, args.seeds, policies=args.policy or POLICIES,
-                          config=config, env_config=env_config, workers=args.workers, backend=args.backend,
-                          out=out, progress=not args.no_progress, constant_controls=tuple(args.constant_controls),
-                          max_duration=args.duration, capture_steps_before=None if args.capture_steps < 0 else args.capture_steps,
-                          plot_seeds=args.plot_seeds, ray_address=args.ray_address, argv=args.command_line)
+    try:
+        evaluation = evaluate(env, args.seeds, policies=args.policy or POLICIES,
+                              config=config, env_config=env_config, workers=args.workers, backend=args.backend,
+                              out=out, progress=not args.no_progress, constant_controls=tuple(args.constant_controls),
+                              max_duration=args.duration,
+                              capture_steps_before=None if args.capture_steps < 0 else args.capture_steps,
+                              plot_seeds=args.plot_seeds, ray_address=args.ray_address, argv=args.command_line,
+                              resume=args.resume)
+    except EvaluationInterrupted as stop:
+        print(stop.evaluation.table())
+        print(f"\ninterrupted: {stop.done} of {stop.total} episodes done (written to {out}); resume with:\n"
+              f"  {_resume_command(args.command_line, out)}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     print(evaluation.table())
     timing = evaluation.summary["timing"]
-    print(f"\n{timing['episodes']} episodes in {timing['wall_time_s']:.1f} s ({timing['episodes_per_minute']:.1f} per "
-          f"minute, {timing['sim_seconds_per_wall_second']:.1f} simulated s per wall s, {timing['workers']} worker(s), "
+    per_minute = timing["episodes_per_minute"]
+    print(f"\n{timing['episodes']} episodes in {timing['wall_time_s']:.1f} s "
+          f"({'-' if per_minute is None else f'{per_minute:.1f}'} per minute, {timing['workers']} worker(s), "
           f"{timing['backend']})")
-    print(f"written: {out}/episodes.csv, summary.json, table.md, plots/, failures/")
-    return 0
+    print(f"written: {out}/run.jsonl, episodes.csv, summary.json, table.md, plots/, traces/, failures/")
+    return _failed_status(evaluation, out)
+
+
+def _report(args) -> int:
+    from .evaluation.report import rebuild
+
+    evaluation = rebuild(args.folder)
+    print(evaluation.table())
+    episodes = evaluation.summary["episodes"]
+    if episodes["missing"]:
+        print(f"\nincomplete: {episodes['finished']} of {episodes['planned']} episodes are in the log; the run's "
+              f"own command with --resume runs the rest", file=sys.stderr)
+    print(f"\nwritten from {args.folder}/run.jsonl: episodes.csv, summary.json, table.md, plots/")
+    return _failed_status(evaluation, args.folder)
+
+
+def _failed_status(evaluation, out) -> int:
+    """:data:`EXIT_EPISODES_FAILED` (with a line naming them) when any episode of ``evaluation`` failed, else 0."""
+    if not evaluation.failed:
+        return 0
+    failed = [r for r in evaluation.records if not r.ok]
+    names = ", ".join(f"{r.policy} seed {r.seed} ({r.error['type']})" for r in failed[:5])
+    more = f" and {len(failed) - 5} more" if len(failed) > 5 else ""
+    print(f"failed: {len(failed)} episode(s): {names}{more}; tracebacks in {out}/errors/", file=sys.stderr)
+    return EXIT_EPISODES_FAILED
+
+
+def _resume_command(command_line: list[str], out: str) -> str:
+    """The command that was run, with ``--out`` spelt out and ``--resume``: it runs the missing episodes."""
+    words = list(command_line)
+    if "--out" not in words and not any(w.startswith("--out=") for w in words):
+        words += ["--out", str(out)]
+    if "--resume" not in words:
+        words.append("--resume")
+    return shlex.join(words)
 
 
 def _env_and_config(args):
@@ -196,8 +245,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="planning snapshots kept before each collision / fallback (default: 3; -1: none)")
     p.add_argument("--plot-seeds", type=_seed_list, default=None,
                    help="seeds to plot over time (default: the first and up to two failing ones)")
+    p.add_argument("--resume", action="store_true",
+                   help="go on with the run in --out: the (policy, seed) episodes already in its run.jsonl are not run "
+                        "again (refused when the log was written with another env, env config, planner config or "
+                        "version)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_evaluate)
+
+    p = sub.add_parser("report", help="rebuild an evaluation's CSV, summary, table and plots from its run log")
+    p.add_argument("folder", help="the --out folder of a cilqr-agent evaluate run (with its run.jsonl)")
+    p.set_defaults(func=_report)
 
     p = sub.add_parser("paper", parents=[seed],
                        help="the paper's cases as scenario episodes: figures and measured figures")
@@ -223,9 +280,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from .errors import CilqrError
+
     args = build_parser().parse_args(argv)
     args.command_line = ["cilqr-agent", *(sys.argv[1:] if argv is None else argv)]
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except CilqrError as exc:  # bad input: its message says what is wrong and what to do, a traceback would not
+        print(f"cilqr-agent {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
 
 
 if __name__ == "__main__":

@@ -19,14 +19,17 @@ def main() -> None:
     parser.add_argument("--policies", default=",".join(POLICIES), help="comma-separated")
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--config", default=None, help="planner config TOML")
-    parser.add_argument("--out", default=None, help="folder for episodes.csv, summary.json, plots, failures")
+    parser.add_argument("--out", default=None, help="folder for run.jsonl, episodes.csv, summary.json, plots, failures")
     args = parser.parse_args()
 
     evaluation = ca.evaluate(args.env, args.seeds, policies=args.policies.split(","), config=args.config,
                              workers=args.workers, out=args.out)
 
-    # One row per (policy, seed) episode, in policy order then seed order.
+    # One row per (policy, seed) episode, in policy order then seed order; a failed one says why.
     for row in evaluation.rows:
+        if row["status"] != "ok":
+            print(f"{row['policy']:8s} seed {row['seed']:3d}  FAILED    {row['error_type']}: {row['error_message']}")
+            continue
         print(f"{row['policy']:8s} seed {row['seed']:3d}  {'COLLISION' if row['collision'] else 'ok       '}  "
               f"{row['mean_speed_mps']:5.2f} m/s  {row['distance_m']:6.0f} m  lane changes {row['lane_changes']:2d}  "
               f"comfort {100 * (row['share_comfort_all'] or 0):5.1f} %")

@@ -170,12 +170,12 @@ def test_csv_and_summary_schema(evaluated):
 
 
 @pytest.mark.sim
-def test_ray_backend_gives_the_same_results(evaluated):
-    pytest.importorskip("ray")
+def test_ray_backend_gives_the_same_results(evaluated, ray_address):
+    """On a running Ray instance reached by its address (tests/conftest.py)."""
     with open(evaluated / "episodes.csv") as fh:
         one = list(csv.DictReader(fh))
-    on_ray = ca.evaluate(FAST, "0-1", policies=["cilqr", "constant"], env_config=LIGHT, workers=2, backend="ray",
-                         progress=False)
+    on_ray = ca.evaluate(FAST, "0-1", policies=["cilqr", "constant"], env_config=LIGHT, backend="ray",
+                         ray_address=ray_address, progress=False)
     assert _deterministic([{k: _cell(v) for k, v in row.items()} for row in on_ray.rows]) == _deterministic(one)
     assert on_ray.summary["timing"]["backend"] == "ray"
 

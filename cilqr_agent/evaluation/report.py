@@ -1,10 +1,14 @@
 """The report of an evaluation: per-policy statistics, the comparison table and the files written.
 
 * statistics (:func:`summarise_policy`): rates with Wilson 95 % intervals, means with spread
-  (mean, standard deviation, median, range);
+  (mean, standard deviation, median, range), the failed episodes counted apart;
 * the comparison as a Markdown table (:func:`format_table`);
-* the files of an output folder (:func:`write_outputs`): ``episodes.csv`` (a row per episode, columns
-  :data:`ID_COLUMNS` first), ``summary.json``, ``table.md``, ``plots/`` and ``failures/``;
+* the evaluation read back from an output folder's run log (:func:`load_evaluation`), its files written
+  (:func:`write_outputs`): ``episodes.csv`` (a row per episode, columns :data:`ID_COLUMNS` and
+  :data:`STATUS_COLUMNS` first), ``summary.json``, ``table.md`` and ``plots/``; :func:`rebuild` does both,
+  from the log alone (``cilqr-agent report DIR``);
+* what in a folder is a result and what is a timing (:func:`results_of`: the timings and how the run was
+  carried out left out, two runs of the same episodes give equal results);
 * :func:`jsonable`, the one conversion to plain JSON types (numpy values to python, non-finite floats to
   None) behind the evaluation's, the soak test's, the benchmark's and the paper's JSON (failure snapshots
   are plain JSON already and are written as they are), and :func:`format_number`.
@@ -13,22 +17,53 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import shutil
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
 from . import metrics
+from ..errors import RunLogError
 
 if TYPE_CHECKING:
-    from .runner import EpisodeRecord, Evaluation
+    from .records import EpisodeRecord
 
 ID_COLUMNS = ("env_id", "policy", "seed", "package_version", "config_sha")
+STATUS_COLUMNS = ("status", "error_type", "error_message", "error_traceback")  # "ok" or "failed", and why
+
+# Timings, and how a run was carried out rather than what it measured. Everything else in an output folder
+# is a result: the same episodes give it equal for any workers, backend, interruptions and resumes.
 TIMING_COLUMNS = ("planning_ms_p50", "planning_ms_p95", "planning_ms_max", "solve_ms_p50", "solve_ms_p95",
-                  "wall_time_s")
+                  "wall_time_s")  # of episodes.csv (and of the run log's rows)
+TIMING_ENTRY_KEYS = ("step_times_s", "solve_times_s", "session", "attempts", "finished_at")  # of run.jsonl's episodes
+TIMING_SUMMARY_KEYS = ("timing", "sessions")  # of summary.json, with TIMING_META_KEYS and each policy's "timing"
+TIMING_META_KEYS = ("command", "machine")     # of summary.json's meta
+TIMING_TABLE_LINE = "run: "  # starts table.md's line on wall time and workers (its last column, planning times, too)
+
+
+@dataclass
+class Evaluation:
+    """An evaluation's outcome: the rows (policy order, then seed order; failed episodes too), the summary,
+    the records (with their series), the plotted seeds and the output folder."""
+
+    rows: list[dict[str, Any]]
+    summary: dict[str, Any]
+    records: list[EpisodeRecord]
+    out: Path | None = None
+    plot_seeds: list[int] = field(default_factory=list)
+
+    def table(self) -> str:
+        return format_table(self.summary)
+
+    @property
+    def failed(self) -> int:
+        """How many episodes failed (raised, or lost their worker on every attempt)."""
+        return sum(not r.ok for r in self.records)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -38,10 +73,12 @@ TIMING_COLUMNS = ("planning_ms_p50", "planning_ms_p95", "planning_ms_max", "solv
 def summarise_policy(records: list[EpisodeRecord]) -> dict[str, Any]:
     """Aggregates over one policy's episodes: rates with Wilson 95 % intervals, means with spread.
 
-    Timings (pooled over all steps of all episodes) are under ``"timing"``; everything else depends only
-    on the episodes' inputs.
+    The statistics are over the episodes that ran to their end (``episodes``); those that failed are
+    counted apart (``failed``, ``failed_by_type``). Timings (pooled over all steps of all episodes) are under
+    ``"timing"``; everything else depends only on the episodes' inputs.
     """
-    rows = [r.row for r in records]
+    rows = [r.row for r in records if r.ok]
+    failed = [r.error["type"] for r in records if not r.ok]
     n = len(rows)
 
     def rate(key: str) -> dict[str, Any]:
@@ -58,6 +95,8 @@ def summarise_policy(records: list[EpisodeRecord]) -> dict[str, Any]:
 
     summary = {
         "episodes": n,
+        "failed": len(failed),
+        "failed_by_type": _add_counts({kind: 1} for kind in failed),
         "collision": rate("collision"),
         "at_fault_collision": rate("at_fault_collision"),
         "off_road": rate("off_road"),
@@ -79,8 +118,8 @@ def summarise_policy(records: list[EpisodeRecord]) -> dict[str, Any]:
             "caught_errors": sum(row["caught_errors"] for row in plans),
             "failure_events": sum(row["failure_events"] or 0 for row in plans),
         }
-    step_times = [t for r in records for t in r.step_times_s]
-    solve_times = [t for r in records for t in r.solve_times_s]
+    step_times = [t for r in records if r.ok for t in r.step_times_s]
+    solve_times = [t for r in records if r.ok for t in r.solve_times_s]
     summary["timing"] = {
         "planning_ms": {f"p{q}": metrics.percentile_ms(step_times, q) for q in (50, 95, 100)},
         "solve_ms": {f"p{q}": metrics.percentile_ms(solve_times, q) for q in (50, 95, 100)},
@@ -122,7 +161,7 @@ def _add_counts(dicts) -> dict[str, int]:
 def format_table(summary: dict[str, Any]) -> str:
     """The comparison as a Markdown table: one row per policy."""
     meta = summary["meta"]
-    header = ("| policy | episodes | collisions (rate, 95% CI) | at fault | off-road | mean speed [m/s] | "
+    header = ("| policy | episodes | failed | collisions (rate, 95% CI) | at fault | off-road | mean speed [m/s] | "
               "distance [m] | nuPlan comfortable | max a_lat [m/s^2] (median) | max jerk [m/s^3] (median) | "
               "headway < 1 s (steps) | min TTC [s] (median) | lane changes / km | emergency steps | "
               "planning step p50 / p95 [ms] |")
@@ -132,19 +171,24 @@ def format_table(summary: dict[str, Any]) -> str:
         timing = s["timing"]["planning_ms"]
         planning = "-" if timing["p50"] is None else f"{timing['p50']:.2f} / {timing['p95']:.2f}"
         emergencies = s["emergency_steps"] if s.get("planner") else "-"
+        collisions = "-" if c["rate"] is None else (f"{c['count']} ({100 * c['rate']:.0f}%, {100 * c['ci95'][0]:.0f}-"
+                                                      f"{100 * c['ci95'][1]:.0f}%)")
         lines.append(
-            f"| {name} | {s['episodes']} | {c['count']} ({100 * c['rate']:.0f}%, {100 * c['ci95'][0]:.0f}-"
-            f"{100 * c['ci95'][1]:.0f}%) | {f['count']} | {o['count']} | {_mean_std(s['mean_speed_mps'])} | "
+            f"| {name} | {s['episodes']} | {s['failed']} | {collisions} | {f['count']} | {o['count']} | "
+            f"{_mean_std(s['mean_speed_mps'])} | "
             f"{_mean_std(s['distance_m'], 0)} | {_percent(s['nuplan_comfortable']['rate'])} | "
             f"{format_number(s['a_lat_max_abs_mps2']['median'])} | {format_number(s['jerk_lon_max_abs_mps3']['median'])} | "
             f"{_percent(s['headway_below_1s_share_of_steps'])} | {format_number(s['min_ttc_s']['median'])} | "
             f"{format_number(s['lane_changes_per_km']['mean'])} | {emergencies} | {planning} |")
-    seeds = meta["seeds"]
+    seeds, timing = meta["seeds"], summary["timing"]
     lines.append("")
     lines.append(f"{meta['env_id']}, seeds {seed_text(seeds)} ({len(seeds)} per policy), cilqr-agent "
-                 f"{meta['package_version']}, planner config {meta['planner_config_sha']}; "
-                 f"{summary['timing']['episodes']} episodes in {summary['timing']['wall_time_s']:.0f} s with "
-                 f"{summary['timing']['workers']} worker(s) ({summary['timing']['backend']}).")
+                 f"{meta['package_version']}, planner config {meta['planner_config_sha']}.")
+    episodes = summary["episodes"]
+    if episodes["missing"]:
+        lines.append(f"incomplete: {episodes['finished']} of {episodes['planned']} episodes finished.")
+    lines.append(f"{TIMING_TABLE_LINE}{timing['episodes']} episodes in {timing['wall_time_s']:.0f} s with "
+                 f"{timing['workers']} worker(s) ({timing['backend']}).")
     return "\n".join(lines)
 
 
@@ -176,7 +220,7 @@ def seed_text(seeds: list[int]) -> str:
 
 def default_plot_seeds(records: list[EpisodeRecord], seeds: list[int]) -> list[int]:
     """The first seed, then up to two seeds where the CILQR agent collided or left the road."""
-    failed = [r.seed for r in records if r.policy == "cilqr" and (r.row["collision"] or r.row["off_road"])]
+    failed = [r.seed for r in records if r.ok and r.policy == "cilqr" and (r.row["collision"] or r.row["off_road"])]
     chosen = [seeds[0]]
     for seed in failed:
         if seed not in chosen and len(chosen) < 3:
@@ -184,26 +228,117 @@ def default_plot_seeds(records: list[EpisodeRecord], seeds: list[int]) -> list[i
     return chosen
 
 
+def load_evaluation(folder: str | Path) -> Evaluation:
+    """The evaluation in ``folder``'s run log: the episodes of its latest session's policies and seeds (in
+    that order) that have finished, with the rows, the summary and the plotted seeds built from them.
+
+    Raises:
+        RunLogError: ``folder`` has no readable run log (the message says what was expected).
+    """
+    from .records import from_entry
+    from .runlog import read_log
+
+    folder = Path(folder)
+    log = read_log(folder)
+    if not log.sessions:
+        raise RunLogError(f"{folder / 'run.jsonl'} has a header but no session (the run was killed as it "
+                          "started); start it again")
+    first, last = log.sessions[0], log.sessions[-1]
+    policies, seeds = list(last["policies"]), list(last["seeds"])
+    planned = [(name, seed) for name in policies for seed in seeds]
+    entries = [log.episodes[key] for key in planned if key in log.episodes]
+    records = [from_entry(entry, folder) for entry in entries]
+    meta = {**log.header["meta"], "policies": policies, "seeds": seeds, "command": first.get("command")}
+    sessions = _sessions(log)
+    wall = sum(session["wall_time_s"] for session in sessions)
+    simulated = sum(r.row["duration_s"] for r in records if r.ok)
+    summary = {
+        "meta": meta,
+        "episodes": {"planned": len(planned), "finished": len(records), "failed": sum(not r.ok for r in records),
+                     "missing": [list(key) for key in planned if key not in log.episodes]},
+        "policies": {name: summarise_policy([r for r in records if r.policy == name]) for name in policies},
+        "timing": {"wall_time_s": wall, "workers": last["workers"], "backend": last["backend"],
+                   "episodes": len(records), "episodes_per_minute": 60.0 * len(records) / wall if wall > 0 else None,
+                   "sim_seconds_per_wall_second": simulated / wall if wall > 0 else None},
+        "sessions": sessions,
+    }
+    chosen = last.get("plot_seeds")
+    return Evaluation(rows=[_csv_row(meta, entry) for entry in entries], summary=summary, records=records,
+                      out=folder, plot_seeds=list(chosen) if chosen is not None else default_plot_seeds(records, seeds))
+
+
+def rebuild(folder: str | Path) -> Evaluation:
+    """Write ``folder``'s CSV, summary, table and plots again from its run log alone."""
+    evaluation = load_evaluation(folder)
+    write_outputs(evaluation, Path(folder), evaluation.plot_seeds)
+    return evaluation
+
+
+def _csv_row(meta: dict[str, Any], entry: dict[str, Any]) -> dict[str, Any]:
+    error = entry.get("error") or {}
+    return {"env_id": meta["env_id"], "policy": entry["policy"], "seed": entry["seed"],
+            "package_version": meta["package_version"], "config_sha": meta["planner_config_sha"],
+            "status": entry["status"], "error_type": error.get("type"), "error_message": error.get("message"),
+            "error_traceback": error.get("traceback"), **entry.get("row", {})}
+
+
+def _sessions(log) -> list[dict[str, Any]]:
+    """Each session of the run: what ran it, how many episodes it finished, and its wall time (from its start
+    to its last finished episode, so a session that was killed counts up to what it kept)."""
+    sessions = []
+    for k, session in enumerate(log.sessions):
+        ends = [entry["finished_at"] for entry in log.episodes.values() if entry.get("session") == k]
+        sessions.append({**{key: session.get(key) for key in ("command", "workers", "backend", "node", "started_at")},
+                         "episodes": len(ends), "wall_time_s": max(ends) - session["started_at"] if ends else 0.0})
+    return sessions
+
+
+def results_of(folder: str | Path) -> dict[str, Any]:
+    """Everything in an evaluation's output folder except its timings (:data:`TIMING_COLUMNS` and the other
+    ``TIMING_*`` names): the CSV's rows, the summary, the table's lines and the run log's identity and
+    episodes without them, and a SHA-256 of every other file (plots, traces, failure snapshots, tracebacks)
+    by its path. Two runs of the same episodes give equal results, however they were run or interrupted."""
+    from .runlog import read_log
+
+    folder = Path(folder)
+    with open(folder / "episodes.csv", newline="") as fh:
+        rows = [_without(row, TIMING_COLUMNS) for row in csv.DictReader(fh)]
+    summary = _without(json.loads((folder / "summary.json").read_text()), TIMING_SUMMARY_KEYS)
+    summary["meta"] = _without(summary["meta"], TIMING_META_KEYS)
+    summary["policies"] = {name: _without(s, ("timing",)) for name, s in summary["policies"].items()}
+    table = [line.rsplit("|", 2)[0] if line.startswith("|") else line  # the last column: planning times
+             for line in (folder / "table.md").read_text().splitlines() if not line.startswith(TIMING_TABLE_LINE)]
+    log = read_log(folder)
+    episodes = {f"{policy}-seed{seed}": {**_without(entry, TIMING_ENTRY_KEYS), "row": _without(entry.get("row", {}), TIMING_COLUMNS)}
+                for (policy, seed), entry in sorted(log.episodes.items())}
+    files = {str(path.relative_to(folder)): hashlib.sha256(path.read_bytes()).hexdigest()
+             for path in sorted(folder.rglob("*"))
+             if path.is_file() and path.relative_to(folder).parts[0] in ("plots", "traces", "failures", "errors")}
+    return {"episodes.csv": rows, "summary.json": summary, "table.md": table,
+            "run.jsonl": {"identity": log.header["identity"], "episodes": episodes}, "files": files}
+
+
+def _without(mapping: dict[str, Any], keys: Sequence[str]) -> dict[str, Any]:
+    return {k: v for k, v in mapping.items() if k not in keys}
+
+
 def write_outputs(evaluation: Evaluation, out: Path, plot_seeds: Sequence[int]) -> None:
-    """``episodes.csv``, ``summary.json``, ``table.md``, ``plots/*.png`` and ``failures/`` into ``out``."""
-    from .failures import write_events
+    """``episodes.csv``, ``summary.json``, ``table.md`` and ``plots/*.png`` into ``out`` (the episodes' own files,
+    ``traces/``, ``failures/`` and ``errors/``, are there since each finished)."""
     from . import plots
 
     out.mkdir(parents=True, exist_ok=True)
-    for stale in ("failures", "plots"):  # a folder reused for another run must not mix in the old files
-        shutil.rmtree(out / stale, ignore_errors=True)
+    shutil.rmtree(out / "plots", ignore_errors=True)  # plots of an earlier report must not mix in
     write_csv(evaluation.rows, out / "episodes.csv")
     (out / "summary.json").write_text(json.dumps(jsonable(evaluation.summary), indent=1, allow_nan=False))
     (out / "table.md").write_text(evaluation.table() + "\n")
-    for record in evaluation.records:
-        if record.failures:
-            write_events(record.failures, out / "failures" / f"{record.policy}-seed{record.seed}")
     meta = evaluation.summary["meta"]
     caption = (f"{meta['env_id']} seeds {seed_text(meta['seeds'])}, cilqr-agent {meta['package_version']}, "
                f"config {meta['planner_config_sha']}")
-    plots.plot_distributions(evaluation.records, meta["policies"], out / "plots" / "distributions.png", caption)
+    finished = [r for r in evaluation.records if r.ok]
+    plots.plot_distributions(finished, meta["policies"], out / "plots" / "distributions.png", caption)
     for seed in plot_seeds:
-        chosen = [r for r in evaluation.records if r.seed == seed]
+        chosen = [r for r in finished if r.seed == seed]
         if chosen:
             plots.plot_time_series(chosen, out / "plots" / f"timeseries-seed{seed}.png", f"{caption}, seed {seed}")
             plots.plot_trajectories(chosen, meta["env_id"], meta["env_config_given"], seed,
@@ -213,7 +348,9 @@ def write_outputs(evaluation: Evaluation, out: Path, plot_seeds: Sequence[int]) 
 def write_csv(rows: list[dict[str, Any]], path: Path) -> None:
     """Rows as CSV: ids first, then the metrics in their order; dicts as JSON, None as an empty cell,
     floats with full precision (``repr``), so reading a file back gives the same numbers."""
-    columns = list(ID_COLUMNS) + [k for k in rows[0] if k not in ID_COLUMNS] if rows else list(ID_COLUMNS)
+    columns = list(ID_COLUMNS)
+    for row in rows:  # every row's keys, in the order they first come (a failed episode's row has no metrics)
+        columns += [k for k in row if k not in columns]
     with open(path, "w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=columns)
         writer.writeheader()

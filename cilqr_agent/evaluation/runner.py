@@ -1,4 +1,4 @@
-"""Evaluation over seeds: several policies on the same seeds in one run, in parallel, with reports.
+"""Evaluation over seeds: several policies on the same seeds in one run, in parallel, losing nothing.
 
     >>> import cilqr_agent as ca
     >>> ev = ca.evaluate("highway-fast-v0", seeds=[0, 1], policies=["cilqr", "idm"],
@@ -6,29 +6,40 @@
     >>> sorted(ev.summary["policies"])
     ['cilqr', 'idm']
 
-Every (policy, seed) episode is a task; tasks run in a local process pool (``backend="process"``) or on
-Ray (``backend="ray"``, the optional extra ``cilqr-agent[ray]``), and the rows come back in the order
-of ``policies`` then ``seeds`` whatever the number of workers. An episode depends only on its env id,
-env config, seed, policy and planner config (the planner has no wall-clock budget by default), so all
-numbers except the timings (:data:`~cilqr_agent.evaluation.report.TIMING_COLUMNS`) are the same for any
-worker count or backend.
+Every (policy, seed) episode is a task; tasks run in this process (``workers=1``), in a local pool of
+worker processes (:mod:`cilqr_agent.evaluation.pool`) or on Ray (``backend="ray"``, the optional extra
+``cilqr-agent[ray]``). An episode depends only on its env id, env config, seed, policy and planner config
+(the planner has no wall-clock budget by default), so every result but the timings
+(:func:`~cilqr_agent.evaluation.report.results_of`) is the same for any worker count, backend or
+interruption.
 
-The statistics, the table and the files are :mod:`cilqr_agent.evaluation.report`'s. Outputs in ``out``
-(see :func:`~cilqr_agent.evaluation.report.write_outputs`): ``episodes.csv`` (a row per episode), ``summary.json``
-(run metadata, per-policy aggregates, timings), ``table.md`` (the printed comparison), ``plots/`` and
-``failures/`` (planning snapshots before every collision and fallback, for ``cilqr-agent replay``).
+Nothing finished is lost:
+
+* each episode, as it finishes, is kept in ``out`` (:mod:`cilqr_agent.evaluation.records`) and appended to
+  the run log (:mod:`cilqr_agent.evaluation.runlog`, fsynced); the CSV, summary, table and plots are built
+  from the log at the end (:func:`~cilqr_agent.evaluation.report.rebuild`, also ``cilqr-agent report DIR``);
+* ``resume=True`` runs only the episodes missing from ``out``'s log, after checking that the log's run has
+  the same identity (env id, env config, planner config, package and simulator versions, ...);
+* an episode that raises is a failed row (its error type, message and traceback file), and the run goes
+  on; a worker process that dies is replaced and its episode given once more, then recorded as failed
+  (``WorkerDied``); Ray does the same with one retry of the task;
+* Ctrl-C (``KeyboardInterrupt``) stops the workers, writes the outputs of what finished and raises
+  :class:`EvaluationInterrupted`.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
+import platform
 import sys
+import tempfile
 import time
-from dataclasses import dataclass, field
+import traceback
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -39,11 +50,17 @@ from .drivers import POLICIES
 from .machine import machine_facts
 from ..planning.modes import Mode
 from ..errors import ConfigError
-from .report import default_plot_seeds, format_table, jsonable, seed_text, summarise_policy, write_outputs
+from .pool import RETRIES, run_supervised
+from .records import WORKER_DIED, EpisodeRecord, failed_record, keep
+from .report import Evaluation, jsonable, load_evaluation, seed_text, write_outputs
+from .runlog import RunLog
 
 BACKENDS = ("process", "ray")
 SOFTWARE = ("numpy", "numba", "gymnasium", "highway-env")  # whose versions summary.json records
 SERIES_STRIDE_S = 0.5  # [s] sampling of the positions kept for trajectory plots
+
+__all__ = ["BACKENDS", "EpisodeRecord", "EpisodeTask", "Evaluation", "EvaluationInterrupted", "evaluate",
+           "parse_seeds", "run_task"]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -64,34 +81,25 @@ class EpisodeTask:
     capture_steps_before: int | None = 3
 
 
-@dataclass
-class EpisodeRecord:
-    """What a worker sends back: the CSV row, series for plots, step times and captured failures."""
-
-    policy: str
-    seed: int
-    row: dict[str, Any]
-    series: dict[str, Any]
-    step_times_s: list[float]
-    solve_times_s: list[float]
-    failures: list[dict] = field(default_factory=list)
-
-
 def run_task(task: EpisodeTask) -> EpisodeRecord:
-    """Run one episode (in whatever process) and reduce it to an :class:`EpisodeRecord`."""
+    """Run one episode (in whatever process) and reduce it to an :class:`EpisodeRecord`; an exception in the
+    env, the driver or the reduction becomes a failed record (its type, message and traceback)."""
     from .episode import run_episode
 
-    result = run_episode(task.env_id, task.seed, config=task.config, env_config=task.env_config,
-                         policy=task.policy, constant_controls=task.constant_controls,
-                         max_duration=task.max_duration, capture_steps_before=task.capture_steps_before)
-    trace, summary = result.trace, result.summary
-    row = {key: value for key, value in result.metrics.items()}
-    row.update(wall_time_s=summary["wall_time_s"], terminated=summary["terminated"],
-               truncated=summary["truncated"], caught_errors=(summary["modes"] or {}).get(Mode.ERROR_BRAKE, 0),
-               failure_events=summary.get("failure_events"))
-    return EpisodeRecord(policy=task.policy, seed=task.seed, row=row, series=_series(trace, result.dt),
-                         step_times_s=list(trace.step_time_s), solve_times_s=list(trace.solve_time_s),
-                         failures=result.failures)
+    try:
+        result = run_episode(task.env_id, task.seed, config=task.config, env_config=task.env_config,
+                             policy=task.policy, constant_controls=task.constant_controls,
+                             max_duration=task.max_duration, capture_steps_before=task.capture_steps_before)
+        trace, summary = result.trace, result.summary
+        row = {key: value for key, value in result.metrics.items()}
+        row.update(wall_time_s=summary["wall_time_s"], terminated=summary["terminated"],
+                   truncated=summary["truncated"], caught_errors=(summary["modes"] or {}).get(Mode.ERROR_BRAKE, 0),
+                   failure_events=summary.get("failure_events"))
+        return EpisodeRecord(policy=task.policy, seed=task.seed, row=row, series=_series(trace, result.dt),
+                             step_times_s=list(trace.step_time_s), solve_times_s=list(trace.solve_time_s),
+                             failures=result.failures)
+    except Exception as exc:  # noqa: BLE001 - a failed episode is a result too; the run goes on
+        return failed_record(task.policy, task.seed, type(exc).__name__, str(exc), traceback.format_exc())
 
 
 def _series(trace, dt: float) -> dict[str, Any]:
@@ -115,17 +123,13 @@ def _series(trace, dt: float) -> dict[str, Any]:
 # Running
 
 
-@dataclass
-class Evaluation:
-    """The outcome of :func:`evaluate`: the rows (policy order, then seed order), the summary, the records."""
+class EvaluationInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`evaluate`: the workers are stopped, the outputs of what finished are written
+    (``evaluation``), and ``evaluate(..., resume=True)`` with the same arguments runs the rest."""
 
-    rows: list[dict[str, Any]]
-    summary: dict[str, Any]
-    records: list[EpisodeRecord]
-    out: Path | None = None
-
-    def table(self) -> str:
-        return format_table(self.summary)
+    def __init__(self, evaluation: Evaluation, done: int, total: int) -> None:
+        super().__init__(f"interrupted: {done} of {total} episodes done")
+        self.evaluation, self.done, self.total = evaluation, done, total
 
 
 def parse_seeds(text: str | int | Sequence[int]) -> list[int]:
@@ -161,48 +165,89 @@ def evaluate(env_id: str, seeds: str | Sequence[int] = "0-9", policies: Sequence
              workers: int = 1, backend: str = "process", out: str | Path | None = None, progress: bool = True,
              constant_controls: tuple[float, float] = (0.0, 0.0), max_duration: float | None = None,
              capture_steps_before: int | None = 3, plot_seeds: Sequence[int] | None = None,
-             ray_address: str | None = None, argv: Sequence[str] | None = None) -> Evaluation:
+             ray_address: str | None = None, argv: Sequence[str] | None = None, resume: bool = False) -> Evaluation:
     """Run every policy on every seed of ``env_id`` and summarise.
 
     Args:
-        env_id: gymnasium env id (made with :func:`cilqr_agent.make_env`).
+        env_id: gymnasium env id (made with :func:`cilqr_agent.make_env`; ``"module:env-id"`` imports the
+            module that registers it first, in every worker too).
         seeds: reset seeds (see :func:`parse_seeds`).
         policies: any of ``"cilqr"``, ``"idm"``, ``"constant"`` (see :mod:`cilqr_agent.evaluation.drivers`).
         config: the CILQR planner config (object, dict, TOML path or None); also gives the IDM driver's
             desired speed.
         env_config: highway-env config on top of the agent's settings.
         workers: parallel episodes (``1``: in this process).
-        backend: ``"process"`` (a local process pool) or ``"ray"`` (the Ray cluster at ``ray_address``, or
+        backend: ``"process"`` (local worker processes) or ``"ray"`` (the Ray cluster at ``ray_address``, or
             the one ``ray.init`` was already called for, else a local one with ``workers`` CPUs; on a
             cluster every task asks for one CPU, and ``workers`` does not cap them).
-        out: folder for the CSV, JSON, table, plots and failure snapshots; None: nothing is written.
+        out: folder for the run log, the episodes' files, the CSV, JSON, table and plots; None: nothing is
+            written (the run log lives in a temporary folder).
         progress: show a progress bar (tqdm) on stderr.
         constant_controls: the ``constant`` policy's ``[a, delta]`` [m/s^2, rad].
         max_duration: cap on simulated time per episode [s] (default: the env's ``duration``).
         capture_steps_before: planning steps kept before each collision / fallback (None: no capture).
         plot_seeds: seeds whose time series and trajectories are plotted (default: the first seed and
             up to two seeds where the CILQR agent collided or left the road).
-        ray_address: a Ray cluster to join (e.g. ``"ray://head:10001"`` or ``"auto"``) with ``backend="ray"``.
-        argv: the command line, recorded in the summary.
+        ray_address: a Ray cluster to join (e.g. ``"127.0.0.1:6379"``, ``"ray://head:10001"`` or ``"auto"``)
+            with ``backend="ray"``.
+        argv: the command line, recorded in the summary and the run log.
+        resume: go on with the run in ``out``: the (policy, seed) episodes already in its log are not run
+            again. Its identity must be this call's, else :class:`~cilqr_agent.errors.RunLogError`; a folder
+            without a log starts the run.
+
+    Raises:
+        EvaluationInterrupted: on Ctrl-C, after writing the outputs of the episodes that finished.
     """
     policies, seeds, cfg, effective_env_config = _check_inputs(env_id, seeds, policies, config, env_config, workers,
                                                                backend, plot_seeds)
+    if resume and out is None:
+        raise ConfigError("resume=True needs out, the folder of the run to resume")
+    meta = jsonable({
+        "package_version": __version__, "env_id": env_id, "planner_config": cfg.to_dict(),
+        "planner_config_sha": config_digest(cfg), "env_config_given": env_config, "env_config": effective_env_config,
+        "constant_controls": list(map(float, constant_controls)), "max_duration_s": max_duration,
+        "capture_steps_before": capture_steps_before, **_software_and_machine(),
+    })
+    session = jsonable({"command": list(argv) if argv is not None else None, "policies": policies, "seeds": seeds,
+                        "plot_seeds": list(plot_seeds) if plot_seeds is not None else None, "workers": workers,
+                        "backend": backend, "node": platform.node(), "started_at": time.time()})
     tasks = [EpisodeTask(env_id, seed, name, cfg.to_dict(), env_config, tuple(map(float, constant_controls)),
                          max_duration, capture_steps_before) for seed in seeds for name in policies]
-    records, wall = _run_episodes(tasks, policies, seeds, workers, backend, progress, env_id, ray_address)
-    meta = {
-        "package_version": __version__, "env_id": env_id, "seeds": seeds, "policies": policies,
-        "planner_config": cfg.to_dict(), "planner_config_sha": config_digest(cfg), "env_config_given": env_config,
-        "env_config": effective_env_config, "constant_controls": list(map(float, constant_controls)),
-        "max_duration_s": max_duration, "capture_steps_before": capture_steps_before,
-        "command": list(argv) if argv is not None else None, **_software_and_machine(),
-    }
-    evaluation = Evaluation(rows=_rows(records, meta), summary=_summary(meta, records, wall, workers, backend),
-                            records=records, out=Path(out) if out else None)
-    if out is not None:
-        chosen = list(plot_seeds) if plot_seeds is not None else default_plot_seeds(records, seeds)
-        write_outputs(evaluation, Path(out), chosen)
+    interrupted = False
+    with _run_folder(out) as folder:
+        log = RunLog.resume(folder, meta) if resume else RunLog.start(folder, meta)
+        try:
+            log.add_session(session)
+            number = len(log.contents.sessions) - 1
+            todo = [task for task in tasks if (task.policy, task.seed) not in log.contents.episodes]
+
+            def finished(task: EpisodeTask, record: EpisodeRecord, attempts: int | None) -> None:
+                log.add_episode(keep(record, folder, number, attempts))
+
+            try:
+                _run_episodes(todo, workers, backend, progress, env_id, ray_address, finished)
+            except KeyboardInterrupt:
+                interrupted = True  # the log has every finished episode: report them, then say so
+        finally:
+            log.close()
+        evaluation = load_evaluation(folder)
+        if out is not None:
+            write_outputs(evaluation, folder, evaluation.plot_seeds)
+        else:
+            evaluation.out = None
+    if interrupted:
+        raise EvaluationInterrupted(evaluation, len(evaluation.records), len(tasks))
     return evaluation
+
+
+@contextmanager
+def _run_folder(out: str | Path | None):
+    """``out`` as a Path, or a temporary folder for the run log when nothing is to be written."""
+    if out is not None:
+        yield Path(out)
+        return
+    with tempfile.TemporaryDirectory(prefix="cilqr-evaluate-") as tmp:
+        yield Path(tmp)
 
 
 def _check_inputs(env_id, seeds, policies, config, env_config, workers, backend, plot_seeds):
@@ -231,74 +276,43 @@ def _check_inputs(env_id, seeds, policies, config, env_config, workers, backend,
     return policies, seeds, cfg, effective_env_config
 
 
-def _rows(records: list[EpisodeRecord], meta: dict[str, Any]) -> list[dict[str, Any]]:
-    """The CSV rows: the ids (:data:`~cilqr_agent.evaluation.report.ID_COLUMNS`), then each record's row."""
-    return [{"env_id": meta["env_id"], "policy": r.policy, "seed": r.seed,
-             "package_version": meta["package_version"], "config_sha": meta["planner_config_sha"], **r.row}
-            for r in records]
+Finished = Callable[[EpisodeTask, EpisodeRecord, "int | None"], None]  # (task, record, attempts)
 
 
-def _summary(meta: dict[str, Any], records: list[EpisodeRecord], wall: float, workers: int,
-             backend: str) -> dict[str, Any]:
-    """``summary.json``: the run's ``meta``, each policy's aggregates and the run's timing."""
-    return {"meta": meta, "policies": {name: summarise_policy([r for r in records if r.policy == name])
-                                       for name in meta["policies"]},
-            "timing": {"wall_time_s": wall, "workers": workers, "backend": backend, "episodes": len(records),
-                       "episodes_per_minute": 60.0 * len(records) / wall if wall > 0 else None,
-                       "sim_seconds_per_wall_second": _sim_per_wall(records, wall)}}
-
-
-def _run_episodes(tasks: list[EpisodeTask], policies: list[str], seeds: list[int], workers: int, backend: str,
-                  progress: bool, desc: str, ray_address: str | None = None) -> tuple[list[EpisodeRecord], float]:
-    """Run every task; their records in the order of ``policies`` then ``seeds``, and the wall time [s]."""
+def _run_episodes(tasks: list[EpisodeTask], workers: int, backend: str, progress: bool, desc: str,
+                  ray_address: str | None, finished: Finished) -> None:
+    """Run every task, calling ``finished`` in this process as each one ends (in the order they end)."""
     from tqdm import tqdm
 
-    t0 = time.perf_counter()
+    if not tasks:
+        return  # (a resumed run that had finished: no worker, no Ray)
+
     bar = tqdm(total=len(tasks), desc=desc, unit="episode", disable=not progress, file=sys.stderr)
+
+    def done(task: EpisodeTask, record: EpisodeRecord, attempts: int | None) -> None:
+        finished(task, record, attempts)
+        bar.update()
+
+    def died(task: EpisodeTask, reason: str, attempts: int) -> None:
+        message = f"{reason}; it was run {attempts} times, each in a new worker process"
+        done(task, failed_record(task.policy, task.seed, WORKER_DIED, message, message + "\n"), attempts)
+
     try:
         if backend == "ray":
-            records = _run_ray(tasks, workers, bar, ray_address)
+            _run_ray(tasks, workers, done, ray_address)
         elif workers == 1:
-            records = []
             for task in tasks:
-                records.append(run_task(task))
-                bar.update()
+                done(task, run_task(task), 1)
         else:
-            records = _run_pool(tasks, workers, bar)
+            run_supervised(run_task, tasks, workers, done, died)
     finally:
         bar.close()
-    wall = time.perf_counter() - t0
-    order = {(name, seed): i for i, (name, seed) in enumerate((n, s) for n in policies for s in seeds)}
-    records.sort(key=lambda r: order[(r.policy, r.seed)])
-    return records, wall
 
 
-def _run_pool(tasks, workers, bar) -> list[EpisodeRecord]:
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
-    # One thread per worker process: the episodes are the parallelism. The workers inherit the environment
-    # when they start (before they import numpy); the caller's own is restored afterwards.
-    saved = dict(os.environ)
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS"):
-        os.environ.setdefault(var, "1")
-    records = []
-    try:
-        # "spawn": a fresh interpreter per worker, safe beside tqdm's thread and numba's state.
-        with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
-            futures = [pool.submit(run_task, task) for task in tasks]
-            for future in as_completed(futures):
-                records.append(future.result())
-                bar.update()
-    finally:
-        os.environ.clear()
-        os.environ.update(saved)
-    return records
-
-
-def _run_ray(tasks, workers, bar, address: str | None) -> list[EpisodeRecord]:
+def _run_ray(tasks: list[EpisodeTask], workers: int, done: Finished, address: str | None) -> None:
     try:
         import ray
+        from ray.exceptions import RayError, RayTaskError
     except ImportError:
         raise ConfigError("backend='ray' needs Ray: pip install 'cilqr-agent[ray]'") from None
     started_here = not ray.is_initialized()
@@ -308,27 +322,34 @@ def _run_ray(tasks, workers, bar, address: str | None) -> list[EpisodeRecord]:
             ray.init(address=address, log_to_driver=False, runtime_env=runtime_env)
         else:
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, runtime_env=runtime_env)
+    pending: list = []
     try:
-        remote = ray.remote(num_cpus=1)(run_task)
-        pending = [remote.remote(task) for task in tasks]
-        records = []
+        # Ray replaces a dead worker itself; max_retries gives its task once more, as the process pool does.
+        remote = ray.remote(num_cpus=1, max_retries=RETRIES, retry_exceptions=False)(run_task)
+        task_of = {remote.remote(task): task for task in tasks}
+        pending = list(task_of)
         while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            records.extend(ray.get(done))
-            bar.update(len(done))
-        return records
+            ready, pending = ray.wait(pending, num_returns=1)
+            for ref in ready:
+                task = task_of[ref]
+                try:
+                    record = ray.get(ref)
+                except RayTaskError as exc:  # raised outside the episode (e.g. unpickling the task)
+                    cause = exc.cause or exc
+                    record = failed_record(task.policy, task.seed, type(cause).__name__, str(cause), str(exc))
+                except RayError as exc:  # the worker or its node died on every attempt
+                    message = f"Ray lost the task's worker ({type(exc).__name__}); it was run {RETRIES + 1} times"
+                    record = failed_record(task.policy, task.seed, WORKER_DIED, message, f"{message}\n{exc}\n")
+                done(task, record, None)
     finally:
+        for ref in pending:  # Ctrl-C or an error here: the unfinished tasks go
+            ray.cancel(ref, force=True)
         if started_here:
             ray.shutdown()
 
 
 # --------------------------------------------------------------------------------------------------
 # What the summary records besides the episodes
-
-
-def _sim_per_wall(records: list[EpisodeRecord], wall: float) -> float | None:
-    simulated = sum(r.row["duration_s"] for r in records)
-    return simulated / wall if wall > 0 else None
 
 
 def config_digest(cfg: PlannerConfig) -> str:
