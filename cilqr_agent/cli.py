@@ -3,7 +3,7 @@
     cilqr-agent run --env highway-fast-v0 --seed 0 [--config FILE] [--video PATH] [--plot PATH]
     cilqr-agent plan SNAPSHOT.json [--config FILE]
     cilqr-agent bench [--horizons 25,50,100] [--obstacles 1,5,20]
-    cilqr-agent soak --env highway-fast-v0:200 --env highway-v0:20
+    cilqr-agent soak --env highway-fast-v0:200 --env highway-v0:20 --preset lane_change:20 [--duration 10]
     cilqr-agent evaluate --env highway-v0 --seeds 0-49 --policy cilqr --policy idm --policy constant \
         --workers 2 --out results/eval-highway [--config FILE] [--resume]
     cilqr-agent report results/eval-highway         # CSV, summary, table, plots again from the run log
@@ -130,20 +130,40 @@ def _env_and_config(args):
     env_config = json.loads(args.env_config) if args.env_config else None
     if not args.preset:
         return args.env or DEFAULT_ENV, env_config, args.config
-    from .config import PlannerConfig, as_config
     from .scenarios.presets import load_preset
 
     preset = load_preset(args.preset)
     merged = {**preset.env_config, **(env_config or {})}
-    # The preset's [planner] settings (what the case needs, e.g. its lane-change command) on top of --config.
-    planner = PlannerConfig.from_dict(_deep_update(as_config(args.config).to_dict(), preset.planner))
-    return args.env or preset.env_id, merged, planner
+    return args.env or preset.env_id, merged, _preset_planner(preset, args.config)
+
+
+def _preset_planner(preset, config):
+    """The preset's [planner] settings (what the case needs, e.g. its lane-change command) on top of ``config``."""
+    from .config import PlannerConfig, as_config
+
+    return PlannerConfig.from_dict(_deep_update(as_config(config).to_dict(), preset.planner))
 
 
 def _deep_update(base: dict, changes: dict) -> dict:
     for key, value in changes.items():
         base[key] = _deep_update(base.get(key, {}), value) if isinstance(value, dict) else value
     return base
+
+
+def _soak(args) -> int:
+    from .errors import ConfigError
+    from .evaluation import soak
+    from .scenarios.presets import load_preset
+
+    if not args.env and not args.preset:
+        raise ConfigError("soak needs at least one --env ID:EPISODES or --preset NAME:EPISODES, e.g. "
+                          "--env highway-fast-v0:200")
+    cases = [soak.SoakCase(env_id, env_id, count) for env_id, count in args.env]
+    for name, count in args.preset:
+        preset = load_preset(name)
+        cases.append(soak.SoakCase(f"preset:{preset.name}", preset.env_id, count, preset.env_config,
+                                   _preset_planner(preset, args.config)))
+    return soak.run(args, cases)
 
 
 def _paper(args) -> int:
@@ -271,7 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("soak", parents=[planner],
                        help="many episodes across env ids and seeds: exceptions, NaN actions, fallbacks")
     soak.add_arguments(p)
-    p.set_defaults(func=soak.run)
+    p.set_defaults(func=_soak)
 
     p = sub.add_parser("bench", help="solve-time table of the CILQR solver (and IPOPT, with casadi)")
     bench.add_arguments(p)

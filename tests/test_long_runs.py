@@ -255,3 +255,22 @@ def test_ray_by_address_retries_a_killed_worker_once_then_records_it(ray_address
     assert [(r["seed"], r["status"]) for r in evaluation.rows] == [(0, "ok"), (1, "ok"), (2, "ok"), (3, "failed")]
     assert evaluation.rows[3]["error_type"] == "WorkerDied" and "Ray lost" in evaluation.rows[3]["error_message"]
     assert evaluation.summary["timing"]["backend"] == "ray"
+
+
+# --- soak ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.sim
+def test_soak_counts_per_case_and_writes_each_row_as_it_ends(tmp_path, monkeypatch):
+    out = tmp_path / "soak.json"
+    assert cli_main(["soak", "--env", "highway-fast-v0:1", "--preset", "lane_change:1", "--duration", "1",
+                     "--out", str(out), "--no-progress"]) == 0
+    totals = json.loads(out.read_text())["totals"]
+    assert list(totals) == ["highway-fast-v0", "preset:lane_change"]
+    assert all(t["episodes"] == 1 and t["steps"] == 5 and t["exceptions"] == 0 and t["non_finite_actions"] == 0
+               and t["out_of_space_actions"] == 0 and "emergencies" in t for t in totals.values())
+    assert len(out.with_suffix(".jsonl").read_text().splitlines()) == 2
+    monkeypatch.setenv("FAULT_ENV_RAISE_SEED", "0")  # an exception escaping the loop: counted, exit status 1
+    assert cli_main(["soak", "--env", f"{FAULTY}:1", "--out", str(out), "--no-progress"]) == 1
+    assert json.loads(out.read_text())["totals"][FAULTY]["exceptions"] == 1
+    assert cli_main(["soak", "--out", str(out)]) == EXIT_BAD_INPUT

@@ -160,10 +160,15 @@ class RunLog:
         self._file.close()
 
     def _append(self, entry: dict[str, Any]) -> None:
-        # One write of the whole line, then flush and fsync: once this returns, the entry survives a kill.
-        self._file.write(json.dumps(entry, allow_nan=False).encode() + b"\n")
-        self._file.flush()
-        os.fsync(self._file.fileno())
+        append_line(self._file, entry)
+
+
+def append_line(file, entry: dict[str, Any]) -> None:
+    """``entry`` as one JSON line at the end of ``file`` (opened ``"ab"``): one write of the whole line, then
+    flush and fsync, so that once this returns the entry survives a kill of the process or the machine."""
+    file.write(json.dumps(entry, allow_nan=False).encode() + b"\n")
+    file.flush()
+    os.fsync(file.fileno())
 
 
 def _fsync_folder(folder: Path) -> None:
