@@ -39,28 +39,26 @@ def run_supervised(fn: Callable[[Any], Any], tasks: Iterable[Any], workers: int,
         try:
             pool = [_Worker(context, fn) for _ in range(min(workers, len(pending)))]
             while pending or any(w.busy for w in pool):
-                for worker in pool:
+                for k, worker in enumerate(pool):
                     if not worker.busy and pending:
+                        if not worker.process.is_alive():  # a dead worker is replaced when there is work for it
+                            worker.stop()
+                            pool[k] = worker = _Worker(context, fn)
                         worker.give(*pending.popleft())
                 busy = [w for w in pool if w.busy]
                 ready = set(wait([w.conn for w in busy] + [w.process.sentinel for w in busy]))
-                for k, worker in enumerate(pool):
-                    if not worker.busy or (worker.conn not in ready and worker.process.sentinel not in ready):
+                for worker in busy:
+                    if worker.conn not in ready and worker.process.sentinel not in ready:
                         continue
                     task, attempt = worker.task, worker.attempt
                     result = worker.take()
                     if result is not _DIED:
                         on_done(task, result, attempt)
-                        if not worker.process.is_alive():  # it died after sending: not its task's fault
-                            worker.stop()
-                            pool[k] = _Worker(context, fn)
-                        continue
-                    reason = worker.death()
-                    pool[k] = _Worker(context, fn)  # the replacement
-                    if attempt <= retries:
+                    elif attempt <= retries:
+                        worker.death()
                         pending.appendleft((task, attempt + 1))
                     else:
-                        on_death(task, reason, attempt)
+                        on_death(task, worker.death(), attempt)
         finally:
             for worker in pool:
                 worker.stop()
@@ -104,13 +102,14 @@ class _Worker:
         return _DIED
 
     def death(self) -> str:
+        """Why the worker died (after waiting for its end); it holds no task any more."""
         self.process.join()
         code = self.process.exitcode
         self.task = None
-        self.conn.close()
         if code is not None and code < 0:
-            return f"the worker process was killed by signal {signal.Signals(-code).name}"
-        return f"the worker process exited with status {code} in the middle of the episode"
+            name = signal.Signals(-code).name if -code in signal.valid_signals() else str(-code)
+            return f"the worker process was killed by signal {name}"
+        return f"the worker process exited with status {code} before sending its result"
 
     def stop(self) -> None:
         if self.process.is_alive() and not self.busy:
