@@ -61,7 +61,8 @@ def _cli_process(words, env_extra, **kwargs):
                             stderr=subprocess.PIPE, text=True, **kwargs)
 
 
-def _wait_for_episodes(folder: Path, count: int, process: subprocess.Popen, timeout: float = 120) -> None:
+def _wait_for_episodes(folder: Path, count: int, process: subprocess.Popen, timeout: float = 600) -> None:
+    """Until the log has ``count`` episodes (a bound for a cold numba cache on a loaded machine, not a target)."""
     deadline = time.monotonic() + timeout
     while _episode_lines(folder) < count:
         assert process.poll() is None, f"the run ended early: {process.communicate()}"

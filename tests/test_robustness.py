@@ -10,7 +10,7 @@ import warnings
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
@@ -64,8 +64,10 @@ def test_any_observation_gives_a_finite_action_inside_the_space_or_a_shape_error
         if not readable:  # the wrong shape is the env's configuration: the documented error, in any mode
             with pytest.raises(ca.ObservationError, match="shape"):
                 policy(obs)
+            event("wrong shape: ObservationError")
             return
         action = policy(obs)  # any values in the right shape are data faults: the fallback answers them
+    event(f"readable: mode {policy.last_mode.value}")
     assert action.dtype == np.float32 and action.shape == (2,)
     assert np.all(np.isfinite(action)) and env.action_space.contains(action)
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import gzip
 import json
+import os
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -26,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import RunLogError
 from .failures import write_events
 from .report import jsonable
 
@@ -77,9 +79,7 @@ def keep(record: EpisodeRecord, folder: Path, session: int, attempts: int | None
     else:
         entry["error"] = {"type": record.error["type"], "message": record.error["message"],
                           "traceback": f"errors/{name}.txt"}
-        path = folder / entry["error"]["traceback"]
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(record.error["traceback"])
+        _write_durably(folder / entry["error"]["traceback"], record.error["traceback"].encode())
     entry.update(step_times_s=jsonable(record.step_times_s), solve_times_s=jsonable(record.solve_times_s),
                  session=session, attempts=attempts, finished_at=time.time())
     return entry
@@ -92,16 +92,29 @@ def from_entry(entry: dict[str, Any], folder: Path) -> EpisodeRecord:
         path = folder / error["traceback"]
         return failed_record(entry["policy"], entry["seed"], error["type"], error["message"],
                              path.read_text() if path.exists() else "")
-    return EpisodeRecord(entry["policy"], entry["seed"], row=dict(entry["row"]), series=read_trace(folder / entry["trace"]),
+    try:
+        series = read_trace(folder / entry["trace"])
+    except (OSError, EOFError, ValueError) as exc:
+        raise RunLogError(f"{folder / entry['trace']}, the trace of {entry['policy']} seed {entry['seed']} in the run "
+                          f"log, cannot be read ({exc}); delete that episode's line from {folder / 'run.jsonl'} and "
+                          "resume to run it again") from None
+    return EpisodeRecord(entry["policy"], entry["seed"], row=dict(entry["row"]), series=series,
                          step_times_s=list(entry["step_times_s"]), solve_times_s=list(entry["solve_times_s"]))
 
 
 def write_trace(series: dict[str, Any], path: Path) -> None:
     """``series`` as gzip-compressed JSON; the same series give the same bytes (no time stamp in the header)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps(jsonable(series), allow_nan=False, separators=(",", ":"))
-    with open(path, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", mtime=0, filename="") as fh:
-        fh.write(text.encode())
+    _write_durably(path, gzip.compress(text.encode(), mtime=0))
+
+
+def _write_durably(path: Path, data: bytes) -> None:
+    # fsynced before the episode's log line, which points at it, is written: the line never outlives the file
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
 
 
 def read_trace(path: Path) -> dict[str, Any]:
