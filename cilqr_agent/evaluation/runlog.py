@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -136,7 +137,7 @@ class RunLog:
         differences = [line for key in IDENTITY_KEYS for line in _differences(key, theirs.get(key), ours[key])]
         if differences:
             commands = [s.get("command") for s in contents.sessions if s.get("command")]
-            started = f" (it was started by: {' '.join(commands[0])})" if commands else ""
+            started = f" (it was started by: {shlex.join(commands[0])})" if commands else ""
             raise RunLogError(f"cannot resume the run in {str(folder)!r}{started}: its episodes were run with other "
                               "settings, so the new ones would not be comparable:\n  " + "\n  ".join(differences) +
                               "\nresume it with the run's own settings, or start a new run in another --out folder "
