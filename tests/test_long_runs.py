@@ -211,7 +211,9 @@ def test_ctrl_c_stops_the_workers_writes_what_finished_and_says_how_to_resume(tm
     try:
         _wait_for_episodes(out, 2, process)
         process.send_signal(signal.SIGINT)  # what Ctrl-C sends (to the parent here; the workers ignore it)
-        stdout, stderr = process.communicate(timeout=60)
+        # Generous: once, in a new CI venv on a loaded machine, the interrupted run had not finished writing its
+        # outputs after 60 s (rerun there, also with cold numba caches: 15 s); only the behaviour is tested.
+        stdout, stderr = process.communicate(timeout=600)
     finally:
         process.kill()
     assert process.returncode == EXIT_INTERRUPTED, stderr
