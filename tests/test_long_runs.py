@@ -58,7 +58,14 @@ def _cli_process(words, env_extra, **kwargs):
     env = {**os.environ, **env_extra,
            "PYTHONPATH": os.pathsep.join([str(TESTS.parent), str(TESTS), os.environ.get("PYTHONPATH", "")])}
     return subprocess.Popen([sys.executable, "-m", "cilqr_agent.cli", *words], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, **kwargs)
+                            stderr=subprocess.PIPE, text=True, preexec_fn=_default_sigint, **kwargs)
+
+
+def _default_sigint() -> None:
+    """Ctrl-C's default in the child: a shell without job control starts background commands (a CI script
+    run with ``&``, say) with SIGINT ignored, their children inherit that, and Python then installs no
+    KeyboardInterrupt handler: the Ctrl-C test would wait for ever."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _wait_for_episodes(folder: Path, count: int, process: subprocess.Popen, timeout: float = 600) -> None:
@@ -211,9 +218,7 @@ def test_ctrl_c_stops_the_workers_writes_what_finished_and_says_how_to_resume(tm
     try:
         _wait_for_episodes(out, 2, process)
         process.send_signal(signal.SIGINT)  # what Ctrl-C sends (to the parent here; the workers ignore it)
-        # Generous: once, in a new CI venv on a loaded machine, the interrupted run had not finished writing its
-        # outputs after 60 s (rerun there, also with cold numba caches: 15 s); only the behaviour is tested.
-        stdout, stderr = process.communicate(timeout=600)
+        stdout, stderr = process.communicate(timeout=120)
     finally:
         process.kill()
     assert process.returncode == EXIT_INTERRUPTED, stderr
