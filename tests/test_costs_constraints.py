@@ -15,6 +15,7 @@ from cilqr_agent.core.constraints import Z_MAX, Z_NEGLIGIBLE, barrier, control_b
 from cilqr_agent.core.costs import (N_WEIGHTS, V_DES, W_ACC, W_DACC, W_DSTEER, W_OFF, W_STEER, W_TERMINAL,
                                W_VEL, control_cost, tracking_cost)
 from cilqr_agent.core.reference import ReferenceCurve, project
+from finite_differences import central_differences
 
 
 def _curves():
@@ -50,26 +51,6 @@ def _states_near(curve, rng, n):
     return out
 
 
-def _fd_grad(f, x, eps=1e-6):
-    g = np.empty(len(x))
-    for j in range(len(x)):
-        h = eps * max(1.0, abs(x[j]))
-        e = np.zeros(len(x))
-        e[j] = h
-        g[j] = (f(x + e) - f(x - e)) / (2 * h)
-    return g
-
-
-def _fd_jac(f, x, eps=1e-6):
-    cols = []
-    for j in range(len(x)):
-        h = eps * max(1.0, abs(x[j]))
-        e = np.zeros(len(x))
-        e[j] = h
-        cols.append((np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * h))
-    return np.stack(cols, axis=-1)
-
-
 def _close(a, b, rtol=1e-6):
     a, b = np.asarray(a, float), np.asarray(b, float)
     np.testing.assert_allclose(a, b, rtol=rtol, atol=rtol * max(1.0, np.abs(b).max()))
@@ -101,7 +82,7 @@ def test_tracking_cost_value_gradient_and_gauss_newton_hessian(name):
         expected = scale * (w[W_OFF] * d**2 + w[W_VEL] * (x[2] * np.cos(x[3] - th) - w[V_DES]) ** 2)
         assert cost == pytest.approx(expected, rel=1e-12)
         # The gradient is exact.
-        _close(lx, _fd_grad(lambda y: _tracking(curve, y, w, scale)[0], x))
+        _close(lx, central_differences(lambda y: _tracking(curve, y, w, scale)[0], x))
         # The Gauss-Newton Hessian is symmetric positive semi-definite.
         np.testing.assert_allclose(lxx, lxx.T, rtol=0, atol=1e-12 * np.abs(lxx).max())
         assert np.linalg.eigvalsh(lxx).min() >= -1e-9 * np.abs(lxx).max()
@@ -118,18 +99,18 @@ def test_tracking_hessian_is_exact_where_the_residuals_are_linear():
         w_off_only = w.copy()
         w_off_only[W_VEL] = 0.0
         _, _, lxx = _tracking(curve, x, w_off_only, 1.0)
-        H_fd = _fd_jac(lambda y: _tracking(curve, y, w_off_only, 1.0)[1], x)
+        H_fd = central_differences(lambda y: _tracking(curve, y, w_off_only, 1.0)[1], x)
         _close(lxx, H_fd)
         # zero speed residual, heading on the tangent
         _, _, th, _, _ = project(curve.s0, curve.h, curve.coef, x[0], x[1], np.nan)
         y = np.array([x[0], x[1], w[V_DES], th])
         _, _, lyy = _tracking(curve, y, w, 2.0)
-        _close(lyy, _fd_jac(lambda z: _tracking(curve, z, w, 2.0)[1], y))
+        _close(lyy, central_differences(lambda z: _tracking(curve, z, w, 2.0)[1], y))
     # A non-zero residual: Gauss-Newton drops 2 w r d2r, which is visible (the check can fail).
     y = np.array([10.0, 1.0, 25.0, np.arctan2(50, 200) + 0.3])
     w = _weights(np.random.default_rng(0))
     _, _, lyy = _tracking(curve, y, w, 1.0)
-    H_fd = _fd_jac(lambda z: _tracking(curve, z, w, 1.0)[1], y)
+    H_fd = central_differences(lambda z: _tracking(curve, z, w, 1.0)[1], y)
     assert np.abs(lyy - H_fd).max() > 1e-2
 
 
@@ -150,8 +131,8 @@ def test_control_cost_gradient_and_exact_hessian(first):
         if first:
             expected += w[W_DACC] * (u[0] - u_prev[0]) ** 2 + w[W_DSTEER] * (u[1] - u_prev[1]) ** 2
         assert cost == pytest.approx(expected, rel=1e-12)
-        _close(lu, _fd_grad(lambda v: grads(v)[0], u))
-        _close(luu, _fd_jac(lambda v: grads(v)[1], u))
+        _close(lu, central_differences(lambda v: grads(v)[0], u))
+        _close(luu, central_differences(lambda v: grads(v)[1], u))
         assert control_cost(u, u_prev, w, first, np.zeros(2), np.zeros((2, 2)), with_derivatives=False) == cost
 
 
@@ -172,7 +153,7 @@ def test_road_constraint_gradients(name):
     for x in _states_near(curve, rng, 25):
         args = (-rng.uniform(1, 6), rng.uniform(1, 6), 2.5, 1.0)
         c, g = _road(curve, x, *args)
-        _close(g, _fd_jac(lambda y: _road(curve, y, *args)[0], x))
+        _close(g, central_differences(lambda y: _road(curve, y, *args)[0], x))
 
 
 def test_road_constraints_are_the_corner_offsets_on_a_straight_road():
@@ -204,7 +185,7 @@ def test_ellipse_constraint_value_and_gradient():
         rot = np.array([[np.cos(h), np.sin(h)], [-np.sin(h), np.cos(h)]])
         dl, dt = rot @ centre
         assert c == pytest.approx(1.0 - (dl / a) ** 2 - (dt / b) ** 2, rel=1e-12, abs=1e-12)
-        _close(g, _fd_grad(lambda y: f(y)[0], x))
+        _close(g, central_differences(lambda y: f(y)[0], x))
 
 
 def test_control_bound_values_and_gradients():
@@ -221,7 +202,7 @@ def test_control_bound_values_and_gradients():
                     w[i] = v[0]
                     return control_bound(w, i, u_min, u_max, upper)[0]
 
-                assert dc == pytest.approx(_fd_grad(f, np.array([u[i]]))[0], rel=1e-6)
+                assert dc == pytest.approx(central_differences(f, np.array([u[i]]))[0], rel=1e-6)
                 r = 0.5 * (u_max[i] - u_min[i])
                 expected = (u[i] - u_max[i]) / r if upper else (u_min[i] - u[i]) / r
                 assert c == pytest.approx(expected, rel=1e-12, abs=1e-15)

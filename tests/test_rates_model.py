@@ -19,20 +19,10 @@ from cilqr_agent.core.dynamics import VehicleModel, rates_for_levels
 from cilqr_agent.core.geometry import ego_circles
 from cilqr_agent.core.problem import Obstacles, comfortable_braking
 from cilqr_agent.errors import ProblemError
+from finite_differences import central_differences, cost_gradient
 
 RATES = PlannerConfig()  # the default model
 assert RATES.model == "bicycle_rates"
-
-
-def _fd(f, x, eps=1e-6):
-    """Central differences of ``f: (n,) -> (m,)`` (or scalar) at ``x``; the step relative to each entry."""
-    cols = []
-    for j in range(len(x)):
-        h = eps * max(1.0, abs(x[j]))
-        e = np.zeros(len(x))
-        e[j] = h
-        cols.append((np.asarray(f(x + e)) - np.asarray(f(x - e))) / (2 * h))
-    return np.stack(cols, axis=-1)
 
 
 def _random_state(rng):
@@ -48,8 +38,8 @@ def test_rates_jacobians_match_finite_differences(substeps):
         x, u = _random_state(rng), np.array([rng.uniform(-10, 10), rng.uniform(-1, 1)])
         A, B = model.jacobians(x, u)
         assert A.shape == (6, 6) and B.shape == (6, 2)
-        A_fd = _fd(lambda z: model.step(z, u), x)
-        B_fd = _fd(lambda z: model.step(x, z), u)
+        A_fd = central_differences(lambda z: model.step(z, u), x)
+        B_fd = central_differences(lambda z: model.step(x, z), u)
         np.testing.assert_allclose(A, A_fd, rtol=1e-6, atol=1e-6 * max(1.0, np.abs(A_fd).max()))
         np.testing.assert_allclose(B, B_fd, rtol=1e-6, atol=1e-6 * max(1.0, np.abs(B_fd).max()))
 
@@ -93,7 +83,7 @@ def test_lateral_acceleration_is_v_times_the_bicycle_yaw_rate_with_its_derivativ
     for v, d in [(25.0, 0.01), (10.0, -0.2), (3.0, 0.6)]:
         lat, dv, dd = lateral_acceleration(v, d, 2.5)
         assert lat == pytest.approx(v * bicycle_yaw_rate(v, d, 5.0), rel=1e-12)
-        g = _fd(lambda z: np.array([lateral_acceleration(z[0], z[1], 2.5)[0]]), np.array([v, d]))[0]
+        g = central_differences(lambda z: np.array([lateral_acceleration(z[0], z[1], 2.5)[0]]), np.array([v, d]))[0]
         np.testing.assert_allclose([dv, dd], g, rtol=1e-6)
 
 
@@ -112,7 +102,7 @@ def test_level_constraints_values_and_gradients():
             out, gz = np.empty(6), np.empty((6, 6))
             level_constraints(z, *args, out, gz)
             return out
-        np.testing.assert_allclose(g, _fd(values, x), rtol=1e-6, atol=1e-8)
+        np.testing.assert_allclose(g, central_differences(values, x), rtol=1e-6, atol=1e-8)
 
 
 @pytest.mark.parametrize("upper", [True, False])
@@ -121,7 +111,7 @@ def test_lateral_jerk_constraint_gradients(upper):
         c, dv, ds = lateral_jerk_constraints(v, rate, 4.0, 2.5, upper)
         sign = 1.0 if upper else -1.0
         assert c == pytest.approx((sign * v * v * rate / 5.0 - 4.0) / 4.0)
-        g = _fd(lambda z: np.array([lateral_jerk_constraints(z[0], z[1], 4.0, 2.5, upper)[0]]), np.array([v, rate]))[0]
+        g = central_differences(lambda z: np.array([lateral_jerk_constraints(z[0], z[1], 4.0, 2.5, upper)[0]]), np.array([v, rate]))[0]
         np.testing.assert_allclose([dv, ds], g, rtol=1e-6)
 
 
@@ -142,11 +132,11 @@ def test_headway_cost_and_floor_gradients_along_a_curved_reference():
     value = headway_cost(x, s, th, gap_s, w, lx, lxx, with_derivatives=True)
     assert value == pytest.approx(0.7 * (32.0 - 25.0) ** 2, rel=1e-6)
     cost = lambda z: headway_cost(z, *s_theta(z), gap_s, w, np.zeros(6), np.zeros((6, 6)), with_derivatives=False)
-    np.testing.assert_allclose(lx, _fd(cost, x), rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(lx, central_differences(cost, x), rtol=1e-4, atol=1e-6)
     c, g0, g1, g2 = headway_floor(x, s, th, gap_s, 2.0, 1.0)
     assert c == pytest.approx(2.0 + 20.0 - 25.0, abs=1e-6)
     floor = lambda z: np.array([headway_floor(z, *s_theta(z), gap_s, 2.0, 1.0)[0]])
-    np.testing.assert_allclose([g0, g1], _fd(floor, x)[0][:2], rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose([g0, g1], central_differences(floor, x)[0][:2], rtol=1e-4, atol=1e-6)
     assert g2 == pytest.approx(1.0)
     assert headway_floor(x, s, th, np.nan, 2.0, 1.0)[0] == -np.inf
 
@@ -179,16 +169,6 @@ def _problem(cars, cfg=RATES, edges=(-2.0, 10.0), y_ref=4.0, tier="comfort", u_p
                          obstacles=obs, u_prev=u_prev, tier=tier, leader_s=leader_s)
 
 
-def _grad(solver, problem, U, h=1e-6):
-    g = np.zeros_like(U)
-    for k in range(U.shape[0]):
-        for i in range(2):
-            e = np.zeros_like(U)
-            e[k, i] = h
-            g[k, i] = (solver.evaluate(problem, U + e).cost - solver.evaluate(problem, U - e).cost) / (2 * h)
-    return g
-
-
 @pytest.mark.parametrize("case", ["overtake", "follow"])
 def test_converged_rates_plan_is_a_stationary_point_of_the_true_cost(case):
     """Central differences of the solver's own cost: the derivatives the iterations used (the chained
@@ -201,8 +181,8 @@ def test_converged_rates_plan_is_a_stationary_point_of_the_true_cost(case):
     result = solver.solve(problem)
     assert result.status is Status.CONVERGED and result.feasible
     final = dataclasses.replace(problem, q1=result.q1, q2=result.q2)
-    g_start = np.abs(_grad(solver, final, np.zeros_like(result.controls))).max()
-    g_end = np.abs(_grad(solver, final, result.controls)).max()
+    g_start = np.abs(cost_gradient(solver, final, np.zeros_like(result.controls))).max()
+    g_end = np.abs(cost_gradient(solver, final, result.controls)).max()
     assert g_end < 1e-6 * g_start
 
 
@@ -266,7 +246,7 @@ def test_beyond_comfort_level_terms_values_and_gradients(a, delta):
     lx, lxx = np.zeros(6), np.zeros((6, 6))
     assert level_cost(x, w, lx, lxx, with_derivatives=True) == pytest.approx(expected, rel=1e-12)
     cost = lambda z: level_cost(z, w, np.zeros(6), np.zeros((6, 6)), with_derivatives=False)
-    np.testing.assert_allclose(lx, _fd(cost, x), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(lx, central_differences(cost, x), rtol=1e-5, atol=1e-6)
     assert lxx[4, 4] == pytest.approx(40.0 if over_a > 0 else 0.0)
     assert np.linalg.eigvalsh(lxx).min() >= -1e-9
 
@@ -280,7 +260,7 @@ def test_beyond_comfort_rate_terms_values_and_gradients(u):
     lu, luu = np.zeros(2), np.zeros((2, 2))
     assert control_cost(u, np.zeros(2), w, False, lu, luu, with_derivatives=True) == pytest.approx(expected)
     cost = lambda z: control_cost(z, np.zeros(2), w, False, np.zeros(2), np.zeros((2, 2)), with_derivatives=False)
-    np.testing.assert_allclose(lu, _fd(cost, u), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(lu, central_differences(cost, u), rtol=1e-5, atol=1e-6)
 
 
 def test_the_comfort_tier_has_no_cost_beyond_comfort_and_the_emergency_tier_has():

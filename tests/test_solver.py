@@ -23,6 +23,7 @@ from cilqr_agent.core.reference import ReferenceCurve, project
 from cilqr_agent.core.solver import CILQRSolver, KernelProblem, Status, kernel_problem
 
 # --- linear-quadratic problem: CILQR = LQR -------------------------------------------------------
+from finite_differences import cost_gradient
 
 
 def lq_reference_solution(A, B, N, x0, w, u_prev, points=None):
@@ -410,24 +411,16 @@ def test_converged_plan_is_a_stationary_point_of_the_true_cost(scenario):
     assert result.status is Status.CONVERGED and result.feasible
     final = dataclasses.replace(problem, q1=result.q1)
 
-    def grad(U, h=1e-6):
-        g = np.zeros_like(U)
-        for k in range(U.shape[0]):
-            for i in range(2):
-                e = np.zeros_like(U)
-                e[k, i] = h
-                g[k, i] = (solver.evaluate(final, U + e).cost - solver.evaluate(final, U - e).cost) / (2 * h)
-        return g
-
-    g_start = np.abs(grad(np.zeros_like(result.controls))).max()
-    g_end = np.abs(grad(result.controls)).max()
+    g_start = np.abs(cost_gradient(solver, final, np.zeros_like(result.controls))).max()
+    g_end = np.abs(cost_gradient(solver, final, result.controls)).max()
     assert g_end < 1e-4 and g_end < 1e-7 * g_start
     # With the default weights (lateral-acceleration term on), the relative bound.
     problem = dataclasses.replace(problem, weights=lane_problem(2, PASSING).weights)
     result = solver.solve(problem)
     final = dataclasses.replace(problem, q1=result.q1)
     assert result.status is Status.CONVERGED and result.feasible
-    assert np.abs(grad(result.controls)).max() < 1e-7 * np.abs(grad(np.zeros_like(result.controls))).max()
+    g_start = np.abs(cost_gradient(solver, final, np.zeros_like(result.controls))).max()
+    assert np.abs(cost_gradient(solver, final, result.controls)).max() < 1e-7 * g_start
 
 
 def test_indefinite_problem_becomes_a_status():
