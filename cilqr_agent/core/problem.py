@@ -388,8 +388,10 @@ def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader
     if recovery.any():
         s0, _, _ = reference.project(x0[:2])
         a0 = float(x0[ACC_LEVEL]) if x0.shape[0] > ACC_LEVEL else 0.0
-        comfort, hardest = (braking(float(x0[V]), a0, cfg, t) for t in ("comfort", "emergency"))
-        dist, speeds = (np.where(stopped, h, c) for h, c in zip(hardest, comfort))
+        dist, speeds = comfortable_braking(float(x0[V]), a0, cfg)
+        if stopped.any():  # behind a stopped leader: braking at the vehicle's limits
+            hard_dist, hard_speeds = braking(float(x0[V]), a0, cfg, "emergency")
+            dist, speeds = np.where(stopped, hard_dist, dist), np.where(stopped, hard_speeds, speeds)
         # The gap that braking at once would leave, minus what the floor needs.
         short_by = gap_s - (s0 + dist) - (cfg.safety.standstill_gap + speeds * cfg.safety.min_time_headway)
         short = recovery & np.isfinite(short_by) & (short_by < FLOOR_MARGIN)
