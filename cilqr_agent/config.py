@@ -45,6 +45,10 @@ class CostWeights:
                                        # at the start speed v0 [1 / (m/s^3)^2]
     headway: float = 0.2               # on the shortfall of the gap to the lane's leader below
                                        # safety.standstill_gap + v * safety.time_headway, squared [1 / m^2]
+    beyond_comfort: float = 20.0       # the emergency tier (rates model): on how far a, |a_lat|, |jerk| and
+                                       # |lateral jerk| go past the comfort limits, squared
+                                       # [1 / (m/s^2)^2, 1 / (m/s^3)^2]: it uses the vehicle's extra room
+                                       # only as far as it must
 
 
 @dataclass(frozen=True)
@@ -58,7 +62,8 @@ class SafetyConfig:
     road_margin: float = 0.1     # the ego's corners keep this far inside the edges  [m]
     time_headway: float = 1.5    # desired time gap to the leader of the plan's lane (a cost) [s]
     min_time_headway: float = 1.0  # the time gap's hard floor (a constraint); in the ego's own lane it
-                                   # gives way where braking at the tier's limits could not keep it [s]
+                                   # gives way where braking at the comfort limits (the vehicle's, behind
+                                   # a stopped leader) could not keep it [s]
     standstill_gap: float = 2.0  # bumper-to-bumper gap added to both                        [m]
 
 

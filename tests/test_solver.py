@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from cilqr_agent.core import geometry
+from cilqr_agent.core._jit import drop_stale_caches
 from cilqr_agent.config import PlannerConfig, SolverOptions
 from cilqr_agent.core.constraints import barrier, control_bound, ellipse_constraint, road_constraints
 from cilqr_agent.core.costs import (N_WEIGHTS, V_DES, W_ACC, W_DACC, W_DSTEER, W_OFF, W_POINT, W_STEER, W_TERMINAL,
@@ -22,6 +23,7 @@ from cilqr_agent.core.reference import ReferenceCurve, project
 from cilqr_agent.core.solver import CILQRSolver, KernelProblem, Status, kernel_problem
 
 # --- linear-quadratic problem: CILQR = LQR -------------------------------------------------------
+from finite_differences import cost_gradient
 
 
 def lq_reference_solution(A, B, N, x0, w, u_prev, points=None):
@@ -409,24 +411,16 @@ def test_converged_plan_is_a_stationary_point_of_the_true_cost(scenario):
     assert result.status is Status.CONVERGED and result.feasible
     final = dataclasses.replace(problem, q1=result.q1)
 
-    def grad(U, h=1e-6):
-        g = np.zeros_like(U)
-        for k in range(U.shape[0]):
-            for i in range(2):
-                e = np.zeros_like(U)
-                e[k, i] = h
-                g[k, i] = (solver.evaluate(final, U + e).cost - solver.evaluate(final, U - e).cost) / (2 * h)
-        return g
-
-    g_start = np.abs(grad(np.zeros_like(result.controls))).max()
-    g_end = np.abs(grad(result.controls)).max()
+    g_start = np.abs(cost_gradient(solver, final, np.zeros_like(result.controls))).max()
+    g_end = np.abs(cost_gradient(solver, final, result.controls)).max()
     assert g_end < 1e-4 and g_end < 1e-7 * g_start
     # With the default weights (lateral-acceleration term on), the relative bound.
     problem = dataclasses.replace(problem, weights=lane_problem(2, PASSING).weights)
     result = solver.solve(problem)
     final = dataclasses.replace(problem, q1=result.q1)
     assert result.status is Status.CONVERGED and result.feasible
-    assert np.abs(grad(result.controls)).max() < 1e-7 * np.abs(grad(np.zeros_like(result.controls))).max()
+    g_start = np.abs(cost_gradient(solver, final, np.zeros_like(result.controls))).max()
+    assert np.abs(cost_gradient(solver, final, result.controls)).max() < 1e-7 * g_start
 
 
 def test_indefinite_problem_becomes_a_status():
@@ -536,3 +530,22 @@ def test_sharpened_barrier_rides_closer_at_lower_cost_and_stays_clear():
         assert cur.q2 >= prev.q2
         if (cur.q1, cur.q2) == (prev.q1, prev.q2):
             assert cur.cost <= prev.cost
+
+
+def test_kernel_caches_are_dropped_when_any_source_of_the_folder_changes(tmp_path):
+    """numba checks a cached kernel against its own file only; a change to a kernel it calls in another file
+    must drop the caches too."""
+    (tmp_path / "costs.py").write_text("x = 1\n")
+    (tmp_path / "solver.py").write_text("y = 2\n")
+    cache = tmp_path / "__pycache__"
+    cache.mkdir()
+    (cache / "solver.f-1.py311.nbi").write_text("old")
+    (cache / "solver.cpython-311.pyc").write_text("bytecode")
+    assert drop_stale_caches(tmp_path)  # no stamp yet: the caches may be of any sources
+    assert not (cache / "solver.f-1.py311.nbi").exists() and (cache / "solver.cpython-311.pyc").exists()
+    (cache / "solver.f-1.py311.nbi").write_text("new")
+    assert not drop_stale_caches(tmp_path)  # the same sources: kept
+    assert (cache / "solver.f-1.py311.nbi").exists()
+    (tmp_path / "costs.py").write_text("x = 3\n")  # only the other file changed
+    assert drop_stale_caches(tmp_path)
+    assert not (cache / "solver.f-1.py311.nbi").exists()

@@ -8,15 +8,17 @@ are replaced by the closest safe plan's first control.
 
 Each step:
 
-1. the planner plans as it would drive (:class:`~cilqr_agent.agent.policy.CILQRPolicy` on its own observer;
-   by default on the bicycle model, see ``config``): its plan's levels ``[a, delta]`` per step are a
-   continuation that keeps every constraint;
+1. the planner plans as it would drive (:class:`~cilqr_agent.agent.policy.CILQRPolicy` on its own observer,
+   starting from the action last sent): its plan's levels ``[a, delta]`` per step are a continuation that
+   keeps every constraint;
 2. the quick check: the proposal held over the first step, then that continuation open loop, rolled through
    the kinematic bicycle that highway-env integrates for its ego (``model="bicycle"``, the env's sub-steps),
    against the planner's predicted obstacle ellipses, the road edges and the time-gap floor over the whole
    horizon (at the tier of the planner's step) and the planner's steering bound (``bounds.steering``: at
-   speed, highway-env's kinematic ego turns at any rate asked, which no plan should count on to recover). A
-   proposal that passes is sent as it is;
+   speed, highway-env's kinematic ego turns at any rate asked, which no plan should count on to recover).
+   The planner's own plan goes through the same check, and the proposal passes when it violates no kind
+   more than that plan does (which is nothing, but where the env's start leaves a gap short of the floor,
+   or the planning model and the bicycle differ a little). A proposal that passes is sent as it is;
 3. the full check, since an open-loop continuation drifts once the first step differs: a CILQR solve on the
    same problems (the plan's lane and the ego's) with the first control pinned to the proposal by a stiff
    tracking term (``PIN_WEIGHT``), warm-started from that rollout. A feasible plan that starts with the
@@ -59,17 +61,16 @@ class SafetyShield(PlannerWrapper):
     Args:
         env: a highway-env env with ``ContinuousAction`` (longitudinal and lateral), as ``gymnasium.make`` or
             :func:`cilqr_agent.make_env` returns it; its observation is left to its user.
-        config: the planner's config (:class:`~cilqr_agent.PlannerConfig`, dict, TOML path or None).
+        config: the planner's config (:class:`~cilqr_agent.PlannerConfig`, dict, TOML path or None: the agent's
+            defaults). The checks and repairs run on the simulator's bicycle whatever its ``model`` (levels as
+            controls: a proposal may leave the acceleration and steering anywhere in the action's range).
         tracking_weight: weight of the squared deviation of the sent action from the proposal [-].
-            None: the defaults on ``model="bicycle"`` (levels as controls): a proposal may leave the acceleration
-            and steering anywhere in the action's range, where the rates model could only unwind them at its jerk
-            limits, so the shield's own plans are those of the simulator's bicycle.
         draw_plans: draw the plans (and a refused proposal's rollout) on the env's rendered frames.
     """
 
     def __init__(self, env: gym.Env, config: PlannerConfig | dict | str | None = None, *,
                  tracking_weight: float = DEFAULT_TRACKING_WEIGHT, draw_plans: bool = True) -> None:
-        super().__init__(env, PlannerConfig(model="bicycle") if config is None else config, draw_plans=draw_plans,
+        super().__init__(env, config, draw_plans=draw_plans,
                          tracking_weight=tracking_weight)
         from highway_env.envs.common.action import ContinuousAction
 
@@ -139,16 +140,23 @@ class SafetyShield(PlannerWrapper):
             return {**verdict, **self._decide(proposal, own, "no plan to check against (planning failed): the "
                                                               "planner's braking action")}
         tier = "emergency" if mode is Mode.EMERGENCY else "comfort"
+        own_rollout = np.column_stack([plan.acceleration, plan.steering])
+        # The planner's own plan through the same check: where it cannot keep a constraint either (a gap that
+        # the env's start left short of the floor, the planning model's own small mismatch with the bicycle),
+        # the proposal may do as much but not worse.
+        allowed = _checked(self.checker.evaluate(scene, plan.lane, own_rollout, tier=tier).result)
         scene = dataclasses.replace(scene, previous_action=self.policy.action_map.to_controls(proposal))
-        rollout = np.column_stack([plan.acceleration, plan.steering])
+        rollout = own_rollout.copy()
         rollout[0] = self.policy.action_map.to_controls(proposal)
-        check = self.checker.evaluate(scene, plan.lane, rollout, tier=tier)
-        violations = {kind: check.result.violations[kind] for kind in CHECKED_KINDS}
+        check = self.checker.evaluate(scene, plan.lane, rollout, tier=tier).result
+        violations = _checked(check)
         verdict["violations"] = violations
-        if check.result.feasible:
+        worse = {kind: violations[kind] - allowed[kind] for kind in CHECKED_KINDS
+                 if violations[kind] > allowed[kind] + self.checker.config.barrier.violation_tolerance}
+        if not worse:
             return {**verdict, "sent": proposal, "intervened": False,
                     "reason": "safe over the horizon (held one step, then the planner's plan)"}
-        self._refused = check.result.states[:, :2]
+        self._refused = check.states[:, :2]
         lanes = [scene.lanes[scene.lane_position(plan.lane)]]
         if plan.lane != scene.ego_lane:
             lanes.append(scene.lanes[scene.lane_position(scene.ego_lane)])
@@ -163,9 +171,9 @@ class SafetyShield(PlannerWrapper):
         repair = _best_feasible(self.checker.solve_candidates(scene, lanes, warm, tier=tier))
         if repair is not None:
             self._repaired = repair.result.states[:, :2]
-            return {**verdict, **self._decide(proposal, self._action(repair), f"unsafe ({_worst(violations)}): the "
+            return {**verdict, **self._decide(proposal, self._action(repair), f"unsafe ({_worst(worse)}): the "
                                               f"closest safe plan's first control (lane {repair.lane})")}
-        return {**verdict, **self._decide(proposal, own, f"unsafe ({_worst(violations)}), no safe plan near it: "
+        return {**verdict, **self._decide(proposal, own, f"unsafe ({_worst(worse)}), no safe plan near it: "
                                                          f"the planner's own action ({mode})")}
 
     def _action(self, candidate) -> np.ndarray:
@@ -204,9 +212,14 @@ def _best_feasible(candidates):
     return min(feasible, key=lambda c: c.result.cost) if feasible else None
 
 
-def _worst(violations: dict) -> str:
-    kind = max(violations, key=violations.get)
-    return f"{kind} violated by {violations[kind]:.3g}"
+def _checked(result) -> dict:
+    """Each checked kind's largest violation in a solve or evaluation ``result``."""
+    return {kind: result.violations[kind] for kind in CHECKED_KINDS}
+
+
+def _worst(excess: dict) -> str:
+    kind = max(excess, key=excess.get)
+    return f"{kind} violated by {excess[kind]:.3g} more than the planner's own plan"
 
 
 __all__ = ["SafetyShield"]
