@@ -36,53 +36,58 @@ def make(variant: str, env_id: str) -> gym.Env:
     import highway_env  # noqa: F401  (registers the ids)
 
     env = gym.make(env_id)
-    if variant == "planner":
-        from cilqr_agent.wrappers import PlannerActions
+    return _planner_actions(env) if variant == "planner" else env
 
-        env = PlannerActions(env)
-    return env
+
+def _planner_actions(env: gym.Env) -> gym.Env:
+    from cilqr_agent.wrappers import PlannerActions
+
+    return PlannerActions(env)
 
 
 def train(variant: str, args) -> float:
     from stable_baselines3 import DQN
 
     env = make(variant, args.env)
-    model = DQN("MlpPolicy", env, seed=args.seed, verbose=0, device="cpu", **RECIPE)
+    model = DQN("MlpPolicy", env, seed=args.seed, verbose=0, device="cpu", **{**RECIPE, "gamma": args.gamma})
     t0 = time.perf_counter()
     model.learn(total_timesteps=args.steps)
     wall = time.perf_counter() - t0
     model.save(args.out / f"{variant}.zip")
     (args.out / f"{variant}-train.json").write_text(json.dumps({"steps": args.steps, "seed": args.seed,
-                                                                 "wall_time_s": wall, "env": args.env}))
+                                                                 "gamma": args.gamma, "wall_time_s": wall,
+                                                                 "env": args.env}))
     env.close()
     return wall
 
 
 def evaluate(variant: str, args) -> dict:
+    import highway_env  # noqa: F401
     from stable_baselines3 import DQN
 
-    from cilqr_agent.evaluation.episode import footprint_on_road
+    from wrapper_targets import SimulatorSteps  # (this folder's: counts collisions and off-road beneath the wrapper)
 
-    env = make(variant, args.env)
+    counter = SimulatorSteps(gym.make(args.env))
+    env = counter if variant == "meta" else _planner_actions(counter)
     model = DQN.load(args.out / f"{variant}.zip", device="cpu")
     rows = []
     for seed in args.eval_seeds:
         obs, _ = env.reset(seed=seed)
         base = env.unwrapped
-        speeds, reward, off_road, steps, crashed = [], 0.0, 0, 0, False
+        speeds, reward, steps, path = [], 0.0, 0, 0.0
+        position = np.array(base.vehicle.position, dtype=float)
         terminated = truncated = False
         while not (terminated or truncated):
             action, _ = model.predict(obs, deterministic=True)
             obs, r, terminated, truncated, info = env.step(action)
             reward += float(r)
             speeds.append(float(base.vehicle.speed))
-            off_road += not footprint_on_road(base.road, base.vehicle)
-            crashed |= bool(base.vehicle.crashed)
+            path += float(np.hypot(*(base.vehicle.position - position)))  # per policy step, chord of its path
+            position = np.array(base.vehicle.position, dtype=float)
             steps += 1
-        rows.append({"seed": seed, "crashed": crashed, "off_road_steps": off_road, "steps": steps,
-                     "mean_speed": float(np.mean(speeds)), "reward": reward,
-                     "distance_m": float(base.vehicle.position[0])})
-        print(f"  {variant} seed {seed}: {'CRASHED' if crashed else 'ok'} speed {rows[-1]['mean_speed']:.2f} "
+        rows.append({"seed": seed, "crashed": counter.crashed, "off_road_steps": counter.off_road, "steps": steps,
+                     "mean_speed": float(np.mean(speeds)), "reward": reward, "distance_m": path})
+        print(f"  {variant} seed {seed}: {'CRASHED' if counter.crashed else 'ok'} speed {rows[-1]['mean_speed']:.2f} "
               f"reward {reward:.2f}", flush=True)
     env.close()
     train_info = json.loads((args.out / f"{variant}-train.json").read_text())
@@ -90,17 +95,18 @@ def evaluate(variant: str, args) -> dict:
                "off_road_episodes": sum(r["off_road_steps"] > 0 for r in rows),
                "mean_speed": float(np.mean([r["mean_speed"] for r in rows])),
                "mean_reward": float(np.mean([r["reward"] for r in rows])),
-               "train_steps": train_info["steps"], "train_wall_time_s": train_info["wall_time_s"]}
+               "train_steps": train_info["steps"], "gamma": train_info.get("gamma", RECIPE["gamma"]),
+               "train_wall_time_s": train_info["wall_time_s"]}
     (args.out / f"{variant}-eval.json").write_text(json.dumps({"summary": summary, "episodes": rows}, indent=1))
     return summary
 
 
 def table(summaries: list[dict]) -> str:
-    lines = ["| actions | training steps | training wall time | collisions | off-road episodes | mean speed [m/s] "
-             "| mean episode reward |", "|---|---|---|---|---|---|---|"]
+    lines = ["| actions | gamma | training steps | training wall time | collisions | off-road episodes "
+             "| mean speed [m/s] | mean episode reward |", "|---|---|---|---|---|---|---|---|"]
     names = {"planner": "PlannerActions (CILQR beneath)", "meta": "DiscreteMetaAction (highway-env)"}
     for s in summaries:
-        lines.append(f"| {names[s['variant']]} | {s['train_steps']} | {s['train_wall_time_s'] / 60:.1f} min | "
+        lines.append(f"| {names[s['variant']]} | {s['gamma']:g} | {s['train_steps']} | {s['train_wall_time_s'] / 60:.1f} min | "
                      f"{s['collisions']} / {s['episodes']} | {s['off_road_episodes']} | {s['mean_speed']:.2f} | "
                      f"{s['mean_reward']:.2f} |")
     return "\n".join(lines)
@@ -117,6 +123,8 @@ def main(argv=None) -> int:
     p.add_argument("--env", default="highway-fast-v0")
     p.add_argument("--steps", type=int, default=10000, help="training policy steps of each variant")
     p.add_argument("--seed", type=int, default=0, help="training seed (SB3's and the env's first reset)")
+    p.add_argument("--gamma", type=float, default=RECIPE["gamma"], help="DQN's discount, for both variants "
+                   "(the recipe's 0.8 looks about 5 policy steps ahead)")
     p.add_argument("--eval-seeds", type=parse_seeds, default=parse_seeds("1000-1019"))
     p.add_argument("--variant", action="append", choices=VARIANTS, help="repeat for several (default: both)")
     p.add_argument("--out", type=Path, default=Path("results/rl"))

@@ -55,7 +55,7 @@ def _place_beside(base, side: int) -> None:
 def test_planner_actions_discrete_keeps_the_users_observation_and_reports_what_it_did():
     env = PlannerActions(highway())
     assert env.action_space == gym.spaces.Discrete(5)
-    assert env.observation_space == env.env.observation_space  # the env's own (normalised Kinematics)
+    assert env.observation_space == highway().observation_space  # the env's own (normalised Kinematics)
     obs, info = env.reset(seed=0)
     assert env.observation_space.contains(obs)
     assert info["planner"]["target_lane"] == _lane_of(env.unwrapped)
@@ -126,13 +126,46 @@ def test_planner_actions_continuous_takes_a_lane_offset_and_a_speed_set_point():
     env.close()
 
 
-def test_a_time_limit_counts_the_wrappers_policy_steps():
+def test_a_time_limit_counts_the_wrappers_policy_steps_and_the_spec_makes_the_same_env():
     env = PlannerActions(highway({"duration": 100}, max_episode_steps=2))
+    assert env.spec.max_episode_steps == 2  # the user's count, not the scaled one inside
+    again = gym.make(env.spec)  # gymnasium's way of making the env once more (its checker does)
+    for wrapped in (env, again):
+        wrapped.reset(seed=0)
+        _, _, _, truncated, _ = wrapped.step(1)
+        assert not truncated
+        _, _, _, truncated, _ = wrapped.step(1)
+        assert truncated
+        wrapped.close()
+
+
+def test_a_crash_inside_a_policy_step_is_rewarded_as_the_env_rewards_it():
+    """The reward is the mean over the planner's steps, but a terminal step's counts whole: a crash costs the
+    same at whichever of them it happens."""
+    env = PlannerActions(highway())
     env.reset(seed=0)
-    _, _, _, truncated, _ = env.step(1)
-    assert not truncated
-    _, _, _, truncated, _ = env.step(1)
-    assert truncated
+    rewards = iter([0.9, 0.8, 0.05])
+    inner_step = env.env.step
+
+    def step(action):
+        obs, _, _, truncated, info = inner_step(action)
+        reward = next(rewards)
+        return obs, reward, reward < 0.1, truncated, info  # the third planner step "crashes"
+
+    env.env.step = step
+    _, reward, terminated, _, _ = env.step(1)
+    assert terminated and reward == pytest.approx(0.05)
+    env.close()
+
+
+def test_planner_actions_refuse_to_step_before_reset_and_a_reset_that_changes_the_frequencies():
+    env = PlannerActions(highway())
+    with pytest.raises(EnvError, match=r"before reset\(\)"):
+        env.step(1)
+    with pytest.raises(ConfigError, match="policy_frequency"):
+        env.reset(seed=0, options={"config": {"policy_frequency": 2}})
+    env.reset(seed=0, options={"config": {"vehicles_count": 3}})  # other keys go through
+    assert env.unwrapped.config["vehicles_count"] == 3
     env.close()
 
 
@@ -171,7 +204,7 @@ def test_bad_wrapper_arguments_are_named_with_what_is_allowed(kwargs, error, wor
         assert word in str(info.value)
 
 
-def test_a_bad_meta_action_and_an_env_without_lanes_are_named():
+def test_a_bad_meta_action_and_an_env_that_is_not_highway_envs_are_named():
     env = PlannerActions(highway())
     env.reset(seed=0)
     with pytest.raises(EnvError, match=r"action 7 is not a meta action; allowed: 0 LANE_LEFT"):
@@ -231,6 +264,7 @@ def test_the_shield_keeps_random_actions_safe_and_answers_non_finite_ones(shield
     for _ in range(6):
         _, _, _, _, info = shielded.step(rng.uniform(-1, 1, 2))
         assert np.all(np.isfinite(info["shield"]["sent"]))
+    assert shielded.interventions > 0  # random steering beyond the planner's bound is replaced
     _, _, _, _, info = shielded.step(np.array([np.nan, 0.0]))
     assert info["shield"]["intervened"] and "non-finite" in info["shield"]["reason"]
     assert np.all(np.isfinite(info["shield"]["sent"]))
@@ -241,6 +275,10 @@ def test_the_shield_keeps_random_actions_safe_and_answers_non_finite_ones(shield
 def test_the_shield_needs_continuous_actions():
     with pytest.raises(EnvError, match="SafetyShield needs the env's ContinuousAction"):
         SafetyShield(highway())  # DiscreteMetaAction
+    with pytest.raises(EnvError, match="the env has DiscreteAction"):  # (a ContinuousAction subclass)
+        SafetyShield(highway({"action": {"type": "DiscreteAction"}}))
+    with pytest.raises(EnvError, match="dynamical"):
+        SafetyShield(highway({"action": {"type": "ContinuousAction", "dynamical": True}}))
     with pytest.raises(ConfigError, match="tracking_weight"):
         SafetyShield(ca.make_env(FAST, LIGHT), tracking_weight=-1.0)
 
@@ -276,6 +314,16 @@ def test_stable_baselines3_env_checker_passes(make):
 def offscreen(monkeypatch):
     # highway-env's viewer draws nothing under SDL's 'dummy' driver; 'offscreen' renders headless.
     monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
+
+
+@pytest.fixture(autouse=True)
+def viewer_hook_restored():
+    """highway-env's viewer hook is a class attribute: a failing drawing test must not leave it to the others."""
+    from highway_env.envs.common.graphics import EnvViewer
+
+    before = EnvViewer.agent_display
+    yield
+    EnvViewer.agent_display = before
 
 
 def _frame(draw: bool, seed: int = 0):

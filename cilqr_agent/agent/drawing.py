@@ -130,7 +130,8 @@ def _give_agent_surfaces(viewer_class) -> None:
 
     import pygame
 
-    for viewer in [o for o in gc.get_objects() if isinstance(o, viewer_class)]:
+    # (type(o), not isinstance: that would read __class__ of every object, which some modules warn about)
+    for viewer in [o for o in gc.get_objects() if issubclass(type(o), viewer_class)]:
         if not viewer.offscreen and viewer.agent_surface is None:
             viewer.agent_surface = pygame.Surface((viewer.config["screen_width"], viewer.config["screen_height"]))
 

@@ -130,9 +130,11 @@ class Planner:
         return self.make_plan(best_candidate(candidates), candidates, scene)
 
     def solve_candidates(self, scene: Scene, lanes, warm_starts: dict[int, WarmStart] | None = None,
-                         tier: str = "comfort") -> list[Candidate]:
+                         tier: str = "comfort", u_prev: np.ndarray | None = None) -> list[Candidate]:
         """One CILQR solve per lane in ``lanes`` (in that order) at the ``tier``'s limits; ranked by cost plus
         the lane-change cost. A plan into another lane is judged for courtesy to that lane's follower.
+        ``u_prev`` replaces the scene's previous action in the problems' first-stage change terms only (a
+        shield's tracking of a proposal); the scene's stays the ego's present acceleration.
 
         With ``behaviour.step_time_budget_s`` the solves share that budget: each gets what is left of
         it (anytime: a solve cut short returns its best iterate with ``Status.TIME_BUDGET``), and lanes
@@ -152,7 +154,8 @@ class Planner:
                 break  # the step's budget is spent: the lanes solved so far are the candidates
             traffic = own_traffic if lane.id == scene.ego_lane else \
                 lane_traffic(lane.center, lane.width, scene.ego.state[:2], obstacles.centers, cfg.dt)
-            problem = self.problem(scene, lane, cfg, obstacles, anchors, tier=tier, traffic=traffic, own=own_traffic)
+            problem = self.problem(scene, lane, cfg, obstacles, anchors, tier=tier, traffic=traffic, own=own_traffic,
+                                   u_prev=u_prev)
             warm = (warm_starts or {}).get(lane.id)
             U0, q1, q2 = (warm.controls, warm.q1, warm.q2) if warm is not None else (scene.previous_controls, None, None)
             if U0 is not None and np.shape(U0) != (cfg.horizon, 2):
@@ -199,7 +202,7 @@ class Planner:
 
     def problem(self, scene: Scene, lane, cfg: PlannerConfig, obstacles: Obstacles, anchors: dict, *,
                 tier: str = "comfort", traffic: LaneTraffic | None = None,
-                own: LaneTraffic | None = None) -> Problem:
+                own: LaneTraffic | None = None, u_prev: np.ndarray | None = None) -> Problem:
         """The CILQR problem of following ``lane``: its fitted centre, the road edges, the obstacles, and
         the time gap to the lane's leader.
 
@@ -213,7 +216,8 @@ class Planner:
         reach = reference_reach(scene.ego.speed, scene.desired_speed, cfg)
         reference = ReferenceCurve.fit(lane.center, s_ego - REFERENCE_BEHIND, s_ego + reach,
                                        spacing=cfg.reference_spacing)
-        u_prev = scene.previous_action if scene.previous_action is not None else np.zeros(2)
+        if u_prev is None:
+            u_prev = scene.previous_action if scene.previous_action is not None else np.zeros(2)
         leader_s, leader_length, recovery, stopped = self._leader(scene, lane, cfg, obstacles, reference, traffic,
                                                                   own)
         return Problem.build(x0, reference, cfg, desired_speed=scene.desired_speed,

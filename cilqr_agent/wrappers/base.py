@@ -12,7 +12,6 @@ from __future__ import annotations
 import copy
 
 import gymnasium as gym
-import numpy as np
 
 from ..config import PlannerConfig, as_config
 from ..errors import EnvError
@@ -62,6 +61,10 @@ class PlannerWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         """Extra paths ``[(xy (M, 2), rgb)]`` and lines of text for the plan drawing (none here)."""
         return [], ()
 
+    def _stop_planner(self) -> None:
+        """Before a reset: no policy (and so no plan drawn) until the new scene's is started."""
+        self.policy = None
+
     def _start_planner(self) -> None:
         """After a reset: the planner's observer on the new scene, a fresh policy, the drawing if rendering."""
         from highway_env.envs.common.observation import observation_factory
@@ -87,7 +90,3 @@ def ego_lane(base) -> tuple[int, int]:
     _from, _to, lane_id = base.vehicle.lane_index
     return int(lane_id), len(base.road.network.graph[_from][_to])
 
-
-def finite_or(value, fallback: float) -> float:
-    value = float(value)
-    return value if np.isfinite(value) else float(fallback)

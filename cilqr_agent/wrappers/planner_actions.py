@@ -12,8 +12,9 @@ ones move the target lane by one across the road (clipped to it, from the target
 ``ControlledVehicle`` does), the speed ones step through ``target_speeds`` (default: the env's
 ``DiscreteMetaAction`` speeds if it was configured with them, else 20, 25, 30 m/s). With
 ``actions="continuous"`` the action is a ``Box`` ``[target lane offset, desired speed]``: the offset, rounded,
-is the lane across from the ego's current one (-1 left, 0 this one, +1 right), the speed a set-point in
-``speed_range`` [m/s].
+is the lane across from the lane the ego is in now (-1 left, 0 this one, +1 right; unlike the discrete actions it
+is not relative to the target in force, so +1 held moves on lane by lane, and 0 asked before the ego has crossed
+into the new lane turns it back), the speed a set-point in ``speed_range`` [m/s].
 
 The planner executes the command when it is safe: a lane change waits for a collision-free and courteous
 plan into the lane (``behaviour.target_lane``), the speed is the plan's desired speed, a leader is followed at
@@ -71,7 +72,7 @@ class PlannerActions(PlannerWrapper):
                          speed_range=speed_range)
         self.actions = actions
         user_action = copy.deepcopy(self.base.config["action"])
-        if target_speeds is None and user_action.get("type") == "DiscreteMetaAction":
+        if target_speeds is None:  # (DiscreteMetaAction's, or the ContinuousAction's of racetrack-v0)
             target_speeds = user_action.get("target_speeds")
         self.target_speeds = _speeds(DEFAULT_TARGET_SPEEDS if target_speeds is None else target_speeds)
         if actions == "discrete":
@@ -85,6 +86,7 @@ class PlannerActions(PlannerWrapper):
         self._forced = {"action": dict(AGENT_ACTION), "policy_frequency": control_frequency}
         self.base.configure(copy.deepcopy(self._forced))
         self.base.__class__ = continuous_reward_class(type(self.base))
+        env.spec  # noqa: B018 - gymnasium caches the specs here, at the user's step counts, before the scaling
         _scale_time_limits(env, self.repeat)
         self.target_lane: int | None = None
         self.last_report: dict | None = None  # the last step's info["planner"]
@@ -96,7 +98,14 @@ class PlannerActions(PlannerWrapper):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         options = dict(options or {})
         if "config" in options:
+            changed = sorted(set(options["config"]) & {"policy_frequency", "simulation_frequency"})
+            if changed:
+                raise ConfigError(f"reset(options={{'config': ...}}) sets {changed}: under PlannerActions the "
+                                  "planner's steps per policy step are fixed when the wrapper is made; configure the "
+                                  "frequencies on the env before wrapping it")
             options["config"] = {**options["config"], **copy.deepcopy(self._forced)}
+        self.last_report = None
+        self._stop_planner()
         obs, info = self.env.reset(seed=seed, options=options or None)
         self._start_planner()
         lane, _ = ego_lane(self.base)
@@ -110,6 +119,8 @@ class PlannerActions(PlannerWrapper):
         return obs, info
 
     def step(self, action):
+        if self.policy is None:
+            raise EnvError("PlannerActions.step before reset(): call env.reset() first")
         asked, note = self._command(action)
         self.policy.command(target_lane=self.target_lane, desired_speed=self.desired_speed)
         rewards, modes, changing = [], Counter(), False
@@ -124,7 +135,10 @@ class PlannerActions(PlannerWrapper):
                 break
         info = dict(info)
         info["planner"] = self.last_report = self._report(asked, note, modes, changing)
-        return obs, float(np.mean(rewards)), terminated, truncated, info
+        # The mean keeps the env's scale; a terminal step's reward (a crash's) counts whole, whichever planner
+        # step of the policy step it came at.
+        reward = rewards[-1] if terminated else float(np.mean(rewards))
+        return obs, reward, terminated, truncated, info
 
     def drawing_overlay(self):
         report = self.last_report
@@ -249,7 +263,8 @@ def _control_frequency(config: dict) -> tuple[int, float]:
 
 
 def _scale_time_limits(env: gym.Env, repeat: int) -> None:
-    """A gymnasium ``TimeLimit`` inside counts env steps: make it count the wrapper's policy steps."""
+    """A gymnasium ``TimeLimit`` inside counts env steps: make it count the wrapper's policy steps (the specs,
+    cached before, keep the user's count, so that ``gymnasium.make(wrapped.spec)`` makes the same env)."""
     while isinstance(env, gym.Wrapper):
         if isinstance(env, gym.wrappers.TimeLimit) and repeat > 1:
             env._max_episode_steps *= repeat

@@ -27,10 +27,12 @@ Each step:
    proposal (per squared unit of the action's ``[-1, 1]`` range; the first-stage change terms of the bicycle
    problem, against the proposal), so the planner's objective and the constraints trade against it; the
    feasible plan of lowest cost gives the first control sent;
-5. when no such plan is feasible, the planner's own action is sent (its plan, or its fallback).
+5. when no plan the planner would take (feasible, arriving in its lane, courteous) is found, the planner's own
+   action is sent (its plan, or its fallback). A check that raises sends it too, with the error as the reason.
 
 ``info["shield"]`` records the proposal, what was sent, whether it intervened (the sent action differs from the
-proposal) and why; :attr:`SafetyShield.intervention_rate` is the share of steps it intervened in.
+proposal once clipped to ``[-1, 1]``, as highway-env clips it anyway), why, and ``episode_intervention_rate``;
+:attr:`SafetyShield.intervention_rate` is the share of steps it intervened in over the wrapper's life.
 """
 
 from __future__ import annotations
@@ -75,9 +77,13 @@ class SafetyShield(PlannerWrapper):
         from highway_env.envs.common.action import ContinuousAction
 
         action_type = self.base.action_type
-        if not (isinstance(action_type, ContinuousAction) and action_type.longitudinal and action_type.lateral):
+        # (highway-env's DiscreteAction is a ContinuousAction subclass: a grid of its values, which no repair hits)
+        if not (type(action_type) is ContinuousAction and action_type.longitudinal and action_type.lateral
+                and not action_type.dynamical):
             raise EnvError(f"SafetyShield needs the env's ContinuousAction with longitudinal and lateral control "
-                           f"([acceleration, steering]); the env has {type(action_type).__name__}. Configure "
+                           f"([acceleration, steering]) on the kinematic ego (dynamical=False); the env has "
+                           f"{type(action_type).__name__}"
+                           f"{' (dynamical)' if getattr(action_type, 'dynamical', False) else ''}. Configure "
                            "{'action': {'type': 'ContinuousAction'}} (or use cilqr_agent.make_env), or use "
                            "PlannerActions for meta actions")
         if isinstance(tracking_weight, bool) or not (isinstance(tracking_weight, (int, float))
@@ -98,12 +104,13 @@ class SafetyShield(PlannerWrapper):
         return self.interventions / self.steps if self.steps else float("nan")
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        self._refused = self._repaired = None  # (a human window renders inside the env's reset: draw nothing old)
+        self._stop_planner()
         obs, info = self.env.reset(seed=seed, options=options)
         self._start_planner()
         self.checker = Planner(self._checker_config(self.tracking_weight))
         self.pinner = Planner(self._checker_config(PIN_WEIGHT))
         self.episode_steps = self.episode_interventions = 0
-        self._refused = self._repaired = None
         return obs, info
 
     def step(self, action):
@@ -115,7 +122,7 @@ class SafetyShield(PlannerWrapper):
         self.interventions += verdict["intervened"]
         self.episode_interventions += verdict["intervened"]
         info = dict(info)
-        info["shield"] = {**verdict, "intervention_rate": self.episode_interventions / self.episode_steps}
+        info["shield"] = {**verdict, "episode_intervention_rate": self.episode_interventions / self.episode_steps}
         return obs, reward, terminated, truncated, info
 
     # --- the shield --------------------------------------------------------------------------
@@ -139,22 +146,35 @@ class SafetyShield(PlannerWrapper):
         if plan is None or scene is None:
             return {**verdict, **self._decide(proposal, own, "no plan to check against (planning failed): the "
                                                               "planner's braking action")}
+        try:
+            judged = self._judge(proposal, own, plan, scene, mode, verdict)  # (fills verdict["violations"])
+            return {**verdict, **judged}
+        except Exception as exc:  # noqa: BLE001 - a shield must always answer with a safe action
+            if self.policy.config.behaviour.strict:
+                raise
+            return {**verdict, **self._decide(proposal, own, f"the check failed ({type(exc).__name__}: {exc}): the "
+                                                              f"planner's own action ({mode})")}
+
+    def _judge(self, proposal: np.ndarray, own: np.ndarray, plan, scene, mode: Mode, verdict: dict) -> dict:
+        """The check, the full check and the repair of a finite proposal (the module's steps 2-5); fills
+        ``verdict["violations"]`` and returns ``sent``, ``intervened`` and ``reason``."""
         tier = "emergency" if mode is Mode.EMERGENCY else "comfort"
         own_rollout = np.column_stack([plan.acceleration, plan.steering])
         # The planner's own plan through the same check: where it cannot keep a constraint either (a gap that
         # the env's start left short of the floor, the planning model's own small mismatch with the bicycle),
-        # the proposal may do as much but not worse.
+        # the proposal may do as much but not worse. Both on the scene as it is: the obstacles the ego cannot
+        # brake out of depend on its present acceleration, which the proposal does not change before it is sent.
         allowed = _checked(self.checker.evaluate(scene, plan.lane, own_rollout, tier=tier).result)
-        scene = dataclasses.replace(scene, previous_action=self.policy.action_map.to_controls(proposal))
+        controls = self.policy.action_map.to_controls(proposal)
         rollout = own_rollout.copy()
-        rollout[0] = self.policy.action_map.to_controls(proposal)
+        rollout[0] = controls
         check = self.checker.evaluate(scene, plan.lane, rollout, tier=tier).result
         violations = _checked(check)
         verdict["violations"] = violations
         worse = {kind: violations[kind] - allowed[kind] for kind in CHECKED_KINDS
                  if violations[kind] > allowed[kind] + self.checker.config.barrier.violation_tolerance}
         if not worse:
-            return {**verdict, "sent": proposal, "intervened": False,
+            return {"sent": proposal, "intervened": False,
                     "reason": "safe over the horizon (held one step, then the planner's plan)"}
         self._refused = check.states[:, :2]
         lanes = [scene.lanes[scene.lane_position(plan.lane)]]
@@ -162,19 +182,21 @@ class SafetyShield(PlannerWrapper):
             lanes.append(scene.lanes[scene.lane_position(scene.ego_lane)])
         warm = {lane.id: WarmStart(rollout) for lane in lanes}
         # Is there a safe plan that starts with the proposal? (The rollout above keeps the plan's later levels
-        # open loop, which drifts once the first step differs.) The first control pinned by a stiff tracking term.
-        pinned = _best_feasible(self.pinner.solve_candidates(scene, lanes, warm, tier=tier))
-        if pinned is not None and np.max(np.abs(self._action(pinned) - proposal)) <= PINNED_TOLERANCE:
-            self._refused, self._repaired = None, pinned.result.states[:, :2]
-            return {**verdict, "sent": proposal, "intervened": False,
-                    "reason": f"safe: a plan that starts with it keeps every constraint (lane {pinned.lane})"}
-        repair = _best_feasible(self.checker.solve_candidates(scene, lanes, warm, tier=tier))
-        if repair is not None:
-            self._repaired = repair.result.states[:, :2]
-            return {**verdict, **self._decide(proposal, self._action(repair), f"unsafe ({_worst(worse)}): the "
-                                              f"closest safe plan's first control (lane {repair.lane})")}
-        return {**verdict, **self._decide(proposal, own, f"unsafe ({_worst(worse)}), no safe plan near it: "
-                                                         f"the planner's own action ({mode})")}
+        # open loop, which drifts once the first step differs.) The first control pinned by a stiff tracking term:
+        # the proposal is the first stage's previous control, from which the change terms measure.
+        pinned = [c for c in _acceptable(self.pinner.solve_candidates(scene, lanes, warm, tier=tier, u_prev=controls))
+                  if np.max(np.abs(self._action(c) - proposal)) <= PINNED_TOLERANCE]
+        if pinned:
+            self._refused = None
+            return {"sent": proposal, "intervened": False,
+                    "reason": f"safe: a plan that starts with it keeps every constraint (lane {pinned[0].lane})"}
+        repairs = _acceptable(self.checker.solve_candidates(scene, lanes, warm, tier=tier, u_prev=controls))
+        if repairs:
+            self._repaired = repairs[0].result.states[:, :2]
+            return self._decide(proposal, self._action(repairs[0]), f"unsafe ({_worst(worse)}): the closest safe "
+                                f"plan's first control (lane {repairs[0].lane})")
+        return self._decide(proposal, own, f"unsafe ({_worst(worse)}), no safe plan near it: the planner's own "
+                            f"action ({mode})")
 
     def _action(self, candidate) -> np.ndarray:
         return self.policy.action_map.to_action(*candidate.result.controls[0])
@@ -206,10 +228,11 @@ class SafetyShield(PlannerWrapper):
         return paths, (f"shield: {self.episode_interventions}/{self.episode_steps} interventions",)
 
 
-def _best_feasible(candidates):
-    """The feasible candidate of lowest cost (None when none is)."""
-    feasible = [c for c in candidates if c.result.feasible and np.all(np.isfinite(c.result.controls[0]))]
-    return min(feasible, key=lambda c: c.result.cost) if feasible else None
+def _acceptable(candidates) -> list:
+    """The candidates the planner itself would take (feasible, arriving in their lane, courteous), cheapest
+    first."""
+    ok = [c for c in candidates if c.acceptable and np.all(np.isfinite(c.result.controls[0]))]
+    return sorted(ok, key=lambda c: c.result.cost)
 
 
 def _checked(result) -> dict:
