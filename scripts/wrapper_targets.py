@@ -81,7 +81,7 @@ def run_shield(args) -> dict:
     from cilqr_agent.wrappers import SafetyShield
 
     counter = SimulatorSteps(ca.make_env(args.env))
-    env = SafetyShield(counter)
+    env = SafetyShield(counter, None if args.model is None else {"model": args.model})
     rows = []
     for seed in args.seeds:
         proposer = None
@@ -100,7 +100,8 @@ def run_shield(args) -> dict:
         speeds = _episode(env, seed, start, record)
         rows.append(_row(seed, counter, speeds, interventions=env.episode_interventions, shield_steps=env.episode_steps))
     env.close()
-    summary = _summary(f"shield-{args.proposals}-{args.env}", args, rows, write=False)
+    model = "" if args.model is None else f"-{args.model}"
+    summary = _summary(f"shield-{args.proposals}{model}-{args.env}", args, rows, write=False)
     summary["intervention_rate"] = sum(r["interventions"] for r in rows) / sum(r["shield_steps"] for r in rows)
     return _write(summary, rows, args)
 
@@ -189,6 +190,8 @@ def main(argv=None) -> int:
     p.add_argument("--env", default="highway-fast-v0")
     p.add_argument("--seeds", type=parse_seeds, default=parse_seeds("0-49"))
     p.add_argument("--proposals", choices=("random", "cilqr"), default="random", help="shield: who proposes")
+    p.add_argument("--model", choices=("bicycle", "bicycle_rates"), help="shield: its planner's model (default: "
+                   "the planner's default)")
     p.add_argument("--out", type=Path, default=Path("results/targets"))
     args = p.parse_args(argv)
     t0 = time.perf_counter()

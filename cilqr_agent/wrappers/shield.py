@@ -44,6 +44,7 @@ import numpy as np
 
 from ..config import PlannerConfig
 from ..errors import ConfigError, EnvError
+from ..agent.policy import CILQRPolicy
 from ..planning.modes import Mode
 from ..planning.planner import Planner
 from ..planning.scene import WarmStart
@@ -93,6 +94,7 @@ class SafetyShield(PlannerWrapper):
         self.tracking_weight = float(tracking_weight)
         self.checker: Planner | None = None  # solves tracking the proposal (the repair)
         self.pinner: Planner | None = None   # solves with the first control pinned to the proposal (the check)
+        self.backup: CILQRPolicy | None = None  # the planner on the bicycle, at steps its own model has no plan
         self.steps = self.interventions = 0                  # over the wrapper's life
         self.episode_steps = self.episode_interventions = 0  # since the last reset
         self._refused: np.ndarray | None = None
@@ -108,6 +110,7 @@ class SafetyShield(PlannerWrapper):
         self._stop_planner()
         obs, info = self.env.reset(seed=seed, options=options)
         self._start_planner()
+        self.backup = None
         self.checker = Planner(self._checker_config(self.tracking_weight))
         self.pinner = Planner(self._checker_config(PIN_WEIGHT))
         self.episode_steps = self.episode_interventions = 0
@@ -116,7 +119,9 @@ class SafetyShield(PlannerWrapper):
     def step(self, action):
         verdict = self.shield(action)
         obs, reward, terminated, truncated, info = self.env.step(verdict["sent"])
-        self.policy.applied(verdict["sent"])
+        for policy in (self.policy, self.backup):
+            if policy is not None:
+                policy.applied(verdict["sent"])
         self.steps += 1
         self.episode_steps += 1
         self.interventions += verdict["intervened"]
@@ -136,8 +141,18 @@ class SafetyShield(PlannerWrapper):
         if raw.shape != (2,):
             raise EnvError(f"action {action!r} has {raw.size} value(s); the env takes [acceleration, steering] "
                            "in [-1, 1]")
-        own = self.policy()  # the planner's step: its plan is the continuation the check needs
-        plan, scene, mode = self.policy.last_plan, self.policy.last_scene, self.policy.last_mode
+        own, planner = self.policy(), self.policy  # the planner's step: its plan is the continuation checked
+        backup, self.backup = self.backup, None
+        if self.policy.last_mode.is_fallback and self.policy.config.model != "bicycle":
+            # No acceptable plan: the state may be one that only the simulator's instant steering gets out of
+            # (proposals may lead there, and the checks count on it). The same planner on the bicycle, kept from
+            # the step before if it drove then (its warm starts and lane change go on), else a fresh one.
+            self.backup = backup or CILQRPolicy(self.env, self.policy.config.replace(model="bicycle"),
+                                                observer=self.policy.observer)
+            backup_action = self.backup(None)
+            if not self.backup.last_mode.is_fallback:
+                own, planner = backup_action, self.backup
+        plan, scene, mode = planner.last_plan, planner.last_scene, planner.last_mode
         self._refused = self._repaired = None
         verdict = {"proposed": raw.astype(np.float32), "mode": str(mode), "violations": {}}
         if not np.all(np.isfinite(raw)):
