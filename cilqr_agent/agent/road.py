@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import weakref
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -22,17 +23,41 @@ SAMPLE_SPACING = 2.0  # [m] lanes are sampled at this arc-length spacing
 CHUNK = 128           # samples computed at once, on demand
 
 
+@dataclass
+class _LaneSamples:
+    """What is computed so far of one lane: the knots ``s`` at ``SAMPLE_SPACING * i`` with their centre
+    ``points`` and ``headings``, and once the lane is sampled to its end, its end point and heading (also
+    the arrays' last knot where it is more than 1e-6 m past the last sample)."""
+
+    s: np.ndarray
+    points: np.ndarray
+    headings: np.ndarray
+    end: tuple[np.ndarray, float] | None = None
+    heading_jumps: bool = False  # np.unwrap would change some of the headings: interpolate a window's instead
+
+
 class LaneSampler:
     """Centre points and headings of a road network's lanes at ``SAMPLE_SPACING``, computed lazily in
-    chunks and kept for the network's life (highway-env builds a new network at every reset), so
-    that a planning step reads arrays instead of calling ``lane.position`` hundreds of times."""
+    chunks and kept for the network's life, so that a planning step reads arrays instead of calling
+    ``lane.position`` hundreds of times; also each lane's successor and predecessor.
 
+    One sampler per network object (:meth:`of`). highway-env builds a new network at every reset, so a reset
+    (or another env) gets a new sampler and nothing is read from a road that no longer exists. A network
+    changed in place (lanes added by hand between steps) is not noticed.
+    """
+
+    # A sampler refers to its network weakly, so that its entry here goes with the network.
     _by_network: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
     def __init__(self, network) -> None:
-        self.network = network
-        self._lanes: dict[tuple, tuple[list, list]] = {}
+        self._network = weakref.ref(network)
+        self._lanes: dict[tuple, _LaneSamples] = {}
         self._next: dict[tuple, LaneIndex | None] = {}
+        self._previous: dict[tuple, LaneIndex | None] = {}
+
+    @property
+    def network(self):
+        return self._network()
 
     @classmethod
     def of(cls, network) -> "LaneSampler":
@@ -50,43 +75,88 @@ class LaneSampler:
             self._next[index] = next_lane_index(self.network, index)
         return self._next[index]
 
+    def previous_lane(self, index: LaneIndex) -> LaneIndex | None:
+        index = tuple(index)
+        if index not in self._previous:
+            self._previous[index] = previous_lane_index(self.network, index)
+        return self._previous[index]
+
     def samples(self, index: LaneIndex, s_from: float, s_to: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(s, points, headings)`` of the samples of lane ``index`` with ``s_from <= s <= s_to`` (clipped
         to the lane), plus the lane's end point when ``s_to`` reaches it."""
         index = tuple(index)
-        lane = self.network.get_lane(index)
-        length = lane.length
-        lo = max(0, int(np.floor(max(s_from, 0.0) / SAMPLE_SPACING)))
-        hi = int(np.floor(min(s_to, length) / SAMPLE_SPACING))
-        points, headings = self._lanes.setdefault(index, ([], []))
-        while len(points) * CHUNK * SAMPLE_SPACING <= min(s_to, length):
-            start = len(points) * CHUNK
-            s = SAMPLE_SPACING * np.arange(start, start + CHUNK)
-            s = s[s <= length]
-            points.append(np.array([lane.position(si, 0.0) for si in s]).reshape(-1, 2))
-            headings.append(np.array([lane.heading_at(si) for si in s]))
-        s_all = SAMPLE_SPACING * np.arange(lo, hi + 1)
-        pts = np.concatenate(points)[lo:hi + 1] if points else np.zeros((0, 2))
-        hdg = np.concatenate(headings)[lo:hi + 1] if headings else np.zeros(0)
-        if s_to >= length and (len(s_all) == 0 or length - s_all[-1] > 1e-6):
-            s_all = np.append(s_all, length)
-            pts = np.vstack([pts, lane.position(length, 0.0)])
-            hdg = np.append(hdg, lane.heading_at(length))
-        return s_all, pts, hdg
+        lo, hi, with_end = self._sample_range(index, s_from, s_to)
+        done = self._sampled(index, s_to)
+        s, pts, hdg = done.s[lo:hi + 1], done.points[lo:hi + 1], done.headings[lo:hi + 1]
+        if with_end:
+            end_point, end_heading = done.end
+            s = np.append(s, self.network.get_lane(index).length)
+            pts = np.vstack([pts, end_point])
+            hdg = np.append(hdg, end_heading)
+        return s, pts, hdg
 
     def poses(self, index: LaneIndex, s: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Points ``(K, 2)`` at arc lengths ``s`` and lateral offsets ``r`` on lane ``index`` (linear
         interpolation of the samples; a few cm on the sharpest bends), and the lane headings ``(K,)``."""
+        index = tuple(index)
         s = np.asarray(s, dtype=float)
-        knots, pts, hdg = self.samples(index, float(s.min()) - SAMPLE_SPACING, float(s.max()) + SAMPLE_SPACING)
-        if len(knots) < 2:
-            lane = self.network.get_lane(tuple(index))
+        s_from, s_to = float(s.min()) - SAMPLE_SPACING, float(s.max()) + SAMPLE_SPACING
+        lo, hi, with_end = self._sample_range(index, s_from, s_to)
+        if max(hi + 1 - lo, 0) + with_end < 2:
+            lane = self.network.get_lane(index)
             return (np.array([lane.position(si, ri) for si, ri in zip(s, r)]),
                     np.array([lane.heading_at(si) for si in s]))
-        heading = np.interp(s, knots, np.unwrap(hdg))
+        done = self._sampled(index, s_to)
+        if done.heading_jumps:
+            knots, pts, hdg = self.samples(index, s_from, s_to)
+            hdg = np.unwrap(hdg)
+        else:
+            # All samples so far interpolate as the window [s_from, s_to] of them would (np.interp finds the same
+            # two knots), and np.unwrap would leave them as they are.
+            knots, pts, hdg = done.s, done.points, done.headings
+        heading = np.interp(s, knots, hdg)
         x = np.interp(s, knots, pts[:, 0])
         y = np.interp(s, knots, pts[:, 1])
         return np.column_stack([x - r * np.sin(heading), y + r * np.cos(heading)]), heading
+
+    def _sample_range(self, index: tuple, s_from: float, s_to: float) -> tuple[int, int, bool]:
+        """``(lo, hi, with_end)``: the samples ``lo..hi`` with ``s_from <= s <= s_to`` (clipped to the lane), and
+        whether the lane's end point follows them (``s_to`` reaches it and it is not the last sample)."""
+        length = self.network.get_lane(index).length
+        lo = max(0, int(np.floor(max(s_from, 0.0) / SAMPLE_SPACING)))
+        hi = int(np.floor(min(s_to, length) / SAMPLE_SPACING))
+        with_end = s_to >= length and (hi < lo or length - SAMPLE_SPACING * hi > 1e-6)
+        return lo, hi, bool(with_end)
+
+    def _sampled(self, index: tuple, s_to: float) -> _LaneSamples:
+        """Lane ``index``'s samples, computed (a chunk at a time) at least up to ``s_to``, and to its end when
+        ``s_to`` reaches that."""
+        done = self._lanes.get(index)
+        if done is None:
+            done = self._lanes[index] = _LaneSamples(np.zeros(0), np.zeros((0, 2)), np.zeros(0))
+        lane = self.network.get_lane(index)
+        length = lane.length
+        count = int(np.floor(length / SAMPLE_SPACING)) + 1 if done.end is not None else len(done.s)
+        if done.end is not None or count * SAMPLE_SPACING > min(s_to, length):
+            return done
+        knots, points, headings = [done.s], [done.points], [done.headings]
+        while count * SAMPLE_SPACING <= min(s_to, length):
+            s = SAMPLE_SPACING * np.arange(count, count + CHUNK)
+            s = s[s <= length]
+            knots.append(s)
+            points.append(np.array([lane.position(si, 0.0) for si in s]).reshape(-1, 2))
+            headings.append(np.array([lane.heading_at(si) for si in s]))
+            count += len(s)
+        if count * SAMPLE_SPACING > length:  # sampled to the end
+            done.end = (np.asarray(lane.position(length, 0.0), dtype=float), float(lane.heading_at(length)))
+            if length - knots[-1][-1] > 1e-6:
+                knots.append(np.array([length]))
+                points.append(done.end[0][None, :])
+                headings.append(np.array([done.end[1]]))
+        done.s, done.points, done.headings = np.concatenate(knots), np.concatenate(points), np.concatenate(headings)
+        # np.unwrap changes nothing unless neighbours are at least pi apart (its default discont)
+        done.heading_jumps = bool(len(done.headings) > 1 and np.any(np.abs(np.diff(done.headings)) >= np.pi))
+        return done
 
 
 JOIN_FRACTION = 0.75  # a successor must start within this fraction of a lane width of the lane's end
@@ -133,9 +203,7 @@ class LaneGeometry:
         index: highway-env lane index of the lane the window is anchored on.
         center: ``(M, 2)`` centre polyline [m].
         width: lane width at the anchor [m]; speed_limit: [m/s] or None.
-        s_anchor: arc length of the anchor position along ``center`` [m].
-        length_ahead: how far the lane goes on ahead of the anchor before the road ends (or the
-            window's end) [m].
+        anchor: ``(2,)`` the point on the lane's centre the window is anchored at [m].
         ends: whether the road ends within the window.
     """
 
@@ -143,9 +211,21 @@ class LaneGeometry:
     center: np.ndarray
     width: float
     speed_limit: float | None
-    s_anchor: float
-    length_ahead: float
+    anchor: np.ndarray
     ends: bool
+
+    # Computed on first use (a scene needs them only where the road ends); cached_property writes the
+    # instance's __dict__, which a frozen dataclass allows.
+    @cached_property
+    def s_anchor(self) -> float:
+        """Arc length of the anchor along ``center`` [m]."""
+        return locate_on_polyline(self.center, self.anchor)[0]
+
+    @cached_property
+    def length_ahead(self) -> float:
+        """How far the lane goes on ahead of the anchor before the road ends (or the window's end) [m]."""
+        arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(self.center, axis=0).T))])
+        return float(arc[-1] - self.s_anchor)
 
 
 def lane_geometry(network, index: LaneIndex, position, behind: float, ahead: float) -> LaneGeometry:
@@ -158,7 +238,7 @@ def lane_geometry(network, index: LaneIndex, position, behind: float, ahead: flo
     s0 = float(np.clip(s0, 0.0, lane.length))
     pieces = []
     if s0 - behind < 0.0:
-        prev = previous_lane_index(network, index)
+        prev = sampler.previous_lane(index)
         if prev is not None:
             prev_length = network.get_lane(prev).length
             pieces.append(sampler.samples(prev, prev_length + s0 - behind, prev_length)[1])
@@ -174,12 +254,8 @@ def lane_geometry(network, index: LaneIndex, position, behind: float, ahead: flo
         current = nxt
         pieces.append(sampler.samples(current, 0.0, remaining)[1])
         remaining -= network.get_lane(current).length
-    center = _join(pieces)
-    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(center, axis=0).T))])
-    s_anchor, _ = locate_on_polyline(center, lane.position(s0, 0.0))
-    return LaneGeometry(index=index, center=center, width=float(lane.width_at(s0)),
-                        speed_limit=getattr(lane, "speed_limit", None), s_anchor=s_anchor,
-                        length_ahead=float(cum[-1] - s_anchor), ends=ends)
+    return LaneGeometry(index=index, center=_join(pieces), width=float(lane.width_at(s0)),
+                        speed_limit=getattr(lane, "speed_limit", None), anchor=lane.position(s0, 0.0), ends=ends)
 
 
 def follow_lane(network, index: LaneIndex, position, heading: float, speed: float, horizon: int, dt: float,
