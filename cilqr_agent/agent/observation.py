@@ -142,32 +142,28 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
     desired = desired_speed(beh, speed_limit)
     lanes = _mind_the_seams(lanes, int(ego_index[2]), ego_xy)
 
+    # The other rows' checks at once; the loop below visits only the vehicles kept.
+    others = rows[1:]
+    presence = others[:, col["presence"]]
+    values = others[:, [col["x"], col["y"], col["vx"], col["vy"]]]
+    listed = ~np.isfinite(presence) | (presence >= 0.5)   # a non-finite presence is a fault, not padding
+    usable = np.isfinite(presence) & np.all(np.isfinite(values), axis=1) & _sane(others, col)
+    in_range = np.hypot(values[:, 0] - ego_xy[0], values[:, 1] - ego_xy[1]) <= beh.perception_range
+    info.dropped += int(np.count_nonzero(listed & ~usable))
+    info.out_of_range += int(np.count_nonzero(listed & usable & ~in_range))
     obstacles = []
-    for row in rows[1:]:
-        presence = row[col["presence"]]
-        if not np.isfinite(presence):
-            info.dropped += 1
-            continue
-        if presence < 0.5:
-            continue  # padding
-        values = row[[col["x"], col["y"], col["vx"], col["vy"]]]
-        if not np.all(np.isfinite(values)) or not _sane(row, col):
-            info.dropped += 1
-            continue
-        xy = values[:2]
-        if np.hypot(*(xy - ego_xy)) > beh.perception_range:
-            info.out_of_range += 1
-            continue
+    for i in np.flatnonzero(listed & usable & in_range):
+        row, xy = others[i], values[i, :2]
         ob_heading = _heading(row, col)
-        ob_speed = float(np.hypot(values[2], values[3]))
+        ob_speed = float(np.hypot(values[i, 2], values[i, 3]))
         trajectory = None
         if beh.prediction == "lane_following" and ob_speed > 0.5:
             index = network.get_closest_lane_index(xy, ob_heading)
             centers, headings = follow_lane(network, index, xy, ob_heading, ob_speed, config.horizon, config.dt,
                                             beh.lateral_prediction_time)
             trajectory = np.column_stack([centers, headings])
-        obstacles.append(ObstacleState(x=float(xy[0]), y=float(xy[1]), vx=float(values[2]), vy=float(values[3]),
-                                       heading=ob_heading, trajectory=trajectory))
+        obstacles.append(ObstacleState(x=float(xy[0]), y=float(xy[1]), vx=float(values[i, 2]),
+                                       vy=float(values[i, 3]), heading=ob_heading, trajectory=trajectory))
     scene = Scene(ego=ego, obstacles=tuple(obstacles), lanes=tuple(lanes), ego_lane=int(ego_index[2]),
                   desired_speed=float(desired), dt=config.dt, horizon=config.horizon,
                   previous_action=None if previous_action is None else np.asarray(previous_action, dtype=float))
@@ -202,7 +198,9 @@ def _heading(row, col) -> float:
     return float(np.arctan2(vy, vx)) if vx * vx + vy * vy > 1e-12 else 0.0
 
 
-def _sane(row, col) -> bool:
-    # The snapshot format's ranges: a scene built here must be a valid snapshot too.
-    return (abs(row[col["x"]]) < MAX_COORDINATE and abs(row[col["y"]]) < MAX_COORDINATE
-            and np.hypot(row[col["vx"]], row[col["vy"]]) < MAX_SPEED)
+def _sane(rows, col):
+    """Whether the values of a row ``(F,)`` (or of each of rows ``(V, F)``) lie in the snapshot format's ranges: a
+    scene built here must be a valid snapshot too."""
+    rows = np.asarray(rows)
+    return ((np.abs(rows[..., col["x"]]) < MAX_COORDINATE) & (np.abs(rows[..., col["y"]]) < MAX_COORDINATE)
+            & (np.hypot(rows[..., col["vx"]], rows[..., col["vy"]]) < MAX_SPEED))
