@@ -294,25 +294,63 @@ def points_on_polyline(polyline, s) -> tuple[np.ndarray, np.ndarray]:
     return P[i] + u[..., None] * seg[i], np.arctan2(seg[i, 1], seg[i, 0])
 
 
+FRENET_BLOCK = 16  # polyline segments per bounding box of the nearest-segment search
+# A block is skipped only when its box is farther than the bound by more than rounding could account for.
+FRENET_SKIP_FACTOR = 1.0 + 1e-9
+FRENET_SKIP_MARGIN = 1e-6  # [m^2]
+
+
 @njit
 def _frenet_kernel(P, cum, points, s, d):
+    """For each point, the first segment of ``P`` at the least distance (a scan of all segments in order),
+    skipping blocks of ``FRENET_BLOCK`` segments whose bounding box lies farther than a segment already known
+    (the previous point's nearest): such a block holds no nearest segment, so the result is the full scan's."""
+    n_seg = P.shape[0] - 1
+    n_blocks = (n_seg + FRENET_BLOCK - 1) // FRENET_BLOCK
+    box = np.empty((max(n_blocks, 1), 4))  # x_min, x_max, y_min, y_max of each block's vertices
+    for b in range(n_blocks):
+        i0, i1 = b * FRENET_BLOCK, min((b + 1) * FRENET_BLOCK, n_seg)
+        box[b, 0], box[b, 1] = P[i0, 0], P[i0, 0]
+        box[b, 2], box[b, 3] = P[i0, 1], P[i0, 1]
+        for i in range(i0 + 1, i1 + 1):
+            box[b, 0], box[b, 1] = min(box[b, 0], P[i, 0]), max(box[b, 1], P[i, 0])
+            box[b, 2], box[b, 3] = min(box[b, 2], P[i, 1]), max(box[b, 3], P[i, 1])
+    guess = 0
     for q in range(points.shape[0]):
         px, py = points[q, 0], points[q, 1]
+        bound = np.inf
+        if n_seg > 0:
+            bound = _to_segment(P, guess, px, py)[0] * FRENET_SKIP_FACTOR + FRENET_SKIP_MARGIN
         best, best_s, best_d = np.inf, 0.0, 0.0
-        for i in range(P.shape[0] - 1):
-            ax, ay = P[i, 0], P[i, 1]
-            bx, by = P[i + 1, 0] - ax, P[i + 1, 1] - ay
-            length2 = bx * bx + by * by
-            u = ((px - ax) * bx + (py - ay) * by) / length2 if length2 > 0.0 else 0.0
-            u = min(max(u, 0.0), 1.0)
-            fx, fy = ax + u * bx - px, ay + u * by - py
-            dist2 = fx * fx + fy * fy
-            if dist2 < best:
-                seg = np.sqrt(length2)
-                best = dist2
-                best_s = cum[i] + u * seg
-                best_d = (bx * (py - ay) - by * (px - ax)) / (seg if seg > 0.0 else 1.0)
+        for b in range(n_blocks):
+            gx = max(box[b, 0] - px, px - box[b, 1], 0.0)
+            gy = max(box[b, 2] - py, py - box[b, 3], 0.0)
+            if gx * gx + gy * gy > bound:
+                continue
+            for i in range(b * FRENET_BLOCK, min((b + 1) * FRENET_BLOCK, n_seg)):
+                dist2, u, length2 = _to_segment(P, i, px, py)
+                if dist2 < best:
+                    ax, ay = P[i, 0], P[i, 1]
+                    bx, by = P[i + 1, 0] - ax, P[i + 1, 1] - ay
+                    seg = np.sqrt(length2)
+                    best = dist2
+                    best_s = cum[i] + u * seg
+                    best_d = (bx * (py - ay) - by * (px - ax)) / (seg if seg > 0.0 else 1.0)
+                    guess = i
         s[q], d[q] = best_s, best_d
+
+
+@njit
+def _to_segment(P, i, px, py):
+    """``(dist2, u, length2)``: the squared distance of ``(px, py)`` from segment ``i`` of ``P``, the fraction
+    along it of the nearest point, and the segment's squared length."""
+    ax, ay = P[i, 0], P[i, 1]
+    bx, by = P[i + 1, 0] - ax, P[i + 1, 1] - ay
+    length2 = bx * bx + by * by
+    u = ((px - ax) * bx + (py - ay) * by) / length2 if length2 > 0.0 else 0.0
+    u = min(max(u, 0.0), 1.0)
+    fx, fy = ax + u * bx - px, ay + u * by - py
+    return fx * fx + fy * fy, u, length2
 
 
 def frenet_on_polyline(polyline, points) -> tuple[np.ndarray, np.ndarray]:
