@@ -184,3 +184,54 @@ def test_points_on_polyline_walk_its_segments_and_go_on_straight_beyond_its_ends
     xy, heading = points_on_polyline(P, [-1.0, 5.0, 10.0, 15.0, 25.0])
     np.testing.assert_allclose(xy, [[-1.0, 0.0], [5.0, 0.0], [10.0, 0.0], [10.0, 5.0], [10.0, 15.0]])
     np.testing.assert_allclose(heading, [0.0, 0.0, np.pi / 2, np.pi / 2, np.pi / 2])
+
+
+def _random_polylines(seed: int, count: int):
+    """Arcs and straight lanes far from the origin (2 m samples, as road.py's) and random walks with repeated
+    points, each with query points on, near and away from it."""
+    rng = np.random.default_rng(seed)
+    for trial in range(count):
+        M = int(rng.integers(2, 300))
+        if trial % 3 == 0:
+            th = np.linspace(0, rng.uniform(0.1, 7), M)
+            P = rng.uniform(5, 300) * np.column_stack([np.cos(th), np.sin(th)]) + rng.uniform(-5000, 5000, 2)
+        elif trial % 3 == 1:
+            P = np.column_stack([2.0 * np.arange(M), np.full(M, 4.0)]) + rng.uniform(-5000, 5000, 2)
+        else:
+            P = np.cumsum(rng.normal(size=(M, 2)), axis=0)
+            P[rng.integers(0, M, 3)] = P[0]
+        points = np.concatenate([P[rng.integers(0, M, 10)], P[rng.integers(0, M, 10)] + 3 * rng.normal(size=(10, 2)),
+                                 rng.uniform(P.min(0) - 30, P.max(0) + 30, size=(10, 2))])
+        yield P, points
+
+
+def _nearest_by_numpy(P, p):
+    """The nearest point of polyline ``P`` to ``p`` by whole-array numpy (the first of equally near segments)."""
+    a, ab = P[:-1], np.diff(P, axis=0)
+    length2 = np.einsum("ij,ij->i", ab, ab)
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.where(length2 > 0, length2, 1.0), 0.0, 1.0)
+    foot = a + t[:, None] * ab
+    i = int(np.argmin(np.einsum("ij,ij->i", p - foot, p - foot)))
+    cum = np.concatenate([[0.0], np.cumsum(np.sqrt(length2))])
+    seg = np.sqrt(length2[i])
+    cross = (ab[i, 0] * (p[1] - a[i, 1]) - ab[i, 1] * (p[0] - a[i, 0])) / (seg if seg > 0 else 1.0)
+    # frenet_on_polyline measures the arc length with np.hypot (project_on_polyline with sqrt: rounding apart)
+    along = np.concatenate([[0.0], np.cumsum(np.hypot(*ab.T))])[i] + t[i] * seg
+    return float(cum[i] + t[i] * seg), float(cross), foot[i], along
+
+
+def test_polyline_projections_equal_a_full_scan_bit_for_bit():
+    """project_on_polyline (compiled) and frenet_on_polyline (which skips blocks of segments that are too far)
+    give exactly what a scan of every segment gives."""
+    from cilqr_agent.core.reference import frenet_on_polyline, project_on_polyline
+
+    for P, points in _random_polylines(seed=3, count=300):
+        s, d = frenet_on_polyline(P, points)
+        for k, p in enumerate(points):
+            expected = _nearest_by_numpy(P, p)
+            got = project_on_polyline(P, p)
+            assert got[0] == expected[0] and got[1] == expected[1] and np.array_equal(got[2], expected[2])
+            assert s[k] == expected[3] and d[k] == expected[1]
+    s, d = frenet_on_polyline(P, np.array([[np.nan, 0.0]]))
+    assert (s[0], d[0]) == (0.0, 0.0)  # a non-finite point: the scan's start
+    assert np.all(np.isnan(project_on_polyline(P, [np.nan, 0.0])[2]))

@@ -266,19 +266,33 @@ def locate_on_polyline(polyline, xy) -> tuple[float, float]:
 
 
 def project_on_polyline(polyline, xy) -> tuple[float, float, np.ndarray]:
-    """``(s, d, foot)``: as :func:`locate_on_polyline`, with the closest point itself ``(2,)`` [m]."""
-    P = np.asarray(polyline, dtype=np.float64)
-    p = np.asarray(xy, dtype=np.float64)
-    a, b = P[:-1], P[1:]
-    ab = b - a
-    length2 = np.einsum("ij,ij->i", ab, ab)
-    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.where(length2 > 0, length2, 1.0), 0.0, 1.0)
-    foot = a + t[:, None] * ab
-    i = int(np.argmin(np.einsum("ij,ij->i", p - foot, p - foot)))
-    cum = np.concatenate([[0.0], np.cumsum(np.sqrt(length2))])
-    seg_len = np.sqrt(length2[i])
-    cross = (ab[i, 0] * (p[1] - a[i, 1]) - ab[i, 1] * (p[0] - a[i, 0])) / (seg_len if seg_len > 0 else 1.0)
-    return float(cum[i] + t[i] * seg_len), float(cross), foot[i].copy()
+    """``(s, d, foot)``: as :func:`locate_on_polyline`, with the closest point itself ``(2,)`` [m] (NaNs for a
+    non-finite ``xy``); the first of equally close segments wins."""
+    P = np.ascontiguousarray(polyline, dtype=np.float64)
+    if P.ndim != 2 or P.shape[0] < 2 or P.shape[1] != 2:
+        raise ValueError(f"a polyline has shape (M >= 2, 2); got {P.shape}")
+    x, y = (float(v) for v in np.asarray(xy, dtype=np.float64))
+    if not (np.isfinite(x) and np.isfinite(y)):
+        return np.nan, np.nan, np.full(2, np.nan)
+    s, d, fx, fy = _project_kernel(P, x, y)
+    return s, d, np.array([fx, fy])
+
+
+@njit
+def _project_kernel(P, px, py):
+    best, best_i, best_u = np.inf, 0, 0.0
+    for i in range(P.shape[0] - 1):
+        dist2, u, _ = _to_segment(P, i, px, py)
+        if dist2 < best:
+            best, best_i, best_u = dist2, i, u
+    arc = 0.0  # the arc length to the segment's start, summed in order (as np.cumsum would)
+    for i in range(best_i):
+        arc += np.sqrt(_to_segment(P, i, px, py)[2])
+    ax, ay = P[best_i, 0], P[best_i, 1]
+    bx, by = P[best_i + 1, 0] - ax, P[best_i + 1, 1] - ay
+    seg = np.sqrt(bx * bx + by * by)
+    cross = (bx * (py - ay) - by * (px - ax)) / (seg if seg > 0.0 else 1.0)
+    return arc + best_u * seg, cross, ax + best_u * bx, ay + best_u * by
 
 
 def points_on_polyline(polyline, s) -> tuple[np.ndarray, np.ndarray]:
