@@ -380,3 +380,27 @@ def test_the_headway_floor_gives_way_only_where_recovery_is_allowed():
         assert (behind_stopped.floor_gap[1:5] > gives.floor_gap[1:5]).all()  # harder braking opens the gap sooner
     with pytest.raises(ProblemError, match="headway_recovery has shape"):
         Problem.build(EGO, ref, RATES, desired_speed=25.0, leader_s=leader_s, headway_recovery=np.ones(3, bool))
+
+
+@pytest.mark.parametrize("model", ["bicycle_rates", "bicycle"])
+@pytest.mark.parametrize("tier", ["comfort", "emergency"])
+def test_braking_profile_equals_the_step_by_step_definition(model, tier):
+    """The compiled braking profile is the plain loop: the acceleration falls at the tier's jerk to its floor (at
+    once for the level models), the speed to a standstill."""
+    from cilqr_agent.core.problem import braking
+
+    cfg = PlannerConfig().replace(model=model)
+    rng = np.random.default_rng(0)
+    for speed, a0 in zip(rng.uniform(-2.0, 40.0, 50), rng.uniform(-8.0, 4.0, 50)):
+        limits = getattr(cfg, tier)
+        lowest, jerk, a = ((limits.acceleration[0], limits.jerk, a0) if model == "bicycle_rates"
+                           else (cfg.bounds.acceleration[0], np.inf, 0.0))
+        s, v, dist, speeds = 0.0, max(speed, 0.0), [], []
+        for _ in range(cfg.horizon + 1):
+            dist.append(s)
+            speeds.append(v)
+            a = max(a - jerk * cfg.dt, lowest)
+            s += v * cfg.dt
+            v = max(v + a * cfg.dt, 0.0)
+        got = braking(speed, a0, cfg, tier)
+        assert np.array_equal(got[0], dist) and np.array_equal(got[1], speeds)

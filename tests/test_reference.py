@@ -235,3 +235,21 @@ def test_polyline_projections_equal_a_full_scan_bit_for_bit():
     s, d = frenet_on_polyline(P, np.array([[np.nan, 0.0]]))
     assert (s[0], d[0]) == (0.0, 0.0)  # a non-finite point: the scan's start
     assert np.all(np.isnan(project_on_polyline(P, [np.nan, 0.0])[2]))
+
+
+def test_max_curvature_equals_the_whole_array_formula_bit_for_bit():
+    rng = np.random.default_rng(4)
+    for P, _ in _random_polylines(seed=5, count=60):
+        if len(P) < 3:
+            continue
+        ref = ReferenceCurve.fit(P, spacing=float(rng.uniform(0.5, 3.0)))
+        for s_from, s_to in [sorted(rng.uniform(ref.s0 - 10, ref.s_end + 10, 2)) for _ in range(5)] + [(None, None)]:
+            K = ref.coef.shape[0]
+            i0 = 0 if s_from is None else int(np.clip((s_from - ref.s0) // ref.h, 0, K - 1))
+            i1 = K if s_to is None else int(np.clip((s_to - ref.s0) // ref.h + 1, i0 + 1, K))
+            c, t = ref.coef[i0:i1], np.linspace(0.0, ref.h, 5)[None, :]
+            d1 = c[:, :, 1:2] + 2 * c[:, :, 2:3] * t + 3 * c[:, :, 3:4] * t**2
+            d2 = 2 * c[:, :, 2:3] + 6 * c[:, :, 3:4] * t
+            cross = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+            expected = np.max(np.abs(cross) / np.maximum(np.hypot(d1[:, 0], d1[:, 1]), 1e-9) ** 3)
+            assert ref.max_curvature(s_from, s_to) == expected

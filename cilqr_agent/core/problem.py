@@ -21,6 +21,7 @@ from .costs import (COMFORT_A_HI, COMFORT_A_LO, COMFORT_JERK, COMFORT_LAT, COMFO
                     W_HEADWAY, W_LEVEL_ACC, W_LEVEL_STEER, W_OFF, W_POINT, W_STEER, W_TERMINAL, W_VEL)
 from .dynamics import ACC_LEVEL, N_CONTROL, N_STATE, STEER_LEVEL, V, VehicleModel, bicycle_steering
 from ..errors import ProblemError
+from ._jit import njit
 from .geometry import ego_circles, ellipse_half_axes
 from .reference import ReferenceCurve
 
@@ -149,13 +150,21 @@ def braking(speed: float, acceleration: float, cfg: PlannerConfig, tier: str) ->
         lowest, jerk = limits.acceleration[0], limits.jerk
     else:
         lowest, jerk, acceleration = cfg.bounds.acceleration[0], np.inf, 0.0
-    s, v, a = 0.0, max(float(speed), 0.0), float(acceleration)
-    dist, speeds = np.empty(cfg.horizon + 1), np.empty(cfg.horizon + 1)
-    for k in range(cfg.horizon + 1):
+    return _braking(max(float(speed), 0.0), float(acceleration), float(lowest), float(jerk), float(cfg.dt),
+                    int(cfg.horizon))
+
+
+@njit
+def _braking(v, a, lowest, jerk, dt, horizon):
+    dist, speeds = np.empty(horizon + 1), np.empty(horizon + 1)
+    s = 0.0
+    for k in range(horizon + 1):
         dist[k], speeds[k] = s, v
-        a = max(a - jerk * cfg.dt, lowest)
-        s += v * cfg.dt
-        v = max(v + a * cfg.dt, 0.0)
+        a = a - jerk * dt
+        a = lowest if lowest > a else a  # max(a, lowest) as Python's, also for a NaN
+        s += v * dt
+        v = v + a * dt
+        v = 0.0 if 0.0 > v else v
     return dist, speeds
 
 

@@ -145,6 +145,31 @@ def _natural_spline(points, h):
     return coef
 
 
+def _max_curvature(coef, h, i0, i1) -> float:
+    """Largest ``|x' y'' - y' x''| / |c'|^3`` at 5 evenly spaced points of each of the segments ``i0..i1-1`` (both
+    ends included; NaN if any is)."""
+    cross, speed = _curvature_terms(coef, h, i0, i1)
+    # numpy's power, not the kernel's: numba's x ** 3.0 rounds differently in the last bit now and then
+    return float(np.max(cross / np.maximum(speed, 1e-9) ** 3))
+
+
+@njit
+def _curvature_terms(coef, h, i0, i1):
+    """``|x' y'' - y' x''|`` and ``|c'|`` at those points (flat, 5 per segment)."""
+    cross, speed = np.empty(5 * (i1 - i0)), np.empty(5 * (i1 - i0))
+    step = h / 4.0
+    for i in range(i0, i1):
+        for k in range(5):
+            t = h if k == 4 else k * step
+            d1x = coef[i, 0, 1] + 2.0 * coef[i, 0, 2] * t + 3.0 * coef[i, 0, 3] * (t * t)
+            d1y = coef[i, 1, 1] + 2.0 * coef[i, 1, 2] * t + 3.0 * coef[i, 1, 3] * (t * t)
+            d2x = 2.0 * coef[i, 0, 2] + 6.0 * coef[i, 0, 3] * t
+            d2y = 2.0 * coef[i, 1, 2] + 6.0 * coef[i, 1, 3] * t
+            j = 5 * (i - i0) + k
+            cross[j] = abs(d1x * d2y - d1y * d2x)
+            speed[j] = np.hypot(d1x, d1y)
+    return cross, speed
+
 def _uniformly_sampled(P: np.ndarray, seg: np.ndarray, spacing: float) -> bool:
     """Equal segments no longer than ``spacing``, on a polyline gentle enough that a chord is its arc
     to ``CHORD_TOLERANCE`` (relative chord error (h kappa)^2 / 24, with the turning angle per segment as h kappa)."""
@@ -241,16 +266,10 @@ class ReferenceCurve:
 
     def max_curvature(self, s_from: float | None = None, s_to: float | None = None) -> float:
         """Largest ``|kappa|`` [1/m] of the curve between two arc lengths (the whole curve by default)."""
-        i0 = 0 if s_from is None else int(np.clip((s_from - self.s0) // self.h, 0, self.coef.shape[0] - 1))
-        i1 = self.coef.shape[0] if s_to is None else int(np.clip((s_to - self.s0) // self.h + 1, i0 + 1,
-                                                                   self.coef.shape[0]))
-        c = self.coef[i0:i1]  # (K', 2, 4)
-        t = np.linspace(0.0, self.h, 5)[None, :]
-        d1 = c[:, :, 1:2] + 2 * c[:, :, 2:3] * t + 3 * c[:, :, 3:4] * t**2   # (K', 2, 5)
-        d2 = 2 * c[:, :, 2:3] + 6 * c[:, :, 3:4] * t
-        cross = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
-        speed = np.hypot(d1[:, 0], d1[:, 1])
-        return float(np.max(np.abs(cross) / np.maximum(speed, 1e-9) ** 3))
+        K = self.coef.shape[0]
+        i0 = 0 if s_from is None else int(min(max((s_from - self.s0) // self.h, 0), K - 1))
+        i1 = K if s_to is None else int(min(max((s_to - self.s0) // self.h + 1, i0 + 1), K))
+        return _max_curvature(self.coef, self.h, i0, i1)
 
     def project(self, xy, s_guess: float = np.nan) -> tuple[float, float, float]:
         """``(s, d, theta_r)``: arc length, signed lateral offset (left positive) and tangent heading."""
@@ -317,11 +336,12 @@ FRENET_SKIP_MARGIN = 1e-6  # [m^2]
 @njit
 def _frenet_kernel(P, cum, points, s, d):
     """For each point, the first segment of ``P`` at the least distance (a scan of all segments in order),
-    skipping blocks of ``FRENET_BLOCK`` segments whose bounding box lies farther than a segment already known
-    (the previous point's nearest): such a block holds no nearest segment, so the result is the full scan's."""
+    skipping blocks of ``FRENET_BLOCK`` segments whose bounding box lies farther than some segment already
+    measured (those of the block whose box is nearest): such a block holds no nearest segment, so the result is
+    the full scan's."""
     n_seg = P.shape[0] - 1
     n_blocks = (n_seg + FRENET_BLOCK - 1) // FRENET_BLOCK
-    box = np.empty((max(n_blocks, 1), 4))  # x_min, x_max, y_min, y_max of each block's vertices
+    box = np.empty((n_blocks, 4))  # x_min, x_max, y_min, y_max of each block's vertices
     for b in range(n_blocks):
         i0, i1 = b * FRENET_BLOCK, min((b + 1) * FRENET_BLOCK, n_seg)
         box[b, 0], box[b, 1] = P[i0, 0], P[i0, 0]
@@ -329,17 +349,22 @@ def _frenet_kernel(P, cum, points, s, d):
         for i in range(i0 + 1, i1 + 1):
             box[b, 0], box[b, 1] = min(box[b, 0], P[i, 0]), max(box[b, 1], P[i, 0])
             box[b, 2], box[b, 3] = min(box[b, 2], P[i, 1]), max(box[b, 3], P[i, 1])
-    guess = 0
+    to_box = np.empty(n_blocks)
     for q in range(points.shape[0]):
         px, py = points[q, 0], points[q, 1]
-        bound = np.inf
-        if n_seg > 0:
-            bound = _to_segment(P, guess, px, py)[0] * FRENET_SKIP_FACTOR + FRENET_SKIP_MARGIN
-        best, best_s, best_d = np.inf, 0.0, 0.0
+        nearest_box = 0
         for b in range(n_blocks):
             gx = max(box[b, 0] - px, px - box[b, 1], 0.0)
             gy = max(box[b, 2] - py, py - box[b, 3], 0.0)
-            if gx * gx + gy * gy > bound:
+            to_box[b] = gx * gx + gy * gy
+            if to_box[b] < to_box[nearest_box]:
+                nearest_box = b
+        bound = np.inf
+        for i in range(nearest_box * FRENET_BLOCK, min((nearest_box + 1) * FRENET_BLOCK, n_seg)):
+            bound = min(bound, _to_segment(P, i, px, py)[0] * FRENET_SKIP_FACTOR + FRENET_SKIP_MARGIN)
+        best, best_s, best_d = np.inf, 0.0, 0.0
+        for b in range(n_blocks):
+            if to_box[b] > bound:
                 continue
             for i in range(b * FRENET_BLOCK, min((b + 1) * FRENET_BLOCK, n_seg)):
                 dist2, u, length2 = _to_segment(P, i, px, py)
@@ -350,7 +375,6 @@ def _frenet_kernel(P, cum, points, s, d):
                     best = dist2
                     best_s = cum[i] + u * seg
                     best_d = (bx * (py - ay) - by * (px - ax)) / (seg if seg > 0.0 else 1.0)
-                    guess = i
         s[q], d[q] = best_s, best_d
 
 
