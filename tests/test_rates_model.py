@@ -404,3 +404,21 @@ def test_braking_profile_equals_the_step_by_step_definition(model, tier):
             v = max(v + a * cfg.dt, 0.0)
         got = braking(speed, a0, cfg, tier)
         assert np.array_equal(got[0], dist) and np.array_equal(got[1], speeds)
+
+
+def test_ego_inside_equals_the_whole_array_formula():
+    """Obstacles._ego_inside (compiled) is the broadcast numpy formula bit for bit, NaN included."""
+    rng = np.random.default_rng(1)
+    for trial in range(200):
+        N, J, C = int(rng.integers(1, 40)), int(rng.integers(1, 12)), int(rng.integers(1, 5))
+        ob = Obstacles(rng.normal(size=(N + 1, J, 2)) * 30 + 1000, rng.uniform(-4, 4, (N + 1, J)),
+                       rng.uniform(0.5, 8, (N + 1, J, 2)))
+        if trial % 20 == 0:
+            ob.centers[0, 0, 0] = np.nan
+        xy, heading, offsets = rng.normal(size=(N + 1, 2)) * 30 + 1000, rng.uniform(-4, 4, N + 1), rng.uniform(-2, 2, C)
+        along = np.stack([np.cos(heading), np.sin(heading)], axis=-1)
+        d = (xy[:, None, :] + offsets[None, :, None] * along[:, None, :])[:, None] - ob.centers[:, :, None, :]
+        ch, sh = np.cos(ob.headings)[..., None], np.sin(ob.headings)[..., None]
+        dl = (ch * d[..., 0] + sh * d[..., 1]) / ob.half_axes[..., 0:1]
+        dt = (-sh * d[..., 0] + ch * d[..., 1]) / ob.half_axes[..., 1:2]
+        assert np.array_equal(ob._ego_inside(xy, heading, offsets), np.min(dl * dl + dt * dt, axis=-1), equal_nan=True)

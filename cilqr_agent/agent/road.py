@@ -235,7 +235,7 @@ def lane_geometry(network, index: LaneIndex, position, behind: float, ahead: flo
     index = tuple(index)
     lane = network.get_lane(index)
     s0, _ = lane.local_coordinates(np.asarray(position, dtype=float))
-    s0 = float(np.clip(s0, 0.0, lane.length))
+    s0 = min(max(float(s0), 0.0), float(lane.length))
     pieces = []
     if s0 - behind < 0.0:
         prev = sampler.previous_lane(index)

@@ -126,13 +126,31 @@ class Obstacles:
     def _ego_inside(self, path_xy, path_heading, offsets) -> np.ndarray:
         """``q`` of each ellipse at each step for the ego's circle nearest its centre, ``(N+1, J)``: below 1 where
         the ego at ``path_xy[k]`` is inside ellipse ``j`` of step ``k`` (the constraint is ``1 - q <= 0``)."""
-        along = np.stack([np.cos(path_heading), np.sin(path_heading)], axis=-1)              # (N+1, 2)
-        circles = path_xy[:, None, :] + np.asarray(offsets)[None, :, None] * along[:, None, :]  # (N+1, C, 2)
-        d = circles[:, None, :, :] - self.centers[:, :, None, :]                             # (N+1, J, C, 2)
-        ch, sh = np.cos(self.headings)[..., None], np.sin(self.headings)[..., None]
-        dl = (ch * d[..., 0] + sh * d[..., 1]) / self.half_axes[..., 0:1]
-        dt = (-sh * d[..., 0] + ch * d[..., 1]) / self.half_axes[..., 1:2]
-        return np.min(dl * dl + dt * dt, axis=-1)
+        offsets = np.ascontiguousarray(offsets, dtype=np.float64)
+        # The trigonometry stays numpy's (numba's sin and cos round differently now and then).
+        return _circle_nearest_q(path_xy, np.cos(path_heading), np.sin(path_heading), offsets, self.centers,
+                           np.cos(self.headings), np.sin(self.headings), self.half_axes)
+
+
+@njit
+def _circle_nearest_q(path_xy, path_cos, path_sin, offsets, centers, cos_h, sin_h, half_axes):
+    steps, J = centers.shape[0], centers.shape[1]
+    q = np.empty((steps, J))
+    for k in range(steps):
+        for j in range(J):
+            least = np.inf
+            for c in range(offsets.shape[0]):
+                dx = (path_xy[k, 0] + offsets[c] * path_cos[k]) - centers[k, j, 0]
+                dy = (path_xy[k, 1] + offsets[c] * path_sin[k]) - centers[k, j, 1]
+                dl = (cos_h[k, j] * dx + sin_h[k, j] * dy) / half_axes[k, j, 0]
+                dt = (-sin_h[k, j] * dx + cos_h[k, j] * dy) / half_axes[k, j, 1]
+                value = dl * dl + dt * dt
+                if value < least or value != value:  # np.min: NaN wins
+                    least = value
+                    if value != value:
+                        break
+            q[k, j] = least
+    return q
 
 
 def comfortable_braking(speed: float, acceleration: float, cfg: PlannerConfig) -> tuple[np.ndarray, np.ndarray]:

@@ -221,8 +221,9 @@ class ReferenceCurve:
         if len(P) < 2:
             raise ProblemError("a centre polyline has fewer than two distinct points")
         t = np.concatenate([[0.0], np.cumsum(seg)])
-        lo = 0.0 if s_from is None else float(np.clip(s_from, 0.0, t[-1]))
-        hi = t[-1] if s_to is None else float(np.clip(s_to, 0.0, t[-1]))
+        end = float(t[-1])  # (Python's min and max on scalars: np.clip's result, a tenth of its time)
+        lo = 0.0 if s_from is None else min(max(float(s_from), 0.0), end)
+        hi = end if s_to is None else min(max(float(s_to), 0.0), end)
         if hi - lo < spacing:
             lo, hi = max(0.0, min(lo, t[-1] - spacing)), min(t[-1], max(hi, lo + spacing))
         if len(P) == 2:  # a straight line
