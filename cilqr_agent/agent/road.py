@@ -136,7 +136,7 @@ class LaneSampler:
             done = self._lanes[index] = _LaneSamples(np.zeros(0), np.zeros((0, 2)), np.zeros(0))
         lane = self.network.get_lane(index)
         length = lane.length
-        count = int(np.floor(length / SAMPLE_SPACING)) + 1 if done.end is not None else len(done.s)
+        count = len(done.s)
         if done.end is not None or count * SAMPLE_SPACING > min(s_to, length):
             return done
         knots, points, headings = [done.s], [done.points], [done.headings]

@@ -127,13 +127,14 @@ class Obstacles:
         """``q`` of each ellipse at each step for the ego's circle nearest its centre, ``(N+1, J)``: below 1 where
         the ego at ``path_xy[k]`` is inside ellipse ``j`` of step ``k`` (the constraint is ``1 - q <= 0``)."""
         offsets = np.ascontiguousarray(offsets, dtype=np.float64)
-        # The trigonometry stays numpy's (numba's sin and cos round differently now and then).
+        # Only the arithmetic is compiled: sines and cosines stay numpy's, so q is the broadcast formula's to the bit.
         return _circle_nearest_q(path_xy, np.cos(path_heading), np.sin(path_heading), offsets, self.centers,
-                           np.cos(self.headings), np.sin(self.headings), self.half_axes)
+                                 np.cos(self.headings), np.sin(self.headings), self.half_axes)
 
 
 @njit
 def _circle_nearest_q(path_xy, path_cos, path_sin, offsets, centers, cos_h, sin_h, half_axes):
+    """:meth:`Obstacles._ego_inside` as a loop over steps, obstacles and circles (no (N+1, J, C, 2) temporaries)."""
     steps, J = centers.shape[0], centers.shape[1]
     q = np.empty((steps, J))
     for k in range(steps):
