@@ -335,12 +335,15 @@ FRENET_SKIP_MARGIN = 1e-6  # [m^2]
 
 
 @njit
-def _frenet_kernel(P, cum, points, s, d):
+def _frenet_kernel(P, points, s, d):
     """For each point, the first segment of ``P`` at the least distance (a scan of all segments in order),
     skipping blocks of ``FRENET_BLOCK`` segments whose bounding box lies farther than some segment already
     measured (those of the block whose box is nearest): such a block holds no nearest segment, so the result is
     the full scan's."""
     n_seg = P.shape[0] - 1
+    cum = np.zeros(max(n_seg + 1, 1))  # arc length at each vertex: np.cumsum of np.hypot of the segments, in order
+    for i in range(n_seg):
+        cum[i + 1] = cum[i] + np.hypot(P[i + 1, 0] - P[i, 0], P[i + 1, 1] - P[i, 1])
     n_blocks = (n_seg + FRENET_BLOCK - 1) // FRENET_BLOCK
     box = np.empty((n_blocks, 4))  # x_min, x_max, y_min, y_max of each block's vertices
     for b in range(n_blocks):
@@ -398,7 +401,6 @@ def frenet_on_polyline(polyline, points) -> tuple[np.ndarray, np.ndarray]:
     P = np.ascontiguousarray(polyline, dtype=np.float64)
     p = np.asarray(points, dtype=np.float64)
     flat = np.ascontiguousarray(p.reshape(-1, 2))
-    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(P, axis=0).T))])
     s, d = np.empty(len(flat)), np.empty(len(flat))
-    _frenet_kernel(P, cum, flat, s, d)
+    _frenet_kernel(P, flat, s, d)
     return s.reshape(p.shape[:-1]), d.reshape(p.shape[:-1])
