@@ -11,7 +11,7 @@ from highway_env.road.lane import CircularLane
 from highway_env.road.road import RoadNetwork
 
 import cilqr_agent as ca
-from cilqr_agent.agent.road import SAMPLE_SPACING, LaneSampler, follow_lane, lane_geometry
+from cilqr_agent.agent.road import SAMPLE_SPACING, LaneSampler, follow_lane, follow_lanes, lane_geometry
 
 
 def _cold(network) -> None:
@@ -142,3 +142,28 @@ def test_a_seed_drives_the_same_whatever_ran_before():
         assert np.array_equal(a, b)
         assert all(np.array_equal(x, y) for x, y in zip(lanes_a, lanes_b)) and len(lanes_a) == len(lanes_b)
         assert all(np.array_equal(x, y) for x, y in zip(traj_a, traj_b)) and len(traj_a) == len(traj_b)
+
+
+@pytest.mark.parametrize("env_id", ["highway-v0", "racetrack-v0", "roundabout-v0"])
+def test_predictions_together_equal_each_alone(env_id):
+    """follow_lanes (all vehicles, one interpolation per lane) gives each vehicle what follow_lane gives it alone,
+    bit for bit, also for vehicles that drive on into successor lanes or past the road's end."""
+    env = ca.make_env(env_id)
+    env.reset(seed=0)
+    network = env.unwrapped.road.network
+    rng = np.random.default_rng(2)
+    indices, positions, headings, speeds = [], [], [], []
+    for index in list(network.lanes_dict()) * 3:
+        lane = network.get_lane(index)
+        s0 = float(rng.uniform(-3.0, lane.length + 3.0))
+        indices.append(index)
+        positions.append(lane.position(s0, float(rng.uniform(-1.5, 1.5))))
+        headings.append(lane.heading_at(s0) + float(rng.uniform(-0.2, 0.2)))
+        speeds.append(float(rng.uniform(0.5, 40.0)))
+    _cold(network)
+    together = follow_lanes(network, indices, positions, headings, speeds, 30, 0.2, 1.0)
+    _cold(network)
+    for j in range(len(indices)):
+        centers, heading = follow_lane(network, indices[j], positions[j], headings[j], speeds[j], 30, 0.2, 1.0)
+        assert np.array_equal(together[j, :, :2], centers) and np.array_equal(together[j, :, 2], heading)
+    env.close()

@@ -33,7 +33,7 @@ from ..planning.planner import REFERENCE_BEHIND, reference_reach
 from ..planning.scene import EgoState, Lane, ObstacleState, Scene
 from ..planning.snapshot import MAX_COORDINATE, MAX_SPEED
 from .environment import REQUIRED_FEATURES
-from .road import follow_lane, lane_geometry
+from .road import follow_lanes, lane_geometry
 
 # The lanes' centres are read over the planner's reference window (planner.reference_reach) and a bit more,
 # so that the reference fitted on them lies inside what was read.
@@ -151,19 +151,18 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
     in_range = np.hypot(values[:, 0] - ego_xy[0], values[:, 1] - ego_xy[1]) <= beh.perception_range
     info.dropped += int(np.count_nonzero(listed & ~usable))
     info.out_of_range += int(np.count_nonzero(listed & usable & ~in_range))
-    obstacles = []
-    for i in np.flatnonzero(listed & usable & in_range):
-        row, xy = others[i], values[i, :2]
-        ob_heading = _heading(row, col)
-        ob_speed = float(np.hypot(values[i, 2], values[i, 3]))
-        trajectory = None
-        if beh.prediction == "lane_following" and ob_speed > 0.5:
-            index = network.get_closest_lane_index(xy, ob_heading)
-            centers, headings = follow_lane(network, index, xy, ob_heading, ob_speed, config.horizon, config.dt,
-                                            beh.lateral_prediction_time)
-            trajectory = np.column_stack([centers, headings])
-        obstacles.append(ObstacleState(x=float(xy[0]), y=float(xy[1]), vx=float(values[i, 2]),
-                                       vy=float(values[i, 3]), heading=ob_heading, trajectory=trajectory))
+    kept = np.flatnonzero(listed & usable & in_range)
+    ob_headings = [_heading(others[i], col) for i in kept]
+    ob_speeds = np.hypot(values[kept, 2], values[kept, 3])
+    # Lane-following predictions for the moving vehicles, all at once (the others keep constant velocity).
+    predicted = [n for n in range(len(kept)) if beh.prediction == "lane_following" and ob_speeds[n] > 0.5]
+    trajectories = dict(zip(predicted, follow_lanes(
+        network, [network.get_closest_lane_index(values[kept[n], :2], ob_headings[n]) for n in predicted],
+        [values[kept[n], :2] for n in predicted], [ob_headings[n] for n in predicted], ob_speeds[predicted],
+        config.horizon, config.dt, beh.lateral_prediction_time)))
+    obstacles = [ObstacleState(x=float(values[i, 0]), y=float(values[i, 1]), vx=float(values[i, 2]),
+                               vy=float(values[i, 3]), heading=ob_headings[n], trajectory=trajectories.get(n))
+                 for n, i in enumerate(kept)]
     scene = Scene(ego=ego, obstacles=tuple(obstacles), lanes=tuple(lanes), ego_lane=int(ego_index[2]),
                   desired_speed=float(desired), dt=config.dt, horizon=config.horizon,
                   previous_action=None if previous_action is None else np.asarray(previous_action, dtype=float))

@@ -98,26 +98,40 @@ class LaneSampler:
     def poses(self, index: LaneIndex, s: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Points ``(K, 2)`` at arc lengths ``s`` and lateral offsets ``r`` on lane ``index`` (linear
         interpolation of the samples; a few cm on the sharpest bends), and the lane headings ``(K,)``."""
+        return self.poses_many(index, [(s, r)])[0]
+
+    def poses_many(self, index: LaneIndex, queries) -> list[tuple[np.ndarray, np.ndarray]]:
+        """:meth:`poses` of each ``(s, r)`` of ``queries`` on lane ``index``; those that the lane's samples answer
+        as they stand are interpolated together, in one call per coordinate."""
         index = tuple(index)
-        s = np.asarray(s, dtype=float)
-        s_from, s_to = float(s.min()) - SAMPLE_SPACING, float(s.max()) + SAMPLE_SPACING
-        lo, hi, with_end = self._sample_range(index, s_from, s_to)
-        if max(hi + 1 - lo, 0) + with_end < 2:
-            lane = self.network.get_lane(index)
-            return (np.array([lane.position(si, ri) for si, ri in zip(s, r)]),
-                    np.array([lane.heading_at(si) for si in s]))
-        done = self._sampled(index, s_to)
-        if done.heading_jumps:
-            knots, pts, hdg = self.samples(index, s_from, s_to)
-            hdg = np.unwrap(hdg)
-        else:
-            # All samples so far interpolate as the window [s_from, s_to] of them would (np.interp finds the same
-            # two knots), and np.unwrap would leave them as they are.
-            knots, pts, hdg = done.s, done.points, done.headings
-        heading = np.interp(s, knots, hdg)
-        x = np.interp(s, knots, pts[:, 0])
-        y = np.interp(s, knots, pts[:, 1])
-        return np.column_stack([x - r * np.sin(heading), y + r * np.cos(heading)]), heading
+        results: list = [None] * len(queries)
+        together = []
+        for n, (s, r) in enumerate(queries):
+            s = np.asarray(s, dtype=float)
+            s_from, s_to = float(s.min()) - SAMPLE_SPACING, float(s.max()) + SAMPLE_SPACING
+            lo, hi, with_end = self._sample_range(index, s_from, s_to)
+            if max(hi + 1 - lo, 0) + with_end < 2:  # too few samples there: the lane's own formulas
+                lane = self.network.get_lane(index)
+                results[n] = (np.array([lane.position(si, ri) for si, ri in zip(s, r)]),
+                              np.array([lane.heading_at(si) for si in s]))
+            elif self._sampled(index, s_to).heading_jumps:
+                knots, pts, hdg = self.samples(index, s_from, s_to)
+                results[n] = _interpolate(knots, pts, np.unwrap(hdg), s, r)
+            else:
+                together.append(n)
+        if together:
+            # The samples so far cover every window [s_from, s_to] above, and interpolate as each window of them
+            # would: np.interp uses the same two knots, and np.unwrap leaves headings without jumps as they are.
+            done = self._lanes[index]
+            s = np.concatenate([np.asarray(queries[n][0], dtype=float) for n in together])
+            r = np.concatenate([np.asarray(queries[n][1], dtype=float) for n in together])
+            xy, heading = _interpolate(done.s, done.points, done.headings, s, r)
+            start = 0
+            for n in together:
+                stop = start + len(queries[n][0])
+                results[n] = (xy[start:stop], heading[start:stop])
+                start = stop
+        return results
 
     def _sample_range(self, index: tuple, s_from: float, s_to: float) -> tuple[int, int, bool]:
         """``(lo, hi, with_end)``: the samples ``lo..hi`` with ``s_from <= s <= s_to`` (clipped to the lane), and
@@ -157,6 +171,14 @@ class LaneSampler:
         # np.unwrap changes nothing unless neighbours are at least pi apart (its default discont)
         done.heading_jumps = bool(len(done.headings) > 1 and np.any(np.abs(np.diff(done.headings)) >= np.pi))
         return done
+
+
+def _interpolate(knots, points, headings, s, r) -> tuple[np.ndarray, np.ndarray]:
+    """Points at arc lengths ``s`` and offsets ``r`` by linear interpolation of samples, and the headings there."""
+    heading = np.interp(s, knots, headings)
+    x = np.interp(s, knots, points[:, 0])
+    y = np.interp(s, knots, points[:, 1])
+    return np.column_stack([x - r * np.sin(heading), y + r * np.cos(heading)]), heading
 
 
 JOIN_FRACTION = 0.75  # a successor must start within this fraction of a lane width of the lane's end
@@ -268,28 +290,49 @@ def follow_lane(network, index: LaneIndex, position, heading: float, speed: floa
     speed-grown ellipse swung round into the neighbouring lanes.
     Returns centres ``(N+1, 2)`` [m] and headings ``(N+1,)`` [rad].
     """
+    (trajectory,) = follow_lanes(network, [index], [position], [heading], [speed], horizon, dt, lateral_time)
+    return trajectory[:, :2].copy(), trajectory[:, 2].copy()
+
+
+def follow_lanes(network, indices, positions, headings, speeds, horizon: int, dt: float,
+                 lateral_time: float) -> np.ndarray:
+    """:func:`follow_lane` of several vehicles at once (vehicle ``j`` on lane ``indices[j]`` at ``positions[j]``,
+    with ``headings[j]`` and ``speeds[j]``): trajectories ``(J, N+1, 3)`` of ``[x, y, heading]``. The arc lengths
+    and offsets are computed for all vehicles and steps together, and the poses with one interpolation per lane."""
     sampler = LaneSampler.of(network)
-    lane = network.get_lane(index)
-    s0, r0 = lane.local_coordinates(np.asarray(position, dtype=float))
-    relative = heading - lane.heading_at(s0)
+    J = len(indices)
+    trajectories = np.empty((J, horizon + 1, 3))
+    if J == 0:
+        return trajectories
+    s0, r0, relative = np.empty(J), np.empty(J), np.empty(J)
+    for j, (index, position, heading) in enumerate(zip(indices, positions, headings)):
+        lane = network.get_lane(index)
+        s0[j], r0[j] = lane.local_coordinates(np.asarray(position, dtype=float))
+        relative[j] = heading - lane.heading_at(s0[j])
+    speeds = np.asarray(speeds, dtype=float)
     t = dt * np.arange(horizon + 1)
-    s = s0 + speed * np.cos(relative) * t
-    r = r0 + speed * np.sin(relative) * np.minimum(t, lateral_time)
-    centers = np.empty((horizon + 1, 2))
-    headings = np.empty(horizon + 1)
-    current, offset, k = tuple(index), 0.0, 0
-    while k <= horizon:
-        length = network.get_lane(current).length
-        nxt = sampler.next_lane(current) if s[-1] - offset > length else None
-        # The steps on this lane: all remaining where the road ends, else those before its end.
-        stop = horizon + 1 if nxt is None else k + int(np.searchsorted(s[k:] - offset, length, side="right"))
-        if stop > k:
-            centers[k:stop], headings[k:stop] = sampler.poses(current, s[k:stop] - offset, r[k:stop])
-        k = stop
-        if nxt is not None:
-            offset += length
-            current = nxt
-    return centers, headings
+    s = s0[:, None] + (speeds * np.cos(relative))[:, None] * t[None, :]
+    r = r0[:, None] + (speeds * np.sin(relative))[:, None] * np.minimum(t, lateral_time)[None, :]
+    # Each vehicle's steps on each lane it drives along: all remaining where the road ends, else those before the
+    # lane's end. Then every lane's pieces at once.
+    pieces: dict[tuple, list] = {}
+    for j in range(J):
+        current, offset, k = tuple(indices[j]), 0.0, 0
+        while k <= horizon:
+            length = network.get_lane(current).length
+            nxt = sampler.next_lane(current) if s[j, -1] - offset > length else None
+            stop = horizon + 1 if nxt is None else k + int(np.searchsorted(s[j, k:] - offset, length, side="right"))
+            if stop > k:
+                pieces.setdefault(current, []).append((j, k, stop, offset))
+            k = stop
+            if nxt is not None:
+                offset += length
+                current = nxt
+    for lane_index, on_lane in pieces.items():
+        poses = sampler.poses_many(lane_index, [(s[j, k:stop] - offset, r[j, k:stop]) for j, k, stop, offset in on_lane])
+        for (j, k, stop, _), (xy, heading) in zip(on_lane, poses):
+            trajectories[j, k:stop, :2], trajectories[j, k:stop, 2] = xy, heading
+    return trajectories
 
 
 def _join(pieces: list[np.ndarray]) -> np.ndarray:
