@@ -253,3 +253,17 @@ def test_max_curvature_equals_the_whole_array_formula_bit_for_bit():
             cross = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
             expected = np.max(np.abs(cross) / np.maximum(np.hypot(d1[:, 0], d1[:, 1]), 1e-9) ** 3)
             assert ref.max_curvature(s_from, s_to) == expected
+
+
+def test_points_on_polyline_equal_the_whole_array_formula_bit_for_bit():
+    rng = np.random.default_rng(6)
+    for P, _ in _random_polylines(seed=7, count=90):
+        seg = np.diff(P, axis=0)
+        length = np.hypot(seg[:, 0], seg[:, 1])
+        cum = np.concatenate([[0.0], np.cumsum(length)])
+        s = np.concatenate([rng.uniform(-20.0, cum[-1] + 20.0, 20), [np.nan, 0.0, cum[-1]]])
+        i = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
+        u = (s - cum[i]) / np.where(length[i] > 0, length[i], 1.0)
+        xy, heading = points_on_polyline(P, s)
+        assert np.array_equal(xy, P[i] + u[:, None] * seg[i], equal_nan=True)
+        assert np.array_equal(heading, np.arctan2(seg[i, 1], seg[i, 0]))

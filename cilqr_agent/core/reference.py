@@ -318,14 +318,41 @@ def _project_kernel(P, px, py):
 def points_on_polyline(polyline, s) -> tuple[np.ndarray, np.ndarray]:
     """The points ``(..., 2)`` at arc lengths ``s`` along a polyline ``(M, 2)`` and the headings of their segments
     [rad]; beyond either end the end segment goes on straight."""
-    P = np.asarray(polyline, dtype=np.float64)
+    P = np.ascontiguousarray(polyline, dtype=np.float64)
+    if P.ndim != 2 or P.shape[0] < 2 or P.shape[1] != 2:
+        raise ValueError(f"a polyline has shape (M >= 2, 2); got {P.shape}")
     s = np.asarray(s, dtype=np.float64)
-    seg = np.diff(P, axis=0)
-    length = np.hypot(seg[:, 0], seg[:, 1])
-    cum = np.concatenate([[0.0], np.cumsum(length)])
-    i = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
-    u = (s - cum[i]) / np.where(length[i] > 0, length[i], 1.0)
-    return P[i] + u[..., None] * seg[i], np.arctan2(seg[i, 1], seg[i, 0])
+    xy, along = _points_on_polyline(P, np.ascontiguousarray(s.reshape(-1)))
+    # The headings with numpy's arctan2 (numba's may round differently).
+    return xy.reshape(s.shape + (2,)), np.arctan2(along[:, 1], along[:, 0]).reshape(s.shape)
+
+
+@njit
+def _points_on_polyline(P, s):
+    """The points at arc lengths ``s`` and their segments' vectors (each ``(K, 2)``)."""
+    n_seg = P.shape[0] - 1
+    cum = np.zeros(n_seg + 1)  # np.cumsum of np.hypot of the segments, in order
+    for i in range(n_seg):
+        cum[i + 1] = cum[i] + np.hypot(P[i + 1, 0] - P[i, 0], P[i + 1, 1] - P[i, 1])
+    xy, along = np.empty((s.shape[0], 2)), np.empty((s.shape[0], 2))
+    for q in range(s.shape[0]):
+        # np.searchsorted(cum, s, side="right"): the first knot beyond s (a NaN sorts after every knot)
+        lo, hi = 0, n_seg + 1
+        if s[q] != s[q]:
+            lo = n_seg + 1
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if cum[mid] <= s[q]:
+                lo = mid + 1
+            else:
+                hi = mid
+        i = min(max(lo - 1, 0), n_seg - 1)
+        bx, by = P[i + 1, 0] - P[i, 0], P[i + 1, 1] - P[i, 1]
+        length = np.hypot(bx, by)
+        u = (s[q] - cum[i]) / (length if length > 0 else 1.0)
+        xy[q, 0], xy[q, 1] = P[i, 0] + u * bx, P[i, 1] + u * by
+        along[q, 0], along[q, 1] = bx, by
+    return xy, along
 
 
 FRENET_BLOCK = 16  # polyline segments per bounding box of the nearest-segment search
