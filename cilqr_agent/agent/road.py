@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import weakref
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -22,17 +23,41 @@ SAMPLE_SPACING = 2.0  # [m] lanes are sampled at this arc-length spacing
 CHUNK = 128           # samples computed at once, on demand
 
 
+@dataclass
+class _LaneSamples:
+    """What is computed so far of one lane: the knots ``s`` at ``SAMPLE_SPACING * i`` with their centre
+    ``points`` and ``headings``, and once the lane is sampled to its end, its end point and heading (also
+    the arrays' last knot where it is more than 1e-6 m past the last sample)."""
+
+    s: np.ndarray
+    points: np.ndarray
+    headings: np.ndarray
+    end: tuple[np.ndarray, float] | None = None
+    heading_jumps: bool = False  # np.unwrap would change some of the headings: interpolate a window's instead
+
+
 class LaneSampler:
     """Centre points and headings of a road network's lanes at ``SAMPLE_SPACING``, computed lazily in
-    chunks and kept for the network's life (highway-env builds a new network at every reset), so
-    that a planning step reads arrays instead of calling ``lane.position`` hundreds of times."""
+    chunks and kept for the network's life, so that a planning step reads arrays instead of calling
+    ``lane.position`` hundreds of times; also each lane's successor and predecessor.
 
+    One sampler per network object (:meth:`of`). highway-env builds a new network at every reset, so a reset
+    (or another env) gets a new sampler and nothing is read from a road that no longer exists. A network
+    changed in place (lanes added by hand between steps) is not noticed.
+    """
+
+    # A sampler refers to its network weakly, so that its entry here goes with the network.
     _by_network: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
     def __init__(self, network) -> None:
-        self.network = network
-        self._lanes: dict[tuple, tuple[list, list]] = {}
+        self._network = weakref.ref(network)
+        self._lanes: dict[tuple, _LaneSamples] = {}
         self._next: dict[tuple, LaneIndex | None] = {}
+        self._previous: dict[tuple, LaneIndex | None] = {}
+
+    @property
+    def network(self):
+        return self._network()
 
     @classmethod
     def of(cls, network) -> "LaneSampler":
@@ -50,43 +75,110 @@ class LaneSampler:
             self._next[index] = next_lane_index(self.network, index)
         return self._next[index]
 
+    def previous_lane(self, index: LaneIndex) -> LaneIndex | None:
+        index = tuple(index)
+        if index not in self._previous:
+            self._previous[index] = previous_lane_index(self.network, index)
+        return self._previous[index]
+
     def samples(self, index: LaneIndex, s_from: float, s_to: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(s, points, headings)`` of the samples of lane ``index`` with ``s_from <= s <= s_to`` (clipped
         to the lane), plus the lane's end point when ``s_to`` reaches it."""
         index = tuple(index)
-        lane = self.network.get_lane(index)
-        length = lane.length
-        lo = max(0, int(np.floor(max(s_from, 0.0) / SAMPLE_SPACING)))
-        hi = int(np.floor(min(s_to, length) / SAMPLE_SPACING))
-        points, headings = self._lanes.setdefault(index, ([], []))
-        while len(points) * CHUNK * SAMPLE_SPACING <= min(s_to, length):
-            start = len(points) * CHUNK
-            s = SAMPLE_SPACING * np.arange(start, start + CHUNK)
-            s = s[s <= length]
-            points.append(np.array([lane.position(si, 0.0) for si in s]).reshape(-1, 2))
-            headings.append(np.array([lane.heading_at(si) for si in s]))
-        s_all = SAMPLE_SPACING * np.arange(lo, hi + 1)
-        pts = np.concatenate(points)[lo:hi + 1] if points else np.zeros((0, 2))
-        hdg = np.concatenate(headings)[lo:hi + 1] if headings else np.zeros(0)
-        if s_to >= length and (len(s_all) == 0 or length - s_all[-1] > 1e-6):
-            s_all = np.append(s_all, length)
-            pts = np.vstack([pts, lane.position(length, 0.0)])
-            hdg = np.append(hdg, lane.heading_at(length))
-        return s_all, pts, hdg
+        lo, hi, with_end = self._sample_range(index, s_from, s_to)
+        done = self._sampled(index, s_to)
+        s, pts, hdg = done.s[lo:hi + 1], done.points[lo:hi + 1], done.headings[lo:hi + 1]
+        if with_end:
+            end_point, end_heading = done.end
+            s = np.append(s, self.network.get_lane(index).length)
+            pts = np.vstack([pts, end_point])
+            hdg = np.append(hdg, end_heading)
+        return s, pts, hdg
 
     def poses(self, index: LaneIndex, s: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Points ``(K, 2)`` at arc lengths ``s`` and lateral offsets ``r`` on lane ``index`` (linear
         interpolation of the samples; a few cm on the sharpest bends), and the lane headings ``(K,)``."""
-        s = np.asarray(s, dtype=float)
-        knots, pts, hdg = self.samples(index, float(s.min()) - SAMPLE_SPACING, float(s.max()) + SAMPLE_SPACING)
-        if len(knots) < 2:
-            lane = self.network.get_lane(tuple(index))
-            return (np.array([lane.position(si, ri) for si, ri in zip(s, r)]),
-                    np.array([lane.heading_at(si) for si in s]))
-        heading = np.interp(s, knots, np.unwrap(hdg))
-        x = np.interp(s, knots, pts[:, 0])
-        y = np.interp(s, knots, pts[:, 1])
-        return np.column_stack([x - r * np.sin(heading), y + r * np.cos(heading)]), heading
+        return self.poses_many(index, [(s, r)])[0]
+
+    def poses_many(self, index: LaneIndex, queries) -> list[tuple[np.ndarray, np.ndarray]]:
+        """:meth:`poses` of each ``(s, r)`` of ``queries`` on lane ``index``; those that the lane's samples answer
+        as they stand are interpolated together, in one call per coordinate."""
+        index = tuple(index)
+        results: list = [None] * len(queries)
+        together = []
+        for n, (s, r) in enumerate(queries):
+            s = np.asarray(s, dtype=float)
+            s_from, s_to = float(s.min()) - SAMPLE_SPACING, float(s.max()) + SAMPLE_SPACING
+            lo, hi, with_end = self._sample_range(index, s_from, s_to)
+            if max(hi + 1 - lo, 0) + with_end < 2:  # too few samples there: the lane's own formulas
+                lane = self.network.get_lane(index)
+                results[n] = (np.array([lane.position(si, ri) for si, ri in zip(s, r)]),
+                              np.array([lane.heading_at(si) for si in s]))
+            elif self._sampled(index, s_to).heading_jumps:
+                knots, pts, hdg = self.samples(index, s_from, s_to)
+                results[n] = _interpolate(knots, pts, np.unwrap(hdg), s, r)
+            else:
+                together.append(n)
+        if together:
+            # The samples so far cover every window [s_from, s_to] above, and interpolate as each window of them
+            # would: np.interp uses the same two knots, and np.unwrap leaves headings without jumps as they are.
+            done = self._lanes[index]
+            s = np.concatenate([np.asarray(queries[n][0], dtype=float) for n in together])
+            r = np.concatenate([np.asarray(queries[n][1], dtype=float) for n in together])
+            xy, heading = _interpolate(done.s, done.points, done.headings, s, r)
+            start = 0
+            for n in together:
+                stop = start + len(queries[n][0])
+                results[n] = (xy[start:stop], heading[start:stop])
+                start = stop
+        return results
+
+    def _sample_range(self, index: tuple, s_from: float, s_to: float) -> tuple[int, int, bool]:
+        """``(lo, hi, with_end)``: the samples ``lo..hi`` with ``s_from <= s <= s_to`` (clipped to the lane), and
+        whether the lane's end point follows them (``s_to`` reaches it and it is not the last sample)."""
+        length = self.network.get_lane(index).length
+        lo = max(0, int(np.floor(max(s_from, 0.0) / SAMPLE_SPACING)))
+        hi = int(np.floor(min(s_to, length) / SAMPLE_SPACING))
+        with_end = s_to >= length and (hi < lo or length - SAMPLE_SPACING * hi > 1e-6)
+        return lo, hi, bool(with_end)
+
+    def _sampled(self, index: tuple, s_to: float) -> _LaneSamples:
+        """Lane ``index``'s samples, computed (a chunk at a time) at least up to ``s_to``, and to its end when
+        ``s_to`` reaches that."""
+        done = self._lanes.get(index)
+        if done is None:
+            done = self._lanes[index] = _LaneSamples(np.zeros(0), np.zeros((0, 2)), np.zeros(0))
+        lane = self.network.get_lane(index)
+        length = lane.length
+        count = len(done.s)
+        if done.end is not None or count * SAMPLE_SPACING > min(s_to, length):
+            return done
+        knots, points, headings = [done.s], [done.points], [done.headings]
+        while count * SAMPLE_SPACING <= min(s_to, length):
+            s = SAMPLE_SPACING * np.arange(count, count + CHUNK)
+            s = s[s <= length]
+            knots.append(s)
+            points.append(np.array([lane.position(si, 0.0) for si in s]).reshape(-1, 2))
+            headings.append(np.array([lane.heading_at(si) for si in s]))
+            count += len(s)
+        if count * SAMPLE_SPACING > length:  # sampled to the end
+            done.end = (np.asarray(lane.position(length, 0.0), dtype=float), float(lane.heading_at(length)))
+            if length - knots[-1][-1] > 1e-6:
+                knots.append(np.array([length]))
+                points.append(done.end[0][None, :])
+                headings.append(np.array([done.end[1]]))
+        done.s, done.points, done.headings = np.concatenate(knots), np.concatenate(points), np.concatenate(headings)
+        # np.unwrap changes nothing unless neighbours are at least pi apart (its default discont)
+        done.heading_jumps = bool(len(done.headings) > 1 and np.any(np.abs(np.diff(done.headings)) >= np.pi))
+        return done
+
+
+def _interpolate(knots, points, headings, s, r) -> tuple[np.ndarray, np.ndarray]:
+    """Points at arc lengths ``s`` and offsets ``r`` by linear interpolation of samples, and the headings there."""
+    heading = np.interp(s, knots, headings)
+    x = np.interp(s, knots, points[:, 0])
+    y = np.interp(s, knots, points[:, 1])
+    return np.column_stack([x - r * np.sin(heading), y + r * np.cos(heading)]), heading
 
 
 JOIN_FRACTION = 0.75  # a successor must start within this fraction of a lane width of the lane's end
@@ -133,9 +225,7 @@ class LaneGeometry:
         index: highway-env lane index of the lane the window is anchored on.
         center: ``(M, 2)`` centre polyline [m].
         width: lane width at the anchor [m]; speed_limit: [m/s] or None.
-        s_anchor: arc length of the anchor position along ``center`` [m].
-        length_ahead: how far the lane goes on ahead of the anchor before the road ends (or the
-            window's end) [m].
+        anchor: ``(2,)`` the point on the lane's centre the window is anchored at [m].
         ends: whether the road ends within the window.
     """
 
@@ -143,9 +233,21 @@ class LaneGeometry:
     center: np.ndarray
     width: float
     speed_limit: float | None
-    s_anchor: float
-    length_ahead: float
+    anchor: np.ndarray
     ends: bool
+
+    # Computed on first use (a scene needs them only where the road ends); cached_property writes the
+    # instance's __dict__, which a frozen dataclass allows.
+    @cached_property
+    def s_anchor(self) -> float:
+        """Arc length of the anchor along ``center`` [m]."""
+        return locate_on_polyline(self.center, self.anchor)[0]
+
+    @cached_property
+    def length_ahead(self) -> float:
+        """How far the lane goes on ahead of the anchor before the road ends (or the window's end) [m]."""
+        arc = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(self.center, axis=0).T))])
+        return float(arc[-1] - self.s_anchor)
 
 
 def lane_geometry(network, index: LaneIndex, position, behind: float, ahead: float) -> LaneGeometry:
@@ -155,10 +257,10 @@ def lane_geometry(network, index: LaneIndex, position, behind: float, ahead: flo
     index = tuple(index)
     lane = network.get_lane(index)
     s0, _ = lane.local_coordinates(np.asarray(position, dtype=float))
-    s0 = float(np.clip(s0, 0.0, lane.length))
+    s0 = min(max(float(s0), 0.0), float(lane.length))
     pieces = []
     if s0 - behind < 0.0:
-        prev = previous_lane_index(network, index)
+        prev = sampler.previous_lane(index)
         if prev is not None:
             prev_length = network.get_lane(prev).length
             pieces.append(sampler.samples(prev, prev_length + s0 - behind, prev_length)[1])
@@ -174,12 +276,8 @@ def lane_geometry(network, index: LaneIndex, position, behind: float, ahead: flo
         current = nxt
         pieces.append(sampler.samples(current, 0.0, remaining)[1])
         remaining -= network.get_lane(current).length
-    center = _join(pieces)
-    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(center, axis=0).T))])
-    s_anchor, _ = locate_on_polyline(center, lane.position(s0, 0.0))
-    return LaneGeometry(index=index, center=center, width=float(lane.width_at(s0)),
-                        speed_limit=getattr(lane, "speed_limit", None), s_anchor=s_anchor,
-                        length_ahead=float(cum[-1] - s_anchor), ends=ends)
+    return LaneGeometry(index=index, center=_join(pieces), width=float(lane.width_at(s0)),
+                        speed_limit=getattr(lane, "speed_limit", None), anchor=lane.position(s0, 0.0), ends=ends)
 
 
 def follow_lane(network, index: LaneIndex, position, heading: float, speed: float, horizon: int, dt: float,
@@ -192,28 +290,49 @@ def follow_lane(network, index: LaneIndex, position, heading: float, speed: floa
     speed-grown ellipse swung round into the neighbouring lanes.
     Returns centres ``(N+1, 2)`` [m] and headings ``(N+1,)`` [rad].
     """
+    (trajectory,) = follow_lanes(network, [index], [position], [heading], [speed], horizon, dt, lateral_time)
+    return trajectory[:, :2].copy(), trajectory[:, 2].copy()
+
+
+def follow_lanes(network, indices, positions, headings, speeds, horizon: int, dt: float,
+                 lateral_time: float) -> np.ndarray:
+    """:func:`follow_lane` of several vehicles at once (vehicle ``j`` on lane ``indices[j]`` at ``positions[j]``,
+    with ``headings[j]`` and ``speeds[j]``): trajectories ``(J, N+1, 3)`` of ``[x, y, heading]``. The arc lengths
+    and offsets are computed for all vehicles and steps together, and the poses with one interpolation per lane."""
     sampler = LaneSampler.of(network)
-    lane = network.get_lane(index)
-    s0, r0 = lane.local_coordinates(np.asarray(position, dtype=float))
-    relative = heading - lane.heading_at(s0)
+    J = len(indices)
+    trajectories = np.empty((J, horizon + 1, 3))
+    if J == 0:
+        return trajectories
+    s0, r0, relative = np.empty(J), np.empty(J), np.empty(J)
+    for j, (index, position, heading) in enumerate(zip(indices, positions, headings)):
+        lane = network.get_lane(index)
+        s0[j], r0[j] = lane.local_coordinates(np.asarray(position, dtype=float))
+        relative[j] = heading - lane.heading_at(s0[j])
+    speeds = np.asarray(speeds, dtype=float)
     t = dt * np.arange(horizon + 1)
-    s = s0 + speed * np.cos(relative) * t
-    r = r0 + speed * np.sin(relative) * np.minimum(t, lateral_time)
-    centers = np.empty((horizon + 1, 2))
-    headings = np.empty(horizon + 1)
-    current, offset, k = tuple(index), 0.0, 0
-    while k <= horizon:
-        length = network.get_lane(current).length
-        nxt = sampler.next_lane(current) if s[-1] - offset > length else None
-        # The steps on this lane: all remaining where the road ends, else those before its end.
-        stop = horizon + 1 if nxt is None else k + int(np.searchsorted(s[k:] - offset, length, side="right"))
-        if stop > k:
-            centers[k:stop], headings[k:stop] = sampler.poses(current, s[k:stop] - offset, r[k:stop])
-        k = stop
-        if nxt is not None:
-            offset += length
-            current = nxt
-    return centers, headings
+    s = s0[:, None] + (speeds * np.cos(relative))[:, None] * t[None, :]
+    r = r0[:, None] + (speeds * np.sin(relative))[:, None] * np.minimum(t, lateral_time)[None, :]
+    # Each vehicle's steps on each lane it drives along: all remaining where the road ends, else those before the
+    # lane's end. Then every lane's pieces at once.
+    pieces: dict[tuple, list] = {}
+    for j in range(J):
+        current, offset, k = tuple(indices[j]), 0.0, 0
+        while k <= horizon:
+            length = network.get_lane(current).length
+            nxt = sampler.next_lane(current) if s[j, -1] - offset > length else None
+            stop = horizon + 1 if nxt is None else k + int(np.searchsorted(s[j, k:] - offset, length, side="right"))
+            if stop > k:
+                pieces.setdefault(current, []).append((j, k, stop, offset))
+            k = stop
+            if nxt is not None:
+                offset += length
+                current = nxt
+    for lane_index, on_lane in pieces.items():
+        poses = sampler.poses_many(lane_index, [(s[j, k:stop] - offset, r[j, k:stop]) for j, k, stop, offset in on_lane])
+        for (j, k, stop, _), (xy, heading) in zip(on_lane, poses):
+            trajectories[j, k:stop, :2], trajectories[j, k:stop, 2] = xy, heading
+    return trajectories
 
 
 def _join(pieces: list[np.ndarray]) -> np.ndarray:

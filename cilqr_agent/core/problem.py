@@ -21,6 +21,7 @@ from .costs import (COMFORT_A_HI, COMFORT_A_LO, COMFORT_JERK, COMFORT_LAT, COMFO
                     W_HEADWAY, W_LEVEL_ACC, W_LEVEL_STEER, W_OFF, W_POINT, W_STEER, W_TERMINAL, W_VEL)
 from .dynamics import ACC_LEVEL, N_CONTROL, N_STATE, STEER_LEVEL, V, VehicleModel, bicycle_steering
 from ..errors import ProblemError
+from ._jit import njit
 from .geometry import ego_circles, ellipse_half_axes
 from .reference import ReferenceCurve
 
@@ -125,13 +126,32 @@ class Obstacles:
     def _ego_inside(self, path_xy, path_heading, offsets) -> np.ndarray:
         """``q`` of each ellipse at each step for the ego's circle nearest its centre, ``(N+1, J)``: below 1 where
         the ego at ``path_xy[k]`` is inside ellipse ``j`` of step ``k`` (the constraint is ``1 - q <= 0``)."""
-        along = np.stack([np.cos(path_heading), np.sin(path_heading)], axis=-1)              # (N+1, 2)
-        circles = path_xy[:, None, :] + np.asarray(offsets)[None, :, None] * along[:, None, :]  # (N+1, C, 2)
-        d = circles[:, None, :, :] - self.centers[:, :, None, :]                             # (N+1, J, C, 2)
-        ch, sh = np.cos(self.headings)[..., None], np.sin(self.headings)[..., None]
-        dl = (ch * d[..., 0] + sh * d[..., 1]) / self.half_axes[..., 0:1]
-        dt = (-sh * d[..., 0] + ch * d[..., 1]) / self.half_axes[..., 1:2]
-        return np.min(dl * dl + dt * dt, axis=-1)
+        offsets = np.ascontiguousarray(offsets, dtype=np.float64)
+        # Only the arithmetic is compiled: sines and cosines stay numpy's, so q is the broadcast formula's to the bit.
+        return _circle_nearest_q(path_xy, np.cos(path_heading), np.sin(path_heading), offsets, self.centers,
+                                 np.cos(self.headings), np.sin(self.headings), self.half_axes)
+
+
+@njit
+def _circle_nearest_q(path_xy, path_cos, path_sin, offsets, centers, cos_h, sin_h, half_axes):
+    """:meth:`Obstacles._ego_inside` as a loop over steps, obstacles and circles (no (N+1, J, C, 2) temporaries)."""
+    steps, J = centers.shape[0], centers.shape[1]
+    q = np.empty((steps, J))
+    for k in range(steps):
+        for j in range(J):
+            least = np.inf
+            for c in range(offsets.shape[0]):
+                dx = (path_xy[k, 0] + offsets[c] * path_cos[k]) - centers[k, j, 0]
+                dy = (path_xy[k, 1] + offsets[c] * path_sin[k]) - centers[k, j, 1]
+                dl = (cos_h[k, j] * dx + sin_h[k, j] * dy) / half_axes[k, j, 0]
+                dt = (-sin_h[k, j] * dx + cos_h[k, j] * dy) / half_axes[k, j, 1]
+                value = dl * dl + dt * dt
+                if value < least or value != value:  # np.min: NaN wins
+                    least = value
+                    if value != value:
+                        break
+            q[k, j] = least
+    return q
 
 
 def comfortable_braking(speed: float, acceleration: float, cfg: PlannerConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -149,13 +169,21 @@ def braking(speed: float, acceleration: float, cfg: PlannerConfig, tier: str) ->
         lowest, jerk = limits.acceleration[0], limits.jerk
     else:
         lowest, jerk, acceleration = cfg.bounds.acceleration[0], np.inf, 0.0
-    s, v, a = 0.0, max(float(speed), 0.0), float(acceleration)
-    dist, speeds = np.empty(cfg.horizon + 1), np.empty(cfg.horizon + 1)
-    for k in range(cfg.horizon + 1):
+    return _braking(max(float(speed), 0.0), float(acceleration), float(lowest), float(jerk), float(cfg.dt),
+                    int(cfg.horizon))
+
+
+@njit
+def _braking(v, a, lowest, jerk, dt, horizon):
+    dist, speeds = np.empty(horizon + 1), np.empty(horizon + 1)
+    s = 0.0
+    for k in range(horizon + 1):
         dist[k], speeds[k] = s, v
-        a = max(a - jerk * cfg.dt, lowest)
-        s += v * cfg.dt
-        v = max(v + a * cfg.dt, 0.0)
+        a = a - jerk * dt
+        a = lowest if lowest > a else a  # max(a, lowest) as Python's, also for a NaN
+        s += v * dt
+        v = v + a * dt
+        v = 0.0 if 0.0 > v else v
     return dist, speeds
 
 

@@ -145,6 +145,31 @@ def _natural_spline(points, h):
     return coef
 
 
+def _max_curvature(coef, h, i0, i1) -> float:
+    """Largest ``|x' y'' - y' x''| / |c'|^3`` at 5 evenly spaced points of each of the segments ``i0..i1-1`` (both
+    ends included; NaN if any is)."""
+    cross, speed = _curvature_terms(coef, h, i0, i1)
+    # numpy's power, not the kernel's: numba's x ** 3.0 rounds differently in the last bit now and then
+    return float(np.max(cross / np.maximum(speed, 1e-9) ** 3))
+
+
+@njit
+def _curvature_terms(coef, h, i0, i1):
+    """``|x' y'' - y' x''|`` and ``|c'|`` at those points (flat, 5 per segment)."""
+    cross, speed = np.empty(5 * (i1 - i0)), np.empty(5 * (i1 - i0))
+    step = h / 4.0
+    for i in range(i0, i1):
+        for k in range(5):
+            t = h if k == 4 else k * step
+            d1x = coef[i, 0, 1] + 2.0 * coef[i, 0, 2] * t + 3.0 * coef[i, 0, 3] * (t * t)
+            d1y = coef[i, 1, 1] + 2.0 * coef[i, 1, 2] * t + 3.0 * coef[i, 1, 3] * (t * t)
+            d2x = 2.0 * coef[i, 0, 2] + 6.0 * coef[i, 0, 3] * t
+            d2y = 2.0 * coef[i, 1, 2] + 6.0 * coef[i, 1, 3] * t
+            j = 5 * (i - i0) + k
+            cross[j] = abs(d1x * d2y - d1y * d2x)
+            speed[j] = np.hypot(d1x, d1y)
+    return cross, speed
+
 def _uniformly_sampled(P: np.ndarray, seg: np.ndarray, spacing: float) -> bool:
     """Equal segments no longer than ``spacing``, on a polyline gentle enough that a chord is its arc
     to ``CHORD_TOLERANCE`` (relative chord error (h kappa)^2 / 24, with the turning angle per segment as h kappa)."""
@@ -196,8 +221,9 @@ class ReferenceCurve:
         if len(P) < 2:
             raise ProblemError("a centre polyline has fewer than two distinct points")
         t = np.concatenate([[0.0], np.cumsum(seg)])
-        lo = 0.0 if s_from is None else float(np.clip(s_from, 0.0, t[-1]))
-        hi = t[-1] if s_to is None else float(np.clip(s_to, 0.0, t[-1]))
+        end = float(t[-1])  # (Python's min and max on scalars: np.clip's result, a tenth of its time)
+        lo = 0.0 if s_from is None else min(max(float(s_from), 0.0), end)
+        hi = end if s_to is None else min(max(float(s_to), 0.0), end)
         if hi - lo < spacing:
             lo, hi = max(0.0, min(lo, t[-1] - spacing)), min(t[-1], max(hi, lo + spacing))
         if len(P) == 2:  # a straight line
@@ -241,16 +267,10 @@ class ReferenceCurve:
 
     def max_curvature(self, s_from: float | None = None, s_to: float | None = None) -> float:
         """Largest ``|kappa|`` [1/m] of the curve between two arc lengths (the whole curve by default)."""
-        i0 = 0 if s_from is None else int(np.clip((s_from - self.s0) // self.h, 0, self.coef.shape[0] - 1))
-        i1 = self.coef.shape[0] if s_to is None else int(np.clip((s_to - self.s0) // self.h + 1, i0 + 1,
-                                                                   self.coef.shape[0]))
-        c = self.coef[i0:i1]  # (K', 2, 4)
-        t = np.linspace(0.0, self.h, 5)[None, :]
-        d1 = c[:, :, 1:2] + 2 * c[:, :, 2:3] * t + 3 * c[:, :, 3:4] * t**2   # (K', 2, 5)
-        d2 = 2 * c[:, :, 2:3] + 6 * c[:, :, 3:4] * t
-        cross = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
-        speed = np.hypot(d1[:, 0], d1[:, 1])
-        return float(np.max(np.abs(cross) / np.maximum(speed, 1e-9) ** 3))
+        K = self.coef.shape[0]
+        i0 = 0 if s_from is None else int(min(max((s_from - self.s0) // self.h, 0), K - 1))
+        i1 = K if s_to is None else int(min(max((s_to - self.s0) // self.h + 1, i0 + 1), K))
+        return _max_curvature(self.coef, self.h, i0, i1)
 
     def project(self, xy, s_guess: float = np.nan) -> tuple[float, float, float]:
         """``(s, d, theta_r)``: arc length, signed lateral offset (left positive) and tangent heading."""
@@ -266,53 +286,140 @@ def locate_on_polyline(polyline, xy) -> tuple[float, float]:
 
 
 def project_on_polyline(polyline, xy) -> tuple[float, float, np.ndarray]:
-    """``(s, d, foot)``: as :func:`locate_on_polyline`, with the closest point itself ``(2,)`` [m]."""
-    P = np.asarray(polyline, dtype=np.float64)
-    p = np.asarray(xy, dtype=np.float64)
-    a, b = P[:-1], P[1:]
-    ab = b - a
-    length2 = np.einsum("ij,ij->i", ab, ab)
-    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.where(length2 > 0, length2, 1.0), 0.0, 1.0)
-    foot = a + t[:, None] * ab
-    i = int(np.argmin(np.einsum("ij,ij->i", p - foot, p - foot)))
-    cum = np.concatenate([[0.0], np.cumsum(np.sqrt(length2))])
-    seg_len = np.sqrt(length2[i])
-    cross = (ab[i, 0] * (p[1] - a[i, 1]) - ab[i, 1] * (p[0] - a[i, 0])) / (seg_len if seg_len > 0 else 1.0)
-    return float(cum[i] + t[i] * seg_len), float(cross), foot[i].copy()
+    """``(s, d, foot)``: as :func:`locate_on_polyline`, with the closest point itself ``(2,)`` [m] (NaNs for a
+    non-finite ``xy``); the first of equally close segments wins."""
+    P = np.ascontiguousarray(polyline, dtype=np.float64)
+    if P.ndim != 2 or P.shape[0] < 2 or P.shape[1] != 2:
+        raise ValueError(f"a polyline has shape (M >= 2, 2); got {P.shape}")
+    x, y = (float(v) for v in np.asarray(xy, dtype=np.float64))
+    if not (np.isfinite(x) and np.isfinite(y)):
+        return np.nan, np.nan, np.full(2, np.nan)
+    s, d, fx, fy = _project_kernel(P, x, y)
+    return s, d, np.array([fx, fy])
+
+
+@njit
+def _project_kernel(P, px, py):
+    best, best_i, best_u = np.inf, 0, 0.0
+    for i in range(P.shape[0] - 1):
+        dist2, u, _ = _to_segment(P, i, px, py)
+        if dist2 < best:
+            best, best_i, best_u = dist2, i, u
+    arc = 0.0  # the arc length to the segment's start, summed in order (as np.cumsum would)
+    for i in range(best_i):
+        arc += np.sqrt(_to_segment(P, i, px, py)[2])
+    ax, ay = P[best_i, 0], P[best_i, 1]
+    bx, by = P[best_i + 1, 0] - ax, P[best_i + 1, 1] - ay
+    seg = np.sqrt(bx * bx + by * by)
+    cross = (bx * (py - ay) - by * (px - ax)) / (seg if seg > 0.0 else 1.0)
+    return arc + best_u * seg, cross, ax + best_u * bx, ay + best_u * by
 
 
 def points_on_polyline(polyline, s) -> tuple[np.ndarray, np.ndarray]:
     """The points ``(..., 2)`` at arc lengths ``s`` along a polyline ``(M, 2)`` and the headings of their segments
     [rad]; beyond either end the end segment goes on straight."""
-    P = np.asarray(polyline, dtype=np.float64)
+    P = np.ascontiguousarray(polyline, dtype=np.float64)
+    if P.ndim != 2 or P.shape[0] < 2 or P.shape[1] != 2:
+        raise ValueError(f"a polyline has shape (M >= 2, 2); got {P.shape}")
     s = np.asarray(s, dtype=np.float64)
-    seg = np.diff(P, axis=0)
-    length = np.hypot(seg[:, 0], seg[:, 1])
-    cum = np.concatenate([[0.0], np.cumsum(length)])
-    i = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(seg) - 1)
-    u = (s - cum[i]) / np.where(length[i] > 0, length[i], 1.0)
-    return P[i] + u[..., None] * seg[i], np.arctan2(seg[i, 1], seg[i, 0])
+    xy, along = _points_on_polyline(P, np.ascontiguousarray(s.reshape(-1)))
+    # The headings with numpy's arctan2 (numba's may round differently).
+    return xy.reshape(s.shape + (2,)), np.arctan2(along[:, 1], along[:, 0]).reshape(s.shape)
 
 
 @njit
-def _frenet_kernel(P, cum, points, s, d):
+def _points_on_polyline(P, s):
+    """The points at arc lengths ``s`` and their segments' vectors (each ``(K, 2)``)."""
+    n_seg = P.shape[0] - 1
+    cum = np.zeros(n_seg + 1)  # np.cumsum of np.hypot of the segments, in order
+    for i in range(n_seg):
+        cum[i + 1] = cum[i] + np.hypot(P[i + 1, 0] - P[i, 0], P[i + 1, 1] - P[i, 1])
+    xy, along = np.empty((s.shape[0], 2)), np.empty((s.shape[0], 2))
+    for q in range(s.shape[0]):
+        # np.searchsorted(cum, s, side="right"): the first knot beyond s (a NaN sorts after every knot)
+        lo, hi = 0, n_seg + 1
+        if s[q] != s[q]:
+            lo = n_seg + 1
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if cum[mid] <= s[q]:
+                lo = mid + 1
+            else:
+                hi = mid
+        i = min(max(lo - 1, 0), n_seg - 1)
+        bx, by = P[i + 1, 0] - P[i, 0], P[i + 1, 1] - P[i, 1]
+        length = np.hypot(bx, by)
+        u = (s[q] - cum[i]) / (length if length > 0 else 1.0)
+        xy[q, 0], xy[q, 1] = P[i, 0] + u * bx, P[i, 1] + u * by
+        along[q, 0], along[q, 1] = bx, by
+    return xy, along
+
+
+FRENET_BLOCK = 16  # polyline segments per bounding box of the nearest-segment search
+# A block is skipped only when its box is farther than the bound by more than rounding could account for.
+FRENET_SKIP_FACTOR = 1.0 + 1e-9
+FRENET_SKIP_MARGIN = 1e-6  # [m^2]
+
+
+@njit
+def _frenet_kernel(P, points, s, d):
+    """For each point, the first segment of ``P`` at the least distance (a scan of all segments in order),
+    skipping blocks of ``FRENET_BLOCK`` segments whose bounding box lies farther than some segment already
+    measured (those of the block whose box is nearest): such a block holds no nearest segment, so the result is
+    the full scan's."""
+    n_seg = P.shape[0] - 1
+    cum = np.zeros(max(n_seg + 1, 1))  # arc length at each vertex: np.cumsum of np.hypot of the segments, in order
+    for i in range(n_seg):
+        cum[i + 1] = cum[i] + np.hypot(P[i + 1, 0] - P[i, 0], P[i + 1, 1] - P[i, 1])
+    n_blocks = (n_seg + FRENET_BLOCK - 1) // FRENET_BLOCK
+    box = np.empty((n_blocks, 4))  # x_min, x_max, y_min, y_max of each block's vertices
+    for b in range(n_blocks):
+        i0, i1 = b * FRENET_BLOCK, min((b + 1) * FRENET_BLOCK, n_seg)
+        box[b, 0], box[b, 1] = P[i0, 0], P[i0, 0]
+        box[b, 2], box[b, 3] = P[i0, 1], P[i0, 1]
+        for i in range(i0 + 1, i1 + 1):
+            box[b, 0], box[b, 1] = min(box[b, 0], P[i, 0]), max(box[b, 1], P[i, 0])
+            box[b, 2], box[b, 3] = min(box[b, 2], P[i, 1]), max(box[b, 3], P[i, 1])
+    to_box = np.empty(n_blocks)
     for q in range(points.shape[0]):
         px, py = points[q, 0], points[q, 1]
+        nearest_box = 0
+        for b in range(n_blocks):
+            gx = max(box[b, 0] - px, px - box[b, 1], 0.0)
+            gy = max(box[b, 2] - py, py - box[b, 3], 0.0)
+            to_box[b] = gx * gx + gy * gy
+            if to_box[b] < to_box[nearest_box]:
+                nearest_box = b
+        bound = np.inf
+        for i in range(nearest_box * FRENET_BLOCK, min((nearest_box + 1) * FRENET_BLOCK, n_seg)):
+            bound = min(bound, _to_segment(P, i, px, py)[0] * FRENET_SKIP_FACTOR + FRENET_SKIP_MARGIN)
         best, best_s, best_d = np.inf, 0.0, 0.0
-        for i in range(P.shape[0] - 1):
-            ax, ay = P[i, 0], P[i, 1]
-            bx, by = P[i + 1, 0] - ax, P[i + 1, 1] - ay
-            length2 = bx * bx + by * by
-            u = ((px - ax) * bx + (py - ay) * by) / length2 if length2 > 0.0 else 0.0
-            u = min(max(u, 0.0), 1.0)
-            fx, fy = ax + u * bx - px, ay + u * by - py
-            dist2 = fx * fx + fy * fy
-            if dist2 < best:
-                seg = np.sqrt(length2)
-                best = dist2
-                best_s = cum[i] + u * seg
-                best_d = (bx * (py - ay) - by * (px - ax)) / (seg if seg > 0.0 else 1.0)
+        for b in range(n_blocks):
+            if to_box[b] > bound:
+                continue
+            for i in range(b * FRENET_BLOCK, min((b + 1) * FRENET_BLOCK, n_seg)):
+                dist2, u, length2 = _to_segment(P, i, px, py)
+                if dist2 < best:
+                    ax, ay = P[i, 0], P[i, 1]
+                    bx, by = P[i + 1, 0] - ax, P[i + 1, 1] - ay
+                    seg = np.sqrt(length2)
+                    best = dist2
+                    best_s = cum[i] + u * seg
+                    best_d = (bx * (py - ay) - by * (px - ax)) / (seg if seg > 0.0 else 1.0)
         s[q], d[q] = best_s, best_d
+
+
+@njit
+def _to_segment(P, i, px, py):
+    """``(dist2, u, length2)``: the squared distance of ``(px, py)`` from segment ``i`` of ``P``, the fraction
+    along it of the nearest point, and the segment's squared length."""
+    ax, ay = P[i, 0], P[i, 1]
+    bx, by = P[i + 1, 0] - ax, P[i + 1, 1] - ay
+    length2 = bx * bx + by * by
+    u = ((px - ax) * bx + (py - ay) * by) / length2 if length2 > 0.0 else 0.0
+    u = min(max(u, 0.0), 1.0)
+    fx, fy = ax + u * bx - px, ay + u * by - py
+    return fx * fx + fy * fy, u, length2
 
 
 def frenet_on_polyline(polyline, points) -> tuple[np.ndarray, np.ndarray]:
@@ -321,7 +428,6 @@ def frenet_on_polyline(polyline, points) -> tuple[np.ndarray, np.ndarray]:
     P = np.ascontiguousarray(polyline, dtype=np.float64)
     p = np.asarray(points, dtype=np.float64)
     flat = np.ascontiguousarray(p.reshape(-1, 2))
-    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(P, axis=0).T))])
     s, d = np.empty(len(flat)), np.empty(len(flat))
-    _frenet_kernel(P, cum, flat, s, d)
+    _frenet_kernel(P, flat, s, d)
     return s.reshape(p.shape[:-1]), d.reshape(p.shape[:-1])
