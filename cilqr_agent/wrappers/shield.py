@@ -10,7 +10,9 @@ Each step:
 
 1. the planner plans as it would drive (:class:`~cilqr_agent.agent.policy.CILQRPolicy` on its own observer,
    starting from the action last sent): its plan's levels ``[a, delta]`` per step are a continuation that
-   keeps every constraint;
+   keeps every constraint. At a step where it has no acceptable plan, the same planner on the bicycle drives
+   instead (``backup``), if it has one: proposals can turn the ego further than the rates model steers back in
+   time, and the checks below count on the simulator's instant steering;
 2. the quick check: the proposal held over the first step, then that continuation open loop, rolled through
    the kinematic bicycle that highway-env integrates for its ego (``model="bicycle"``, the env's sub-steps),
    against the planner's predicted obstacle ellipses, the road edges and the time-gap floor over the whole
