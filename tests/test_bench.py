@@ -4,6 +4,8 @@ import importlib.util
 import json
 import math
 
+import pytest
+
 from cilqr_agent.tools.bench import run_bench
 
 
@@ -56,3 +58,37 @@ def test_run_bench_tiny_grid_schema_and_times():
             assert math.isclose(sample["objective"], sample["solver_objective"], rel_tol=1e-9, abs_tol=1e-12)
             assert math.isclose(sample["max_violation"], sample["solver_max_violation"], rel_tol=1e-9,
                                 abs_tol=1e-12)
+
+
+def test_stage_times_add_up_per_stage_and_keep_each_solve():
+    from cilqr_agent.planning.timing import StageTimes
+
+    times = StageTimes()
+    for _ in range(2):
+        with times.stage("references"):
+            sum(range(1000))
+    times.solve(1, "comfort", 0.002)
+    times.solve(2, "emergency", 0.003)
+    assert times.seconds["references"] > 0.0 and set(times.seconds) == {"references", "solves"}
+    assert math.isclose(times.seconds["solves"], 0.005)
+    assert times.solves == [(1, "comfort", 0.002), (2, "emergency", 0.003)]
+    times.clear()
+    assert not times.seconds and not times.solves
+
+
+@pytest.mark.sim
+def test_the_step_breakdown_covers_the_policy_call():
+    from cilqr_agent.planning.timing import STAGES
+    from cilqr_agent.tools.step_breakdown import REST, format_breakdown, step_breakdown
+
+    result = step_breakdown("highway-fast-v0", steps=3, seed=0)
+    json.dumps(result, allow_nan=False)
+    assert result["steps"] == 3 and set(result["stages"]) == {*STAGES, REST}
+    for name in ("scene", "prediction", "references", "problem", "solves"):
+        assert _positive_finite(result["stages"][name]["mean_ms"]), name
+    # The stages and the rest make up the call (the rest is what no stage covers, never negative).
+    assert math.isclose(sum(s["mean_ms"] for s in result["stages"].values()), result["call"]["mean_ms"],
+                        rel_tol=1e-9)
+    assert result["solves_per_step"] >= 1 and _positive_finite(result["solve_p50_ms"])
+    assert _positive_finite(result["env_step"]["mean_ms"])
+    assert "policy call" in format_breakdown(result)

@@ -35,6 +35,7 @@ from ..planning.behaviour import Decision, DrivingBehaviour
 from ..planning.modes import Mode
 from ..planning.planner import Plan
 from ..planning.snapshot import to_snapshot
+from ..planning.timing import StageTimes
 from .actions import ActionMap
 from .environment import env_timing
 from .observation import observation_features, read_rows, scene_from_observation
@@ -84,6 +85,8 @@ class CILQRPolicy:
 
     def __call__(self, obs=None) -> np.ndarray:
         t0 = time.perf_counter()
+        times = self.stage_times
+        times.clear()
         if self.observer is not None:
             obs = self.observer.observe()
         # Structural errors raise in every mode (see the module's docstring); only data faults fall back.
@@ -92,8 +95,9 @@ class CILQRPolicy:
         diag.steps += 1
         self.last_decision = None
         try:
-            scene, info = scene_from_observation(rows, self.env.unwrapped, self.config, self._previous_controls,
-                                                 observation_type=self.observer)
+            with times.stage("scene"):
+                scene, info = scene_from_observation(rows, self.env.unwrapped, self.config, self._previous_controls,
+                                                     observation_type=self.observer)
             diag.dropped_rows += info.dropped
             decision = self.last_decision = self.behaviour.step(scene)
             plan = decision.plan
@@ -119,6 +123,11 @@ class CILQRPolicy:
         self._previous_controls = self.action_map.to_controls(action)
         diag.step_times_s.append(time.perf_counter() - t0)
         return action
+
+    @property
+    def stage_times(self) -> StageTimes:
+        """Where the last call's time went, by stage (see :mod:`cilqr_agent.planning.timing`)."""
+        return self.behaviour.planner.times
 
     def command(self, *, target_lane: int | None, desired_speed: float | None) -> None:
         """Set the lane to reach then keep (None: free choice) and the speed to aim for [m/s] (None: the lane's

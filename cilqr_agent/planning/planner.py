@@ -34,6 +34,7 @@ from .prediction import predict_obstacles
 from .scene import DEFAULT_LENGTH, Scene, WarmStart
 from .traffic import Courtesy, LaneTraffic, courtesy, lane_traffic
 from .snapshot import parse_snapshot
+from .timing import StageTimes
 
 LEAVING_TIME = 2.0  # [s] a plan into another lane keeps the time gap to its own lane's leader this long
 LEAVING_MIN_SPEED = 2.0  # [m/s] ... when that leader moves at least this fast
@@ -113,6 +114,7 @@ class Planner:
     def __init__(self, config: PlannerConfig | dict | str | None = None) -> None:
         self.config = as_config(config)
         self.solver = CILQRSolver(self.config.solver, self.config.barrier)
+        self.times = StageTimes()  # where the steps' time goes (cleared by whoever reads it)
 
     def plan(self, scene: Scene, warm_starts: dict[int, WarmStart] | None = None, tier: str = "comfort") -> Plan:
         """Solve every candidate lane of ``scene`` and return the best plan (headless planning).
@@ -141,19 +143,24 @@ class Planner:
         not reached in time are not candidates. The first lane (the ego's) is always solved.
         """
         cfg = self.scene_config(scene)
-        obstacles = self._obstacles(scene, cfg)
+        times = self.times
+        with times.stage("prediction"):
+            obstacles = self._obstacles(scene, cfg)
         anchors = lane_anchors(scene)
         candidates = []
         own_lane = scene.lanes[scene.lane_position(scene.ego_lane)]
-        own_traffic = lane_traffic(own_lane.center, own_lane.width, scene.ego.state[:2], obstacles.centers, cfg.dt)
+        with times.stage("traffic"):
+            own_traffic = lane_traffic(own_lane.center, own_lane.width, scene.ego.state[:2], obstacles.centers,
+                                       cfg.dt)
         budget = cfg.behaviour.step_time_budget_s
         deadline = None if budget is None else time.perf_counter() + budget
         for lane in lanes:
             remaining = None if deadline is None else deadline - time.perf_counter()
             if remaining is not None and remaining <= 0.0 and candidates:
                 break  # the step's budget is spent: the lanes solved so far are the candidates
-            traffic = own_traffic if lane.id == scene.ego_lane else \
-                lane_traffic(lane.center, lane.width, scene.ego.state[:2], obstacles.centers, cfg.dt)
+            with times.stage("traffic"):
+                traffic = own_traffic if lane.id == scene.ego_lane else \
+                    lane_traffic(lane.center, lane.width, scene.ego.state[:2], obstacles.centers, cfg.dt)
             problem = self.problem(scene, lane, cfg, obstacles, anchors, tier=tier, traffic=traffic, own=own_traffic,
                                    u_prev=u_prev)
             warm = (warm_starts or {}).get(lane.id)
@@ -163,6 +170,7 @@ class Planner:
             own = cfg.solver.time_budget_s
             limit = own if remaining is None else (max(remaining, 0.0) if own is None else min(own, max(remaining, 0.0)))
             result = self.solver.solve(problem, U0, q1=q1, q2=q2, time_budget_s=limit)
+            times.solve(lane.id, tier, result.solve_time_s)
             lanes_across = abs(scene.lane_position(lane.id) - scene.lane_position(scene.ego_lane))
             score = result.cost + cfg.lane_change_cost * lanes_across
             changing = lane.id != scene.ego_lane
@@ -214,16 +222,18 @@ class Planner:
         x0 = scene.ego.state
         s_ego = anchors[lane.id][0]
         reach = reference_reach(scene.ego.speed, scene.desired_speed, cfg)
-        reference = ReferenceCurve.fit(lane.center, s_ego - REFERENCE_BEHIND, s_ego + reach,
-                                       spacing=cfg.reference_spacing)
+        with self.times.stage("references"):
+            reference = ReferenceCurve.fit(lane.center, s_ego - REFERENCE_BEHIND, s_ego + reach,
+                                           spacing=cfg.reference_spacing)
         if u_prev is None:
             u_prev = scene.previous_action if scene.previous_action is not None else np.zeros(2)
-        leader_s, leader_length, recovery, stopped = self._leader(scene, lane, cfg, obstacles, reference, traffic,
-                                                                  own)
-        return Problem.build(x0, reference, cfg, desired_speed=scene.desired_speed,
-                             road=road_edges(scene, reference, anchors), obstacles=obstacles, u_prev=u_prev,
-                             tier=tier, leader_s=leader_s, leader_length=leader_length,
-                             headway_recovery=recovery, leader_stopped=stopped)
+        with self.times.stage("problem"):
+            leader_s, leader_length, recovery, stopped = self._leader(scene, lane, cfg, obstacles, reference,
+                                                                      traffic, own)
+            return Problem.build(x0, reference, cfg, desired_speed=scene.desired_speed,
+                                 road=road_edges(scene, reference, anchors), obstacles=obstacles, u_prev=u_prev,
+                                 tier=tier, leader_s=leader_s, leader_length=leader_length,
+                                 headway_recovery=recovery, leader_stopped=stopped)
 
     @staticmethod
     def _leader(scene: Scene, lane, cfg: PlannerConfig, obstacles: Obstacles, reference: ReferenceCurve,

@@ -65,6 +65,7 @@ from typing import Callable
 import numpy as np
 
 from . import ipopt_baseline
+from .step_breakdown import format_breakdown, step_breakdown
 from ..config import PlannerConfig
 from ..core.constraints import control_bound, ellipse_constraint, road_constraints
 from ..core.costs import W_TERMINAL, control_cost, tracking_cost
@@ -469,6 +470,7 @@ def _solver_summary(samples: list[dict]) -> dict:
     out = time_stats([s["time_ms"] for s in samples])
     out["samples"] = len(samples)
     out["mean_iterations"] = float(np.mean([s["iterations"] for s in samples]))
+    out["median_us_per_iteration"] = float(np.median([1e3 * s["time_ms"] / max(s["iterations"], 1) for s in samples]))
     out["status_counts"] = dict(Counter(s["status"] for s in samples))
     out["mean_objective"] = float(np.mean([s["objective"] for s in samples]))
     out["max_violation"] = max(s["max_violation"] for s in samples)
@@ -544,7 +546,7 @@ def _rows(results: dict):
 
 def format_table(results: dict) -> str:
     """The main table: one row per horizon x obstacles x mode (times, iterations, ratios, violations)."""
-    head = (f"{'N':>4} {'obst':>4} {'mode':>4} | {'cilqr ms':>8} {'p95 ms':>7} {'iters':>5} | "
+    head = (f"{'N':>4} {'obst':>4} {'mode':>4} | {'cilqr ms':>8} {'p95 ms':>7} {'iters':>5} {'us/it':>6} | "
             f"{'ipopt ms':>8} {'p95 ms':>8} {'iters':>5} {'ok':>5} | {'t ratio':>7} {'cost r':>6} | "
             f"{'cilqr viol':>10} {'ipopt viol':>10}")
     lines = [head, "-" * len(head)]
@@ -552,7 +554,7 @@ def format_table(results: dict) -> str:
         ok = None if i is None else f"{i['successes']}/{i['samples']}"
         lines.append(
             f"{cell['horizon']:>4} {cell['obstacles']:>4} {mode:>4} | {c['median_ms']:8.3f} {c['p95_ms']:7.3f} "
-            f"{c['mean_iterations']:5.1f} | {_fmt(i and i['median_ms'], '.2f', 8)} {_fmt(i and i['p95_ms'], '.2f', 8)} "
+            f"{c['mean_iterations']:5.1f} {c['median_us_per_iteration']:6.1f} | {_fmt(i and i['median_ms'], '.2f', 8)} {_fmt(i and i['p95_ms'], '.2f', 8)} "
             f"{_fmt(i and i['mean_iterations'], '.1f', 5)} {ok or '-':>5} | {_fmt(cmp_.get('time_ratio'), '.1f', 7)} "
             f"{_fmt(cmp_.get('cost_ratio'), '.4f', 6)} | "
             f"{c['max_violation']:10.2e} {_fmt(i and i['max_violation'], '.2e', 10)}")
@@ -737,6 +739,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ego-speed", type=float, default=EGO_SPEED, help="ego start speed [m/s] (default 25)")
     parser.add_argument("--desired-speed", type=float, default=None, help="v_des [m/s] (default: ego speed)")
     parser.add_argument("--target-lane", type=int, default=None, help="reference lane 0..3 (default: ego's, 1)")
+    parser.add_argument("--breakdown-env", default="highway-v0",
+                        help="env of the closed-loop step breakdown (default highway-v0)")
+    parser.add_argument("--breakdown-steps", type=int, default=60, help="policy steps it times (default 60)")
+    parser.add_argument("--no-breakdown", action="store_true", help="skip the step breakdown")
     parser.add_argument("--out", type=Path, default=Path("results/bench.json"), help="JSON output file")
 
 
@@ -753,6 +759,11 @@ def run(args: argparse.Namespace) -> int:
                         desired_speed=args.desired_speed, target_lane=args.target_lane,
                         progress=lambda line: print(line, file=sys.stderr, flush=True))
     print(format_report(results))
+    if not args.no_breakdown:
+        results["step_breakdown"] = step_breakdown(args.breakdown_env, args.breakdown_steps, seed=args.seed,
+                                                   config=config)
+        print()
+        print(format_breakdown(results["step_breakdown"]))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     with open(args.out, "w") as fh:
         json.dump(jsonable(results), fh, indent=1, allow_nan=False)
@@ -782,7 +793,8 @@ def format_report(results: dict) -> str:
         f"{1e3 * results['first_call_s']:.1f} ms",
         "",
         format_table(results),
-        "  medians over the run; ok = IPOPT successes; t ratio = IPOPT / CILQR median time; "
+        "  medians over the run; us/it = CILQR's time per iteration (solve time / iterations, the cold start "
+        "included); ok = IPOPT successes; t ratio = IPOPT / CILQR median time; "
         "cost r = sum of CILQR / sum of IPOPT objectives (problems IPOPT solved); viol = max over the run of "
         "max(0, c)",
     ]
