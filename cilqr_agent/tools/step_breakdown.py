@@ -6,6 +6,9 @@ the obstacles' prediction, the lanes' traffic (leaders, followers), the referenc
 each candidate's solve, and the rest (reading the observation, the lane choice and the fallback ladder, the plan
 and the action), beside the env's own ``step``. The first ``WARM_UP_STEPS`` calls (numba's cache loads) are
 left out; an episode that ends is reset with the next seed.
+
+:func:`snapshot_plan_time` times headless planning the same way: :func:`~cilqr_agent.plan_snapshot` on
+:func:`overtaking_snapshot`, a 3-lane road with a slower car ahead of the ego and others around it, cold.
 """
 
 from __future__ import annotations
@@ -68,6 +71,39 @@ def step_breakdown(env_id: str = "highway-v0", steps: int = 60, seed: int = 0,
     }
 
 
+def overtaking_snapshot(horizon: int = 50, dt: float = 0.1, obstacles: int = 5) -> dict:
+    """A straight 3-lane road (4 m lanes), the ego in the middle one at 25 m/s behind a car at 20 m/s, the other
+    ``obstacles - 1`` cars in the side lanes around it: the snapshot format of :mod:`cilqr_agent.planning.snapshot`."""
+    if not 1 <= obstacles <= 9:
+        raise ValueError(f"obstacles={obstacles!r}: 1 to 9 (one ahead, the others in the side lanes)")
+    lanes = [{"id": i, "center": [[-100.0, 4.0 * i], [800.0, 4.0 * i]], "width": 4.0} for i in range(3)]
+    cars = [{"x": 30.0, "y": 4.0, "vx": 20.0, "vy": 0.0}]
+    for j in range(obstacles - 1):  # alternately left and right, spread along the road
+        cars.append({"x": -20.0 + 25.0 * (j // 2) + 7.0 * (j % 2), "y": 0.0 if j % 2 == 0 else 8.0,
+                     "vx": 22.0 + (j % 3), "vy": 0.0})
+    return {"ego": {"x": 0.0, "y": 4.0, "heading": 0.0, "speed": 25.0}, "obstacles": cars, "lanes": lanes,
+            "ego_lane": 1, "desired_speed": 30.0, "dt": dt, "horizon": horizon}
+
+
+def snapshot_plan_time(repeats: int = 30, **snapshot) -> dict:
+    """Wall time of ``plan_snapshot`` (all candidate lanes, cold) on :func:`overtaking_snapshot` [ms]: ``p50_ms``,
+    ``p95_ms``, ``min_ms``, the ``lanes`` solved and the plan's ``lane``."""
+    from ..planning.planner import plan_snapshot
+
+    snap = overtaking_snapshot(**snapshot)
+    plan_snapshot(snap)  # numba's caches
+    times, plan = [], None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        plan = plan_snapshot(snap)
+        times.append(1e3 * (time.perf_counter() - t0))
+    a = np.array(times)
+    return {"p50_ms": float(np.median(a)), "p95_ms": float(np.percentile(a, 95)), "min_ms": float(a.min()),
+            "lanes": len(plan.candidates), "lane": plan.lane, "snapshot": {k: v for k, v in snap.items()
+                                                                            if k in ("horizon", "dt")}
+            | {"obstacles": len(snap["obstacles"])}}
+
+
 def _stats(values_ms: np.ndarray, mean_call_ms: float) -> dict:
     return {"p50_ms": float(np.median(values_ms)), "p95_ms": float(np.percentile(values_ms, 95)),
             "mean_ms": float(values_ms.mean()), "share": float(values_ms.mean() / mean_call_ms)}
@@ -96,4 +132,4 @@ def format_breakdown(result: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["format_breakdown", "step_breakdown"]
+__all__ = ["format_breakdown", "overtaking_snapshot", "snapshot_plan_time", "step_breakdown"]
