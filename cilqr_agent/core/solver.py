@@ -182,25 +182,45 @@ def kernel_problem(problem: Problem) -> KernelProblem:
 
 
 @njit
-def _project_all(prob, X, proj):
-    """Project every state's position on the reference; each stage starts from the previous s*."""
-    s_guess = np.nan
-    for k in range(X.shape[0]):
-        s, d, th, gx, gy = project(prob.ref_s0, prob.ref_h, prob.ref_coef, X[k, 0], X[k, 1], s_guess)
+def _project_start(prob, x0, proj):
+    """Project the start state: a global search along the reference (every trajectory of a solve starts
+    there, so this is done once per solve, into the first row of each ``proj`` buffer)."""
+    s, d, th, gx, gy = project(prob.ref_s0, prob.ref_h, prob.ref_coef, x0[0], x0[1], np.nan)
+    proj[0, 0], proj[0, 1], proj[0, 2], proj[0, 3], proj[0, 4] = s, d, th, gx, gy
+
+
+@njit
+def _project_rest(prob, X, proj):
+    """Project the states after the start on the reference; each stage starts from the previous s*
+    (``proj[0]`` is the start's, from :func:`_project_start`)."""
+    s0, h, coef = prob.ref_s0, prob.ref_h, prob.ref_coef
+    s_guess = proj[0, 0]
+    for k in range(1, X.shape[0]):
+        s, d, th, gx, gy = project(s0, h, coef, X[k, 0], X[k, 1], s_guess)
         proj[k, 0], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4] = s, d, th, gx, gy
         s_guess = s
 
 
 @njit
-def _evaluate(prob, X, U, proj, q1, q2, viol):
-    """Barrier-augmented cost and objective of ``(X, U)``; fills ``proj`` and ``viol`` (the largest constraint
-    value of each of ``VIOLATION_KINDS``)."""
+def _evaluate(prob, X, U, proj, q1, q2, viol, cutoff):
+    """Barrier-augmented cost and objective of ``(X, U)``; fills ``proj`` (its first row, the start's, must
+    be there already) and ``viol`` (the largest constraint value of each of ``VIOLATION_KINDS``).
+
+    Every term is non-negative, so once the running total exceeds ``cutoff`` the cost can only be larger:
+    the evaluation stops there and returns ``(inf, inf)`` (``proj`` and ``viol`` then partly filled)."""
     N = U.shape[0]
+    n = X.shape[1]
+    # The problem's fields, read once: inside the loop every read of an array field costs a reference count.
     w, points, offsets = prob.weights, prob.reference_points, prob.circle_offsets
     ocent, ohead, oaxes = prob.obstacle_centers, prob.obstacle_cos_sin, prob.obstacle_half_axes
-    _project_all(prob, X, proj)
-    n = X.shape[1]
+    u_prev, u_min, u_max = prob.u_prev, prob.u_min, prob.u_max
+    leader_gap_s, floor_gap, floor_time = prob.leader_gap_s, prob.floor_gap, prob.floor_time
+    d_right, d_left, half_length, half_width = prob.d_right, prob.d_left, prob.half_length, prob.half_width
+    lateral_jerk, reach = prob.lateral_jerk, prob.circle_reach
+    level_bounds, level_scales, steer_bounds = prob.level_bounds, prob.level_scales, prob.steer_bounds
     rates = prob.model_id == MODEL_RATES
+    road = np.isfinite(d_right) or np.isfinite(d_left)
+    _project_rest(prob, X, proj)
     dummy4 = np.empty(n)
     dummy44 = np.empty((n, n))
     dummy2 = np.empty(N_CONTROL)
@@ -213,49 +233,52 @@ def _evaluate(prob, X, U, proj, q1, q2, viol):
     bar = 0.0
     viol[:] = -np.inf
     for k in range(N + 1):
+        if objective + bar > cutoff:
+            return np.inf, np.inf
+        x = X[k]
         scale = w[W_TERMINAL] if k == N else 1.0
-        objective += tracking_cost(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], w, scale,
+        objective += tracking_cost(x, proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], w, scale,
                                    dummy4, dummy44, with_derivatives=False)
-        objective += point_cost(X[k], points[k, 0], points[k, 1], w, scale, dummy4, dummy44,
-                                with_derivatives=False)
+        objective += point_cost(x, points[k, 0], points[k, 1], w, scale, dummy4, dummy44, with_derivatives=False)
         if k < N:
-            objective += control_cost(U[k], prob.u_prev, w, k == 0, dummy2, dummy22, with_derivatives=False)
+            u = U[k]
+            objective += control_cost(u, u_prev, w, k == 0, dummy2, dummy22, with_derivatives=False)
             for i in range(N_CONTROL):
                 for upper in (True, False):
-                    c, _ = control_bound(U[k], i, prob.u_min, prob.u_max, upper)
+                    c, _ = control_bound(u, i, u_min, u_max, upper)
                     bar += barrier(c, q1, q2)[0]
                     viol[VIOL_CONTROL] = max(viol[VIOL_CONTROL], c)
             if rates:
                 for upper in (True, False):
-                    c, _, _ = lateral_jerk_constraints(X[k, V], U[k, STEER], prob.lateral_jerk, prob.half_length, upper)
+                    c, _, _ = lateral_jerk_constraints(x[V], u[STEER], lateral_jerk, half_length, upper)
                     bar += barrier(c, q1, q2)[0]
                     viol[VIOL_COMFORT] = max(viol[VIOL_COMFORT], c)
         if k == 0:
             continue  # the start state is given: its constraints cannot be acted on
         if rates:
-            objective += level_cost(X[k], w, dummy4, dummy44, with_derivatives=False)
-            _level_constraints(prob, X[k], k, clevel, glevel)
+            objective += level_cost(x, w, dummy4, dummy44, with_derivatives=False)
+            _level_constraints(level_bounds[k], level_scales, steer_bounds, half_length, x, clevel, glevel)
             for i in range(N_LEVEL):
                 bar += barrier(clevel[i], q1, q2)[0]
                 viol[VIOL_COMFORT] = max(viol[VIOL_COMFORT], clevel[i])
-        gap_s = prob.leader_gap_s[k]
+        gap_s = leader_gap_s[k]
         if np.isfinite(gap_s):
-            objective += headway_cost(X[k], proj[k, 0], proj[k, 2], gap_s, w, dummy4, dummy44, with_derivatives=False)
-            c, _, _, _ = headway_floor(X[k], proj[k, 0], proj[k, 2], gap_s, prob.floor_gap[k], prob.floor_time)
+            objective += headway_cost(x, proj[k, 0], proj[k, 2], gap_s, w, dummy4, dummy44, with_derivatives=False)
+            c, _, _, _ = headway_floor(x, proj[k, 0], proj[k, 2], gap_s, floor_gap[k], floor_time)
             bar += barrier(c, q1, q2)[0]
             viol[VIOL_HEADWAY] = max(viol[VIOL_HEADWAY], c)
-        if np.isfinite(prob.d_right) or np.isfinite(prob.d_left):
-            road_constraints(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], prob.d_right, prob.d_left,
-                             prob.half_length, prob.half_width, croad, groad)
+        if road:
+            road_constraints(x, proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], d_right, d_left,
+                             half_length, half_width, croad, groad)
             for i in range(N_ROAD):
                 bar += barrier(croad[i], q1, q2)[0]
                 viol[VIOL_ROAD] = max(viol[VIOL_ROAD], croad[i])
-        ct, st = np.cos(X[k, 3]), np.sin(X[k, 3])
+        ct, st = np.cos(x[3]), np.sin(x[3])
         for j in range(ocent.shape[1]):
-            if _far(X[k], ocent[k, j], oaxes[k, j], prob.circle_reach, q2):
+            if _far(x[0], x[1], ocent[k, j, 0], ocent[k, j, 1], oaxes[k, j, 0], oaxes[k, j, 1], reach, q2):
                 continue
             for m in range(offsets.shape[0]):
-                c = ellipse_value(X[k], ct, st, offsets[m], ocent[k, j, 0], ocent[k, j, 1], ohead[k, j, 0],
+                c = ellipse_value(x, ct, st, offsets[m], ocent[k, j, 0], ocent[k, j, 1], ohead[k, j, 0],
                                   ohead[k, j, 1], oaxes[k, j, 0], oaxes[k, j, 1])
                 viol[VIOL_OBSTACLE] = max(viol[VIOL_OBSTACLE], c)
                 if q2 * c > Z_NEGLIGIBLE:
@@ -268,9 +291,17 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
     """Dynamics Jacobians and the barrier-augmented cost's gradient and Hessian along ``(X, U)``."""
     N = U.shape[0]
     n = X.shape[1]
-    rates = prob.model_id == MODEL_RATES
+    # The problem's fields, read once (see _evaluate).
+    model_id, model_params = prob.model_id, prob.model_params
     w, points, offsets = prob.weights, prob.reference_points, prob.circle_offsets
     ocent, ohead, oaxes = prob.obstacle_centers, prob.obstacle_cos_sin, prob.obstacle_half_axes
+    u_prev, u_min, u_max = prob.u_prev, prob.u_min, prob.u_max
+    leader_gap_s, floor_gap, floor_time = prob.leader_gap_s, prob.floor_gap, prob.floor_time
+    d_right, d_left, half_length, half_width = prob.d_right, prob.d_left, prob.half_length, prob.half_width
+    lateral_jerk, reach = prob.lateral_jerk, prob.circle_reach
+    level_bounds, level_scales, steer_bounds = prob.level_bounds, prob.level_scales, prob.steer_bounds
+    rates = model_id == MODEL_RATES
+    road = np.isfinite(d_right) or np.isfinite(d_left)
     croad = np.empty(N_ROAD)
     groad = np.zeros((N_ROAD, n))  # road_constraints fills the motion state's entries only
     clevel = np.empty(N_LEVEL)
@@ -282,83 +313,84 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
     luu[:] = 0.0
     lux[:] = 0.0
     for k in range(N + 1):
+        x, lx_k, lxx_k = X[k], lx[k], lxx[k]
         scale = w[W_TERMINAL] if k == N else 1.0
-        tracking_cost(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], w, scale, lx[k], lxx[k],
+        tracking_cost(x, proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], w, scale, lx_k, lxx_k,
                       with_derivatives=True)
-        point_cost(X[k], points[k, 0], points[k, 1], w, scale, lx[k], lxx[k], with_derivatives=True)
+        point_cost(x, points[k, 0], points[k, 1], w, scale, lx_k, lxx_k, with_derivatives=True)
         if k < N:
-            jacobians(prob.model_id, prob.model_params, X[k], U[k], A[k], B[k])
-            control_cost(U[k], prob.u_prev, w, k == 0, lu[k], luu[k], with_derivatives=True)
+            u, lu_k, luu_k, lux_k = U[k], lu[k], luu[k], lux[k]
+            jacobians(model_id, model_params, x, u, A[k], B[k])
+            control_cost(u, u_prev, w, k == 0, lu_k, luu_k, with_derivatives=True)
             for i in range(N_CONTROL):
                 for upper in (True, False):
-                    c, dc = control_bound(U[k], i, prob.u_min, prob.u_max, upper)
+                    c, dc = control_bound(u, i, u_min, u_max, upper)
                     _, db, d2b = barrier(c, q1, q2)
-                    lu[k, i] += db * dc
-                    luu[k, i, i] += d2b * dc * dc
+                    lu_k[i] += db * dc
+                    luu_k[i, i] += d2b * dc * dc
             if rates:
                 for upper in (True, False):
-                    c, gv, gs = lateral_jerk_constraints(X[k, V], U[k, STEER], prob.lateral_jerk, prob.half_length,
-                                                         upper)
+                    c, gv, gs = lateral_jerk_constraints(x[V], u[STEER], lateral_jerk, half_length, upper)
                     _, db, d2b = barrier(c, q1, q2)
-                    lx[k, V] += db * gv
-                    lxx[k, V, V] += d2b * gv * gv
-                    lu[k, STEER] += db * gs
-                    luu[k, STEER, STEER] += d2b * gs * gs
-                    lux[k, STEER, V] += d2b * gs * gv
+                    lx_k[V] += db * gv
+                    lxx_k[V, V] += d2b * gv * gv
+                    lu_k[STEER] += db * gs
+                    luu_k[STEER, STEER] += d2b * gs * gs
+                    lux_k[STEER, V] += d2b * gs * gv
         if k == 0:
             continue
         if rates:
-            level_cost(X[k], w, lx[k], lxx[k], with_derivatives=True)
-            _level_constraints(prob, X[k], k, clevel, glevel)
+            level_cost(x, w, lx_k, lxx_k, with_derivatives=True)
+            _level_constraints(level_bounds[k], level_scales, steer_bounds, half_length, x, clevel, glevel)
             for i in range(N_LEVEL):
                 _, db, d2b = barrier(clevel[i], q1, q2)
-                _add_outer(lx[k], lxx[k], glevel[i], db, d2b)
-        gap_s = prob.leader_gap_s[k]
+                _add_outer(lx_k, lxx_k, glevel[i], db, d2b)
+        gap_s = leader_gap_s[k]
         if np.isfinite(gap_s):
-            headway_cost(X[k], proj[k, 0], proj[k, 2], gap_s, w, lx[k], lxx[k], with_derivatives=True)
-            c, g0, g1, g2 = headway_floor(X[k], proj[k, 0], proj[k, 2], gap_s, prob.floor_gap[k], prob.floor_time)
+            headway_cost(x, proj[k, 0], proj[k, 2], gap_s, w, lx_k, lxx_k, with_derivatives=True)
+            c, g0, g1, g2 = headway_floor(x, proj[k, 0], proj[k, 2], gap_s, floor_gap[k], floor_time)
             _, db, d2b = barrier(c, q1, q2)
             g[:] = 0.0
             g[0], g[1], g[V] = g0, g1, g2
-            _add_outer(lx[k], lxx[k], g, db, d2b)
-        if np.isfinite(prob.d_right) or np.isfinite(prob.d_left):
-            road_constraints(X[k], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], prob.d_right, prob.d_left,
-                             prob.half_length, prob.half_width, croad, groad)
+            _add_outer(lx_k, lxx_k, g, db, d2b)
+        if road:
+            road_constraints(x, proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], d_right, d_left,
+                             half_length, half_width, croad, groad)
             for i in range(N_ROAD):
                 _, db, d2b = barrier(croad[i], q1, q2)
-                _add_outer(lx[k], lxx[k], groad[i], db, d2b)
-        ct, st = np.cos(X[k, 3]), np.sin(X[k, 3])
+                _add_outer(lx_k, lxx_k, groad[i], db, d2b)
+        ct, st = np.cos(x[3]), np.sin(x[3])
         for j in range(ocent.shape[1]):
-            if _far(X[k], ocent[k, j], oaxes[k, j], prob.circle_reach, q2):
+            if _far(x[0], x[1], ocent[k, j, 0], ocent[k, j, 1], oaxes[k, j, 0], oaxes[k, j, 1], reach, q2):
                 continue
             for m in range(offsets.shape[0]):
-                c = ellipse_value(X[k], ct, st, offsets[m], ocent[k, j, 0], ocent[k, j, 1], ohead[k, j, 0],
+                c = ellipse_value(x, ct, st, offsets[m], ocent[k, j, 0], ocent[k, j, 1], ohead[k, j, 0],
                                   ohead[k, j, 1], oaxes[k, j, 0], oaxes[k, j, 1])
                 if q2 * c <= Z_NEGLIGIBLE:
                     continue  # far outside: the barrier and its derivatives vanish
-                ellipse_constraint(X[k], offsets[m], ocent[k, j, 0], ocent[k, j, 1], ohead[k, j, 0],
+                ellipse_constraint(x, offsets[m], ocent[k, j, 0], ocent[k, j, 1], ohead[k, j, 0],
                                    ohead[k, j, 1], oaxes[k, j, 0], oaxes[k, j, 1], g)
                 _, db, d2b = barrier(c, q1, q2)
-                _add_outer(lx[k], lxx[k], g, db, d2b)
+                _add_outer(lx_k, lxx_k, g, db, d2b)
 
 
 @njit
-def _far(x, center, axes, reach, q2):
-    """Broad phase: every ego circle (within ``reach`` of the ego's centre) is so far outside the
-    ellipse that its barrier is negligible. Outside the circle of radius ``r = sqrt(1 + 40/q2) a``
-    (``a`` the larger half axis) every point has ``q >= 1 + 40/q2``, i.e. ``q2 c <= -40``."""
-    dx = x[0] - center[0]
-    dy = x[1] - center[1]
-    r = np.sqrt(1.0 - Z_NEGLIGIBLE / q2) * max(axes[0], axes[1]) + reach
+def _far(px, py, cx, cy, a, b, reach, q2):
+    """Broad phase: every ego circle (within ``reach`` of the ego's centre ``(px, py)``) is so far outside
+    the ellipse (centre ``(cx, cy)``, half axes ``a, b``) that its barrier is negligible. Outside the circle
+    of radius ``r = sqrt(1 + 40/q2) max(a, b)`` every point has ``q >= 1 + 40/q2``, i.e. ``q2 c <= -40``.
+    Scalars, not rows of the arrays: a row is a view, and each costs reference counting in the loops."""
+    dx = px - cx
+    dy = py - cy
+    r = np.sqrt(1.0 - Z_NEGLIGIBLE / q2) * max(a, b) + reach
     return dx * dx + dy * dy > r * r
 
 
 @njit
-def _level_constraints(prob, x, k, c, g):
-    """The rates model's level constraints at step ``k`` (see :func:`level_constraints`)."""
-    b, s = prob.level_bounds[k], prob.level_scales
-    level_constraints(x, b[0], b[1], s[0], prob.steer_bounds[0], prob.steer_bounds[1], s[1], b[2], s[2],
-                      prob.half_length, c, g)
+def _level_constraints(bounds, scales, steer_bounds, half_length, x, c, g):
+    """The rates model's level constraints at one step, of its ``bounds`` row (see :func:`level_constraints`)."""
+    level_constraints(x, bounds[0], bounds[1], scales[0], steer_bounds[0], steer_bounds[1], scales[1], bounds[2],
+                      scales[2], half_length, c, g)
 
 
 @njit
@@ -484,7 +516,8 @@ def _line_search(prob, X, U, K, kff, dV1, dV2, cost, armijo, steps, q1, q2, Xn, 
     alpha = 1.0
     for _ in range(steps):
         _forward(prob, X, U, K, kff, alpha, Xn, Un)
-        new_cost, new_obj = _evaluate(prob, Xn, Un, proj_n, q1, q2, viol_n)
+        # A trial costlier than the current plan is rejected whatever its exact cost: stop evaluating there.
+        new_cost, new_obj = _evaluate(prob, Xn, Un, proj_n, q1, q2, viol_n, cost)
         expected = -(alpha * dV1 + alpha * alpha * dV2)
         if np.isfinite(new_cost) and cost - new_cost > armijo * expected:
             return True, alpha, new_cost, new_obj, expected
@@ -573,15 +606,16 @@ class CILQRSolver:
         ws = self._workspace(N, problem.n_state)
         data = kernel_problem(problem)
         state = self._initial_state(problem, q1, q2)
+        _project_start(data, problem.x0, ws.proj)
+        ws.proj_n[0] = ws.proj[0]
         # A non-finite warm start is reported (NON_FINITE below), not silently replaced.
-        finite_warm = U is None or bool(np.all(np.isfinite(U)))
-        state.U = self._cold_start(problem, data, state.q1, state.q2, U) if finite_warm else U
+        if U is None or bool(np.all(np.isfinite(U))):
+            state.U, state.cost, state.objective = self._cold_start(problem, data, state.q1, state.q2, U)
+        else:
+            state.U = U
+            state.cost, state.objective = _rollout_cost(data, problem.x0, U, ws.X, ws.proj, ws.viol, state.q1,
+                                                        state.q2)
         state.X = ws.X
-        rollout(data.model_id, data.model_params, problem.x0, state.U, state.X)
-        if not (np.all(np.isfinite(state.X)) and np.all(np.isfinite(state.U))):
-            ws.viol[:] = np.nan
-            return self._result(state, ws.viol, Status.NON_FINITE, t_start)
-        state.cost, state.objective = _evaluate(data, state.X, state.U, ws.proj, state.q1, state.q2, ws.viol)
         if not np.isfinite(state.cost):
             return self._result(state, ws.viol, Status.NON_FINITE, t_start)
         status = self._iterate(data, state, t_start, budget)
@@ -666,29 +700,35 @@ class CILQRSolver:
             state.q2 = min(Q2_SHARPENING * state.q2, state.q2_max)
         else:
             return False
-        state.cost, state.objective = _evaluate(data, state.X, state.U, ws.proj, state.q1, state.q2, ws.viol)
+        state.cost, state.objective = _evaluate(data, state.X, state.U, ws.proj, state.q1, state.q2, ws.viol, np.inf)
         state.mu = self.options.mu_init
         return True
 
     def _cold_start(self, problem: Problem, data: KernelProblem, q1: float, q2: float,
-                    warm: np.ndarray | None = None) -> np.ndarray:
+                    warm: np.ndarray | None = None) -> tuple[np.ndarray, float, float]:
         """The best of a few open-loop manoeuvres: constant accelerations (coasting, gentle and firm
         braking, mild acceleration) and a lane change to either side, so that a cold start neither
         begins by driving through a slower car ahead nor only ever finds the basin of following it.
         A warm start ``warm`` is one more guess, kept unless a manoeuvre is better: a warm start that has
-        become poor (the traffic moved, or it is stuck in front of a stopped car) gives way."""
-        N = problem.horizon
-        X, proj, viol = np.empty((N + 1, problem.n_state)), np.empty((N + 1, 5)), np.empty(len(VIOLATION_KINDS))
-        best, best_cost = np.zeros((N, N_CONTROL)), np.inf
+        become poor (the traffic moved, or it is stuck in front of a stopped car) gives way.
+
+        Returns ``(U, cost, objective)`` of the best (zero controls if none has a finite cost), with its
+        rollout, projections and constraint values left in the workspace's ``X, proj, viol``."""
+        ws = self._ws
+        best, best_cost, best_objective = None, np.inf, np.nan
         guesses = self._cold_start_guesses(problem)
         for U in guesses if warm is None else itertools.chain([warm], guesses):
-            rollout(problem.model.model_id, problem.model.params, problem.x0, U, X)
-            if not np.all(np.isfinite(X)):
-                continue
-            cost, _ = _evaluate(data, X, U, proj, q1, q2, viol)
+            # A guess costlier than the best so far is dropped as soon as its running cost shows it.
+            cost, objective = _rollout_cost(data, problem.x0, U, ws.Xn, ws.proj_n, ws.viol_n, q1, q2, best_cost)
             if cost < best_cost:
-                best, best_cost = U, cost
-        return best
+                best, best_cost, best_objective = U, cost, objective
+                ws.X, ws.Xn = ws.Xn, ws.X
+                ws.proj, ws.proj_n = ws.proj_n, ws.proj
+                ws.viol, ws.viol_n = ws.viol_n, ws.viol
+        if best is None:
+            best = np.zeros((problem.horizon, N_CONTROL))
+            best_cost, best_objective = _rollout_cost(data, problem.x0, best, ws.X, ws.proj, ws.viol, q1, q2)
+        return best, best_cost, best_objective
 
     @staticmethod
     def _cold_start_guesses(problem: Problem):
@@ -752,7 +792,9 @@ class CILQRSolver:
         X = np.empty((N + 1, problem.n_state))
         rollout(problem.model.model_id, problem.model.params, problem.x0, U, X)
         proj, viol = np.empty((N + 1, 5)), np.empty(len(VIOLATION_KINDS))
-        cost, objective = _evaluate(kernel_problem(problem), X, U, proj, problem.q1, problem.q2, viol)
+        data = kernel_problem(problem)
+        _project_start(data, problem.x0, proj)
+        cost, objective = _evaluate(data, X, U, proj, problem.q1, problem.q2, viol, np.inf)
         status = Status.EVALUATED if np.isfinite(cost) else Status.NON_FINITE
         state = _SolveState(problem.q1, problem.q2, X=X, U=U, cost=cost, objective=objective)
         return self._result(state, viol, status, t_start)
@@ -769,6 +811,17 @@ class CILQRSolver:
             history=tuple(state.history), solve_time_s=time.perf_counter() - t_start,
             tolerance=self.barrier.violation_tolerance, max_constraint=float(np.max(viol)), q1=float(state.q1),
             q2=float(state.q2))
+
+
+def _rollout_cost(data: KernelProblem, x0: np.ndarray, U: np.ndarray, X: np.ndarray, proj: np.ndarray,
+                  viol: np.ndarray, q1: float, q2: float, cutoff: float = np.inf) -> tuple[float, float]:
+    """Roll ``U`` out from ``x0`` into ``X`` and evaluate it (see :func:`_evaluate`: ``proj[0]`` must hold the
+    start's projection; ``inf`` past ``cutoff``); ``(nan, nan)`` and NaN ``viol`` for a non-finite rollout."""
+    rollout(data.model_id, data.model_params, x0, U, X)
+    if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U))):
+        viol[:] = np.nan
+        return np.nan, np.nan
+    return _evaluate(data, X, U, proj, q1, q2, viol, cutoff)
 
 
 def _checked_controls(U, N: int, name: str) -> np.ndarray:
