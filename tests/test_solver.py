@@ -549,3 +549,60 @@ def test_kernel_caches_are_dropped_when_any_source_of_the_folder_changes(tmp_pat
     (tmp_path / "costs.py").write_text("x = 3\n")  # only the other file changed
     assert drop_stale_caches(tmp_path)
     assert not (cache / "solver.f-1.py311.nbi").exists()
+
+
+# --- shortcuts of the kernels: each leaves the numbers as they were -----------------------------
+
+FAR_CARS = [(400.0, 0.0, 25.0), (-300.0, 8.0, 20.0), (60.0, 8.0, 30.0)]  # two never near, one maybe
+
+
+def _kernel_terms(problem, X, U, q1=1.0, q2=10.0):
+    """``(cost, objective, viol, lx, lxx)`` of ``(X, U)`` from the solver's kernels."""
+    from cilqr_agent.core.solver import _Workspace, _evaluate, _project_start, _quadratize
+    data = kernel_problem(problem)
+    ws = _Workspace(problem.horizon, problem.n_state)
+    _project_start(data, problem.x0, ws.proj)
+    cost, objective = _evaluate(data, X, U, ws.proj, q1, q2, ws.viol, np.inf)
+    _quadratize(data, X, U, ws.proj, q1, q2, ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu, ws.lux)
+    return cost, objective, ws.viol.copy(), ws.lx.copy(), ws.lxx.copy(), ws.lu.copy(), ws.luu.copy()
+
+
+@pytest.mark.parametrize("q2", [10.0, 160.0])
+def test_culled_obstacles_contribute_nothing(q2):
+    """Obstacles whose box over the horizon is far from the trajectory's are left out before the stage loops
+    (_near_obstacles); the cost, the constraint values and the derivatives equal those of the problem
+    without them, and every obstacle left out is one _far skips at every stage."""
+    from cilqr_agent.core.solver import _far, _near_obstacles
+    near_cars = PASSING
+    full = lane_problem(1, near_cars + FAR_CARS)
+    without = lane_problem(1, near_cars + [FAR_CARS[2]])
+    result = CILQRSolver().solve(full)
+    X, U = result.states, result.controls
+    data = kernel_problem(full)
+    kept = list(_near_obstacles(data, X, q2))
+    assert 0 in kept and 1 in kept and 2 not in kept and 3 not in kept
+    for j in set(range(full.obstacles.count)) - set(kept):
+        c, a = full.obstacles.centers[:, j], full.obstacles.half_axes[:, j]
+        assert all(_far(X[k, 0], X[k, 1], c[k, 0], c[k, 1], a[k, 0], a[k, 1], data.circle_reach, q2)
+                   for k in range(1, full.horizon + 1))
+    terms_full = _kernel_terms(full, X, U, q2=q2)
+    terms_without = _kernel_terms(without, X, U, q2=q2)
+    for a, b in zip(terms_full, terms_without):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=0.0)
+
+
+def test_evaluation_stops_once_past_the_cutoff():
+    """_evaluate's cutoff: a total above it is reported as inf (every term is non-negative, so the full
+    cost is above it too); at or above the full cost the cost is the full one."""
+    from cilqr_agent.core.solver import VIOLATION_KINDS, _evaluate, _project_start
+    problem = lane_problem(1, PASSING)
+    U = np.zeros((problem.horizon, 2))
+    X = CILQRSolver().evaluate(problem, U).states
+    data = kernel_problem(problem)
+    proj, viol = np.empty((problem.horizon + 1, 5)), np.empty(len(VIOLATION_KINDS))
+    _project_start(data, problem.x0, proj)
+    cost, objective = _evaluate(data, X, U, proj, problem.q1, problem.q2, viol, np.inf)
+    assert np.isfinite(cost) and cost > 0
+    assert _evaluate(data, X, U, proj, problem.q1, problem.q2, viol, cost) == (cost, objective)
+    assert _evaluate(data, X, U, proj, problem.q1, problem.q2, viol, 0.5 * cost) == (np.inf, np.inf)
+    assert CILQRSolver().evaluate(problem, U).cost == cost

@@ -205,15 +205,13 @@ def jacobians(model_id, params, x, u, A, B):
         step_jacobians(model_id, params, x, u, A, B)
         return
     dt = params[P_DT]
-    w = np.empty(N_CONTROL)
-    w[0], w[1] = x[ACC_LEVEL] + u[0] * dt, x[STEER_LEVEL] + u[1] * dt
-    Bb = np.empty((N_STATE, N_CONTROL))
+    w = (x[ACC_LEVEL] + u[0] * dt, x[STEER_LEVEL] + u[1] * dt)  # a tuple: no allocation per stage
     A[:, :] = 0.0
-    step_jacobians(MODEL_BICYCLE, params, x, w, A[:N_STATE, :N_STATE], Bb)
+    step_jacobians(MODEL_BICYCLE, params, x, w, A[:N_STATE, :N_STATE], B[:N_STATE])  # B_b, scaled below
     for i in range(N_STATE):
         for j in range(N_CONTROL):
-            A[i, N_STATE + j] = Bb[i, j]
-            B[i, j] = Bb[i, j] * dt
+            A[i, N_STATE + j] = B[i, j]
+            B[i, j] = B[i, j] * dt
     for j in range(N_CONTROL):
         for i in range(N_CONTROL):
             B[N_STATE + i, j] = dt if i == j else 0.0

@@ -132,7 +132,7 @@ class SolveResult:
 KernelProblem = collections.namedtuple("KernelProblem", (
     "model_id", "model_params", "ref_s0", "ref_h", "ref_coef", "reference_points", "weights",
     "u_prev", "u_min", "u_max", "d_right", "d_left", "half_length", "half_width",
-    "obstacle_centers", "obstacle_cos_sin", "obstacle_half_axes", "circle_offsets", "circle_reach",
+    "obstacle_centers", "obstacle_cos_sin", "obstacle_half_axes", "obstacle_boxes", "circle_offsets", "circle_reach",
     "level_bounds", "level_scales", "steer_bounds", "lateral_jerk", "leader_gap_s", "floor_gap", "floor_time"))
 KernelProblem.__doc__ = """A :class:`~cilqr_agent.core.problem.Problem` as the numba kernels read it (float64 arrays).
 
@@ -152,6 +152,8 @@ Fields:
     obstacle_centers: ``(N+1, J, 2)`` predicted ellipse centres [m].
     obstacle_cos_sin: ``(N+1, J, 2)`` cos and sin of the predicted headings.
     obstacle_half_axes: ``(N+1, J, 2)`` the ellipses' half axes ``(a, b)`` [m].
+    obstacle_boxes: ``(J, 5)`` each obstacle's centres' bounding box over the horizon ``[x_min, x_max, y_min,
+        y_max]`` and its largest half axis [m], for the broad phase of :func:`_near_obstacles`.
     circle_offsets: ``(C,)`` centres of the ego's covering circles along its heading [m];
     circle_reach: float, the largest of their distances from the ego's centre [m] (0 without circles).
     level_bounds: ``(N+1, 3)`` the rates model's per-step ``[a_min, a_max, a_lat_max]`` [m/s^2];
@@ -175,10 +177,52 @@ def kernel_problem(problem: Problem) -> KernelProblem:
         d_right=float(problem.road[0]), d_left=float(problem.road[1]),
         half_length=float(problem.ego_half_size[0]), half_width=float(problem.ego_half_size[1]),
         obstacle_centers=obs.centers, obstacle_cos_sin=cos_sin, obstacle_half_axes=obs.half_axes,
+        obstacle_boxes=_obstacle_boxes(obs.centers, obs.half_axes),
         circle_offsets=offsets, circle_reach=float(np.max(np.abs(offsets))) if offsets.shape[0] else 0.0,
         level_bounds=problem.level_bounds, level_scales=problem.level_scales, steer_bounds=problem.steer_bounds,
         lateral_jerk=float(problem.lateral_jerk), leader_gap_s=problem.leader_gap_s,
         floor_gap=problem.floor_gap, floor_time=float(problem.floor_time))
+
+
+@njit
+def _obstacle_boxes(centers, half_axes):
+    """``(J, 5)``: each obstacle's centres' bounding box over the horizon and its largest half axis."""
+    J = centers.shape[1]
+    boxes = np.empty((J, 5))
+    for j in range(J):
+        boxes[j, 0] = boxes[j, 2] = np.inf
+        boxes[j, 1] = boxes[j, 3] = boxes[j, 4] = -np.inf
+        for k in range(centers.shape[0]):
+            boxes[j, 0] = min(boxes[j, 0], centers[k, j, 0])
+            boxes[j, 1] = max(boxes[j, 1], centers[k, j, 0])
+            boxes[j, 2] = min(boxes[j, 2], centers[k, j, 1])
+            boxes[j, 3] = max(boxes[j, 3], centers[k, j, 1])
+            boxes[j, 4] = max(boxes[j, 4], half_axes[k, j, 0], half_axes[k, j, 1])
+    return boxes
+
+
+CULL_MARGIN = 1e-6  # [-] relative: an obstacle is culled only this clearly beyond the broad phase's radius
+
+
+@njit
+def _near_obstacles(prob, X, q2):
+    """The obstacles that may matter to the trajectory ``X`` (its stages after the start), in order: all
+    but those whose bounding box over the horizon is, in x or in y, farther from the box of the ego's
+    centres than :func:`_far`'s largest radius -- those are far at every stage, and their terms vanish."""
+    boxes = prob.obstacle_boxes
+    x_lo, x_hi, y_lo, y_hi = np.inf, -np.inf, np.inf, -np.inf
+    for k in range(1, X.shape[0]):
+        x_lo, x_hi = min(x_lo, X[k, 0]), max(x_hi, X[k, 0])
+        y_lo, y_hi = min(y_lo, X[k, 1]), max(y_hi, X[k, 1])
+    near = np.empty(boxes.shape[0], np.int64)
+    count = 0
+    for j in range(boxes.shape[0]):
+        r = (np.sqrt(1.0 - Z_NEGLIGIBLE / q2) * boxes[j, 4] + prob.circle_reach) * (1.0 + CULL_MARGIN)
+        gap = max(boxes[j, 0] - x_hi, x_lo - boxes[j, 1], boxes[j, 2] - y_hi, y_lo - boxes[j, 3])
+        if not gap > r:  # (a NaN trajectory keeps every obstacle)
+            near[count] = j
+            count += 1
+    return near[:count]
 
 
 @njit
@@ -221,6 +265,7 @@ def _evaluate(prob, X, U, proj, q1, q2, viol, cutoff):
     rates = prob.model_id == MODEL_RATES
     road = np.isfinite(d_right) or np.isfinite(d_left)
     _project_rest(prob, X, proj)
+    near = _near_obstacles(prob, X, q2)
     dummy4 = np.empty(n)
     dummy44 = np.empty((n, n))
     dummy2 = np.empty(N_CONTROL)
@@ -274,7 +319,7 @@ def _evaluate(prob, X, U, proj, q1, q2, viol, cutoff):
                 bar += barrier(croad[i], q1, q2)[0]
                 viol[VIOL_ROAD] = max(viol[VIOL_ROAD], croad[i])
         ct, st = np.cos(x[3]), np.sin(x[3])
-        for j in range(ocent.shape[1]):
+        for j in near:
             if _far(x[0], x[1], ocent[k, j, 0], ocent[k, j, 1], oaxes[k, j, 0], oaxes[k, j, 1], reach, q2):
                 continue
             for m in range(offsets.shape[0]):
@@ -302,6 +347,7 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
     level_bounds, level_scales, steer_bounds = prob.level_bounds, prob.level_scales, prob.steer_bounds
     rates = model_id == MODEL_RATES
     road = np.isfinite(d_right) or np.isfinite(d_left)
+    near = _near_obstacles(prob, X, q2)
     croad = np.empty(N_ROAD)
     groad = np.zeros((N_ROAD, n))  # road_constraints fills the motion state's entries only
     clevel = np.empty(N_LEVEL)
@@ -360,7 +406,7 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
                 _, db, d2b = barrier(croad[i], q1, q2)
                 _add_outer(lx_k, lxx_k, groad[i], db, d2b)
         ct, st = np.cos(x[3]), np.sin(x[3])
-        for j in range(ocent.shape[1]):
+        for j in near:
             if _far(x[0], x[1], ocent[k, j, 0], ocent[k, j, 1], oaxes[k, j, 0], oaxes[k, j, 1], reach, q2):
                 continue
             for m in range(offsets.shape[0]):
