@@ -561,7 +561,7 @@ def _kernel_terms(problem, X, U, q1=1.0, q2=10.0):
     from cilqr_agent.core.solver import _Workspace, _evaluate, _project_start, _quadratize
     data = kernel_problem(problem)
     ws = _Workspace(problem.horizon, problem.n_state)
-    _project_start(data, problem.x0, ws.proj)
+    _project_start(data.ref_s0, data.ref_h, data.ref_coef, problem.x0, ws.proj)
     cost, objective = _evaluate(data, X, U, ws.proj, q1, q2, ws.viol, np.inf)
     _quadratize(data, X, U, ws.proj, q1, q2, ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu, ws.lux)
     return cost, objective, ws.viol.copy(), ws.lx.copy(), ws.lxx.copy(), ws.lu.copy(), ws.luu.copy()
@@ -600,7 +600,7 @@ def test_evaluation_stops_once_past_the_cutoff():
     X = CILQRSolver().evaluate(problem, U).states
     data = kernel_problem(problem)
     proj, viol = np.empty((problem.horizon + 1, 5)), np.empty(len(VIOLATION_KINDS))
-    _project_start(data, problem.x0, proj)
+    _project_start(data.ref_s0, data.ref_h, data.ref_coef, problem.x0, proj)
     cost, objective = _evaluate(data, X, U, proj, problem.q1, problem.q2, viol, np.inf)
     assert np.isfinite(cost) and cost > 0
     assert _evaluate(data, X, U, proj, problem.q1, problem.q2, viol, cost) == (cost, objective)

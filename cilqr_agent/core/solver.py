@@ -226,10 +226,11 @@ def _near_obstacles(prob, X, q2):
 
 
 @njit
-def _project_start(prob, x0, proj):
+def _project_start(ref_s0, ref_h, ref_coef, x0, proj):
     """Project the start state: a global search along the reference (every trajectory of a solve starts
-    there, so this is done once per solve, into the first row of each ``proj`` buffer)."""
-    s, d, th, gx, gy = project(prob.ref_s0, prob.ref_h, prob.ref_coef, x0[0], x0[1], np.nan)
+    there, so this is done once per solve, into the first row of each ``proj`` buffer). The reference's
+    fields, not the whole kernel problem: a call from Python costs a type check of every argument."""
+    s, d, th, gx, gy = project(ref_s0, ref_h, ref_coef, x0[0], x0[1], np.nan)
     proj[0, 0], proj[0, 1], proj[0, 2], proj[0, 3], proj[0, 4] = s, d, th, gx, gy
 
 
@@ -652,7 +653,7 @@ class CILQRSolver:
         ws = self._workspace(N, problem.n_state)
         data = kernel_problem(problem)
         state = self._initial_state(problem, q1, q2)
-        _project_start(data, problem.x0, ws.proj)
+        _project_start(data.ref_s0, data.ref_h, data.ref_coef, problem.x0, ws.proj)
         ws.proj_n[0] = ws.proj[0]
         # A non-finite warm start is reported (NON_FINITE below), not silently replaced.
         if U is None or bool(np.all(np.isfinite(U))):
@@ -839,7 +840,7 @@ class CILQRSolver:
         rollout(problem.model.model_id, problem.model.params, problem.x0, U, X)
         proj, viol = np.empty((N + 1, 5)), np.empty(len(VIOLATION_KINDS))
         data = kernel_problem(problem)
-        _project_start(data, problem.x0, proj)
+        _project_start(data.ref_s0, data.ref_h, data.ref_coef, problem.x0, proj)
         cost, objective = _evaluate(data, X, U, proj, problem.q1, problem.q2, viol, np.inf)
         status = Status.EVALUATED if np.isfinite(cost) else Status.NON_FINITE
         state = _SolveState(problem.q1, problem.q2, X=X, U=U, cost=cost, objective=objective)
