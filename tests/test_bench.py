@@ -61,7 +61,7 @@ def test_run_bench_tiny_grid_schema_and_times():
 
 
 def test_stage_times_add_up_per_stage_and_keep_each_solve():
-    from cilqr_agent.planning.timing import StageTimes
+    from cilqr_agent.planning.timing import KEPT_SOLVES, StageTimes
 
     times = StageTimes()
     for _ in range(2):
@@ -71,7 +71,10 @@ def test_stage_times_add_up_per_stage_and_keep_each_solve():
     times.solve(2, "emergency", 0.003)
     assert times.seconds["references"] > 0.0 and set(times.seconds) == {"references", "solves"}
     assert math.isclose(times.seconds["solves"], 0.005)
-    assert times.solves == [(1, "comfort", 0.002), (2, "emergency", 0.003)]
+    assert list(times.solves) == [(1, "comfort", 0.002), (2, "emergency", 0.003)]
+    for _ in range(2 * KEPT_SOLVES):
+        times.solve(0, "comfort", 0.0)
+    assert len(times.solves) == KEPT_SOLVES  # bounded, whoever forgets to clear it
     times.clear()
     assert not times.seconds and not times.solves
 

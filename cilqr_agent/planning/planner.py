@@ -127,6 +127,7 @@ class Planner:
             lanes = [scene.lanes[scene.lane_position(i)] for i in scene.candidate_lanes]
         else:
             lanes = self.candidate_lanes(scene)
+        self.times.clear()
         candidates = self.solve_candidates(scene, lanes, scene.warm_starts if warm_starts is None else warm_starts,
                                            tier=tier)
         return self.make_plan(best_candidate(candidates), candidates, scene)

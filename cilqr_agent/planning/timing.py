@@ -8,15 +8,17 @@
 The planner and the policy time their stages into one :class:`StageTimes` (``Planner.times``), cleared at the
 start of each policy call; ``cilqr-agent bench --step-breakdown`` reads it after every step. A stage entered
 several times in a step (the reference fit of each candidate lane) adds up; the solves are also kept one by
-one, as ``(lane, tier, seconds)``.
+one, as ``(lane, tier, seconds)`` (the last ``KEPT_SOLVES``). :meth:`Planner.plan` clears it too (one headless
+step); a planner used otherwise only adds to the per-stage sums.
 """
 
 from __future__ import annotations
 
 import time
-from collections import defaultdict
+from collections import defaultdict, deque
 
 STAGES = ("scene", "prediction", "traffic", "references", "problem", "solves")  # in the data's order
+KEPT_SOLVES = 256  # the last solves kept one by one (a planner nobody clears must not grow for ever)
 
 
 class StageTimes:
@@ -24,7 +26,7 @@ class StageTimes:
 
     def __init__(self) -> None:
         self.seconds: defaultdict[str, float] = defaultdict(float)
-        self.solves: list[tuple[int, str, float]] = []
+        self.solves: deque[tuple[int, str, float]] = deque(maxlen=KEPT_SOLVES)
 
     def clear(self) -> None:
         self.seconds.clear()
