@@ -215,3 +215,76 @@ def test_env_class_registered_as_callable_entry_point_works():
 def test_env_error_is_a_cilqr_error():
     with pytest.raises(cilqr_agent.CilqrError):
         make_env("CartPole-v1")
+
+
+# --- every road env runs (the smoke test of scripts/roads_smoke.py, light) ------------------------
+
+
+def _drive_a_little(env_id, config=None, steps=5):
+    env = make_env(env_id, config)
+    policy = cilqr_agent.CILQRPolicy(env)
+    obs, _ = env.reset(seed=0)
+    for _ in range(steps):
+        action = policy(obs)
+        assert env.action_space.contains(action)
+        obs, reward, terminated, truncated, _ = env.step(action)
+        assert np.isfinite(reward) and np.all(np.isfinite(obs))
+        if terminated or truncated:
+            break
+    return env, policy
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("env_id", ["exit-v0", "intersection-v1", "roundabout-v0", "u-turn-v0",
+                                    "racetrack-oval-v0", "racetrack-large-v1", "merge-generic-v0"])
+def test_road_env_runs_the_policy(env_id):
+    env, policy = _drive_a_little(env_id, steps=5)
+    assert policy.diagnostics.steps >= 1
+    env.close()
+
+
+@pytest.mark.sim
+def test_lane_keeping_takes_render_mode_and_steps_with_the_kinematic_ego():
+    from cilqr_agent.agent.environment import DEFAULT_EPISODE_DURATION_S
+
+    env = make_env("lane-keeping-v0", render_mode="rgb_array")
+    assert env.unwrapped.render_mode == "rgb_array"
+    env.close()
+    env, policy = _drive_a_little("lane-keeping-v0", steps=5)
+    assert len(env.unwrapped.trajectory) >= 5  # its store_data ran on every step
+    assert env.unwrapped.config["duration"] == DEFAULT_EPISODE_DURATION_S
+    env.close()
+
+
+@pytest.mark.sim
+def test_two_way_lasts_the_default_duration_not_highway_envs_15_steps():
+    from cilqr_agent.agent.environment import DEFAULT_EPISODE_DURATION_S
+
+    env, _ = _drive_a_little("two-way-v0", steps=16)  # 3.2 s: past the registered 15 steps
+    assert env.unwrapped.config["duration"] == DEFAULT_EPISODE_DURATION_S
+    assert env.spec.max_episode_steps == round(DEFAULT_EPISODE_DURATION_S * env.unwrapped.config["policy_frequency"])
+    env.close()
+    env = make_env("two-way-v0", {"duration": 2})
+    env.reset(seed=0)
+    steps, truncated = 0, False
+    while not truncated:
+        *_, terminated, truncated, _ = env.step(np.zeros(2, dtype=np.float32))
+        assert not terminated
+        steps += 1
+    assert steps == 2 * env.unwrapped.config["policy_frequency"]
+    env.close()
+
+
+def test_bad_duration_is_rejected():
+    with pytest.raises(EnvError, match="duration"):
+        make_env(FAST, {"duration": -1})
+
+
+@pytest.mark.parametrize("env_id", ["parking-v0", "parking-parked-v0", "parking-ActionRepeat-v0"])
+def test_parking_is_rejected_saying_why(env_id):
+    with pytest.raises(EnvError) as err:
+        make_env(env_id)
+    message = str(err.value)
+    assert env_id in message
+    assert "goal-conditioned parking" in message and "no lanes to follow" in message
+    assert "highway-v0" in message  # what to use instead

@@ -57,6 +57,20 @@ AGENT_ACTION = {
 }
 AGENT_POLICY_FREQUENCY = 5  # [Hz] the env keeps its own simulation frequency (15 Hz, or 5 Hz in *-fast)
 
+# [s] The episode duration of envs whose config has no ``duration`` of their own (two-way, merge, merge-generic,
+# lane-keeping): long enough to overtake on two-way-v0. make_env enforces it with gymnasium's TimeLimit, in place
+# of the step limits highway-env registers (two-way-v0: 15 steps, lane-keeping-v0: 200), which count steps at
+# the env's default policy frequency (1 Hz, 10 Hz) and so end two-way-v0 after 3 s at the agent's 5 Hz.
+# A user's ``duration`` [s] in the env config is accepted for every env and replaces it.
+DEFAULT_EPISODE_DURATION_S = 40.0
+
+# Goal-conditioned parking: no lanes to follow, the task is a pose on an open lot.
+_GOAL_CONDITIONED_HINT = (
+    "is goal-conditioned parking (a GoalEnv: reach a parking spot's pose on an open lot, with no lanes to follow), "
+    "while the CILQR agent follows lane centre lines on a road network; drive a road env instead, e.g. "
+    "'highway-v0', 'merge-v0', 'roundabout-v0', 'racetrack-v0', or use a goal-conditioned learner (e.g. "
+    "Stable-Baselines3 HER) for parking")
+
 
 def agent_env_config(user: dict[str, Any] | None = None) -> dict[str, Any]:
     """Our settings with the user's on top: the ``observation`` and ``action`` tables are merged key by key."""
@@ -82,7 +96,7 @@ def validate_env_config(config: dict[str, Any], defaults: dict[str, Any], env_id
 
     ``config`` is the merged config that goes on top of the env's ``defaults``.
     """
-    unknown = sorted(set(config) - set(defaults))
+    unknown = sorted(set(config) - set(defaults) - {"duration"})
     if unknown:
         raise EnvError(f"unknown env config key(s) {unknown} for {env_id!r}; known keys: {sorted(defaults)}")
     sim = config.get("simulation_frequency", defaults.get("simulation_frequency"))
@@ -91,6 +105,10 @@ def validate_env_config(config: dict[str, Any], defaults: dict[str, Any], env_id
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
             raise EnvError(f"env config {name}={value!r} must be a positive number [Hz]")
     substeps_per_step(sim, pol)
+    duration = config.get("duration", defaults.get("duration"))
+    if duration is not None and (isinstance(duration, bool) or not isinstance(duration, (int, float))
+                                 or not duration > 0):
+        raise EnvError(f"env config duration={duration!r} must be a positive number [s]")
     _check_table_keys(config)
     obs = config["observation"]
     missing = [f for f in REQUIRED_FEATURES if f not in obs.get("features", [])]
@@ -134,8 +152,14 @@ def make_env(env_id: str, config: dict[str, Any] | None = None, render_mode: str
     """``gymnasium.make(env_id)`` with the settings the agent needs, the user's ``config`` on top.
 
     Works for any highway-env id with lanes, including merge, roundabout, two-way and u-turn
-    (whose reward code is patched for continuous actions), and for env ids others register with
-    gymnasium, as long as the env takes highway-env's ``config`` dict.
+    (whose reward code is patched for continuous actions) and lane-keeping (whose constructor takes no
+    ``render_mode``), and for env ids others register with gymnasium, as long as the env takes
+    highway-env's ``config`` dict. Goal-conditioned parking (parking-v0 and its variants) has no lanes
+    and raises :class:`EnvError`.
+
+    Episodes last the env's ``duration`` [s] (its own, or the user's); an env without one (two-way,
+    merge, lane-keeping) gets ``duration`` = :data:`DEFAULT_EPISODE_DURATION_S`, enforced by a
+    ``TimeLimit`` in steps of the agent's policy period.
 
     Example:
         >>> env = make_env("highway-fast-v0", {"vehicles_count": 5})
@@ -165,10 +189,97 @@ def make_env(env_id: str, config: dict[str, Any] | None = None, render_mode: str
     if not hasattr(env_class, "default_config"):
         raise EnvError(f"env {env_id!r} ({env_class.__name__}) is not a highway-env environment "
                        "(no default_config); the agent reads highway-env's road network")
+    if _is_goal_conditioned(env_class):
+        raise EnvError(f"env {env_id!r} ({env_class.__name__}) {_GOAL_CONDITIONED_HINT}")
     merged = agent_env_config(config)
-    validate_env_config(merged, env_class.default_config(), env_id)
-    patched_spec = dataclasses.replace(spec, entry_point=continuous_reward_class(env_class))
+    defaults = env_class.default_config()
+    validate_env_config(merged, defaults, env_id)
+    own_duration = "duration" in defaults and defaults["duration"] is not None
+    if not own_duration or spec.max_episode_steps is not None:
+        # The registered step limit counts the env's default policy steps; ours are AGENT_POLICY_FREQUENCY's.
+        duration = float(merged.setdefault("duration", DEFAULT_EPISODE_DURATION_S) if not own_duration
+                         else merged.get("duration", defaults["duration"]))
+        policy_frequency = merged.get("policy_frequency", defaults["policy_frequency"])
+        make_kwargs.setdefault("max_episode_steps", max(1, math.ceil(duration * policy_frequency - 1e-9)))
+    patched_spec = dataclasses.replace(spec, entry_point=agent_env_class(env_class))
     return gym.make(patched_spec, config=merged, render_mode=render_mode, **make_kwargs)
+
+
+def agent_env_class(env_class: type) -> type:
+    """The class make_env instantiates: ``env_class`` with the reward patch, the lane-keeping state patch and a
+    constructor that takes ``render_mode`` (each only where needed)."""
+    return render_mode_class(kinematic_lane_keeping_class(continuous_reward_class(env_class)))
+
+
+_LANE_KEEPING_CLASSES: dict[type, type] = {}
+
+
+def kinematic_lane_keeping_class(env_class: type) -> type:
+    """For lane-keeping-v0 (``LaneKeepingEnv``), a subclass (cached) whose per-step ``store_data`` works with the
+    agent's kinematic ego; other classes unchanged.
+
+    LaneKeepingEnv builds its ego from the action's vehicle class, a ``BicycleVehicle`` (with a ``state``
+    column) only under ``dynamical=True``; the agent's ``dynamical=False`` gives the kinematic ``Vehicle``,
+    without one, and every ``env.step`` raised ``AttributeError: 'Vehicle' object has no attribute 'state'``.
+    The patch records the kinematic ego's state in BicycleVehicle's layout ``[x, y, heading, speed,
+    lateral_speed = 0, yaw_rate]``.
+    """
+    from highway_env.envs.lane_keeping_env import LaneKeepingEnv
+
+    if env_class in _LANE_KEEPING_CLASSES.values() or not issubclass(env_class, LaneKeepingEnv):
+        return env_class
+    if env_class in _LANE_KEEPING_CLASSES:
+        return _LANE_KEEPING_CLASSES[env_class]
+
+    class KinematicLaneKeeping(env_class):
+        def store_data(self) -> None:
+            ego = self.vehicle
+            if hasattr(ego, "state"):
+                return super().store_data()
+            beta = math.atan(0.5 * math.tan(float(ego.action.get("steering", 0.0))))  # the kinematic model's slip
+            yaw_rate = ego.speed * math.sin(beta) / (ego.LENGTH / 2)
+            self.trajectory.append(np.array([[ego.position[0]], [ego.position[1]], [ego.heading], [ego.speed],
+                                             [0.0], [yaw_rate]]))
+
+    KinematicLaneKeeping.__name__ = KinematicLaneKeeping.__qualname__ = env_class.__name__
+    KinematicLaneKeeping.__module__ = env_class.__module__
+    _LANE_KEEPING_CLASSES[env_class] = KinematicLaneKeeping
+    return KinematicLaneKeeping
+
+
+def _is_goal_conditioned(env_class: type) -> bool:
+    from highway_env.envs.parking_env import GoalEnv
+
+    return issubclass(env_class, GoalEnv)
+
+
+_RENDER_MODE_CLASSES: dict[type, type] = {}
+
+
+def render_mode_class(env_class: type) -> type:
+    """``env_class``, or a subclass (cached) whose constructor takes ``render_mode`` when the class's own does
+    not (lane-keeping-v0's ``LaneKeepingEnv.__init__(config)``): gymnasium.make always passes it."""
+    import inspect
+
+    if env_class in _RENDER_MODE_CLASSES.values():
+        return env_class
+    if env_class in _RENDER_MODE_CLASSES:
+        return _RENDER_MODE_CLASSES[env_class]
+    if "render_mode" in inspect.signature(env_class.__init__).parameters:
+        return env_class
+
+    class RenderModeAdapter(env_class):
+        def __init__(self, config: dict | None = None, render_mode: str | None = None) -> None:
+            modes = getattr(self, "metadata", {}).get("render_modes", [])
+            if render_mode is not None and render_mode not in modes:
+                raise EnvError(f"render_mode={render_mode!r} is not one of {env_class.__name__}'s {modes}")
+            super().__init__(config)
+            self.render_mode = render_mode
+
+    RenderModeAdapter.__name__ = RenderModeAdapter.__qualname__ = env_class.__name__
+    RenderModeAdapter.__module__ = env_class.__module__
+    _RENDER_MODE_CLASSES[env_class] = RenderModeAdapter
+    return RenderModeAdapter
 
 
 _PATCHED_CLASSES: dict[type, type] = {}

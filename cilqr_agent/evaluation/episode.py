@@ -20,11 +20,11 @@ from .._version import __version__
 from ..config import PlannerConfig, as_config
 from .drivers import make_driver
 from ..agent.drawing import draw_plans as plans_drawing
-from ..agent.environment import make_env
+from ..agent.environment import DEFAULT_EPISODE_DURATION_S, make_env
 from .failures import FailureCapture
 from ..core.geometry import footprint
 
-DEFAULT_MAX_DURATION = 40.0  # [s] for envs that never truncate by themselves (merge, two-way)
+DEFAULT_MAX_DURATION = DEFAULT_EPISODE_DURATION_S  # [s] make_env gives envs without a duration this one
 
 
 @dataclass
