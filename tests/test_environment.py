@@ -288,3 +288,20 @@ def test_parking_is_rejected_saying_why(env_id):
     assert env_id in message
     assert "goal-conditioned parking" in message and "no lanes to follow" in message
     assert "highway-v0" in message  # what to use instead
+
+
+@pytest.mark.sim
+def test_intersection_leaves_highway_envs_idm_class_alone():
+    """highway-env's IntersectionEnv sets DISTANCE_WANTED / COMFORT_ACC_* on its other_vehicles_type class:
+    with IDMVehicle itself, every env made later in the process drove with intersection drivers."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    before = (IDMVehicle.DISTANCE_WANTED, IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN)
+    env = make_env("intersection-v0")
+    env.reset(seed=0)
+    others = [v for v in env.unwrapped.road.vehicles if v is not env.unwrapped.vehicle]
+    assert others and all(isinstance(v, IDMVehicle) and v.DISTANCE_WANTED == 7 for v in others)
+    assert (IDMVehicle.DISTANCE_WANTED, IDMVehicle.COMFORT_ACC_MAX, IDMVehicle.COMFORT_ACC_MIN) == before
+    env.close()
+    with pytest.raises(EnvError, match="other_vehicles_type"):
+        make_env("intersection-v0", {"other_vehicles_type": "no.such.Vehicle"})

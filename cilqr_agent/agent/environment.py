@@ -194,6 +194,9 @@ def make_env(env_id: str, config: dict[str, Any] | None = None, render_mode: str
     merged = agent_env_config(config)
     defaults = env_class.default_config()
     validate_env_config(merged, defaults, env_id)
+    if _mutates_vehicle_class(env_class):
+        merged["other_vehicles_type"] = own_vehicle_class_path(
+            merged.get("other_vehicles_type", defaults["other_vehicles_type"]))
     own_duration = "duration" in defaults and defaults["duration"] is not None
     if not own_duration or spec.max_episode_steps is not None:
         # The registered step limit counts the env's default policy steps; ours are AGENT_POLICY_FREQUENCY's.
@@ -245,6 +248,35 @@ def kinematic_lane_keeping_class(env_class: type) -> type:
     KinematicLaneKeeping.__module__ = env_class.__module__
     _LANE_KEEPING_CLASSES[env_class] = KinematicLaneKeeping
     return KinematicLaneKeeping
+
+
+def _mutates_vehicle_class(env_class: type) -> bool:
+    from highway_env.envs.intersection_env import IntersectionEnv
+
+    return issubclass(env_class, IntersectionEnv)
+
+
+def own_vehicle_class_path(path: str) -> str:
+    """The import path of a subclass (made once, kept in this module) of the vehicle class at ``path``.
+
+    highway-env's ``IntersectionEnv._make_vehicles`` sets ``DISTANCE_WANTED``, ``COMFORT_ACC_MAX`` and
+    ``COMFORT_ACC_MIN`` on its ``other_vehicles_type`` class itself (``IDMVehicle`` by default): every env made
+    later in the same process (highway, merge, ...) then had intersection drivers. Given its own subclass,
+    the intersection changes that subclass only.
+    """
+    if path.startswith(__name__ + "."):
+        return path  # ours already
+    from highway_env import utils
+
+    try:
+        base = utils.class_from_path(path)
+    except (ImportError, AttributeError, ValueError) as exc:
+        raise EnvError(f"env config other_vehicles_type={path!r} cannot be imported ({exc}); e.g. "
+                       "'highway_env.vehicle.behavior.IDMVehicle'") from None
+    name = "Intersection_" + path.replace(".", "_")
+    if name not in globals():
+        globals()[name] = type(name, (base,), {"__module__": __name__})
+    return f"{__name__}.{name}"
 
 
 def _is_goal_conditioned(env_class: type) -> bool:
