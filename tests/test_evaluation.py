@@ -207,7 +207,8 @@ def test_summarise_policy_rates_and_spread():
                "jerk_lon_max_abs_mps3": 3.0, "jerk_lon_rms_mps3": 1.0, "yaw_rate_max_abs_radps": 0.1,
                "min_ttc_s": None, "min_gap_m": 10.0, "fallbacks": None, "wall_time_s": 1.0, "steps": 200,
                "nuplan_comfortable": seed != 3, "lane_changes_per_km": 1.25, "min_headway_s": 1.2,
-               "share_headway_below_1s": 0.01 * seed, "emergencies": None,
+               "share_headway_below_1s": 0.01 * seed, "emergencies": None, "stalled": seed == 2,
+               "success": None if seed == 0 else seed != 1,
                **{key: 1.0 for key in SPREAD_METRICS if key.startswith("nuplan_")}}
         return EpisodeRecord("idm", seed, row, {}, [], [])
 
@@ -221,6 +222,8 @@ def test_summarise_policy_rates_and_spread():
     assert s["nuplan_comfortable"]["count"] == 3 and s["lane_changes_per_km"]["mean"] == 1.25
     assert s["headway_below_1s_share_of_steps"] == pytest.approx((0 + 1 + 2 + 3) * 0.01 * 200 / 800)
     assert s["emergency_steps"] == 0
+    assert s["stalled"]["count"] == 1
+    assert (s["success"]["count"], s["success"]["n"]) == (2, 3)  # over the episodes where the env defines one
 
 
 # --- failure capture and replay --------------------------------------------------------------------
@@ -340,3 +343,17 @@ def test_planner_metrics_are_none_for_a_driver_that_does_not_plan():
     m = episode_metrics(trace, dt=0.2)
     assert m["fallbacks"] is None and m["planning_ms_p50"] is None and m["iterations_mean"] is None
     assert m["modes"] == {} and m["distance_m"] == 4.0 and not math.isnan(m["mean_speed_mps"])
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("env_id, defined", [("exit-v0", True), ("intersection-v1", True), ("highway-fast-v0", False)])
+def test_the_envs_own_success_is_read_where_it_defines_one(env_id, defined):
+    from cilqr_agent.evaluation.episode import env_success
+
+    env = ca.make_env(env_id)
+    env.reset(seed=0)
+    success = env_success(env.unwrapped)
+    assert (success is not None) == defined
+    if defined:
+        assert success is False  # at the start nobody has taken the exit or arrived
+    env.close()

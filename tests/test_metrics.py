@@ -410,3 +410,17 @@ def test_episode_metrics_report_headway_share_and_nuplan_pass():
     assert m["nuplan_comfortable"] is True
     assert m["nuplan_a_lon_max_mps2"] == pytest.approx(0.0, abs=1e-9)
     assert m["emergencies"] == 0 and m["lane_changes_per_km"] == pytest.approx(0.0)
+
+
+def test_a_stall_is_standing_still_with_the_road_ahead_free():
+    from cilqr_agent.evaluation.metrics import STALL_TIME, longest_stall
+
+    dt = 0.2
+    speed = np.array([10.0] * 5 + [0.2] * 20 + [10.0] * 5)       # 4 s nearly standing
+    free = np.full(speed.shape, np.nan)                           # nobody ahead
+    assert longest_stall(speed, free, dt) == pytest.approx(4.0) and 4.0 >= STALL_TIME
+    queue = free.copy()
+    queue[5:25] = 6.0                                             # a car 6 m ahead all along: queueing
+    assert longest_stall(speed, queue, dt) == 0.0
+    queue[15:25] = np.nan                                         # it drives off after 2 s: 2 s of stall
+    assert longest_stall(speed, queue, dt) == pytest.approx(2.0)

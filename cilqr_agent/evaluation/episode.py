@@ -48,6 +48,7 @@ class Trace:
     plans: list[Any] = field(default_factory=list)            # the Plan behind each action (or None)
     on_road: list[bool] = field(default_factory=list)         # all four corners of the ego on a lane
     reward: list[float] = field(default_factory=list)
+    success: bool | None = None  # the env's success (see env_success) at any step; None where it defines none
 
 
 @dataclass
@@ -125,6 +126,9 @@ def _drive(env, env_id, seed, driver, max_duration, plot, progress, capture) -> 
         obs, reward, terminated, truncated, info = env.step(action)
         t += dt
         _record(trace, base, t, action, reward, driver)
+        reached = env_success(base)
+        if reached is not None:
+            trace.success = bool(trace.success) or reached
         if capture is not None:
             capture.after_step(step, round(t, 9), driver.policy, crashed=bool(base.vehicle.crashed))
         step += 1
@@ -172,6 +176,20 @@ def _record(trace: Trace, base, t: float, action=None, reward=None, driver=None)
     trace.solve_time_s.append(plan.solve_time_s if plan is not None else 0.0)
     trace.iterations.append(sum(c.result.iterations for c in plan.candidates) if plan is not None else 0)
     trace.plans.append(plan)
+
+
+def env_success(base) -> bool | None:
+    """The env's own success now, where it defines one: exit-v0's (the ego in the exit lane or on the exit
+    road: ``ExitEnv._is_success``) and the intersections' (``has_arrived``: 25 m along the exit lane); None
+    for the other envs, which define none."""
+    from highway_env.envs.exit_env import ExitEnv
+    from highway_env.envs.intersection_env import IntersectionEnv
+
+    if isinstance(base, ExitEnv):
+        return bool(base._is_success())
+    if isinstance(base, IntersectionEnv):
+        return bool(base.has_arrived(base.vehicle))
+    return None
 
 
 def footprint_on_road(road, vehicle) -> bool:

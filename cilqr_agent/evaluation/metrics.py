@@ -343,6 +343,24 @@ def time_headway(gap: np.ndarray, speed: np.ndarray, min_speed: float = 1.0) -> 
     return headway
 
 
+STALL_SPEED = 1.0       # [m/s] slower than this, the ego stands (nearly) still ...
+STALL_FREE_GAP = 20.0   # [m] ... with no vehicle this close ahead in its corridor (the road ahead is free) ...
+STALL_TIME = 3.0        # [s] ... for this long at a stretch: the episode stalled
+
+
+def longest_stall(speed: np.ndarray, gap: np.ndarray, dt: float) -> float:
+    """The longest stretch [s] at which the ego is slower than ``STALL_SPEED`` while nothing is within
+    ``STALL_FREE_GAP`` ahead of it in its corridor (``gap``: :func:`lead_gaps`, NaN where nobody is ahead);
+    standing behind a car is queueing, not stalling."""
+    free = ~(np.nan_to_num(gap, nan=np.inf) < STALL_FREE_GAP)
+    stalled = (np.asarray(speed) < STALL_SPEED) & free
+    longest = run = 0
+    for still in stalled:
+        run = run + 1 if still else 0
+        longest = max(longest, run)
+    return float(longest * dt)
+
+
 def per_km(count: int, distance_m: float) -> float | None:
     """``count`` per kilometre driven; ``None`` when nothing was driven."""
     return float(count / (distance_m / 1000.0)) if distance_m > 0 else None
@@ -487,6 +505,7 @@ def episode_metrics(trace, *, dt: float, ego_length: float = 5.0, ego_width: flo
 
     gap, closing = lead_gaps(ego, trace.others, dt, corridor_margin=corridor_margin, **sizes)
     headway = time_headway(gap, speed)[1:]  # after the reset: the steps the driver is responsible for
+    stall_s = longest_stall(speed[1:], gap[1:], dt)
     distance = path_length(ego[:, :2])
     changes = lane_changes(trace.lane)
     on_road = np.asarray(trace.on_road, dtype=bool)
@@ -507,6 +526,10 @@ def episode_metrics(trace, *, dt: float, ego_length: float = 5.0, ego_width: flo
         "mean_speed_mps": mean_speed(speed),
         "lane_changes": changes,
         "lane_changes_per_km": per_km(changes, distance),
+        "longest_stall_s": stall_s,
+        "stalled": stall_s >= STALL_TIME - 1e-9,
+        # the env's own success, where it defines one (exit taken, arrived); None elsewhere
+        "success": getattr(trace, "success", None),
         # comfort
         "a_lon_max_abs_mps2": max_abs(a_lon),
         "a_lon_rms_mps2": rms(a_lon),

@@ -82,7 +82,7 @@ def summarise_policy(records: list[EpisodeRecord]) -> dict[str, Any]:
     n = len(rows)
 
     def rate(key: str) -> dict[str, Any]:
-        k = sum(bool(row[key]) for row in rows)
+        k = sum(bool(row.get(key)) for row in rows)  # (.get: a log written before the metric counts it as False)
         lo, hi = metrics.wilson_interval(k, n)
         return {"count": k, "rate": k / n if n else None, "ci95": [lo, hi]}
 
@@ -101,6 +101,8 @@ def summarise_policy(records: list[EpisodeRecord]) -> dict[str, Any]:
         "at_fault_collision": rate("at_fault_collision"),
         "off_road": rate("off_road"),
         "nuplan_comfortable": rate("nuplan_comfortable"),  # an episode too short to filter does not pass
+        "stalled": rate("stalled"),
+        "success": _defined_rate(rows, "success"),
         **{key: spread(key) for key in SPREAD_METRICS},
         # pooled over every step of every episode, not a mean of episode shares
         "headway_below_1s_share_of_steps": _pooled_share(rows, "share_headway_below_1s"),
@@ -138,6 +140,14 @@ SPREAD_METRICS = (
 )  # the metrics whose mean / std / median / min / max over episodes the summary gives
 
 
+def _defined_rate(rows, key: str) -> dict[str, Any]:
+    """A rate over the episodes where ``key`` is defined (not None): ``n`` of them (0: the env defines none)."""
+    values = [bool(row[key]) for row in rows if row.get(key) is not None]
+    k, n = sum(values), len(values)
+    lo, hi = metrics.wilson_interval(k, n)
+    return {"count": k, "n": n, "rate": k / n if n else None, "ci95": [lo, hi]}
+
+
 def _pooled_share(rows, key: str) -> float | None:
     """A per-episode share of steps, pooled over every step of every episode."""
     steps = sum(row["steps"] for row in rows if row.get(key) is not None)
@@ -163,8 +173,8 @@ def format_table(summary: dict[str, Any]) -> str:
     meta = summary["meta"]
     header = ("| policy | episodes | failed | collisions (rate, 95% CI) | at fault | off-road | mean speed [m/s] | "
               "distance [m] | nuPlan comfortable | max a_lat [m/s^2] (median) | max jerk [m/s^3] (median) | "
-              "headway < 1 s (steps) | min TTC [s] (median) | lane changes / km | emergency steps | "
-              "planning step p50 / p95 [ms] |")
+              "headway < 1 s (steps) | min TTC [s] (median) | lane changes / km | success | stalled | "
+              "emergency steps | planning step p50 / p95 [ms] |")
     lines = [header, "|" + "---|" * (header.count("|") - 1)]
     for name, s in summary["policies"].items():
         c, f, o = s["collision"], s["at_fault_collision"], s["off_road"]
@@ -179,7 +189,8 @@ def format_table(summary: dict[str, Any]) -> str:
             f"{_mean_std(s['distance_m'], 0)} | {_percent(s['nuplan_comfortable']['rate'])} | "
             f"{format_number(s['a_lat_max_abs_mps2']['median'])} | {format_number(s['jerk_lon_max_abs_mps3']['median'])} | "
             f"{_percent(s['headway_below_1s_share_of_steps'])} | {format_number(s['min_ttc_s']['median'])} | "
-            f"{format_number(s['lane_changes_per_km']['mean'])} | {emergencies} | {planning} |")
+            f"{format_number(s['lane_changes_per_km']['mean'])} | {_percent(s['success']['rate'])} | "
+            f"{s['stalled']['count']} | {emergencies} | {planning} |")
     seeds, timing = meta["seeds"], summary["timing"]
     lines.append("")
     lines.append(f"{meta['env_id']}, seeds {seed_text(seeds)} ({len(seeds)} per policy), cilqr-agent "
