@@ -229,10 +229,9 @@ def kinematic_lane_keeping_class(env_class: type) -> type:
     """
     from highway_env.envs.lane_keeping_env import LaneKeepingEnv
 
-    if env_class in _LANE_KEEPING_CLASSES.values() or not issubclass(env_class, LaneKeepingEnv):
-        return env_class
-    if env_class in _LANE_KEEPING_CLASSES:
-        return _LANE_KEEPING_CLASSES[env_class]
+    known = _patched_before(_LANE_KEEPING_CLASSES, env_class)
+    if known is not None or not issubclass(env_class, LaneKeepingEnv):
+        return known or env_class
 
     class KinematicLaneKeeping(env_class):
         def store_data(self) -> None:
@@ -244,10 +243,7 @@ def kinematic_lane_keeping_class(env_class: type) -> type:
             self.trajectory.append(np.array([[ego.position[0]], [ego.position[1]], [ego.heading], [ego.speed],
                                              [0.0], [yaw_rate]]))
 
-    KinematicLaneKeeping.__name__ = KinematicLaneKeeping.__qualname__ = env_class.__name__
-    KinematicLaneKeeping.__module__ = env_class.__module__
-    _LANE_KEEPING_CLASSES[env_class] = KinematicLaneKeeping
-    return KinematicLaneKeeping
+    return _remember_patch(_LANE_KEEPING_CLASSES, env_class, KinematicLaneKeeping)
 
 
 def _mutates_vehicle_class(env_class: type) -> bool:
@@ -293,12 +289,9 @@ def render_mode_class(env_class: type) -> type:
     not (lane-keeping-v0's ``LaneKeepingEnv.__init__(config)``): gymnasium.make always passes it."""
     import inspect
 
-    if env_class in _RENDER_MODE_CLASSES.values():
-        return env_class
-    if env_class in _RENDER_MODE_CLASSES:
-        return _RENDER_MODE_CLASSES[env_class]
-    if "render_mode" in inspect.signature(env_class.__init__).parameters:
-        return env_class
+    known = _patched_before(_RENDER_MODE_CLASSES, env_class)
+    if known is not None or "render_mode" in inspect.signature(env_class.__init__).parameters:
+        return known or env_class
 
     class RenderModeAdapter(env_class):
         def __init__(self, config: dict | None = None, render_mode: str | None = None) -> None:
@@ -308,10 +301,7 @@ def render_mode_class(env_class: type) -> type:
             super().__init__(config)
             self.render_mode = render_mode
 
-    RenderModeAdapter.__name__ = RenderModeAdapter.__qualname__ = env_class.__name__
-    RenderModeAdapter.__module__ = env_class.__module__
-    _RENDER_MODE_CLASSES[env_class] = RenderModeAdapter
-    return RenderModeAdapter
+    return _remember_patch(_RENDER_MODE_CLASSES, env_class, RenderModeAdapter)
 
 
 _PATCHED_CLASSES: dict[type, type] = {}
@@ -323,10 +313,9 @@ def continuous_reward_class(env_class: type) -> type:
     The patch has to live on the class: highway-env's ``__init__`` already calls ``reset()``, which
     computes the rewards once.
     """
-    if env_class in _PATCHED_CLASSES.values():
-        return env_class  # patched already (an env of make_env's, wrapped again)
-    if env_class in _PATCHED_CLASSES or not hasattr(env_class, "_rewards"):
-        return _PATCHED_CLASSES.get(env_class, env_class)
+    known = _patched_before(_PATCHED_CLASSES, env_class)  # (an env of make_env's, wrapped again: as it is)
+    if known is not None or not hasattr(env_class, "_rewards"):
+        return known or env_class
 
     class ContinuousRewards(env_class):
         def _rewards(self, action):
@@ -352,10 +341,24 @@ def continuous_reward_class(env_class: type) -> type:
                 return 0 if lane[2] < previous[2] else 2  # LANE_LEFT / LANE_RIGHT
             return 1  # IDLE
 
-    ContinuousRewards.__name__ = ContinuousRewards.__qualname__ = env_class.__name__
-    ContinuousRewards.__module__ = env_class.__module__
-    _PATCHED_CLASSES[env_class] = ContinuousRewards
-    return ContinuousRewards
+    return _remember_patch(_PATCHED_CLASSES, env_class, ContinuousRewards)
+
+
+def _patched_before(cache: dict[type, type], env_class: type) -> type | None:
+    """The class to use for ``env_class`` if one of ``cache``'s patches already decided it: ``env_class`` itself
+    when it is one of the patched subclasses, its patched subclass when it has one; else None."""
+    if env_class in cache.values():
+        return env_class
+    return cache.get(env_class)
+
+
+def _remember_patch(cache: dict[type, type], env_class: type, patched: type) -> type:
+    """``patched`` (a subclass of ``env_class``) named as ``env_class`` (as it shows in gymnasium's and highway-env's
+    messages and reprs) and kept in ``cache``."""
+    patched.__name__ = patched.__qualname__ = env_class.__name__
+    patched.__module__ = env_class.__module__
+    cache[env_class] = patched
+    return patched
 
 
 def substeps_per_step(sim: float, pol: float) -> int:
