@@ -217,7 +217,7 @@ def _near_obstacles(prob, X, q2):
     near = np.empty(boxes.shape[0], np.int64)
     count = 0
     for j in range(boxes.shape[0]):
-        r = (np.sqrt(1.0 - Z_NEGLIGIBLE / q2) * boxes[j, 4] + prob.circle_reach) * (1.0 + CULL_MARGIN)
+        r = (_negligible_radius(q2) * boxes[j, 4] + prob.circle_reach) * (1.0 + CULL_MARGIN)
         gap = max(boxes[j, 0] - x_hi, x_lo - boxes[j, 1], boxes[j, 2] - y_hi, y_lo - boxes[j, 3])
         if not gap > r:  # (a NaN trajectory keeps every obstacle)
             near[count] = j
@@ -424,13 +424,20 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
 @njit
 def _far(px, py, cx, cy, a, b, reach, q2):
     """Broad phase: every ego circle (within ``reach`` of the ego's centre ``(px, py)``) is so far outside
-    the ellipse (centre ``(cx, cy)``, half axes ``a, b``) that its barrier is negligible. Outside the circle
-    of radius ``r = sqrt(1 + 40/q2) max(a, b)`` every point has ``q >= 1 + 40/q2``, i.e. ``q2 c <= -40``.
+    the ellipse (centre ``(cx, cy)``, half axes ``a, b``) that its barrier is negligible: outside the circle
+    of radius ``_negligible_radius(q2) max(a, b)``.
     Scalars, not rows of the arrays: a row is a view, and each costs reference counting in the loops."""
     dx = px - cx
     dy = py - cy
-    r = np.sqrt(1.0 - Z_NEGLIGIBLE / q2) * max(a, b) + reach
+    r = _negligible_radius(q2) * max(a, b) + reach
     return dx * dx + dy * dy > r * r
+
+
+@njit
+def _negligible_radius(q2):
+    """``sqrt(q)`` beyond which an ellipse's barrier is negligible (``q >= 1 + 40/q2``, i.e. ``q2 c <= -40``),
+    in half axes: the broad phases' radius per unit of the larger half axis."""
+    return np.sqrt(1.0 - Z_NEGLIGIBLE / q2)
 
 
 @njit
