@@ -82,9 +82,7 @@ def summarise_policy(records: list[EpisodeRecord]) -> dict[str, Any]:
     n = len(rows)
 
     def rate(key: str) -> dict[str, Any]:
-        k = sum(bool(row.get(key)) for row in rows)  # (.get: a log written before the metric counts it as False)
-        lo, hi = metrics.wilson_interval(k, n)
-        return {"count": k, "rate": k / n if n else None, "ci95": [lo, hi]}
+        return _rate([bool(row.get(key)) for row in rows])  # (.get: a log written before the metric: False)
 
     def spread(key: str) -> dict[str, Any]:
         values = np.array([row[key] for row in rows if row[key] is not None], dtype=float)
@@ -102,7 +100,8 @@ def summarise_policy(records: list[EpisodeRecord]) -> dict[str, Any]:
         "off_road": rate("off_road"),
         "nuplan_comfortable": rate("nuplan_comfortable"),  # an episode too short to filter does not pass
         "stalled": rate("stalled"),
-        "success": _defined_rate(rows, "success"),
+        # over the episodes whose env defines a success (n of them; 0: this env defines none)
+        "success": _rate([bool(row["success"]) for row in rows if row.get("success") is not None]),
         **{key: spread(key) for key in SPREAD_METRICS},
         # pooled over every step of every episode, not a mean of episode shares
         "headway_below_1s_share_of_steps": _pooled_share(rows, "share_headway_below_1s"),
@@ -140,10 +139,9 @@ SPREAD_METRICS = (
 )  # the metrics whose mean / std / median / min / max over episodes the summary gives
 
 
-def _defined_rate(rows, key: str) -> dict[str, Any]:
-    """A rate over the episodes where ``key`` is defined (not None): ``n`` of them (0: the env defines none)."""
-    values = [bool(row[key]) for row in rows if row.get(key) is not None]
-    k, n = sum(values), len(values)
+def _rate(flags: list[bool]) -> dict[str, Any]:
+    """How many of ``flags`` hold, out of ``n``: the rate (None when there are none) and its Wilson 95 % interval."""
+    k, n = sum(flags), len(flags)
     lo, hi = metrics.wilson_interval(k, n)
     return {"count": k, "n": n, "rate": k / n if n else None, "ci95": [lo, hi]}
 
