@@ -99,9 +99,8 @@ def snapshot_plan_time(repeats: int = 30, **snapshot) -> dict:
         times.append(1e3 * (time.perf_counter() - t0))
     a = np.array(times)
     return {"p50_ms": float(np.median(a)), "p95_ms": float(np.percentile(a, 95)), "min_ms": float(a.min()),
-            "lanes": len(plan.candidates), "lane": plan.lane, "snapshot": {k: v for k, v in snap.items()
-                                                                            if k in ("horizon", "dt")}
-            | {"obstacles": len(snap["obstacles"])}}
+            "lanes": len(plan.candidates), "lane": plan.lane,
+            "snapshot": {"horizon": snap["horizon"], "dt": snap["dt"], "obstacles": len(snap["obstacles"])}}
 
 
 def _stats(values_ms: np.ndarray, mean_call_ms: float) -> dict:
