@@ -34,6 +34,7 @@ from ..planning.scene import EgoState, Lane, ObstacleState, Scene
 from ..planning.snapshot import MAX_COORDINATE, MAX_SPEED
 from .environment import REQUIRED_FEATURES
 from .road import follow_lanes, lane_geometry
+from .route import Navigator, lane_changes_needed
 
 # The lanes' centres are read over the planner's reference window (planner.reference_reach) and a bit more,
 # so that the reference fitted on them lies inside what was read.
@@ -48,6 +49,7 @@ class SceneInfo:
 
     lane_indices: dict[int, tuple] = field(default_factory=dict)  # scene lane id -> highway-env lane index
     ego_lane_index: tuple | None = None
+    route: object | None = None  # the ego's route (cilqr_agent.agent.route.Route), None: it follows the road
     dropped: int = 0            # rows left out for non-finite or absurd values
     out_of_range: int = 0       # rows beyond the perception range
 
@@ -96,7 +98,7 @@ def desired_speed(behaviour, speed_limit: float | None) -> float:
 
 
 def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None,
-                           observation_type=None) -> tuple[Scene, SceneInfo]:
+                           observation_type=None, navigator: Navigator | None = None) -> tuple[Scene, SceneInfo]:
     """Build the planning scene of one step.
 
     Args:
@@ -105,6 +107,8 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
         config: planner config (horizon, dt, behaviour).
         previous_action: the ``[a, u2]`` control applied at the previous step, or None.
         observation_type: the observer of the env's that produced ``obs``; None: the env's own.
+        navigator: keeps where the ego is going (:class:`~cilqr_agent.agent.route.Navigator`): the lanes follow
+            its route through junctions and say how many lane changes it still needs; None: the road is followed.
 
     Raises:
         ObservationError: structural (see :func:`observation_features`, :func:`read_rows`), or the ego row
@@ -126,16 +130,23 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
 
     network = env.road.network
     ego_index = tuple(network.get_closest_lane_index(ego_xy, heading))
+    route = None
+    if navigator is not None:
+        ego_index = tuple(navigator.locate(network, ego_xy, ego_index))
+        route = info.route = navigator.route_for(env, ego_index)
     info.ego_lane_index = ego_index
     beh = config.behaviour
     lanes = []
     speed_limit = None
     reach = reference_reach(max(speed, 0.0), beh.desired_speed or 0.0, config) + LANE_MARGIN_AHEAD
     for index in network.all_side_lanes(ego_index):
-        geo = lane_geometry(network, index, ego_xy, behind=REFERENCE_BEHIND + LANE_MARGIN_BEHIND, ahead=reach)
+        geo = lane_geometry(network, index, ego_xy, behind=REFERENCE_BEHIND + LANE_MARGIN_BEHIND, ahead=reach,
+                            route=route)
         lane_id = int(index[2])
+        changes, side = lane_changes_needed(network, route, index)
         lanes.append(Lane(id=lane_id, center=geo.center, width=geo.width, speed_limit=geo.speed_limit,
-                          ends_after=geo.length_ahead if geo.ends else None))
+                          ends_after=geo.length_ahead if geo.ends else None, route_changes=changes,
+                          route_side=side))
         info.lane_indices[lane_id] = tuple(index)
         if tuple(index) == ego_index:
             speed_limit = geo.speed_limit

@@ -39,6 +39,7 @@ from ..planning.timing import StageTimes
 from .actions import ActionMap
 from .environment import env_timing
 from .observation import observation_features, read_rows, scene_from_observation
+from .route import Navigator
 
 
 @dataclass
@@ -81,6 +82,7 @@ class CILQRPolicy:
         self.last_mode: Mode | None = None
         self.last_decision: Decision | None = None
         self.diagnostics = PolicyDiagnostics()
+        self.navigator = Navigator()  # the ego's route, where the env gives it a destination
         self._previous_controls: np.ndarray | None = None
 
     def __call__(self, obs=None) -> np.ndarray:
@@ -97,7 +99,7 @@ class CILQRPolicy:
         try:
             with times.stage("scene"):
                 scene, info = scene_from_observation(rows, self.env.unwrapped, self.config, self._previous_controls,
-                                                     observation_type=self.observer)
+                                                     observation_type=self.observer, navigator=self.navigator)
             diag.dropped_rows += info.dropped
             decision = self.last_decision = self.behaviour.step(scene)
             plan = decision.plan
@@ -175,8 +177,9 @@ class CILQRPolicy:
         return self(obs), state
 
     def reset(self) -> None:
-        """Forget the previous episode (warm starts, lane-change commitment, diagnostics)."""
+        """Forget the previous episode (warm starts, lane-change commitment, route, diagnostics)."""
         self.behaviour.reset()
+        self.navigator.reset()
         self.last_plan = None
         self.last_scene = None
         self.last_mode = None

@@ -16,6 +16,7 @@ from functools import cached_property
 import numpy as np
 
 from ..core.reference import locate_on_polyline
+from .route import route_successor
 
 LaneIndex = tuple[str, str, int]
 
@@ -69,17 +70,29 @@ class LaneSampler:
         except TypeError:  # not weak-referenceable: no cache
             return cls(network)
 
-    def next_lane(self, index: LaneIndex) -> LaneIndex | None:
+    def next_lane(self, index: LaneIndex, route=None) -> LaneIndex | None:
+        """The lane that continues ``index``: along ``route`` (a :class:`~cilqr_agent.agent.route.Route`) where it
+        goes on from the lane's road and the lane leads onto its next road, else the road's own continuation."""
         index = tuple(index)
-        if index not in self._next:
-            self._next[index] = next_lane_index(self.network, index)
-        return self._next[index]
+        towards = route.next_node(index[:2]) if route is not None else None
+        key = index if towards is None else (index, towards)
+        if key not in self._next:
+            successor = route_successor(self.network, index, towards) if towards is not None else None
+            self._next[key] = successor if successor is not None else next_lane_index(self.network, index)
+        return self._next[key]
 
-    def previous_lane(self, index: LaneIndex) -> LaneIndex | None:
+    def previous_lane(self, index: LaneIndex, route=None) -> LaneIndex | None:
+        """The lane that ``index`` continues: along ``route`` the lane of its previous road that leads into it (a
+        roundabout's entry, not the ring behind), else the lane whose end meets its start."""
         index = tuple(index)
-        if index not in self._previous:
-            self._previous[index] = previous_lane_index(self.network, index)
-        return self._previous[index]
+        before = route.previous_node(index[:2]) if route is not None else None
+        key = index if before is None else (index, before)
+        if key not in self._previous:
+            lanes = self.network.graph.get(before, {}).get(index[0], []) if before is not None else []
+            into = [(before, index[0], i) for i in range(len(lanes))
+                    if self.next_lane((before, index[0], i), route) == index]
+            self._previous[key] = into[0] if into else previous_lane_index(self.network, index)
+        return self._previous[key]
 
     def samples(self, index: LaneIndex, s_from: float, s_to: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(s, points, headings)`` of the samples of lane ``index`` with ``s_from <= s <= s_to`` (clipped
@@ -181,7 +194,9 @@ def _interpolate(knots, points, headings, s, r) -> tuple[np.ndarray, np.ndarray]
     return np.column_stack([x - r * np.sin(heading), y + r * np.cos(heading)]), heading
 
 
-JOIN_FRACTION = 0.75  # a successor must start within this fraction of a lane width of the lane's end
+JOIN_FRACTION = 0.75  # a successor must start within this fraction of a lane width of the lane's end ...
+AHEAD_JOIN_WIDTHS = 2.0     # ... or within this many lane widths of it, and
+AHEAD_JOIN_FRACTION = 0.5   # ... ahead of it: this fraction of the gap along the lane's heading there
 PREDECESSOR_GAP = 0.5  # [m] a predecessor must end this close to the lane's start (highway-env joins them exactly)
 
 
@@ -190,16 +205,24 @@ def next_lane_index(network, index: LaneIndex) -> LaneIndex | None:
 
     highway-env links a lane that ends (merge-v0's acceleration lane) to the closest lane of the next
     road, one lane across: that is a lane change, not a continuation, so it counts as the end. Joints
-    of a few tenths of a metre to 2.6 m occur between the racetrack's segments and do continue.
+    of a few tenths of a metre to 2.6 m occur between the racetrack's segments and do continue, and so do
+    the roundabouts' gaps of 5.6 m between entries and ring, which lie ahead of the entry's end.
     """
     lane = network.get_lane(index)
     end = lane.position(lane.length, 0.0)
     nxt = tuple(network.next_lane(index, position=end))
     if nxt == tuple(index):
         return None
-    if np.linalg.norm(network.get_lane(nxt).position(0.0, 0.0) - end) > JOIN_FRACTION * lane.width_at(lane.length):
-        return None
-    return nxt
+    gap = network.get_lane(nxt).position(0.0, 0.0) - end
+    width = lane.width_at(lane.length)
+    if np.hypot(*gap) <= JOIN_FRACTION * width:
+        return nxt
+    # A wider gap that lies ahead (a roundabout's entry onto its ring) is crossed; one beside the lane's end is not.
+    heading = lane.heading_at(lane.length)
+    along = gap[0] * np.cos(heading) + gap[1] * np.sin(heading)
+    if np.hypot(*gap) <= AHEAD_JOIN_WIDTHS * width and along >= AHEAD_JOIN_FRACTION * np.hypot(*gap):
+        return nxt
+    return None
 
 
 def previous_lane_index(network, index: LaneIndex) -> LaneIndex | None:
@@ -250,9 +273,9 @@ class LaneGeometry:
         return float(arc[-1] - self.s_anchor)
 
 
-def lane_geometry(network, index: LaneIndex, position, behind: float, ahead: float) -> LaneGeometry:
+def lane_geometry(network, index: LaneIndex, position, behind: float, ahead: float, route=None) -> LaneGeometry:
     """Centre polyline of lane ``index`` from ``behind`` metres before ``position``'s projection to
-    ``ahead`` metres after it, through its predecessor and successors."""
+    ``ahead`` metres after it, through its predecessor and successors (along ``route`` where it has one)."""
     sampler = LaneSampler.of(network)
     index = tuple(index)
     lane = network.get_lane(index)
@@ -260,7 +283,7 @@ def lane_geometry(network, index: LaneIndex, position, behind: float, ahead: flo
     s0 = min(max(float(s0), 0.0), float(lane.length))
     pieces = []
     if s0 - behind < 0.0:
-        prev = sampler.previous_lane(index)
+        prev = sampler.previous_lane(index, route)
         if prev is not None:
             prev_length = network.get_lane(prev).length
             pieces.append(sampler.samples(prev, prev_length + s0 - behind, prev_length)[1])
@@ -269,7 +292,7 @@ def lane_geometry(network, index: LaneIndex, position, behind: float, ahead: flo
     remaining = s0 + ahead - lane.length
     current, ends = index, False
     while remaining > 0.0:
-        nxt = sampler.next_lane(current)
+        nxt = sampler.next_lane(current, route)
         if nxt is None:
             ends = True
             break
@@ -335,6 +358,33 @@ def follow_lanes(network, indices, positions, headings, speeds, horizon: int, dt
     return trajectories
 
 
+BRIDGE_MIN_GAP = 3.0   # [m] successive lanes further apart than this (a route's junction: highway-env's roundabout
+                       # leaves 5.6 m between its entries, ring and exits) are joined by a smooth curve ...
+BRIDGE_SETBACK = 8.0   # [m] ... that leaves each of them this far from the gap, so that it bends no sharper than
+                       # the car can follow
+
+
+def _bridge(before: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """``before`` and ``after`` joined by a cubic Hermite curve from ``BRIDGE_SETBACK`` metres before the end of
+    ``before`` to as far into ``after``, tangent to both."""
+    def arc(P):
+        return np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(P, axis=0).T))])
+
+    a_before, a_after = arc(before), arc(after)
+    head = before[a_before <= max(a_before[-1] - BRIDGE_SETBACK, 0.0)]
+    tail = after[a_after >= min(BRIDGE_SETBACK, a_after[-1])]
+    head = head if len(head) >= 2 else before[:2]
+    tail = tail if len(tail) >= 2 else after[-2:]
+    p0, p1 = head[-1], tail[0]
+    t0, t1 = head[-1] - head[-2], tail[1] - tail[0]
+    chord = float(np.hypot(*(p1 - p0)))
+    t0, t1 = chord * t0 / max(np.hypot(*t0), 1e-9), chord * t1 / max(np.hypot(*t1), 1e-9)
+    u = np.linspace(0.0, 1.0, max(2, int(np.ceil(chord / SAMPLE_SPACING)) + 1))[1:-1, None]
+    curve = ((2 * u**3 - 3 * u**2 + 1) * p0 + (u**3 - 2 * u**2 + u) * t0 + (-2 * u**3 + 3 * u**2) * p1
+             + (u**3 - u**2) * t1)
+    return np.concatenate([head, curve, tail])
+
+
 def _join(pieces: list[np.ndarray]) -> np.ndarray:
     """Concatenate lane pieces into one polyline that always moves on.
 
@@ -345,6 +395,10 @@ def _join(pieces: list[np.ndarray]) -> np.ndarray:
     kept = [np.asarray(pieces[0], dtype=float).reshape(-1, 2)]
     for piece in pieces[1:]:
         joined = np.concatenate(kept)
+        piece = np.asarray(piece, dtype=float).reshape(-1, 2)
+        if len(joined) >= 2 and len(piece) >= 2 and np.hypot(*(piece[0] - joined[-1])) > BRIDGE_MIN_GAP:
+            kept = [_bridge(joined, piece)]
+            continue
         start = 0
         if len(joined) >= 2:
             last, direction = joined[-1], joined[-1] - joined[-2]

@@ -37,7 +37,7 @@ from ..config import BarrierConfig, SolverOptions
 from .constraints import (N_LEVEL, N_ROAD, Z_NEGLIGIBLE, barrier, control_bound, ellipse_constraint, ellipse_value,
                           headway_floor, lateral_jerk_constraints, level_constraints, road_constraints)
 from .costs import W_TERMINAL, control_cost, headway_cost, level_cost, point_cost, tracking_cost
-from .dynamics import MODEL_RATES, N_CONTROL, N_STATE, STEER, V, jacobians, rates_for_levels, rollout, step
+from .dynamics import MODEL_RATES, N_CONTROL, N_STATE, STEER, STEER_LEVEL, V, jacobians, rates_for_levels, rollout, step
 from ..errors import ProblemError
 from .problem import Problem
 from .reference import project
@@ -49,6 +49,8 @@ COLD_START_LANE_CHANGE_TIME = 3.0   # [s] their duration
 COLD_START_MIN_LANE_CHANGE_SPEED = 5.0  # [m/s] slower than this, the lane-change guesses gather speed first:
 COLD_START_SLOW_ACCELERATION = 1.5  # [m/s^2] ... they accelerate at this ...
 COLD_START_PULL_OUT_STEERING = 0.5  # [rad] ... and steer this much (pulling out from behind a stopped car)
+COLD_START_LATERAL_FRACTION = 0.7  # [-] ... and gathers speed while its bend asks less than this of the limit
+COLD_START_LOOKAHEAD = 8.0         # [m] the pull-away guess aims at the reference this far ahead
 COLD_START_RATE_MARGIN = 0.8        # [-] the rates model's guesses steer at this fraction of the lateral-jerk limit
 
 MU_FLOOR = 1e-6             # [cost / control^2, as Q_uu] a raised mu is at least this (a raise from mu_min jumps here)
@@ -815,6 +817,14 @@ class CILQRSolver:
             yield controls(levels)
         if problem.model.kind == "linear":
             return
+        if speed < COLD_START_MIN_LANE_CHANGE_SPEED and problem.model.kind != "paper":
+            # From (near) standstill on a bend (waiting at a roundabout's entry) neither straight guess stays on the
+            # road, and steering does nothing until the car moves: one that pulls away along the reference.
+            steer_rate = np.inf
+            if rates:
+                steer_rate = min(problem.u_max[1], -problem.u_min[1],
+                                 COLD_START_RATE_MARGIN * problem.lateral_jerk * problem.model.length / max(speed, 1.0) ** 2)
+            yield controls(_pull_away(problem, lambda d: clip(d, 1), clip(COLD_START_SLOW_ACCELERATION, 0), steer_rate))
         # A steering (or yaw-rate) doublet over T moves the car sideways by y = v w0 T^2 / 4, with
         # w0 the peak yaw rate; the bicycle needs delta0 = 2 (L/2) w0 / v for it (small angles). From
         # (near) standstill, behind a stopped car, the car instead pulls out at a firm steering angle while
@@ -865,6 +875,41 @@ class CILQRSolver:
             history=tuple(state.history), solve_time_s=time.perf_counter() - t_start,
             tolerance=self.barrier.violation_tolerance, max_constraint=float(np.max(viol)), q1=float(state.q1),
             q2=float(state.q2))
+
+
+def _pull_away(problem: Problem, clip, acceleration: float, max_rate: float) -> np.ndarray:
+    """Levels ``(N, 2)`` ``[a, steering]`` that pull away along the reference on highway-env's kinematic bicycle:
+    steering by pure pursuit (a point ``COLD_START_LOOKAHEAD`` ahead), ``clip``-ped to the bounds and changing by
+    at most ``max_rate`` [rad/s] (from the start state's steering, for the rates model); ``acceleration`` [m/s^2]
+    until the reference's bend asks ``COLD_START_LATERAL_FRACTION`` of the lateral-acceleration limit."""
+    N, dt, half = problem.horizon, problem.model.dt, problem.model.length / 2
+    ref = problem.reference
+    px, py, v, th = (float(x) for x in problem.x0[:4])
+    previous = float(problem.x0[STEER_LEVEL]) if problem.model.kind == "bicycle_rates" else 0.0
+    lateral_limit = float(problem.level_bounds[0, 2])
+    levels = np.empty((N, N_CONTROL))
+    s = np.nan
+    for k in range(N):
+        s, _, _ = ref.project((px, py), s)
+        ahead = min(s + COLD_START_LOOKAHEAD, ref.s_end)
+        tx, ty = ref.position(ahead)
+        # The car's centre moves along th + beta (beta = atan(tan(delta) / 2), its slip angle) on a circle of
+        # curvature sin(beta) / half; pure pursuit asks for the circle through the target point.
+        alpha = np.arctan2(ty - py, tx - px) - (th + np.arctan(np.tan(previous) / 2.0))
+        beta = np.arcsin(np.clip(2.0 * half * np.sin(alpha) / COLD_START_LOOKAHEAD, -0.9, 0.9))
+        delta = clip(float(np.arctan(2.0 * np.tan(beta))))
+        if np.isfinite(max_rate):
+            delta = min(max(delta, previous - max_rate * dt), previous + max_rate * dt)
+        turn = np.angle(np.exp(1j * (ref.heading(ahead) - ref.heading(s))))
+        bend = abs(turn) / max(ahead - s, 1e-6)  # the reference's mean curvature ahead [1/m]
+        acc = acceleration if (v + acceleration * dt) ** 2 * bend < COLD_START_LATERAL_FRACTION * lateral_limit else 0.0
+        levels[k] = acc, delta
+        previous = delta
+        beta = np.arctan(np.tan(delta) / 2.0)
+        px, py = px + v * np.cos(th + beta) * dt, py + v * np.sin(th + beta) * dt
+        th += v * np.sin(beta) / half * dt
+        v = max(v + acc * dt, 0.0)
+    return levels
 
 
 def _rollout_cost(data: KernelProblem, x0: np.ndarray, U: np.ndarray, X: np.ndarray, proj: np.ndarray,

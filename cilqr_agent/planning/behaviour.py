@@ -36,7 +36,8 @@ from ..core.dynamics import N_STATE, rates_for_levels
 from ..core.reference import project_on_polyline
 from .modes import Mode
 from .planner import Candidate, Plan, Planner, least_violating, plan_from_result, total_solve_time
-from .scene import Scene, WarmStart
+from .scene import Lane, Scene, WarmStart
+from .traffic import gap_speed
 
 SOFT_VIOLATION = 0.2  # scaled: an ego circle at sqrt(0.8) = 89 % of an ellipse's size from its centre
 RELAX_MARGIN = 0.05  # scaled constraint margin above which the warm-started barrier may relax
@@ -108,10 +109,18 @@ class DrivingBehaviour:
                     st.warm = {}  # plans that used the whole road are no start inside one lane: start cold
                 st.keeping_lane = True
             lanes = self._lanes_towards(scene, command)
+        elif (towards := route_lane(scene)) is not None:
+            # The route needs a lane change: towards it as soon as a courteous plan does, at the speed of the lane
+            # to enter (no hold time: an exit may be a few lane changes away).
+            command = towards.id
+            scene = _merging_into(scene, towards, cfg)
+            lanes = [scene.lanes[scene.lane_position(scene.ego_lane)], towards]
         else:
             lanes = self.planner.candidate_lanes(scene)
             if st.time - st.last_change_end < cfg.behaviour.lane_hold_time:
                 lanes = [lane for lane in lanes if lane.id in (scene.ego_lane, st.target_lane)]
+            own = scene.lanes[scene.lane_position(scene.ego_lane)]
+            lanes = [lane for lane in lanes if lane.route_changes <= own.route_changes]  # none away from the route
         warm_used = st.warm
         candidates = self.planner.solve_candidates(scene, lanes, warm_used)
         st.warm = self._warm_starts(candidates, cfg)
@@ -239,6 +248,32 @@ class DrivingBehaviour:
         braking = self.planner.evaluate(scene, own.lane, controls)
         return plan_from_result(braking.result, own.lane, cfg, solve_time_s=total_solve_time(candidates),
                                 candidates=tuple(candidates))
+
+
+def route_lane(scene: Scene) -> Lane | None:
+    """The lane next to the ego's that its route needs it to change into now, or None."""
+    here = scene.lane_position(scene.ego_lane)
+    side = scene.lanes[here].route_side
+    there = here + side
+    return scene.lanes[there] if side and 0 <= there < len(scene.lanes) else None
+
+
+def _merging_into(scene: Scene, lane: Lane, cfg: PlannerConfig) -> Scene:
+    """The scene aiming at the speed that brings the ego level with a gap of ``lane`` it may change into
+    (:func:`~cilqr_agent.planning.traffic.gap_speed`), and no faster than ``lane``'s limit; a commanded
+    desired speed is kept."""
+    beh, safety = cfg.behaviour, cfg.safety
+    if beh.desired_speed is not None:
+        return scene
+    desired = scene.desired_speed
+    if lane.speed_limit is not None:
+        desired = min(desired, beh.speed_limit_factor * lane.speed_limit)
+    aligning = gap_speed(lane.center, lane.width, (scene.ego.x, scene.ego.y), scene.ego.speed, scene.obstacles,
+                         ego_length=scene.ego.length, min_headway=safety.min_time_headway,
+                         standstill_gap=safety.standstill_gap)
+    if aligning is not None:
+        desired = min(desired, aligning) if aligning < scene.ego.speed else min(scene.desired_speed, aligning)
+    return dataclasses.replace(scene, desired_speed=float(desired))
 
 
 def _deferrals(candidates: list[Candidate]) -> tuple[str, ...]:

@@ -28,7 +28,7 @@ import numpy as np
 from ..config import PlannerConfig, as_config
 from ..core.dynamics import ACC_LEVEL, STEER_LEVEL, THETA, V, bicycle_steering, bicycle_yaw_rate
 from ..core.problem import Obstacles, Problem, comfortable_braking
-from ..core.reference import ReferenceCurve, points_on_polyline, project_on_polyline
+from ..core.reference import ReferenceCurve, frenet_on_polyline, points_on_polyline, project_on_polyline
 from ..core.solver import CILQRSolver, SolveResult, Status
 from .prediction import predict_obstacles
 from .scene import DEFAULT_LENGTH, Scene, WarmStart
@@ -307,9 +307,10 @@ class Planner:
         may brake harder, then has room left where the comfort tier had too little."""
         centers, headings = predict_obstacles(scene.obstacles, cfg.horizon, cfg.dt)
         lengths, widths = [o.length for o in scene.obstacles], [o.width for o in scene.obstacles]
+        path_xy, path_heading = braking_path(scene, cfg)
+        centers = followers_behind(scene, centers, path_xy, lengths, cfg.safety.standstill_gap)
         ellipses = Obstacles.for_config(centers, headings, lengths, widths, [o.speed for o in scene.obstacles], cfg)
         moving = [o.speed >= LEAVING_MIN_SPEED for o in scene.obstacles]
-        path_xy, path_heading = braking_path(scene, cfg)
         return ellipses.around(path_xy, path_heading, cfg, lengths, widths, moving)
 
 
@@ -324,6 +325,33 @@ def braking_path(scene: Scene, cfg: PlannerConfig) -> tuple[np.ndarray, np.ndarr
     xy, heading = points_on_polyline(center, s0 + dist)
     normal = np.stack([-np.sin(heading), np.cos(heading)], axis=-1)
     return xy + offset * normal, heading
+
+
+def followers_behind(scene: Scene, centers: np.ndarray, path_xy: np.ndarray, lengths, standstill_gap: float) -> np.ndarray:
+    """The predicted centres ``(N+1, J, 2)`` with the vehicles behind the ego in its lane kept behind its comfortable
+    braking path ``path_xy`` (by half of both lengths and ``standstill_gap``): a follower brakes for the ego (as
+    highway-env's IDM traffic does) instead of driving through it at its present speed, which no plan could
+    escape once the ego waits at a junction. Each is moved back along its own predicted path."""
+    if not len(scene.obstacles):
+        return centers
+    center = scene.lanes[scene.lane_position(scene.ego_lane)].center
+    width = scene.lanes[scene.lane_position(scene.ego_lane)].width
+    s, d = frenet_on_polyline(center, centers)                    # (N+1, J)
+    s_path, _ = frenet_on_polyline(center, path_xy)               # (N+1,)
+    behind = (np.abs(d[0]) < width / 2) & (s[0] < s_path[0])
+    if not behind.any():
+        return centers
+    out = centers.copy()
+    for j in np.flatnonzero(behind):
+        limit = s_path - 0.5 * (scene.ego.length + lengths[j]) - standstill_gap
+        too_close = s[:, j] > limit
+        if not too_close.any() or np.any(np.diff(s[:, j]) < -1e-9):
+            continue  # it stays behind anyway (or does not move along the lane: left as predicted)
+        allowed = np.maximum(limit, s[0, j])  # no further back than where it is
+        along = np.minimum(s[:, j], allowed)
+        out[:, j, 0] = np.interp(along, s[:, j], centers[:, j, 0])
+        out[:, j, 1] = np.interp(along, s[:, j], centers[:, j, 1])
+    return out
 
 
 def leader_stopped(scene: Scene, traffic: LaneTraffic) -> np.ndarray:

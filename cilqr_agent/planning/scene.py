@@ -58,6 +58,8 @@ class Lane:
     width: float        # [m]
     speed_limit: float | None = None  # [m/s]
     ends_after: float | None = None   # the lane ends this far ahead of the ego [m]; None: it goes on
+    route_changes: int = 0            # lane changes the ego's route still needs from this lane (0: none, no route)
+    route_side: int = 0               # the side of the next one: +1 towards higher lane ids, -1 lower, 0 not here
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,9 @@ Format (world frame, SI units, angles in radians)::
 
 * ``lanes`` are listed in order across the road; ``center`` is a polyline with as many points as the
   geometry needs (straight or curved). Optional per lane: ``speed_limit`` [m/s] and ``ends_after``
-  [m], how far ahead of the ego the lane ends (a merge lane; such a lane is no target).
+  [m], how far ahead of the ego the lane ends (a merge lane; such a lane is no target); ``route_changes``,
+  how many lane changes the ego's route still needs from this lane, and ``route_side``, the side of the next
+  one (``1``: towards higher lane ids, ``-1``: lower, ``0``: none from this road).
 * ``ego.length``, ``ego.width``, an obstacle's ``heading``, ``length`` and ``width`` are optional
   (highway-env's 5 m x 2 m; heading from the velocity). ``dt`` and ``horizon`` are optional (config).
 * An obstacle may carry ``"trajectory": [[x, y, heading], ...]`` with ``horizon + 1`` rows, its
@@ -55,7 +57,7 @@ DEFAULT_LANE_WIDTH = 4.0  # [m] highway-env's AbstractLane.DEFAULT_WIDTH
 
 _EGO_KEYS = {"x", "y", "heading", "speed", "length", "width"}
 _OBSTACLE_KEYS = {"x", "y", "vx", "vy", "heading", "length", "width", "trajectory", "id"}
-_LANE_KEYS = {"id", "center", "width", "speed_limit", "ends_after"}
+_LANE_KEYS = {"id", "center", "width", "speed_limit", "ends_after", "route_changes", "route_side"}
 _WARM_KEYS = {"lane", "controls", "q1", "q2"}
 _EXTRA_KEYS = ("config", "time", "meta")  # kept as they are (Scene.extra)
 _TOP_KEYS = {"ego", "obstacles", "lanes", "ego_lane", "desired_speed", "dt", "horizon",
@@ -123,7 +125,17 @@ def _lane(d: dict, where: str) -> Lane:
     return Lane(id=_lane_id(d["id"], f"{where}.id"), center=center,
                 width=_bounded(d, "width", where, MAX_SIZE, DEFAULT_LANE_WIDTH, positive=True),
                 speed_limit=None if speed_limit is None else _number(d, "speed_limit", where),
-                ends_after=None if ends_after is None else _number(d, "ends_after", where))
+                ends_after=None if ends_after is None else _number(d, "ends_after", where),
+                route_changes=_route_count(d, "route_changes", where, range(0, 100)),
+                route_side=_route_count(d, "route_side", where, (-1, 0, 1)))
+
+
+def _route_count(d: dict, key: str, where: str, allowed) -> int:
+    value = d.get(key, 0)
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or int(value) not in allowed:
+        shown = f"{min(allowed)}..{max(allowed)}"
+        raise SnapshotError(f"{where}.{key} is {value!r}; expected an integer in {shown}")
+    return int(value)
 
 
 def _obstacles(raw: Any, horizon: int | None) -> tuple[ObstacleState, ...]:
@@ -239,6 +251,8 @@ def _lane_dict(lane: Lane) -> dict[str, Any]:
         d["speed_limit"] = lane.speed_limit
     if lane.ends_after is not None:
         d["ends_after"] = lane.ends_after
+    if lane.route_changes or lane.route_side:
+        d["route_changes"], d["route_side"] = lane.route_changes, lane.route_side
     return d
 
 

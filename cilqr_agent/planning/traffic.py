@@ -137,3 +137,49 @@ def courtesy(center: np.ndarray, width: float, plan_xy: np.ndarray, plan_speed: 
         return Courtesy(False, braking, headway,
                         f"lane change deferred: gap (the follower's headway would be {headway:.2f} s)")
     return Courtesy(True, braking, headway)
+
+
+GAP_ALIGN_TIME = 3.0  # [s] a merging ego closes its distance to the chosen gap over about this long
+GAP_MIN_SPEED_FRACTION = 0.6  # ... and drops back to it no slower than this fraction of the lane's traffic speed
+
+
+def gap_speed(center: np.ndarray, width: float, ego_xy, ego_speed: float, vehicles, *, ego_length: float,
+              min_headway: float, standstill_gap: float) -> float | None:
+    """The speed [m/s] that brings the ego level with the nearest gap of the lane (``center``, ``width``) into
+    which a lane change would leave both the new leader and the new follower their time gap; None when the
+    ego is level with one already (or the lane is empty).
+
+    Args:
+        vehicles: the obstacles (``x, y, speed, length``) to look among; those in the lane now make its gaps.
+        min_headway: the time gap [s] to keep to both, plus ``standstill_gap`` [m].
+    """
+    if not vehicles:
+        return None
+    xy = np.array([[v.x, v.y] for v in vehicles], dtype=float)
+    s, d = frenet_on_polyline(center, xy)
+    inside = np.abs(d) < width / 2 + LEADER_MARGIN
+    if not inside.any():
+        return None
+    (s_ego,), _ = frenet_on_polyline(center, np.asarray(ego_xy, dtype=float)[None])
+    order = np.argsort(s[inside])
+    s_in = s[inside][order]
+    speeds = np.array([v.speed for v in vehicles])[inside][order]
+    halves = 0.5 * np.array([v.length for v in vehicles])[inside][order]
+    # Where the ego's centre may be in each gap: behind the vehicle ahead by its time gap, ahead of the one
+    # behind by that one's; the open ends of the queue are gaps too.
+    best = None
+    for k in range(len(s_in) + 1):
+        front = (s_in[k] - halves[k] - ego_length / 2 - standstill_gap - min_headway * ego_speed
+                 if k < len(s_in) else np.inf)
+        rear = (s_in[k - 1] + halves[k - 1] + ego_length / 2 + standstill_gap + min_headway * speeds[k - 1]
+                if k > 0 else -np.inf)
+        if front < rear:
+            continue  # too short
+        target = min(max(s_ego, rear), front)
+        if best is None or abs(target - s_ego) < abs(best[0] - s_ego):
+            gap_speed_now = speeds[k - 1] if k > 0 else speeds[k]
+            best = (target, gap_speed_now)
+    if best is None or abs(best[0] - s_ego) < 1e-9:
+        return None
+    target, speed = best
+    return float(max(GAP_MIN_SPEED_FRACTION * speed, speed + (target - s_ego) / GAP_ALIGN_TIME))

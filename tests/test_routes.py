@@ -1,0 +1,169 @@
+"""Routes through junctions (agent/route.py and the road and planning code that follows them): the destination each
+junction env gives, the lane changes a route needs, successors along it, locating the ego in a junction, followers
+that brake for the ego, the speed that aligns a merge with a gap, and pulling away from standstill on a bend."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import cilqr_agent as ca
+from cilqr_agent.agent.road import lane_geometry, next_lane_index
+from cilqr_agent.agent.route import Navigator, Route, destination, lane_changes_needed, plan_route, route_successor
+from cilqr_agent.config import PlannerConfig
+from cilqr_agent.planning.behaviour import DrivingBehaviour, route_lane
+from cilqr_agent.planning.planner import Planner, followers_behind
+from cilqr_agent.planning.scene import EgoState, Lane, ObstacleState, Scene
+from cilqr_agent.planning.snapshot import SnapshotError, parse_snapshot, to_snapshot
+from cilqr_agent.planning.traffic import GAP_ALIGN_TIME, GAP_MIN_SPEED_FRACTION, gap_speed
+
+
+def _base(env_id, seed=0, config=None):
+    env = ca.make_env(env_id, config)
+    env.reset(seed=seed)
+    return env.unwrapped
+
+
+def test_junction_envs_give_their_destinations():
+    assert destination(_base("exit-v0")) == "exit"
+    assert destination(_base("roundabout-v0")) == "nxs"
+    assert destination(_base("u-turn-v0")) == "d"
+    assert destination(_base("intersection-v1")) == "o1"  # the env's own default
+    # No destination kept by the env: straight across from the ego's entry.
+    assert destination(_base("intersection-v1", config={"destination": None})) == "o2"
+    assert destination(_base("highway-fast-v0")) is None
+
+
+def test_exit_route_needs_every_lane_change_to_the_exit_lane_made_early():
+    base = _base("exit-v0")
+    net = base.road.network
+    route = plan_route(net, ("0", "1", 0), "exit")
+    assert route == Route(("0", "1", "2", "exit"))
+    # On the first road lane i is 6 - i changes from the exit; the first of them now, to the right (higher ids),
+    # but for lane 5, whose last change must wait for the exit lane of the next road.
+    assert [lane_changes_needed(net, route, ("0", "1", i)) for i in range(6)] == \
+        [(6, 1), (5, 1), (4, 1), (3, 1), (2, 1), (1, 0)]
+    assert lane_changes_needed(net, route, ("1", "2", 5)) == (1, 1)
+    assert lane_changes_needed(net, route, ("1", "2", 6)) == (0, 0)
+    assert lane_changes_needed(net, None, ("0", "1", 0)) == (0, 0)
+    assert lane_changes_needed(net, route, ("2", "3", 0)) == (0, 0)  # off the route: none
+
+
+def test_roundabout_route_enters_on_the_outer_ring_lane_and_leaves_only_from_it():
+    net = _base("roundabout-v0").road.network
+    assert route_successor(net, ("ses", "se", 0), "ex") == ("se", "ex", 1)
+    assert route_successor(net, ("ee", "nx", 1), "nxs") == ("nx", "nxs", 0)
+    assert route_successor(net, ("ee", "nx", 0), "nxs") is None  # the inner lane must change out first
+    assert route_successor(net, ("se", "ex", 0), "ee") == ("ex", "ee", 0)
+    route = plan_route(net, ("ser", "ses", 0), "nxs")
+    assert route.nodes == ("ser", "ses", "se", "ex", "ee", "nx", "nxs")
+    assert lane_changes_needed(net, route, ("ee", "nx", 0)) == (1, 1)
+    # Without a route the entry still runs on into the ring: the gap lies ahead of its end.
+    assert next_lane_index(net, ("ses", "se", 0)) is not None
+
+
+def test_merge_lane_still_ends_where_its_successor_lies_beside_it():
+    net = _base("merge-v0").road.network
+    assert next_lane_index(net, ("b", "c", 2)) is None  # the acceleration lane: its successor starts 4 m beside it
+    assert next_lane_index(net, ("j", "k", 0)) == ("k", "b", 0)
+
+
+def test_lane_geometry_follows_the_route_through_the_intersection():
+    base = _base("intersection-v1")  # destination o1: a left turn from o0
+    net = base.road.network
+    route = plan_route(net, ("o0", "ir0", 0), "o1")
+    assert route.nodes == ("o0", "ir0", "il1", "o1")
+    ego = base.vehicle.position
+    geo = lane_geometry(net, ("o0", "ir0", 0), ego, behind=10.0, ahead=150.0, route=route)
+    road = lane_geometry(net, ("o0", "ir0", 0), ego, behind=10.0, ahead=150.0)
+    assert geo.center[-1, 0] < -20.0          # out to the west, towards o1
+    assert not np.allclose(geo.center[-1], road.center[-1])
+
+
+def test_navigator_locates_the_ego_on_its_route_where_the_branches_overlap():
+    base = _base("intersection-v1")
+    net = base.road.network
+    nav = Navigator()
+    route = nav.route_for(base, ("o0", "ir0", 0))
+    assert route.contains(("ir0", "il1"))
+    turn = net.get_lane(("ir0", "il1", 0))
+    inside = turn.position(1.0, 0.0)  # just into the left turn, where the straight branch is as close
+    assert nav.locate(net, inside, ("ir0", "il2", 0)) == ("ir0", "il1", 0)
+    assert nav.locate(net, inside, ("ir0", "il1", 0)) == ("ir0", "il1", 0)
+    # A new road (a reset) plans again.
+    base2 = _base("intersection-v1", seed=1)
+    assert nav.route_for(base2, ("o0", "ir0", 0)) is not None and nav._network() is base2.road.network
+
+
+def _straight_scene(ego_speed, obstacles, lanes=1, ego_lane=0, **lane_fields):
+    centers = [np.array([[-100.0, 4.0 * i], [400.0, 4.0 * i]]) for i in range(lanes)]
+    lane_list = tuple(Lane(id=i, center=centers[i], width=4.0, speed_limit=30.0,
+                           **(lane_fields if i == ego_lane else {})) for i in range(lanes))
+    return Scene(ego=EgoState(x=0.0, y=4.0 * ego_lane, heading=0.0, speed=ego_speed), obstacles=tuple(obstacles),
+                 lanes=lane_list, ego_lane=ego_lane, desired_speed=25.0, dt=0.2, horizon=30)
+
+
+def test_a_follower_is_predicted_to_stop_behind_a_waiting_ego():
+    follower = ObstacleState(x=-30.0, y=0.0, vx=10.0, vy=0.0, heading=0.0)
+    scene = _straight_scene(0.0, [follower])
+    centers = np.zeros((31, 1, 2))
+    centers[:, 0, 0] = -30.0 + 10.0 * 0.2 * np.arange(31)     # at constant speed it would drive through the ego
+    path = np.zeros((31, 2))                                     # the ego stands
+    kept = followers_behind(scene, centers, path, [5.0], standstill_gap=2.0)
+    assert np.all(kept[:, 0, 0] <= -(5.0 + 2.0) + 1e-9)          # half of both lengths and the gap behind
+    np.testing.assert_allclose(kept[:8, 0, 0], centers[:8, 0, 0])  # unchanged until it gets that close
+    # A vehicle ahead, or one in another lane, is left as predicted.
+    ahead = centers + np.array([60.0, 0.0])
+    assert np.array_equal(followers_behind(scene, ahead, path, [5.0], 2.0), ahead)
+
+
+def test_gap_speed_aligns_with_the_nearest_gap_that_keeps_both_time_gaps():
+    center = np.array([[-200.0, 4.0], [400.0, 4.0]])
+    # Two cars 60 m apart at 20 m/s, the ego 3 m ahead of the rear one: the gap between them starts 2.5 + 2.5 + 2 +
+    # 20 m ahead of that car and ends as far behind the other, so the ego must gain 24 m (dropping behind the rear
+    # car would take 30 m).
+    cars = [ObstacleState(x=0.0, y=4.0, vx=20.0, vy=0.0, heading=0.0),
+            ObstacleState(x=60.0, y=4.0, vx=20.0, vy=0.0, heading=0.0)]
+    v = gap_speed(center, 4.0, (3.0, 0.0), 20.0, cars, ego_length=5.0, min_headway=1.0, standstill_gap=2.0)
+    assert v == pytest.approx(20.0 + 24.0 / GAP_ALIGN_TIME)
+    # Just behind the rear car it drops back, no slower than GAP_MIN_SPEED_FRACTION of its speed.
+    v = gap_speed(center, 4.0, (-3.0, 0.0), 20.0, cars, ego_length=5.0, min_headway=1.0, standstill_gap=2.0)
+    assert v == pytest.approx(max(GAP_MIN_SPEED_FRACTION * 20.0, 20.0 - 24.0 / GAP_ALIGN_TIME))
+    # Level with a gap already: nothing to align.
+    assert gap_speed(center, 4.0, (30.0, 0.0), 20.0, cars, ego_length=5.0, min_headway=1.0,
+                     standstill_gap=2.0) is None
+    assert gap_speed(center, 4.0, (0.0, 0.0), 20.0, [], ego_length=5.0, min_headway=1.0, standstill_gap=2.0) is None
+
+
+def test_a_route_lane_change_is_commanded_and_taken_into_a_free_lane():
+    scene = _straight_scene(20.0, [], lanes=2, ego_lane=0, route_changes=1, route_side=1)
+    assert route_lane(scene).id == 1
+    decision = DrivingBehaviour(PlannerConfig()).step(scene)
+    assert decision.lanes == (0, 1) and decision.target_lane == 1 and decision.lane_change
+    # No route: the lane is kept (nothing to gain on an empty road).
+    free = DrivingBehaviour(PlannerConfig()).step(_straight_scene(20.0, [], lanes=2, ego_lane=0))
+    assert free.target_lane == 0
+
+
+def test_snapshot_carries_the_route_fields_and_checks_them():
+    scene = _straight_scene(20.0, [], lanes=2, ego_lane=0, route_changes=2, route_side=1)
+    snap = to_snapshot(scene)
+    back = parse_snapshot(snap)
+    assert (back.lanes[0].route_changes, back.lanes[0].route_side) == (2, 1)
+    assert "route_changes" not in snap["lanes"][1]
+    snap["lanes"][0]["route_side"] = 2
+    with pytest.raises(SnapshotError, match=r"route_side is 2; expected an integer in -1\.\.1"):
+        parse_snapshot(snap)
+
+
+def test_pulls_away_from_standstill_on_a_tight_bend():
+    # A 25 m radius bend starting 5 m ahead, the ego standing at its start: straight guesses leave the lane.
+    theta = np.linspace(0.0, np.pi / 2, 60)
+    bend = np.column_stack([5.0 + 25.0 * np.sin(theta), 25.0 - 25.0 * np.cos(theta)])
+    center = np.vstack([np.column_stack([np.linspace(-40.0, 4.0, 23), np.zeros(23)]), bend])
+    scene = Scene(ego=EgoState(x=0.0, y=0.0, heading=0.0, speed=0.0), obstacles=(),
+                  lanes=(Lane(id=0, center=center, width=4.0, speed_limit=20.0),), ego_lane=0, desired_speed=20.0,
+                  dt=0.2, horizon=30, previous_action=np.zeros(2))
+    plan = Planner(PlannerConfig()).plan(scene)
+    assert plan.max_violation <= 1e-3
+    assert plan.speed[-1] > 3.0 and plan.xy[-1, 1] > 2.0  # it moves, round the bend
