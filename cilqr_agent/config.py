@@ -138,6 +138,7 @@ class BehaviourConfig:
     default_speed_limit: float = 30.0    # [m/s] where a lane has no speed limit
     prediction: str = "lane_following"   # "lane_following" or "constant_velocity"
     lateral_prediction_time: float = 1.0 # [s] a vehicle's current lateral speed lasts this long
+    prediction_branches: int = 3         # lane following: up to this many ways per vehicle at a junction
     lane_hold_time: float = 3.0          # [s] after a lane change ends, no new one starts
     lane_change_gain: float = 1.0        # [m] a new lane change must promise this much more progress over
                                          # the horizon than staying (MOBIL's incentive, as distance)
@@ -339,6 +340,9 @@ def _validate(cfg: PlannerConfig) -> None:
            "behaviour.desired_speed", h.desired_speed, "None (lane speed limit) or >= 0 [m/s]")
     _check(_positive(h.speed_limit_factor), "behaviour.speed_limit_factor", h.speed_limit_factor, "> 0")
     _check(_positive(h.default_speed_limit), "behaviour.default_speed_limit", h.default_speed_limit, "> 0 [m/s]")
+    _check(isinstance(h.prediction_branches, int) and not isinstance(h.prediction_branches, bool)
+           and 1 <= h.prediction_branches <= 8, "behaviour.prediction_branches", h.prediction_branches,
+           "an integer 1..8 (1: the road's own continuation only)")
     _check(h.prediction in ("lane_following", "constant_velocity"), "behaviour.prediction", h.prediction,
            "'lane_following' or 'constant_velocity'")
     for name in ("lateral_prediction_time", "lane_hold_time", "min_lane_length", "lane_change_gain",

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import cilqr_agent as ca
-from cilqr_agent.agent.road import lane_geometry, next_lane_index
+from cilqr_agent.agent.road import follow_lanes, follow_lanes_branching, lane_geometry, next_lane_index
 from cilqr_agent.agent.route import Navigator, Route, destination, lane_changes_needed, plan_route, route_successor
 from cilqr_agent.config import PlannerConfig
 from cilqr_agent.planning.behaviour import DrivingBehaviour, route_lane
@@ -167,3 +167,33 @@ def test_pulls_away_from_standstill_on_a_tight_bend():
     plan = Planner(PlannerConfig()).plan(scene)
     assert plan.max_violation <= 1e-3
     assert plan.speed[-1] > 3.0 and plan.xy[-1, 1] > 2.0  # it moves, round the bend
+
+
+def test_a_vehicle_approaching_a_junction_is_predicted_along_each_way_on():
+    net = _base("intersection-v1").road.network
+    lane = net.get_lane(("o2", "ir2", 0))  # from the north, 20 m before the junction, at 10 m/s
+    start = lane.position(lane.length - 20.0, 0.0)
+    paths, owners = follow_lanes_branching(net, [("o2", "ir2", 0)], [start], [lane.heading_at(lane.length - 20.0)],
+                                           [10.0], 30, 0.2, 1.0, branches=3)
+    assert owners.tolist() == [0, 0, 0]
+    ends = paths[:, -1, :2]
+    # Right turn to the west (il1), straight on to the south (il0), left turn to the east (il3): three ends apart.
+    assert min(np.hypot(*(ends[a] - ends[b])) for a in range(3) for b in range(a + 1, 3)) > 20.0
+    # The first is the road's own continuation, which the single prediction follows.
+    single = follow_lanes(net, [("o2", "ir2", 0)], [start], [lane.heading_at(lane.length - 20.0)], [10.0], 30, 0.2,
+                          1.0)
+    np.testing.assert_array_equal(paths[0], single[0])
+    # One way on: one prediction, whatever the limit.
+    _, owners = follow_lanes_branching(net, [("o2", "ir2", 0)], [lane.position(5.0, 0.0)], [lane.heading_at(5.0)],
+                                       [1.0], 30, 0.2, 1.0, branches=3)
+    assert owners.tolist() == [0]
+
+
+def test_highway_predictions_are_one_per_vehicle():
+    base = _base("highway-fast-v0")
+    net = base.road.network
+    others = [v for v in base.road.vehicles if v is not base.vehicle][:5]
+    _, owners = follow_lanes_branching(net, [v.lane_index for v in others], [v.position for v in others],
+                                       [v.heading for v in others], [v.speed for v in others], 30, 0.2, 1.0,
+                                       branches=3)
+    assert owners.tolist() == list(range(len(others)))

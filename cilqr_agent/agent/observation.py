@@ -33,7 +33,7 @@ from ..planning.planner import REFERENCE_BEHIND, reference_reach
 from ..planning.scene import EgoState, Lane, ObstacleState, Scene
 from ..planning.snapshot import MAX_COORDINATE, MAX_SPEED
 from .environment import REQUIRED_FEATURES
-from .road import follow_lanes, lane_geometry
+from .road import follow_lanes_branching, lane_geometry
 from .route import Navigator, lane_changes_needed
 
 # The lanes' centres are read over the planner's reference window (planner.reference_reach) and a bit more,
@@ -166,14 +166,18 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
     ob_headings = [_heading(others[i], col) for i in kept]
     ob_speeds = np.hypot(values[kept, 2], values[kept, 3])
     # Lane-following predictions for the moving vehicles, all at once (the others keep constant velocity).
+    # A vehicle that can go several ways at a junction is one obstacle per way (beh.prediction_branches at most).
     predicted = [n for n in range(len(kept)) if beh.prediction == "lane_following" and ob_speeds[n] > 0.5]
-    trajectories = dict(zip(predicted, follow_lanes(
+    paths, owners = follow_lanes_branching(
         network, [network.get_closest_lane_index(values[kept[n], :2], ob_headings[n]) for n in predicted],
         [values[kept[n], :2] for n in predicted], [ob_headings[n] for n in predicted], ob_speeds[predicted],
-        config.horizon, config.dt, beh.lateral_prediction_time)))
+        config.horizon, config.dt, beh.lateral_prediction_time, branches=beh.prediction_branches)
+    ways: dict[int, list] = {}
+    for path, owner in zip(paths, owners):
+        ways.setdefault(predicted[owner], []).append(path)
     obstacles = [ObstacleState(x=float(values[i, 0]), y=float(values[i, 1]), vx=float(values[i, 2]),
-                               vy=float(values[i, 3]), heading=ob_headings[n], trajectory=trajectories.get(n))
-                 for n, i in enumerate(kept)]
+                               vy=float(values[i, 3]), heading=ob_headings[n], trajectory=trajectory)
+                 for n, i in enumerate(kept) for trajectory in ways.get(n, [None])]
     scene = Scene(ego=ego, obstacles=tuple(obstacles), lanes=tuple(lanes), ego_lane=int(ego_index[2]),
                   desired_speed=float(desired), dt=config.dt, horizon=config.horizon,
                   previous_action=None if previous_action is None else np.asarray(previous_action, dtype=float))

@@ -81,6 +81,17 @@ class LaneSampler:
             self._next[key] = successor if successor is not None else next_lane_index(self.network, index)
         return self._next[key]
 
+    def successors(self, index: LaneIndex) -> list[LaneIndex]:
+        """Every lane that continues ``index`` (one per road on from its end that it joins, as :func:`next_lane_index`
+        judges a join), the road's own continuation first: the ways a vehicle can go at a junction."""
+        index = tuple(index)
+        key = ("all", index)
+        if key not in self._next:
+            first = self.next_lane(index)
+            others = [lane for lane in continuations(self.network, index) if lane != first]
+            self._next[key] = ([first] if first is not None else []) + others
+        return self._next[key]
+
     def previous_lane(self, index: LaneIndex, route=None) -> LaneIndex | None:
         """The lane that ``index`` continues: along ``route`` the lane of its previous road that leads into it (a
         roundabout's entry, not the ring behind), else the lane whose end meets its start."""
@@ -213,16 +224,35 @@ def next_lane_index(network, index: LaneIndex) -> LaneIndex | None:
     nxt = tuple(network.next_lane(index, position=end))
     if nxt == tuple(index):
         return None
+    return nxt if _joins(network, index, nxt) else None
+
+
+def continuations(network, index: LaneIndex) -> list[LaneIndex]:
+    """The lanes of every road on from the end of lane ``index`` that it joins (each road's lane as highway-env
+    would pick it: the same id where the lane count is the same, else the closest)."""
+    lane = network.get_lane(index)
+    end = lane.position(lane.length, 0.0)
+    out = []
+    for next_to in network.graph.get(index[1], {}):
+        next_id, _ = network.next_lane_given_next_road(*index, next_to, None, end)
+        candidate = (index[1], next_to, next_id)
+        if candidate != tuple(index) and _joins(network, index, candidate):
+            out.append(candidate)
+    return out
+
+
+def _joins(network, index: LaneIndex, nxt: LaneIndex) -> bool:
+    """Whether lane ``nxt`` continues lane ``index``: it starts close to its end, or not much further on ahead."""
+    lane = network.get_lane(index)
+    end = lane.position(lane.length, 0.0)
     gap = network.get_lane(nxt).position(0.0, 0.0) - end
     width = lane.width_at(lane.length)
     if np.hypot(*gap) <= JOIN_FRACTION * width:
-        return nxt
+        return True
     # A wider gap that lies ahead (a roundabout's entry onto its ring) is crossed; one beside the lane's end is not.
     heading = lane.heading_at(lane.length)
     along = gap[0] * np.cos(heading) + gap[1] * np.sin(heading)
-    if np.hypot(*gap) <= AHEAD_JOIN_WIDTHS * width and along >= AHEAD_JOIN_FRACTION * np.hypot(*gap):
-        return nxt
-    return None
+    return bool(np.hypot(*gap) <= AHEAD_JOIN_WIDTHS * width and along >= AHEAD_JOIN_FRACTION * np.hypot(*gap))
 
 
 def previous_lane_index(network, index: LaneIndex) -> LaneIndex | None:
@@ -322,11 +352,21 @@ def follow_lanes(network, indices, positions, headings, speeds, horizon: int, dt
     """:func:`follow_lane` of several vehicles at once (vehicle ``j`` on lane ``indices[j]`` at ``positions[j]``,
     with ``headings[j]`` and ``speeds[j]``): trajectories ``(J, N+1, 3)`` of ``[x, y, heading]``. The arc lengths
     and offsets are computed for all vehicles and steps together, and the poses with one interpolation per lane."""
+    trajectories, _ = follow_lanes_branching(network, indices, positions, headings, speeds, horizon, dt, lateral_time,
+                                             branches=1)
+    return trajectories
+
+
+def follow_lanes_branching(network, indices, positions, headings, speeds, horizon: int, dt: float,
+                           lateral_time: float, branches: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`follow_lanes` with up to ``branches`` hypotheses per vehicle: where its lane ends at a junction
+    with several ways on (an intersection's turns, a roundabout's exits), one trajectory along each (the road's own
+    continuation first). Returns the trajectories ``(K, N+1, 3)`` and the vehicle ``(K,)`` each belongs to; with
+    ``branches=1``, or on roads that do not branch, one per vehicle in their order."""
     sampler = LaneSampler.of(network)
     J = len(indices)
-    trajectories = np.empty((J, horizon + 1, 3))
     if J == 0:
-        return trajectories
+        return np.empty((0, horizon + 1, 3)), np.zeros(0, dtype=int)
     s0, r0, relative = np.empty(J), np.empty(J), np.empty(J)
     for j, (index, position, heading) in enumerate(zip(indices, positions, headings)):
         lane = network.get_lane(index)
@@ -336,32 +376,50 @@ def follow_lanes(network, indices, positions, headings, speeds, horizon: int, dt
     t = dt * np.arange(horizon + 1)
     s = s0[:, None] + (speeds * np.cos(relative))[:, None] * t[None, :]
     r = r0[:, None] + (speeds * np.sin(relative))[:, None] * np.minimum(t, lateral_time)[None, :]
-    # Each vehicle's steps on each lane it drives along: all remaining where the road ends, else those before the
-    # lane's end. Then every lane's pieces at once.
+    # Each hypothesis's steps on each lane it drives along: all remaining where the road ends, else those before
+    # the lane's end. Then every lane's pieces at once.
     pieces: dict[tuple, list] = {}
+    owners: list[int] = []
     for j in range(J):
-        current, offset, k = tuple(indices[j]), 0.0, 0
-        while k <= horizon:
-            length = network.get_lane(current).length
-            nxt = sampler.next_lane(current) if s[j, -1] - offset > length else None
-            stop = horizon + 1 if nxt is None else k + int(np.searchsorted(s[j, k:] - offset, length, side="right"))
-            if stop > k:
-                pieces.setdefault(current, []).append((j, k, stop, offset))
-            k = stop
-            if nxt is not None:
-                offset += length
-                current = nxt
+        for chain in _lane_chains(sampler, network, tuple(indices[j]), s[j], horizon, branches):
+            row = len(owners)
+            owners.append(j)
+            for current, k, stop, offset in chain:
+                pieces.setdefault(current, []).append((row, j, k, stop, offset))
+    trajectories = np.empty((len(owners), horizon + 1, 3))
     for lane_index, on_lane in pieces.items():
-        poses = sampler.poses_many(lane_index, [(s[j, k:stop] - offset, r[j, k:stop]) for j, k, stop, offset in on_lane])
-        for (j, k, stop, _), (xy, heading) in zip(on_lane, poses):
-            trajectories[j, k:stop, :2], trajectories[j, k:stop, 2] = xy, heading
-    return trajectories
+        poses = sampler.poses_many(lane_index, [(s[j, k:stop] - offset, r[j, k:stop])
+                                                for _, j, k, stop, offset in on_lane])
+        for (row, _, k, stop, _), (xy, heading) in zip(on_lane, poses):
+            trajectories[row, k:stop, :2], trajectories[row, k:stop, 2] = xy, heading
+    return trajectories, np.asarray(owners, dtype=int)
+
+
+def _lane_chains(sampler, network, index: tuple, s: np.ndarray, horizon: int, branches: int) -> list[list[tuple]]:
+    """The lanes a vehicle at arc lengths ``s`` (``(N+1,)``, along lane ``index``) drives along: up to ``branches``
+    chains of ``(lane, k, stop, offset)`` (steps ``k:stop`` on ``lane``, whose start is ``offset`` along ``s``)."""
+    done, open_ = [], [([], index, 0.0, 0)]
+    while open_:
+        chain, current, offset, k = open_.pop(0)
+        length = network.get_lane(current).length
+        ways = sampler.successors(current) if branches > 1 else [sampler.next_lane(current)]
+        ways = [w for w in ways if w is not None] if s[-1] - offset > length else []
+        stop = horizon + 1 if not ways else k + int(np.searchsorted(s[k:] - offset, length, side="right"))
+        if stop > k:
+            chain = chain + [(current, k, stop, offset)]
+        if not ways or stop > horizon:
+            done.append(chain)
+            continue
+        room = max(branches - len(done) - len(open_), 1)
+        for way in ways[:room]:
+            open_.append((chain, way, offset + length, stop))
+    return done
 
 
 BRIDGE_MIN_GAP = 3.0   # [m] successive lanes further apart than this (a route's junction: highway-env's roundabout
                        # leaves 5.6 m between its entries, ring and exits) are joined by a smooth curve ...
-BRIDGE_SETBACK = 8.0   # [m] ... that leaves each of them this far from the gap, so that it bends no sharper than
-                       # the car can follow
+BRIDGE_SETBACK = 3.0   # [m] ... that leaves each of them this far from the gap (further, and the curve swings
+                       # wide of the roundabout's ring; nearer, and it bends sharper than the car can follow)
 
 
 def _bridge(before: np.ndarray, after: np.ndarray) -> np.ndarray:

@@ -343,14 +343,15 @@ def followers_behind(scene: Scene, centers: np.ndarray, path_xy: np.ndarray, len
         return centers
     out = centers.copy()
     for j in np.flatnonzero(behind):
-        limit = s_path - 0.5 * (scene.ego.length + lengths[j]) - standstill_gap
-        too_close = s[:, j] > limit
-        if not too_close.any() or np.any(np.diff(s[:, j]) < -1e-9):
-            continue  # it stays behind anyway (or does not move along the lane: left as predicted)
-        allowed = np.maximum(limit, s[0, j])  # no further back than where it is
-        along = np.minimum(s[:, j], allowed)
-        out[:, j, 0] = np.interp(along, s[:, j], centers[:, j, 0])
-        out[:, j, 1] = np.interp(along, s[:, j], centers[:, j, 1])
+        # How far it may drive along its own predicted path: up to where the ego's braking path is then (a path
+        # that turns off the ego's lane is measured the same way, by the distance driven along it).
+        driven = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(centers[:, j], axis=0).T))])
+        room = s_path - 0.5 * (scene.ego.length + lengths[j]) - standstill_gap - s[0, j]
+        if np.all(driven <= room):
+            continue  # it stays behind anyway
+        along = np.minimum(driven, np.maximum(room, 0.0))
+        out[:, j, 0] = np.interp(along, driven, centers[:, j, 0])
+        out[:, j, 1] = np.interp(along, driven, centers[:, j, 1])
     return out
 
 
