@@ -15,7 +15,7 @@ from cilqr_agent.planning.behaviour import DrivingBehaviour, route_lane
 from cilqr_agent.planning.planner import Planner, followers_behind
 from cilqr_agent.planning.scene import EgoState, Lane, ObstacleState, Scene
 from cilqr_agent.planning.snapshot import SnapshotError, parse_snapshot, to_snapshot
-from cilqr_agent.planning.traffic import GAP_ALIGN_TIME, GAP_MIN_SPEED_FRACTION, gap_speed
+from cilqr_agent.planning.traffic import GAP_ALIGN_TIME, GAP_SPEED_MARGIN, gap_speed
 
 
 def _base(env_id, seed=0, config=None):
@@ -125,10 +125,10 @@ def test_gap_speed_aligns_with_the_nearest_gap_that_keeps_both_time_gaps():
     cars = [ObstacleState(x=0.0, y=4.0, vx=20.0, vy=0.0, heading=0.0),
             ObstacleState(x=60.0, y=4.0, vx=20.0, vy=0.0, heading=0.0)]
     v = gap_speed(center, 4.0, (3.0, 0.0), 20.0, cars, ego_length=5.0, min_headway=1.0, standstill_gap=2.0)
-    assert v == pytest.approx(20.0 + 24.0 / GAP_ALIGN_TIME)
-    # Just behind the rear car it drops back, no slower than GAP_MIN_SPEED_FRACTION of its speed.
+    assert v == pytest.approx(20.0 + min(24.0 / GAP_ALIGN_TIME, GAP_SPEED_MARGIN))
+    # Just behind the rear car it drops back, at most GAP_SPEED_MARGIN slower than the gap moves.
     v = gap_speed(center, 4.0, (-3.0, 0.0), 20.0, cars, ego_length=5.0, min_headway=1.0, standstill_gap=2.0)
-    assert v == pytest.approx(max(GAP_MIN_SPEED_FRACTION * 20.0, 20.0 - 24.0 / GAP_ALIGN_TIME))
+    assert v == pytest.approx(20.0 - min(24.0 / GAP_ALIGN_TIME, GAP_SPEED_MARGIN))
     # Level with a gap already: nothing to align.
     assert gap_speed(center, 4.0, (30.0, 0.0), 20.0, cars, ego_length=5.0, min_headway=1.0,
                      standstill_gap=2.0) is None
@@ -197,3 +197,19 @@ def test_highway_predictions_are_one_per_vehicle():
                                        [v.heading for v in others], [v.speed for v in others], 30, 0.2, 1.0,
                                        branches=3)
     assert owners.tolist() == list(range(len(others)))
+
+
+def test_ring_lane_window_reaches_back_onto_the_route_entry_and_bridges_the_gap():
+    net = _base("roundabout-v0").road.network
+    route = plan_route(net, ("ser", "ses", 0), "nxs")
+    ring = net.get_lane(("se", "ex", 1))
+    geo = lane_geometry(net, ("se", "ex", 1), ring.position(1.0, 0.0), behind=20.0, ahead=20.0, route=route)
+    entry = net.get_lane(("ses", "se", 0))
+    s, r = entry.local_coordinates(geo.center[0])
+    assert 0.0 <= s < entry.length and abs(r) < 0.1  # it starts on the entry, not on the ring behind
+    steps = np.hypot(*np.diff(geo.center, axis=0).T)
+    assert steps.max() < 2.5                            # no jump across the 5.6 m gap
+    headings = np.unwrap(np.arctan2(*np.diff(geo.center, axis=0).T[::-1]))
+    assert np.abs(np.diff(headings)).max() < 0.35       # and no kink
+    without = lane_geometry(net, ("se", "ex", 1), ring.position(1.0, 0.0), behind=20.0, ahead=20.0)
+    assert not np.allclose(without.center[0], geo.center[0])

@@ -37,7 +37,8 @@ from ..config import BarrierConfig, SolverOptions
 from .constraints import (N_LEVEL, N_ROAD, Z_NEGLIGIBLE, barrier, control_bound, ellipse_constraint, ellipse_value,
                           headway_floor, lateral_jerk_constraints, level_constraints, road_constraints)
 from .costs import W_TERMINAL, control_cost, headway_cost, level_cost, point_cost, tracking_cost
-from .dynamics import MODEL_RATES, N_CONTROL, N_STATE, STEER, STEER_LEVEL, V, jacobians, rates_for_levels, rollout, step
+from .dynamics import (MODEL_RATES, N_CONTROL, N_STATE, STEER, STEER_LEVEL, V, jacobians, rates_for_levels, rollout,
+                       step)
 from ..errors import ProblemError
 from .problem import Problem
 from .reference import project
@@ -49,8 +50,8 @@ COLD_START_LANE_CHANGE_TIME = 3.0   # [s] their duration
 COLD_START_MIN_LANE_CHANGE_SPEED = 5.0  # [m/s] slower than this, the lane-change guesses gather speed first:
 COLD_START_SLOW_ACCELERATION = 1.5  # [m/s^2] ... they accelerate at this ...
 COLD_START_PULL_OUT_STEERING = 0.5  # [rad] ... and steer this much (pulling out from behind a stopped car)
+COLD_START_LOOKAHEAD = 8.0         # [m] the pull-away guess (from standstill) aims this far ahead
 COLD_START_LATERAL_FRACTION = 0.7  # [-] ... and gathers speed while its bend asks less than this of the limit
-COLD_START_LOOKAHEAD = 8.0         # [m] the pull-away guess aims at the reference this far ahead
 COLD_START_RATE_MARGIN = 0.8        # [-] the rates model's guesses steer at this fraction of the lateral-jerk limit
 
 MU_FLOOR = 1e-6             # [cost / control^2, as Q_uu] a raised mu is at least this (a raise from mu_min jumps here)
@@ -822,9 +823,10 @@ class CILQRSolver:
             # road, and steering does nothing until the car moves: one that pulls away along the reference.
             steer_rate = np.inf
             if rates:
-                steer_rate = min(problem.u_max[1], -problem.u_min[1],
-                                 COLD_START_RATE_MARGIN * problem.lateral_jerk * problem.model.length / max(speed, 1.0) ** 2)
-            yield controls(_pull_away(problem, lambda d: clip(d, 1), clip(COLD_START_SLOW_ACCELERATION, 0), steer_rate))
+                steer_rate = min(problem.u_max[1], -problem.u_min[1], COLD_START_RATE_MARGIN * problem.lateral_jerk
+                                 * problem.model.length / max(speed, 1.0) ** 2)
+            yield controls(_pull_away(problem, lambda d: clip(d, 1), clip(COLD_START_SLOW_ACCELERATION, 0),
+                                      steer_rate))
         # A steering (or yaw-rate) doublet over T moves the car sideways by y = v w0 T^2 / 4, with
         # w0 the peak yaw rate; the bicycle needs delta0 = 2 (L/2) w0 / v for it (small angles). From
         # (near) standstill, behind a stopped car, the car instead pulls out at a firm steering angle while

@@ -251,28 +251,32 @@ class DrivingBehaviour:
 
 
 def route_lane(scene: Scene) -> Lane | None:
-    """The lane next to the ego's that its route needs it to change into now, or None."""
-    here = scene.lane_position(scene.ego_lane)
-    side = scene.lanes[here].route_side
-    there = here + side
-    return scene.lanes[there] if side and 0 <= there < len(scene.lanes) else None
+    """The lane next to the ego's that its route needs it to change into now, or None (none needed, or that lane
+    is not in the scene)."""
+    here = scene.lanes[scene.lane_position(scene.ego_lane)]
+    if not here.route_side:
+        return None
+    return next((lane for lane in scene.lanes if lane.id == here.id + here.route_side), None)
 
 
 def _merging_into(scene: Scene, lane: Lane, cfg: PlannerConfig) -> Scene:
-    """The scene aiming at the speed that brings the ego level with a gap of ``lane`` it may change into
-    (:func:`~cilqr_agent.planning.traffic.gap_speed`), and no faster than ``lane``'s limit; a commanded
-    desired speed is kept."""
+    """The scene aiming at ``lane``'s speed limit where that is lower, and at the speed that brings the ego level
+    with a gap of ``lane`` it may change into (:func:`~cilqr_agent.planning.traffic.gap_speed`): lower, to drop
+    back, or higher, to catch up, no faster than its own lane allows. A commanded desired speed is kept."""
     beh, safety = cfg.behaviour, cfg.safety
     if beh.desired_speed is not None:
         return scene
-    desired = scene.desired_speed
-    if lane.speed_limit is not None:
-        desired = min(desired, beh.speed_limit_factor * lane.speed_limit)
+    own = scene.desired_speed
+    target = min(own, beh.speed_limit_factor * lane.speed_limit) if lane.speed_limit is not None else own
     aligning = gap_speed(lane.center, lane.width, (scene.ego.x, scene.ego.y), scene.ego.speed, scene.obstacles,
                          ego_length=scene.ego.length, min_headway=safety.min_time_headway,
                          standstill_gap=safety.standstill_gap)
-    if aligning is not None:
-        desired = min(desired, aligning) if aligning < scene.ego.speed else min(scene.desired_speed, aligning)
+    if aligning is None:
+        desired = target
+    elif aligning < scene.ego.speed:
+        desired = min(target, aligning)
+    else:
+        desired = min(own, aligning)
     return dataclasses.replace(scene, desired_speed=float(desired))
 
 

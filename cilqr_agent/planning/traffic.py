@@ -140,7 +140,7 @@ def courtesy(center: np.ndarray, width: float, plan_xy: np.ndarray, plan_speed: 
 
 
 GAP_ALIGN_TIME = 3.0  # [s] a merging ego closes its distance to the chosen gap over about this long
-GAP_MIN_SPEED_FRACTION = 0.6  # ... and drops back to it no slower than this fraction of the lane's traffic speed
+GAP_SPEED_MARGIN = 3.0  # [m/s] ... driving at most this much slower or faster than the gap moves
 
 
 def gap_speed(center: np.ndarray, width: float, ego_xy, ego_speed: float, vehicles, *, ego_length: float,
@@ -182,4 +182,4 @@ def gap_speed(center: np.ndarray, width: float, ego_xy, ego_speed: float, vehicl
     if best is None or abs(best[0] - s_ego) < 1e-9:
         return None
     target, speed = best
-    return float(max(GAP_MIN_SPEED_FRACTION * speed, speed + (target - s_ego) / GAP_ALIGN_TIME))
+    return float(max(0.0, speed + np.clip((target - s_ego) / GAP_ALIGN_TIME, -GAP_SPEED_MARGIN, GAP_SPEED_MARGIN)))
