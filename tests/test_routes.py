@@ -4,6 +4,8 @@ that brake for the ego, the speed that aligns a merge with a gap, and pulling aw
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -213,3 +215,67 @@ def test_ring_lane_window_reaches_back_onto_the_route_entry_and_bridges_the_gap(
     assert np.abs(np.diff(headings)).max() < 0.35       # and no kink
     without = lane_geometry(net, ("se", "ex", 1), ring.position(1.0, 0.0), behind=20.0, ahead=20.0)
     assert not np.allclose(without.center[0], geo.center[0])
+
+
+def test_yield_lines_where_the_route_enters_a_junction_without_priority():
+    from cilqr_agent.agent.route import yield_line
+    net = _base("roundabout-v0").road.network
+    route = plan_route(net, ("ser", "ses", 0), "nxs")
+    line = yield_line(net, route, ("ser", "ses", 0), within=500.0)
+    assert line.approach == ("ses", "se", 0)              # the entry, where it meets the ring
+    np.testing.assert_allclose(line.point, net.get_lane(("ses", "se", 0)).position(17.0, 0.0), atol=1e-6)
+    assert yield_line(net, route, ("se", "ex", 1), within=500.0) is None   # in the ring: priority
+    net = _base("intersection-v1").road.network
+    line = yield_line(net, plan_route(net, ("o0", "ir0", 0), "o1"), ("o0", "ir0", 0), within=500.0)
+    assert line.approach == ("o0", "ir0", 0)              # the vertical approach yields to the horizontal one
+    for env_id, start in (("exit-v0", ("0", "1", 0)), ("u-turn-v0", ("a", "b", 0))):
+        net = _base(env_id).road.network
+        base = _base(env_id)
+        assert yield_line(net, plan_route(net, start, destination(base)), start, within=500.0) is None
+
+
+def _yield_scene(speed, x=0.0):
+    scene = _straight_scene(speed, [])
+    return dataclasses.replace(scene, ego=EgoState(x=x, y=0.0, heading=0.0, speed=speed),
+                               yield_point=np.array([30.0, 0.0]))
+
+
+def test_a_stop_line_is_kept_to_and_only_where_comfortable_braking_can():
+    from cilqr_agent.planning.behaviour import _can_stop_before
+    cfg = PlannerConfig()
+    # 30 m to the line: the front stops 2 m before it, 25.5 m from now; 12 m/s needs 24 m at 3 m/s^2.
+    assert _can_stop_before(_yield_scene(12.0), cfg)
+    assert not _can_stop_before(_yield_scene(13.0), cfg)
+    assert not _can_stop_before(_yield_scene(1.0, x=29.0), cfg)  # at the line already
+    plan = Planner(cfg).plan(dataclasses.replace(_yield_scene(10.0), stop_point=np.array([30.0, 0.0])))
+    assert plan.max_violation <= 1e-3
+    assert plan.xy[:, 0].max() + 2.5 <= 30.0 - 2.0 + 0.1 and plan.speed[-1] < 0.5
+
+
+def test_a_plan_that_would_wait_past_the_line_is_not_taken():
+    from cilqr_agent.planning.behaviour import _waits_past
+    scene = _yield_scene(8.0)
+    t = 0.2 * np.arange(31)
+
+    class P:  # a plan's path and speeds along the x axis
+        def __init__(self, speed, x0=0.0):
+            self.speed = np.asarray(speed, dtype=float)
+            self.xy = np.column_stack([x0 + np.concatenate([[0.0], np.cumsum(self.speed[:-1] * 0.2)]), np.zeros(31)])
+
+    assert not _waits_past(P(np.full(31, 8.0)), scene)                   # drives through at speed
+    assert _waits_past(P(np.maximum(8.0 - 1.5 * t, 1.0), 10.0), _yield_scene(8.0, x=10.0))  # creeps in below 3 m/s
+    stop_in = np.where(t < 4.0, 8.0, np.maximum(8.0 - 4.0 * (t - 4.0), 0.0))
+    assert _waits_past(P(stop_in), scene)                                # crosses at 8, then stops inside
+    assert not _waits_past(P(np.maximum(8.0 - 3.0 * t, 0.0)), scene)     # stops before the line
+    standing = _yield_scene(0.0, x=24.0)
+    assert not _waits_past(P(np.minimum(1.5 * t, 8.0), 24.0), standing)  # pulls away from the line
+
+
+def test_snapshot_carries_the_stop_and_yield_points():
+    scene = dataclasses.replace(_yield_scene(8.0), stop_point=np.array([30.0, 0.0]))
+    snap = to_snapshot(scene)
+    back = parse_snapshot(snap)
+    np.testing.assert_array_equal(back.stop_point, [30.0, 0.0])
+    snap["stop_point"] = [1.0]
+    with pytest.raises(SnapshotError, match="stop_point has shape"):
+        parse_snapshot(snap)

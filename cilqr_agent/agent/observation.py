@@ -22,6 +22,7 @@ successions (racetrack segments, the merge ramp). Vehicle sizes are highway-env'
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,7 +35,7 @@ from ..planning.scene import EgoState, Lane, ObstacleState, Scene
 from ..planning.snapshot import MAX_COORDINATE, MAX_SPEED
 from .environment import REQUIRED_FEATURES
 from .road import follow_lanes_branching, lane_geometry
-from .route import Navigator, lane_changes_needed
+from .route import Navigator, lane_changes_needed, yield_line
 
 # The lanes' centres are read over the planner's reference window (planner.reference_reach) and a bit more,
 # so that the reference fitted on them lies inside what was read.
@@ -181,6 +182,10 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
     scene = Scene(ego=ego, obstacles=tuple(obstacles), lanes=tuple(lanes), ego_lane=int(ego_index[2]),
                   desired_speed=float(desired), dt=config.dt, horizon=config.horizon,
                   previous_action=None if previous_action is None else np.asarray(previous_action, dtype=float))
+    if route is not None:
+        line = yield_line(network, route, ego_index, within=reach)
+        if line is not None:
+            scene = dataclasses.replace(scene, yield_point=line.point)
     return scene, info
 
 

@@ -214,3 +214,70 @@ class Navigator:
         if self.route is None or not self.route.contains(tuple(lane_index[:2])):
             self.route = plan_route(network, lane_index, self._goal)
         return self.route
+
+
+@dataclass(frozen=True)
+class YieldLine:
+    """Where the ego's route enters a junction in which it has no priority.
+
+    Attributes:
+        point: ``(2,)`` the end of the ego's approach lane, the line its front stops before [m].
+        approach: the lane index that ends at the line.
+    """
+
+    point: np.ndarray
+    approach: LaneIndex
+
+
+def yield_line(network, route: Route | None, lane_index: LaneIndex, within: float) -> YieldLine | None:
+    """The first yield line along ``route`` from lane ``lane_index`` within ``within`` metres of the lane's start (on
+    this road or the next), or None. The ego yields where its route
+
+    * merges onto a road that another road runs on into without a break (a roundabout's entry onto its ring:
+      the ring's lane continues, the entry's joins across a gap), or
+    * enters a regulated junction (highway-env's intersection gives its lanes priorities) from an approach
+      with less priority than another approach of the network.
+    """
+    if route is None:
+        return None
+    roads = route.roads_from(tuple(lane_index[:2]))
+    index, travelled = tuple(lane_index), 0.0
+    for k in range(min(2, len(roads) - 1)):
+        if k > 0:
+            index = route_successor(network, index, roads[k][1]) or (roads[k][0], roads[k][1], 0)
+        lane = network.get_lane(index)
+        if travelled > within:
+            return None
+        nxt = route_successor(network, index, roads[k + 1][1])
+        if nxt is not None and (_merges(network, index, nxt) or _regulated_entry(network, index)):
+            return YieldLine(np.asarray(lane.position(lane.length, 0.0), dtype=float), index)
+        travelled += lane.length
+    return None
+
+
+def _merges(network, index: LaneIndex, nxt: LaneIndex) -> bool:
+    """Whether lane ``index`` joins lane ``nxt`` as a minor road: another road's lane runs on into ``nxt`` without
+    a break, while ``index`` does not."""
+    start = network.get_lane(nxt).position(0.0, 0.0)
+    own_gap = np.hypot(*(network.get_lane(index).position(network.get_lane(index).length, 0.0) - start))
+    for _from, lanes in ((f, d[nxt[0]]) for f, d in network.graph.items() if nxt[0] in d and f != index[0]):
+        for lane in lanes:
+            if np.hypot(*(lane.position(lane.length, 0.0) - start)) < min(own_gap, 0.5):
+                return True
+    return False
+
+
+def _regulated_entry(network, index: LaneIndex) -> bool:
+    """Whether lane ``index`` enters a junction with several ways on whose network sets priorities, with less
+    priority than another approach (a lane that ends at a node with several ways on)."""
+    ways = network.graph.get(index[1], {})
+    if len(ways) < 2:
+        return False
+    approaches = [lane for _from, d in network.graph.items() for to, lanes in d.items()
+                  if len(network.graph.get(to, {})) >= 2 for lane in lanes]
+    priorities = {getattr(lane, "priority", 0) for _from, d in network.graph.items() for lanes in d.values()
+                  for lane in lanes}
+    if len(priorities) < 2:
+        return False
+    return getattr(network.get_lane(index), "priority", 0) < max(getattr(lane, "priority", 0) for lane in approaches)
+

@@ -33,7 +33,7 @@ import numpy as np
 
 from ..config import PlannerConfig
 from ..core.dynamics import N_STATE, rates_for_levels
-from ..core.reference import project_on_polyline
+from ..core.reference import frenet_on_polyline, project_on_polyline
 from .modes import Mode
 from .planner import Candidate, Plan, Planner, least_violating, plan_from_result, total_solve_time
 from .scene import Lane, Scene, WarmStart
@@ -67,6 +67,7 @@ class _State:
     previous: Plan | None = None
     warned_target: bool = False            # behaviour.target_lane was not a lane of the road
     keeping_lane: bool = False             # the commanded lane is reached: its edges bound the plans
+    yielding: bool = False                 # stopping at a yield line
 
 
 class DrivingBehaviour:
@@ -94,6 +95,27 @@ class DrivingBehaviour:
         return self.config
 
     def step(self, scene: Scene) -> Decision:
+        """The plan to drive on ``scene``. Where the ego's lane enters a junction without priority
+        (``scene.yield_point``), a plan that would slow down past the line (waiting in the junction, across the path
+        of traffic with priority) is not taken while the ego can still stop before it: the step is planned again
+        with the line as a stop line (``scene.stop_point``)."""
+        st = self._state
+        if scene.yield_point is None or scene.stop_point is not None:
+            st.yielding = False
+            return self._step(scene)
+        line = dataclasses.replace(scene, stop_point=scene.yield_point)
+        if st.yielding and scene.ego.speed >= HALT_SPEED:
+            return self._step(line)  # stopping at the line: kept until the ego stands, then looked at again
+        before = dataclasses.replace(st, warm=dict(st.warm))
+        decision = self._step(scene)
+        if not _waits_past(decision.plan, scene) or not _can_stop_before(scene, self.config):
+            self._state.yielding = False
+            return decision
+        self._state = before
+        self._state.yielding = True
+        return self._step(line)
+
+    def _step(self, scene: Scene) -> Decision:
         st = self._state
         cfg = self.planner.scene_config(scene)
         if st.target_lane is not None and st.target_lane == scene.ego_lane:
@@ -248,6 +270,40 @@ class DrivingBehaviour:
         braking = self.planner.evaluate(scene, own.lane, controls)
         return plan_from_result(braking.result, own.lane, cfg, solve_time_s=total_solve_time(candidates),
                                 candidates=tuple(candidates))
+
+
+HALT_SPEED = 0.5   # [m/s] an ego slower than this stands at a yield line
+CLEAR_SPEED = 3.0  # [m/s] a plan past a yield line that slows below this (or below its speed there) is waiting in
+                   # the junction, not driving through it
+SLOWING_TOLERANCE = 0.5  # [m/s]
+
+
+def _along_ego_lane(scene: Scene, points) -> np.ndarray:
+    """Arc lengths of ``points`` along the ego lane's centre [m]."""
+    s, _ = frenet_on_polyline(scene.lanes[scene.lane_position(scene.ego_lane)].center, np.asarray(points, dtype=float))
+    return s
+
+
+def _waits_past(plan: Plan, scene: Scene) -> bool:
+    """Whether ``plan`` would wait in the junction, across the path of traffic with priority: it slows down to cross
+    the yield line below ``CLEAR_SPEED`` (creeping in), or past the line below ``CLEAR_SPEED`` or its speed there
+    (by more than ``SLOWING_TOLERANCE``). A plan that pulls away from the line through the junction does not."""
+    s = _along_ego_lane(scene, np.vstack([plan.xy, scene.yield_point]))
+    past = np.flatnonzero(s[:-1] + 0.5 * scene.ego.length > s[-1])
+    if not past.size:
+        return False
+    speed = np.asarray(plan.speed)
+    at_line = speed[past[0]]
+    creeping = at_line < CLEAR_SPEED and at_line < scene.ego.speed - SLOWING_TOLERANCE  # it slowed to cross
+    return bool(creeping or speed[past].min() < min(at_line, CLEAR_SPEED) - SLOWING_TOLERANCE)
+
+
+def _can_stop_before(scene: Scene, cfg: PlannerConfig) -> bool:
+    """Whether braking at the comfort limit stops the ego's front the standstill gap before the yield line."""
+    s_ego, s_line = _along_ego_lane(scene, np.vstack([[scene.ego.x, scene.ego.y], scene.yield_point]))
+    room = s_line - s_ego - 0.5 * scene.ego.length - cfg.safety.standstill_gap
+    speed = max(scene.ego.speed, 0.0)
+    return bool(room >= 0.0 and speed**2 <= 2.0 * -cfg.comfort.acceleration[0] * room)
 
 
 def route_lane(scene: Scene) -> Lane | None:

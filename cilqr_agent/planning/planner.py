@@ -249,6 +249,16 @@ class Planner:
         leader_s, leader_length = leader_on_reference(scene, traffic, reference, cfg.safety.standstill_gap)
         # In the ego's own lane a short gap to the leader may take braking to reopen; not elsewhere.
         recovery, stopped = True, leader_stopped(scene, traffic)
+        if scene.stop_point is not None:
+            # A stop line: a car standing just beyond it, kept the standstill gap from (no room to pull out). Its
+            # time gap gives way to comfortable braking (the behaviour sets the line only where that stops the ego
+            # before it), not to braking at the vehicle's limits as behind a car that stands still.
+            line = reference.project(scene.stop_point)[0] + 0.5 * DEFAULT_LENGTH
+            line_s = np.full(cfg.horizon + 1, line)
+            binds = ~(leader_s <= line_s) if leader_s is not None else np.ones(cfg.horizon + 1, dtype=bool)
+            leader_s = line_s if leader_s is None else np.fmin(leader_s, line_s)
+            stopped = np.where(binds, False, stopped)
+            leader_length = max(leader_length, DEFAULT_LENGTH)
         if lane.id != scene.ego_lane:
             recovery = False  # no cutting in behind the new lane's leader
             if own is None:

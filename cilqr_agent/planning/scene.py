@@ -86,6 +86,8 @@ class Scene:
     previous_action: np.ndarray | None = None
     warm_starts: dict[int, WarmStart] = field(default_factory=dict)  # lane id -> its own start
     candidate_lanes: tuple[int, ...] | None = None                   # lane ids to solve; None: the planner's
+    yield_point: np.ndarray | None = None  # (2,) where the ego's lane enters a junction without priority [m]
+    stop_point: np.ndarray | None = None   # (2,) a stop line on the ego's lane [m]: its plans stop before it
     extra: dict[str, Any] = field(default_factory=dict)
 
     def lane_position(self, lane_id: int) -> int:

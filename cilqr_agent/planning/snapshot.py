@@ -29,7 +29,8 @@ Format (world frame, SI units, angles in radians)::
   for that lane; and ``"candidate_lanes"``: the lane ids to solve, in that order (default: the ego's
   lane and its neighbours). A closed-loop step saved by
   :meth:`~cilqr_agent.agent.policy.CILQRPolicy.last_snapshot` carries both, so that replaying it
-  reproduces the step's solves exactly.
+  reproduces the step's solves exactly. Optional ``"stop_point"``: ``[x, y]`` on the ego's lane, a yield
+  line its plans stop before (as behind a stopped car, without the room to pull out around it).
 * Optional ``"config"`` (the planner config as a nested dict, which :func:`cilqr_agent.plan_snapshot`
   solves with), ``"time"`` and ``"meta"`` (what the step recorded) are kept as they are.
 """
@@ -61,7 +62,7 @@ _LANE_KEYS = {"id", "center", "width", "speed_limit", "ends_after", "route_chang
 _WARM_KEYS = {"lane", "controls", "q1", "q2"}
 _EXTRA_KEYS = ("config", "time", "meta")  # kept as they are (Scene.extra)
 _TOP_KEYS = {"ego", "obstacles", "lanes", "ego_lane", "desired_speed", "dt", "horizon",
-             "previous_controls", "previous_action", "warm_starts", "candidate_lanes", *_EXTRA_KEYS}
+             "previous_controls", "previous_action", "warm_starts", "candidate_lanes", "stop_point", *_EXTRA_KEYS}
 
 
 def parse_snapshot(snapshot: dict[str, Any]) -> Scene:
@@ -91,10 +92,17 @@ def parse_snapshot(snapshot: dict[str, Any]) -> Scene:
             raise SnapshotError(f"previous_action has shape {prev_a.shape}; expected (2,) = [a, u2]")
     warm_starts = _warm_starts(snapshot.get("warm_starts", []), ids)
     candidate_lanes = _candidate_lanes(snapshot.get("candidate_lanes"), ids)
+    stop_point = snapshot.get("stop_point")
+    if stop_point is not None:
+        stop_point = _array(stop_point, "stop_point")
+        if stop_point.shape != (2,) or np.abs(stop_point).max() > MAX_COORDINATE:
+            raise SnapshotError(f"stop_point has shape {stop_point.shape}; expected (2,) = [x, y] within "
+                                f"{MAX_COORDINATE:g} m")
     return Scene(ego=ego, obstacles=obstacles, lanes=lanes, ego_lane=ego_lane,
                  desired_speed=_bounded(snapshot, "desired_speed", "snapshot", MAX_SPEED), dt=dt, horizon=horizon,
                  previous_controls=prev_u, previous_action=prev_a, warm_starts=warm_starts,
-                 candidate_lanes=candidate_lanes, extra={k: snapshot[k] for k in _EXTRA_KEYS if k in snapshot})
+                 candidate_lanes=candidate_lanes, stop_point=stop_point,
+                 extra={k: snapshot[k] for k in _EXTRA_KEYS if k in snapshot})
 
 
 def _ego(raw: Any) -> EgoState:
@@ -215,6 +223,8 @@ def to_snapshot(scene: Scene, config: PlannerConfig | None = None, plan: Plan | 
         snap["warm_starts"] = [_warm_dict(lane, w) for lane, w in scene.warm_starts.items()]
     if scene.candidate_lanes is not None:
         snap["candidate_lanes"] = list(scene.candidate_lanes)
+    if scene.stop_point is not None:
+        snap["stop_point"] = np.asarray(scene.stop_point, dtype=float).tolist()
     snap.update(scene.extra)
     if config is not None:
         snap["config"] = config.to_dict()

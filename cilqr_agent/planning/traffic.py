@@ -183,3 +183,4 @@ def gap_speed(center: np.ndarray, width: float, ego_xy, ego_speed: float, vehicl
         return None
     target, speed = best
     return float(max(0.0, speed + np.clip((target - s_ego) / GAP_ALIGN_TIME, -GAP_SPEED_MARGIN, GAP_SPEED_MARGIN)))
+
