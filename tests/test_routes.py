@@ -279,3 +279,19 @@ def test_snapshot_carries_the_stop_and_yield_points():
     snap["stop_point"] = [1.0]
     with pytest.raises(SnapshotError, match="stop_point has shape"):
         parse_snapshot(snap)
+
+
+def test_lanes_that_meet_at_an_angle_are_joined_by_a_curve_the_car_can_follow():
+    base = _base("roundabout-generic-v0")  # its entries meet the ring at 1.1 rad, without a gap
+    net = base.road.network
+    route = plan_route(net, ("ser", "ses", 0), "nxs")
+    entry = net.get_lane(("ses", "se", 0))
+    geo = lane_geometry(net, ("ses", "se", 0), entry.position(entry.length - 15.0, 0.0), behind=5.0, ahead=40.0,
+                        route=route)
+    d = np.diff(geo.center, axis=0)
+    turn = np.abs(np.diff(np.unwrap(np.arctan2(d[:, 1], d[:, 0]))))
+    curvature = turn / np.hypot(*d.T)[1:]
+    assert curvature.max() < 1.0 / 6.4  # no tighter than the car's tightest circle
+    # A lane whose successor turns back (two-way-v0's other direction, at the end of the road) has none.
+    two_way = _base("two-way-v0").road.network
+    assert next_lane_index(two_way, ("a", "b", 0)) is None

@@ -243,10 +243,12 @@ def continuations(network, index: LaneIndex) -> list[LaneIndex]:
 
 def _joins(network, index: LaneIndex, nxt: LaneIndex) -> bool:
     """Whether lane ``nxt`` continues lane ``index``: it starts close to its end, or not much further on ahead."""
-    lane = network.get_lane(index)
+    lane, following = network.get_lane(index), network.get_lane(nxt)
     end = lane.position(lane.length, 0.0)
-    gap = network.get_lane(nxt).position(0.0, 0.0) - end
+    gap = following.position(0.0, 0.0) - end
     width = lane.width_at(lane.length)
+    if abs(np.angle(np.exp(1j * (following.heading_at(0.0) - lane.heading_at(lane.length))))) > np.pi / 2:
+        return False  # it turns back (two-way-v0's other direction at the road's end): no continuation
     if np.hypot(*gap) <= JOIN_FRACTION * width:
         return True
     # A wider gap that lies ahead (a roundabout's entry onto its ring) is crossed; one beside the lane's end is not.
@@ -420,17 +422,20 @@ BRIDGE_MIN_GAP = 3.0   # [m] successive lanes further apart than this (a route's
                        # leaves 5.6 m between its entries, ring and exits) are joined by a smooth curve ...
 BRIDGE_SETBACK = 3.0   # [m] ... that leaves each of them this far from the gap (further, and the curve swings
                        # wide of the roundabout's ring; nearer, and it bends sharper than the car can follow)
+BRIDGE_MIN_TURN = 0.35       # [rad] lanes that meet at a sharper angle are joined by such a curve too, ...
+CORNER_SETBACK_PER_RAD = 4.0  # [m/rad] ... leaving each this far per radian of the turn (the car's tightest
+                              # circle is about 6.4 m)
 
 
-def _bridge(before: np.ndarray, after: np.ndarray) -> np.ndarray:
-    """``before`` and ``after`` joined by a cubic Hermite curve from ``BRIDGE_SETBACK`` metres before the end of
-    ``before`` to as far into ``after``, tangent to both."""
+def _bridge(before: np.ndarray, after: np.ndarray, setback: float) -> np.ndarray:
+    """``before`` and ``after`` joined by a cubic Hermite curve from ``setback`` metres before the end of ``before``
+    to as far into ``after``, tangent to both."""
     def arc(P):
         return np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(P, axis=0).T))])
 
     a_before, a_after = arc(before), arc(after)
-    head = before[a_before <= max(a_before[-1] - BRIDGE_SETBACK, 0.0)]
-    tail = after[a_after >= min(BRIDGE_SETBACK, a_after[-1])]
+    head = before[a_before <= max(a_before[-1] - setback, 0.0)]
+    tail = after[a_after >= min(setback, a_after[-1])]
     head = head if len(head) >= 2 else before[:2]
     tail = tail if len(tail) >= 2 else after[-2:]
     p0, p1 = head[-1], tail[0]
@@ -454,9 +459,15 @@ def _join(pieces: list[np.ndarray]) -> np.ndarray:
     for piece in pieces[1:]:
         joined = np.concatenate(kept)
         piece = np.asarray(piece, dtype=float).reshape(-1, 2)
-        if len(joined) >= 2 and len(piece) >= 2 and np.hypot(*(piece[0] - joined[-1])) > BRIDGE_MIN_GAP:
-            kept = [_bridge(joined, piece)]
-            continue
+        if len(joined) >= 2 and len(piece) >= 2:
+            turn = abs(np.angle(np.exp(1j * (np.arctan2(*(piece[1] - piece[0])[::-1])
+                                            - np.arctan2(*(joined[-1] - joined[-2])[::-1])))))
+            if np.hypot(*(piece[0] - joined[-1])) > BRIDGE_MIN_GAP:
+                kept = [_bridge(joined, piece, BRIDGE_SETBACK)]
+                continue
+            if turn > BRIDGE_MIN_TURN:  # lanes that meet at an angle (roundabout-generic's entries and exits)
+                kept = [_bridge(joined, piece, max(BRIDGE_SETBACK, CORNER_SETBACK_PER_RAD * turn))]
+                continue
         start = 0
         if len(joined) >= 2:
             last, direction = joined[-1], joined[-1] - joined[-2]

@@ -31,6 +31,7 @@ LaneIndex = tuple[str, str, int]
 # [lane widths] A lane's end may lie this far from the start of the route's next lane (highway-env's roundabout
 # leaves gaps of 5.6 m between its ring, entries and exits, which its vehicles cross as if they were joined).
 ROUTE_JOIN_WIDTHS = 2.0
+MERGE_MISFIT = 1.0       # [m] a road runs on into the next without a break when it meets it this well (see _merges)
 LOCATE_HYSTERESIS = 1.0  # [m] the ego stays located on its lane of the route until another fits this much better
 STRAIGHT_ON = {"o0": "o2", "o1": "o3", "o2": "o0", "o3": "o1"}  # an intersection's exit across from each entry
 
@@ -256,14 +257,22 @@ def yield_line(network, route: Route | None, lane_index: LaneIndex, within: floa
 
 
 def _merges(network, index: LaneIndex, nxt: LaneIndex) -> bool:
-    """Whether lane ``index`` joins lane ``nxt`` as a minor road: another road's lane runs on into ``nxt`` without
-    a break, while ``index`` does not."""
-    start = network.get_lane(nxt).position(0.0, 0.0)
-    own_gap = np.hypot(*(network.get_lane(index).position(network.get_lane(index).length, 0.0) - start))
-    for _from, lanes in ((f, d[nxt[0]]) for f, d in network.graph.items() if nxt[0] in d and f != index[0]):
-        for lane in lanes:
-            if np.hypot(*(lane.position(lane.length, 0.0) - start)) < min(own_gap, 0.5):
-                return True
+    """Whether lane ``index`` joins lane ``nxt`` as a minor road: another road's lane runs on into ``nxt``, ending at
+    its start and heading the way it does there, more nearly than ``index`` does (a roundabout's ring, against its
+    entry, which meets it at an angle, or across a gap)."""
+    target = network.get_lane(nxt)
+    start, heading = target.position(0.0, 0.0), target.heading_at(0.0)
+
+    def misfit(lane) -> float:  # distance [m] plus heading difference [rad, as metres of a 4 m lane] at the joint
+        turn = abs(np.angle(np.exp(1j * (lane.heading_at(lane.length) - heading))))
+        return float(np.hypot(*(lane.position(lane.length, 0.0) - start)) + 4.0 * turn)
+
+    own = misfit(network.get_lane(index))
+    for _from, roads in network.graph.items():
+        if _from == index[0] or nxt[0] not in roads:
+            continue
+        if any(misfit(lane) < min(own, MERGE_MISFIT) - 1e-6 for lane in roads[nxt[0]]):
+            return True
     return False
 
 
