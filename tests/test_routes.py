@@ -295,3 +295,16 @@ def test_lanes_that_meet_at_an_angle_are_joined_by_a_curve_the_car_can_follow():
     # A lane whose successor turns back (two-way-v0's other direction, at the end of the road) has none.
     two_way = _base("two-way-v0").road.network
     assert next_lane_index(two_way, ("a", "b", 0)) is None
+
+
+def test_two_way_passing_lane_is_left_to_the_oncoming_traffic():
+    from cilqr_agent.agent.observation import scene_from_observation
+    env = ca.make_env("two-way-v0")
+    obs, _ = env.reset(seed=0)
+    scene, info = scene_from_observation(obs, env.unwrapped, PlannerConfig())
+    assert info.ego_lane_index == ("a", "b", 1)
+    assert [lane.id for lane in scene.lanes] == [1]  # lane 0 of a -> b is the lane of b -> a
+    highway = ca.make_env("highway-fast-v0")
+    obs, _ = highway.reset(seed=0)
+    scene, _ = scene_from_observation(obs, highway.unwrapped, PlannerConfig())
+    assert len(scene.lanes) == 3

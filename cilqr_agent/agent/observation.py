@@ -41,6 +41,7 @@ from .route import Navigator, lane_changes_needed, yield_line
 # so that the reference fitted on them lies inside what was read.
 LANE_MARGIN_BEHIND = 10.0  # [m] before the reference's start (REFERENCE_BEHIND behind the ego)
 LANE_MARGIN_AHEAD = 20.0   # [m] beyond the reference's reach
+ONCOMING_TOLERANCE = 1.0   # [m] a lane whose ends are this close to the reverse road's lane's is that lane
 SEAM_TOLERANCE = 0.01      # [m] adjacent lanes whose edges part by more than this leave a strip that is off the road
 
 
@@ -152,7 +153,7 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
         if tuple(index) == ego_index:
             speed_limit = geo.speed_limit
     desired = desired_speed(beh, speed_limit)
-    lanes = _mind_the_seams(lanes, int(ego_index[2]), ego_xy)
+    lanes = _mind_the_seams(_without_oncoming(lanes, network, ego_index), int(ego_index[2]), ego_xy)
 
     # The other rows' checks at once; the loop below visits only the vehicles kept.
     others = rows[1:]
@@ -187,6 +188,24 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
         if line is not None:
             scene = dataclasses.replace(scene, yield_point=line.point)
     return scene, info
+
+
+def _without_oncoming(lanes: list[Lane], network, ego_index) -> list[Lane]:
+    """The lanes without those beside the ego's that the oncoming traffic drives in: two-way-v0's passing lane is
+    also the lane of the road back, whose vehicles come head on at both speeds' sum. The ego does not pull out
+    into it to overtake (highway-env's oncoming drivers do not give way)."""
+    _from, to, _ = ego_index
+    back = network.graph.get(to, {}).get(_from, [])
+    if not back:
+        return lanes
+
+    def oncoming(i: int) -> bool:
+        lane = network.get_lane((_from, to, i))
+        start, end = lane.position(0.0, 0.0), lane.position(lane.length, 0.0)
+        return any(np.hypot(*(other.position(0.0, 0.0) - end)) < ONCOMING_TOLERANCE
+                   and np.hypot(*(other.position(other.length, 0.0) - start)) < ONCOMING_TOLERANCE for other in back)
+
+    return [lane for lane in lanes if lane.id == int(ego_index[2]) or not oncoming(lane.id)]
 
 
 def _mind_the_seams(lanes: list[Lane], ego_lane: int, ego_xy) -> list[Lane]:
