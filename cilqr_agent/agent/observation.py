@@ -42,7 +42,9 @@ from .route import Navigator, lane_changes_needed, yield_line
 LANE_MARGIN_BEHIND = 10.0  # [m] before the reference's start (REFERENCE_BEHIND behind the ego)
 LANE_MARGIN_AHEAD = 20.0   # [m] beyond the reference's reach
 ONCOMING_TOLERANCE = 1.0   # [m] a lane whose ends are this close to the reverse road's lane's is that lane
-SEAM_TOLERANCE = 0.01      # [m] adjacent lanes whose edges part by more than this leave a strip that is off the road
+SEAM_TOLERANCE = 0.1       # [m] adjacent lanes whose edges part by more than this leave a strip that is off the road
+                           # (their polylines, sampled every 2 m, part by up to 2^2 / (8 r) on a bend of radius r:
+                           # 0.025 m on the oval racetrack's inner lane, which 0.01 m took for a seam)
 
 
 @dataclass
