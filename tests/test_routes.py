@@ -310,14 +310,11 @@ def test_two_way_passing_lane_is_left_to_the_oncoming_traffic():
     assert len(scene.lanes) == 3
 
 
-def test_concentric_lanes_of_a_bend_are_no_seam():
+def test_a_lane_the_ego_is_partly_in_is_kept_at_a_seam():
     from cilqr_agent.agent.observation import _mind_the_seams
-    # The oval racetrack's bend: lanes of radius 20 and 25 m, 5 m wide, sampled every 2 m along their centres.
-    def arc(r):
+    def arc(r):  # the oval racetrack's bend, lanes of radius 20 and 25 m sampled every 2 m: they part by 0.025 m
         theta = np.arange(0.0, np.pi / 2, 2.0 / r)
         return np.column_stack([r * np.cos(theta), r * np.sin(theta)])
     lanes = [Lane(id=0, center=arc(20.0), width=5.0), Lane(id=1, center=arc(25.0), width=5.0)]
-    assert [lane.id for lane in _mind_the_seams(lanes, 0, (20.0, 1.0))] == [0, 1]
-    # Edges that do part (a strip of 0.5 m between the lanes) are a seam.
-    apart = [Lane(id=0, center=arc(20.0), width=5.0), Lane(id=1, center=arc(25.5), width=5.0)]
-    assert [lane.id for lane in _mind_the_seams(apart, 0, (20.0, 1.0))] == [0]
+    assert [lane.id for lane in _mind_the_seams(lanes, 0, (20.0, 1.0))] == [0]        # in its lane: a seam
+    assert [lane.id for lane in _mind_the_seams(lanes, 0, (21.8, 1.0))] == [0, 1]     # straddling: kept

@@ -42,9 +42,8 @@ from .route import Navigator, lane_changes_needed, yield_line
 LANE_MARGIN_BEHIND = 10.0  # [m] before the reference's start (REFERENCE_BEHIND behind the ego)
 LANE_MARGIN_AHEAD = 20.0   # [m] beyond the reference's reach
 ONCOMING_TOLERANCE = 1.0   # [m] a lane whose ends are this close to the reverse road's lane's is that lane
-SEAM_TOLERANCE = 0.1       # [m] adjacent lanes whose edges part by more than this leave a strip that is off the road
-                           # (their polylines, sampled every 2 m, part by up to 2^2 / (8 r) on a bend of radius r:
-                           # 0.025 m on the oval racetrack's inner lane, which 0.01 m took for a seam)
+EGO_HALF_WIDTH = 1.0       # [m] highway-env's vehicles are 2 m wide
+SEAM_TOLERANCE = 0.01      # [m] adjacent lanes whose edges part by more than this leave a strip that is off the road
 
 
 @dataclass
@@ -213,14 +212,18 @@ def _without_oncoming(lanes: list[Lane], network, ego_index) -> list[Lane]:
 def _mind_the_seams(lanes: list[Lane], ego_lane: int, ego_xy) -> list[Lane]:
     """The lanes without those beside the ego's whose edges part from its own anywhere from the reference's
     start on: highway-env counts the strip between as off the road (and ends some episodes there), so near
-    such a seam the ego keeps to its own lane, neither changing lanes nor cutting across the strip."""
+    such a seam the ego keeps to its own lane, neither changing lanes nor cutting across the strip. A lane the ego
+    is partly in stays (mid lane change, the polylines of concentric bends part by a few centimetres, which
+    would otherwise leave it outside its only lane's edges, unable to plan)."""
     own = next((lane for lane in lanes if lane.id == ego_lane), None)
     if own is None:
         return lanes
     (s_ego,), _ = frenet_on_polyline(own.center, np.asarray(ego_xy, dtype=float)[None])
     kept = []
     for lane in lanes:
-        if lane.id != ego_lane:
+        (_,), (d_ego,) = frenet_on_polyline(lane.center, np.asarray(ego_xy, dtype=float)[None])
+        straddled = abs(d_ego) < 0.5 * lane.width + EGO_HALF_WIDTH  # the ego is partly in it: it stays road
+        if lane.id != ego_lane and not straddled:
             s, d = frenet_on_polyline(own.center, lane.center)
             apart = np.abs(d) - 0.5 * (own.width + lane.width)
             beside = (s > s_ego - REFERENCE_BEHIND) & (np.abs(d) < own.width + lane.width)
