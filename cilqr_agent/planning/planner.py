@@ -337,7 +337,8 @@ def braking_path(scene: Scene, cfg: PlannerConfig) -> tuple[np.ndarray, np.ndarr
     return xy + offset * normal, heading
 
 
-def followers_behind(scene: Scene, centers: np.ndarray, path_xy: np.ndarray, lengths, standstill_gap: float) -> np.ndarray:
+def followers_behind(scene: Scene, centers: np.ndarray, path_xy: np.ndarray, lengths,
+                     standstill_gap: float) -> np.ndarray:
     """The predicted centres ``(N+1, J, 2)`` with the vehicles behind the ego in its lane kept behind its comfortable
     braking path ``path_xy`` (by half of both lengths and ``standstill_gap``): a follower brakes for the ego (as
     highway-env's IDM traffic does) instead of driving through it at its present speed, which no plan could
