@@ -35,7 +35,7 @@ from ..planning.scene import EgoState, Lane, ObstacleState, Scene
 from ..planning.snapshot import MAX_COORDINATE, MAX_SPEED
 from .environment import REQUIRED_FEATURES
 from .road import follow_lanes_branching, lane_geometry
-from .route import Navigator, lane_changes_needed, yield_line
+from .route import Navigator
 
 # The lanes' centres are read over the planner's reference window (planner.reference_reach) and a bit more,
 # so that the reference fitted on them lies inside what was read.
@@ -146,7 +146,7 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
         geo = lane_geometry(network, index, ego_xy, behind=REFERENCE_BEHIND + LANE_MARGIN_BEHIND, ahead=reach,
                             route=route)
         lane_id = int(index[2])
-        changes, side = lane_changes_needed(network, route, index)
+        changes, side = navigator.lane_changes(index) if route is not None else (0, 0)
         lanes.append(Lane(id=lane_id, center=geo.center, width=geo.width, speed_limit=geo.speed_limit,
                           ends_after=geo.length_ahead if geo.ends else None, route_changes=changes,
                           route_side=side))
@@ -185,7 +185,7 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
                   desired_speed=float(desired), dt=config.dt, horizon=config.horizon,
                   previous_action=None if previous_action is None else np.asarray(previous_action, dtype=float))
     if route is not None:
-        line = yield_line(network, route, ego_index, within=reach)
+        line = navigator.yield_line(network, ego_index, within=reach)
         if line is not None:
             scene = dataclasses.replace(scene, yield_point=line.point)
     return scene, info

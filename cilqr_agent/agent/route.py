@@ -42,29 +42,30 @@ class Route:
 
     nodes: tuple[str, ...]
 
-    def next_node(self, road: tuple[str, str]) -> str | None:
-        """The node the route goes to after ``road`` (a node pair), or None: ``road`` is its last or not on it."""
-        for k in range(len(self.nodes) - 2):
+    def _position(self, road: tuple[str, str]) -> int | None:
+        """Which of the route's roads ``road`` (a node pair) is, or None: it is not on the route."""
+        for k in range(len(self.nodes) - 1):
             if (self.nodes[k], self.nodes[k + 1]) == tuple(road):
-                return self.nodes[k + 2]
+                return k
         return None
+
+    def next_node(self, road: tuple[str, str]) -> str | None:
+        """The node the route goes to after ``road``, or None: ``road`` is its last or not on it."""
+        k = self._position(road)
+        return self.nodes[k + 2] if k is not None and k + 2 < len(self.nodes) else None
 
     def previous_node(self, road: tuple[str, str]) -> str | None:
         """The node the route comes from before ``road``, or None: ``road`` is its first or not on it."""
-        for k in range(1, len(self.nodes) - 1):
-            if (self.nodes[k], self.nodes[k + 1]) == tuple(road):
-                return self.nodes[k - 1]
-        return None
+        k = self._position(road)
+        return self.nodes[k - 1] if k is not None and k > 0 else None
 
     def contains(self, road: tuple[str, str]) -> bool:
-        return any((self.nodes[k], self.nodes[k + 1]) == tuple(road) for k in range(len(self.nodes) - 1))
+        return self._position(road) is not None
 
     def roads_from(self, road: tuple[str, str]) -> list[tuple[str, str]]:
         """The route's roads from ``road`` on (empty when ``road`` is not on it)."""
-        for k in range(len(self.nodes) - 1):
-            if (self.nodes[k], self.nodes[k + 1]) == tuple(road):
-                return [(self.nodes[i], self.nodes[i + 1]) for i in range(k, len(self.nodes) - 1)]
-        return []
+        k = self._position(road)
+        return [] if k is None else [(self.nodes[i], self.nodes[i + 1]) for i in range(k, len(self.nodes) - 1)]
 
 
 def destination(env) -> str | None:
@@ -130,42 +131,48 @@ def route_successor(network, index: LaneIndex, next_node: str) -> LaneIndex | No
 
 def lane_changes_needed(network, route: Route | None, index: LaneIndex) -> tuple[int, int]:
     """How many lane changes lane ``index`` still needs to follow ``route`` to its end, and to which side
-    (``+1``: towards higher lane ids, ``-1``: lower, ``0``: none needed). ``(0, 0)`` without a route or off it.
+    (``+1``: towards higher lane ids, ``-1``: lower, ``0``: none needed). ``(0, 0)`` without a route or off it
+    (see :func:`lane_changes_table`, which :class:`Navigator` keeps for its route)."""
+    if route is None:
+        return 0, 0
+    return lane_changes_table(network, route).get(tuple(index), (0, 0))
+
+
+def lane_changes_table(network, route: Route) -> dict[LaneIndex, tuple[int, int]]:
+    """:func:`lane_changes_needed` of every lane of every road of ``route`` (lanes it leaves out need none).
 
     A backward pass over the route's roads: on the last road every lane will do; on an earlier one a lane costs
     the changes across to a lane that continues onto the next road, plus what its successor there still needs;
-    the side is that of the first of those changes, which are made as early as they can be.
+    the side is that of the first of those changes, which are made as early as they can be. Where no lane of a
+    road continues onto the next, the route cannot be followed lane by lane from that road or any before it:
+    they need none (the road is followed).
     """
-    if route is None:
-        return 0, 0
-    roads = route.roads_from(index[:2])
-    if not roads:
-        return 0, 0
+    roads = route.roads_from(route.nodes[:2])
+    table: dict[LaneIndex, tuple[int, int]] = {}
     need: dict[int, int] | None = None  # lane id -> changes, on the road after the one being worked out
-    side: dict[int, int] = {}
     for k in range(len(roads) - 1, -1, -1):
         _from, to = roads[k]
         count = len(network.graph[_from][to])
         if need is None:
-            need = {i: 0 for i in range(count)}
-            side = {i: 0 for i in range(count)}
-            continue
-        next_node = roads[k + 1][1]
-        through = {}  # lane id on this road -> changes its successor still needs
-        for j in range(count):
-            successor = route_successor(network, (_from, to, j), next_node)
-            if successor is not None:
-                through[j] = need[successor[2]]
-        if not through:
-            return 0, 0  # the route cannot be followed lane by lane: follow the road
-        need_here, side_here = {}, {}
-        for i in range(count):
-            # Among the fewest changes, those made on this road first: the roads ahead may be short (exit-v0's
-            # exit lane runs for 100 m only).
-            j = min(through, key=lambda j: (abs(i - j) + through[j], through[j], abs(i - j)))
-            need_here[i], side_here[i] = abs(i - j) + through[j], int(np.sign(j - i))
-        need, side = need_here, side_here
-    return need.get(int(index[2]), 0), side.get(int(index[2]), 0)
+            need, side = {i: 0 for i in range(count)}, {i: 0 for i in range(count)}
+        else:
+            next_node = roads[k + 1][1]
+            through = {}  # lane id on this road -> changes its successor still needs
+            for j in range(count):
+                successor = route_successor(network, (_from, to, j), next_node)
+                if successor is not None:
+                    through[j] = need[successor[2]]
+            if not through:
+                break
+            need_here, side = {}, {}
+            for i in range(count):
+                # Among the fewest changes, those made on this road first: the roads ahead may be short (exit-v0's
+                # exit lane runs for 100 m only).
+                j = min(through, key=lambda j: (abs(i - j) + through[j], through[j], abs(i - j)))
+                need_here[i], side[i] = abs(i - j) + through[j], int(np.sign(j - i))
+            need = need_here
+        table.update({(_from, to, i): (need[i], side[i]) for i in range(count)})
+    return table
 
 
 class Navigator:
@@ -177,9 +184,12 @@ class Navigator:
         self._network = None  # the network (weakly) whose route this is
         self._goal: str | None = None
         self._on: LaneIndex | None = None  # the route's lane the ego was last located on
+        self._changes: dict[LaneIndex, tuple[int, int]] = {}   # lane_changes_table of the route
+        self._yields: dict[LaneIndex, tuple] = {}              # first_yield of each lane asked about
 
     def reset(self) -> None:
         self.route, self._network, self._goal, self._on = None, None, None, None
+        self._changes, self._yields = {}, {}
 
     def locate(self, network, position, lane_index: LaneIndex) -> LaneIndex:
         """The lane of the route that ``position`` lies on (or in a gap the route crosses after or before it), where
@@ -214,7 +224,23 @@ class Navigator:
             return None
         if self.route is None or not self.route.contains(tuple(lane_index[:2])):
             self.route = plan_route(network, lane_index, self._goal)
+            self._changes = lane_changes_table(network, self.route) if self.route is not None else {}
+            self._yields = {}
         return self.route
+
+    def lane_changes(self, index: LaneIndex) -> tuple[int, int]:
+        """:func:`lane_changes_needed` of lane ``index`` on the route (worked out once per route)."""
+        return self._changes.get(tuple(index), (0, 0))
+
+    def yield_line(self, network, lane_index: LaneIndex, within: float) -> YieldLine | None:
+        """:func:`yield_line` on the route (its geometry worked out once per lane and route)."""
+        if self.route is None:
+            return None
+        key = tuple(lane_index)
+        if key not in self._yields:
+            self._yields[key] = first_yield(network, self.route, key)
+        line, distance = self._yields[key]
+        return line if line is not None and distance <= within else None
 
 
 @dataclass(frozen=True)
@@ -231,8 +257,8 @@ class YieldLine:
 
 
 def yield_line(network, route: Route | None, lane_index: LaneIndex, within: float) -> YieldLine | None:
-    """The first yield line along ``route`` from lane ``lane_index`` within ``within`` metres of the lane's start (on
-    this road or the next), or None. The ego yields where its route
+    """The first yield line along ``route`` from lane ``lane_index``, on this road or the next, if the road it ends
+    starts within ``within`` metres of the lane's start; else None. The ego yields where its route
 
     * merges onto a road that another road runs on into without a break (a roundabout's entry onto its ring:
       the ring's lane continues, the entry's joins across a gap), or
@@ -241,19 +267,24 @@ def yield_line(network, route: Route | None, lane_index: LaneIndex, within: floa
     """
     if route is None:
         return None
+    line, distance = first_yield(network, route, tuple(lane_index))
+    return line if line is not None and distance <= within else None
+
+
+def first_yield(network, route: Route, lane_index: LaneIndex) -> tuple[YieldLine | None, float]:
+    """The first yield line along ``route`` from lane ``lane_index`` (this road or the next) and how far the start
+    of the lane that ends at it lies from the start of ``lane_index`` [m]; ``(None, inf)`` where there is none."""
     roads = route.roads_from(tuple(lane_index[:2]))
     index, travelled = tuple(lane_index), 0.0
     for k in range(min(2, len(roads) - 1)):
         if k > 0:
             index = route_successor(network, index, roads[k][1]) or (roads[k][0], roads[k][1], 0)
         lane = network.get_lane(index)
-        if travelled > within:
-            return None
         nxt = route_successor(network, index, roads[k + 1][1])
         if nxt is not None and (_merges(network, index, nxt) or _regulated_entry(network, index)):
-            return YieldLine(np.asarray(lane.position(lane.length, 0.0), dtype=float), index)
+            return YieldLine(np.asarray(lane.position(lane.length, 0.0), dtype=float), index), travelled
         travelled += lane.length
-    return None
+    return None, np.inf
 
 
 def _merges(network, index: LaneIndex, nxt: LaneIndex) -> bool:
