@@ -31,7 +31,7 @@ from ..config import PlannerConfig
 from ..core.reference import frenet_on_polyline
 from ..errors import ObservationError
 from ..planning.planner import REFERENCE_BEHIND, reference_reach
-from ..planning.scene import EgoState, Lane, ObstacleState, Scene
+from ..planning.scene import DEFAULT_WIDTH, EgoState, Lane, ObstacleState, Scene
 from ..planning.snapshot import MAX_COORDINATE, MAX_SPEED
 from .environment import REQUIRED_FEATURES
 from .road import follow_lanes_branching, lane_geometry
@@ -42,7 +42,6 @@ from .route import Navigator
 LANE_MARGIN_BEHIND = 10.0  # [m] before the reference's start (REFERENCE_BEHIND behind the ego)
 LANE_MARGIN_AHEAD = 20.0   # [m] beyond the reference's reach
 ONCOMING_TOLERANCE = 1.0   # [m] a lane whose ends are this close to the reverse road's lane's is that lane
-EGO_HALF_WIDTH = 1.0       # [m] highway-env's vehicles are 2 m wide
 SEAM_TOLERANCE = 0.01      # [m] adjacent lanes whose edges part by more than this leave a strip that is off the road
 
 
@@ -222,7 +221,7 @@ def _mind_the_seams(lanes: list[Lane], ego_lane: int, ego_xy) -> list[Lane]:
     kept = []
     for lane in lanes:
         (_,), (d_ego,) = frenet_on_polyline(lane.center, np.asarray(ego_xy, dtype=float)[None])
-        straddled = abs(d_ego) < 0.5 * lane.width + EGO_HALF_WIDTH  # the ego is partly in it: it stays road
+        straddled = abs(d_ego) < 0.5 * (lane.width + DEFAULT_WIDTH)  # the ego is partly in it: it stays road
         if lane.id != ego_lane and not straddled:
             s, d = frenet_on_polyline(own.center, lane.center)
             apart = np.abs(d) - 0.5 * (own.width + lane.width)

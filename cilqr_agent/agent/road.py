@@ -244,15 +244,14 @@ def continuations(network, index: LaneIndex) -> list[LaneIndex]:
 def _joins(network, index: LaneIndex, nxt: LaneIndex) -> bool:
     """Whether lane ``nxt`` continues lane ``index``: it starts close to its end, or not much further on ahead."""
     lane, following = network.get_lane(index), network.get_lane(nxt)
-    end = lane.position(lane.length, 0.0)
+    end, heading = lane.position(lane.length, 0.0), lane.heading_at(lane.length)
     gap = following.position(0.0, 0.0) - end
     width = lane.width_at(lane.length)
-    if abs(np.angle(np.exp(1j * (following.heading_at(0.0) - lane.heading_at(lane.length))))) > np.pi / 2:
+    if abs(np.angle(np.exp(1j * (following.heading_at(0.0) - heading)))) > np.pi / 2:
         return False  # it turns back (two-way-v0's other direction at the road's end): no continuation
     if np.hypot(*gap) <= JOIN_FRACTION * width:
         return True
     # A wider gap that lies ahead (a roundabout's entry onto its ring) is crossed; one beside the lane's end is not.
-    heading = lane.heading_at(lane.length)
     along = gap[0] * np.cos(heading) + gap[1] * np.sin(heading)
     return bool(np.hypot(*gap) <= AHEAD_JOIN_WIDTHS * width and along >= AHEAD_JOIN_FRACTION * np.hypot(*gap))
 

@@ -345,11 +345,10 @@ def followers_behind(scene: Scene, centers: np.ndarray, path_xy: np.ndarray, len
     escape once the ego waits at a junction. Each is moved back along its own predicted path."""
     if not len(scene.obstacles):
         return centers
-    center = scene.lanes[scene.lane_position(scene.ego_lane)].center
-    width = scene.lanes[scene.lane_position(scene.ego_lane)].width
-    s, d = frenet_on_polyline(center, centers)                    # (N+1, J)
-    s_path, _ = frenet_on_polyline(center, path_xy)               # (N+1,)
-    behind = (np.abs(d[0]) < width / 2) & (s[0] < s_path[0])
+    own = scene.lanes[scene.lane_position(scene.ego_lane)]
+    s0, d0 = frenet_on_polyline(own.center, centers[0])           # (J,): where each is now
+    s_path, _ = frenet_on_polyline(own.center, path_xy)           # (N+1,)
+    behind = (np.abs(d0) < own.width / 2) & (s0 < s_path[0])
     if not behind.any():
         return centers
     out = centers.copy()
@@ -357,7 +356,7 @@ def followers_behind(scene: Scene, centers: np.ndarray, path_xy: np.ndarray, len
         # How far it may drive along its own predicted path: up to where the ego's braking path is then (a path
         # that turns off the ego's lane is measured the same way, by the distance driven along it).
         driven = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(centers[:, j], axis=0).T))])
-        room = s_path - 0.5 * (scene.ego.length + lengths[j]) - standstill_gap - s[0, j]
+        room = s_path - 0.5 * (scene.ego.length + lengths[j]) - standstill_gap - s0[j]
         if np.all(driven <= room):
             continue  # it stays behind anyway
         along = np.minimum(driven, np.maximum(room, 0.0))
