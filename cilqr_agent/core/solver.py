@@ -25,7 +25,6 @@ so far).
 from __future__ import annotations
 
 import collections
-import itertools
 import enum
 import time
 from dataclasses import dataclass, field
@@ -582,6 +581,50 @@ def _line_search(prob, X, U, K, kff, dV1, dV2, cost, armijo, steps, q1, q2, Xn, 
     return False, 0.0, cost, 0.0, 0.0
 
 
+# What one iteration's kernel found (_iteration_kernel's first return value).
+STEP_ACCEPTED, STEP_NOT_PD, STEP_NO_DESCENT, STEP_REJECTED = range(4)
+
+
+@njit
+def _iteration_kernel(prob, X, U, proj, q1, q2, cost, mu, mu_max, mu_factor, tolerance, armijo, steps,
+                      A, B, lx, lu, lxx, luu, lux, K, kff, dV, Xn, Un, proj_n, viol_n):
+    """One iteration in one call from Python (each call type-checks the kernel problem anew): quadratise along
+    ``(X, U)``, backward pass with ``mu`` raised until ``Q_uu`` is positive definite, line search. Returns
+    ``(outcome, mu, alpha, cost, objective, expected)``: ``STEP_ACCEPTED`` (the new trajectory in ``Xn, Un``),
+    ``STEP_NOT_PD`` (``mu`` passed ``mu_max``), ``STEP_NO_DESCENT`` (the expected decrease is below
+    ``tolerance`` times ``NO_DESCENT_FRACTION`` of the cost) or ``STEP_REJECTED`` (no step size decreased it)."""
+    _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux)
+    while mu <= mu_max and not _backward(A, B, lx, lu, lxx, luu, lux, mu, K, kff, dV):
+        mu = max(mu * mu_factor, MU_FLOOR)
+    if mu > mu_max:
+        return STEP_NOT_PD, mu, 0.0, cost, 0.0, 0.0
+    dV1, dV2 = dV[0], dV[1]
+    if -(dV1 + dV2) <= tolerance * NO_DESCENT_FRACTION * max(abs(cost), 1.0):
+        return STEP_NO_DESCENT, mu, 0.0, cost, 0.0, 0.0
+    accepted, alpha, new_cost, new_obj, expected = _line_search(prob, X, U, K, kff, dV1, dV2, cost, armijo, steps,
+                                                                q1, q2, Xn, Un, proj_n, viol_n)
+    if not accepted:
+        return STEP_REJECTED, mu, 0.0, cost, 0.0, 0.0
+    return STEP_ACCEPTED, mu, alpha, new_cost, new_obj, expected
+
+
+@njit
+def _best_rollout(prob, x0, guesses, q1, q2, X, proj, viol, Xn, proj_n, viol_n):
+    """The guess ``guesses[i]: (N, 2)`` of lowest cost, in one call from Python: returns ``(i, cost, objective)``
+    (``i = -1`` when none has a finite cost) with its rollout, projections and constraint values in ``X, proj,
+    viol``; each guess is evaluated in ``Xn, proj_n, viol_n`` only until its running cost passes the best's
+    (both ``proj`` buffers must hold the start's projection in their first row)."""
+    best, best_cost, best_objective = -1, np.inf, np.nan
+    for i in range(guesses.shape[0]):
+        cost, objective = _rollout_cost(prob, x0, guesses[i], Xn, proj_n, viol_n, q1, q2, best_cost)
+        if cost < best_cost:
+            best, best_cost, best_objective = i, cost, objective
+            X[:] = Xn
+            proj[:] = proj_n
+            viol[:] = viol_n
+    return best, best_cost, best_objective
+
+
 # ----------------------------------------------------------------------------------------------
 
 
@@ -715,20 +758,15 @@ class CILQRSolver:
         positive definite), line search; an accepted step becomes the new ``state``. Returns None to go
         on, ``CONVERGED`` when no worthwhile decrease is left at this barrier, or why it failed."""
         opt, ws = self.options, self._ws
-        _quadratize(data, state.X, state.U, ws.proj, state.q1, state.q2, ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu,
-                    ws.lux)
-        while state.mu <= opt.mu_max and not _backward(ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu, ws.lux, state.mu,
-                                                       ws.K, ws.kff, ws.dV):
-            state.mu = max(state.mu * opt.mu_factor, MU_FLOOR)
-        if state.mu > opt.mu_max:
+        outcome, state.mu, alpha, new_cost, new_obj, expected = _iteration_kernel(
+            data, state.X, state.U, ws.proj, state.q1, state.q2, state.cost, state.mu, opt.mu_max, opt.mu_factor,
+            opt.tolerance, opt.armijo, opt.line_search_steps, ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu, ws.lux, ws.K,
+            ws.kff, ws.dV, ws.Xn, ws.Un, ws.proj_n, ws.viol_n)
+        if outcome == STEP_NOT_PD:
             return Status.NOT_POSITIVE_DEFINITE
-        dV1, dV2 = ws.dV
-        if -(dV1 + dV2) <= opt.tolerance * NO_DESCENT_FRACTION * max(abs(state.cost), 1.0):
+        if outcome == STEP_NO_DESCENT:
             return Status.CONVERGED  # no descent left to find
-        accepted, alpha, new_cost, new_obj, expected = _line_search(
-            data, state.X, state.U, ws.K, ws.kff, dV1, dV2, state.cost, opt.armijo, opt.line_search_steps,
-            state.q1, state.q2, ws.Xn, ws.Un, ws.proj_n, ws.viol_n)
-        if not accepted:
+        if outcome == STEP_REJECTED:
             state.mu = max(state.mu * opt.mu_factor, MU_FLOOR)
             return Status.LINE_SEARCH_FAILED if state.mu > opt.mu_max else None
         relative = (state.cost - new_cost) / max(abs(state.cost), 1e-12)
@@ -772,16 +810,13 @@ class CILQRSolver:
         Returns ``(U, cost, objective)`` of the best (zero controls if none has a finite cost), with its
         rollout, projections and constraint values left in the workspace's ``X, proj, viol``."""
         ws = self._ws
-        best, best_cost, best_objective = None, np.inf, np.nan
-        guesses = self._cold_start_guesses(problem)
-        for U in guesses if warm is None else itertools.chain([warm], guesses):
-            # A guess costlier than the best so far is dropped as soon as its running cost shows it.
-            cost, objective = _rollout_cost(data, problem.x0, U, ws.Xn, ws.proj_n, ws.viol_n, q1, q2, best_cost)
-            if cost < best_cost:
-                best, best_cost, best_objective = U, cost, objective
-                ws.X, ws.Xn = ws.Xn, ws.X
-                ws.proj, ws.proj_n = ws.proj_n, ws.proj
-                ws.viol, ws.viol_n = ws.viol_n, ws.viol
+        guesses = list(self._cold_start_guesses(problem))
+        if warm is not None:
+            guesses.insert(0, warm)
+        # All guesses in one kernel call (a call from Python type-checks the kernel problem anew).
+        i, best_cost, best_objective = _best_rollout(data, problem.x0, np.array(guesses), q1, q2, ws.X, ws.proj,
+                                                     ws.viol, ws.Xn, ws.proj_n, ws.viol_n)
+        best = guesses[i] if i >= 0 else None
         if best is None:
             best = np.zeros((problem.horizon, N_CONTROL))
             best_cost, best_objective = _rollout_cost(data, problem.x0, best, ws.X, ws.proj, ws.viol, q1, q2)
@@ -914,15 +949,15 @@ def _pull_away(problem: Problem, clip, acceleration: float, max_rate: float) -> 
     return levels
 
 
-def _rollout_cost(data: KernelProblem, x0: np.ndarray, U: np.ndarray, X: np.ndarray, proj: np.ndarray,
-                  viol: np.ndarray, q1: float, q2: float, cutoff: float = np.inf) -> tuple[float, float]:
+@njit
+def _rollout_cost(prob, x0, U, X, proj, viol, q1, q2, cutoff=np.inf):
     """Roll ``U`` out from ``x0`` into ``X`` and evaluate it (see :func:`_evaluate`: ``proj[0]`` must hold the
     start's projection; ``inf`` past ``cutoff``); ``(nan, nan)`` and NaN ``viol`` for a non-finite rollout."""
-    rollout(data.model_id, data.model_params, x0, U, X)
+    rollout(prob.model_id, prob.model_params, x0, U, X)
     if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U))):
         viol[:] = np.nan
         return np.nan, np.nan
-    return _evaluate(data, X, U, proj, q1, q2, viol, cutoff)
+    return _evaluate(prob, X, U, proj, q1, q2, viol, cutoff)
 
 
 def _checked_controls(U, N: int, name: str) -> np.ndarray:
