@@ -167,3 +167,21 @@ def test_predictions_together_equal_each_alone(env_id):
         centers, heading = follow_lane(network, indices[j], positions[j], headings[j], speeds[j], 30, 0.2, 1.0)
         assert np.array_equal(together[j, :, :2], centers) and np.array_equal(together[j, :, 2], heading)
     env.close()
+
+
+@pytest.mark.parametrize("env_id", ["highway-v0", "merge-v0", "roundabout-v0", "intersection-v1", "racetrack-v0"])
+def test_closest_lanes_equal_highway_env_s_own(env_id):
+    """LaneSampler.closest_lanes (straight lanes for all points at once) picks, for each point and heading, the lane
+    highway-env's RoadNetwork.get_closest_lane_index picks: near the vehicles, far off the road, at any heading."""
+    env = ca.make_env(env_id)
+    env.reset(seed=1)
+    network = env.unwrapped.road.network
+    rng = np.random.default_rng(3)
+    near = np.array([v.position for v in env.unwrapped.road.vehicles])
+    points = np.concatenate([near + rng.normal(0.0, 3.0, near.shape),
+                             rng.uniform(near.min(axis=0) - 50.0, near.max(axis=0) + 50.0, (200, 2))])
+    headings = rng.uniform(-4.0, 4.0, len(points))
+    got = LaneSampler.of(network).closest_lanes(points, headings)
+    assert got == [network.get_closest_lane_index(p, h) for p, h in zip(points, headings)]
+    assert LaneSampler.of(network).closest_lanes(np.empty((0, 2)), []) == []
+    env.close()

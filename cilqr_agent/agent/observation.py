@@ -34,7 +34,7 @@ from ..planning.planner import REFERENCE_BEHIND, reference_reach
 from ..planning.scene import DEFAULT_WIDTH, EgoState, Lane, ObstacleState, Scene
 from ..planning.snapshot import MAX_COORDINATE, MAX_SPEED
 from .environment import REQUIRED_FEATURES
-from .road import follow_lanes_branching, lane_geometry
+from .road import LaneSampler, follow_lanes_branching, lane_geometry
 from .route import Navigator
 
 # The lanes' centres are read over the planner's reference window (planner.reference_reach) and a bit more,
@@ -131,7 +131,8 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
     ego_xy = np.array([ego.x, ego.y])
 
     network = env.road.network
-    ego_index = tuple(network.get_closest_lane_index(ego_xy, heading))
+    sampler = LaneSampler.of(network)
+    ego_index = tuple(sampler.closest_lanes([ego_xy], [heading])[0])
     route = None
     if navigator is not None:
         ego_index = tuple(navigator.locate(network, ego_xy, ego_index))
@@ -171,7 +172,7 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
     # A vehicle that can go several ways at a junction is one obstacle per way (beh.prediction_branches at most).
     predicted = [n for n in range(len(kept)) if beh.prediction == "lane_following" and ob_speeds[n] > 0.5]
     paths, owners = follow_lanes_branching(
-        network, [network.get_closest_lane_index(values[kept[n], :2], ob_headings[n]) for n in predicted],
+        network, sampler.closest_lanes(values[kept[predicted], :2], [ob_headings[n] for n in predicted]),
         [values[kept[n], :2] for n in predicted], [ob_headings[n] for n in predicted], ob_speeds[predicted],
         config.horizon, config.dt, beh.lateral_prediction_time, branches=beh.prediction_branches)
     ways: dict[int, list] = {}

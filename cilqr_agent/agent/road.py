@@ -37,6 +37,21 @@ class _LaneSamples:
     heading_jumps: bool = False  # np.unwrap would change some of the headings: interpolate a window's instead
 
 
+@dataclass(frozen=True)
+class _LaneTable:
+    """Every lane of a network in its order, with the straight ones' geometry as arrays (``closest_lanes``)."""
+
+    indices: list
+    lanes: list
+    straight: np.ndarray   # the columns of the straight lanes
+    other: list            # the columns of the others
+    start: np.ndarray      # (S, 2) of the straight lanes: start point,
+    direction: np.ndarray  # (S, 2) unit direction,
+    lateral: np.ndarray    # (S, 2) unit lateral direction,
+    length: np.ndarray     # (S,) length [m],
+    heading: np.ndarray    # (S,) heading [rad]
+
+
 class LaneSampler:
     """Centre points and headings of a road network's lanes at ``SAMPLE_SPACING``, computed lazily in
     chunks and kept for the network's life, so that a planning step reads arrays instead of calling
@@ -69,6 +84,48 @@ class LaneSampler:
             return sampler
         except TypeError:  # not weak-referenceable: no cache
             return cls(network)
+
+    def closest_lanes(self, positions, headings) -> list[LaneIndex]:
+        """highway-env's ``RoadNetwork.get_closest_lane_index(position, heading)`` for each of ``positions: (V, 2)``
+        with ``headings: (V,)``, at once: the same weighted distance (lateral offset, distance beyond the ends and
+        heading difference) to every lane in the network's order, the first smallest winning. Straight lanes, most
+        of every road, are measured for all vehicles in one pass; the other lanes by highway-env itself."""
+        positions = np.asarray(positions, dtype=float).reshape(-1, 2)
+        headings = np.asarray(headings, dtype=float).reshape(-1)
+        table = self._lane_table
+        distances = np.empty((len(positions), len(table.indices)))
+        if table.straight.size:
+            delta = positions[:, None, :] - table.start[None]
+            s = delta[..., 0] * table.direction[:, 0] + delta[..., 1] * table.direction[:, 1]
+            r = delta[..., 0] * table.lateral[:, 0] + delta[..., 1] * table.lateral[:, 1]
+            angle = np.abs((headings[:, None] - table.heading + np.pi) % (2 * np.pi) - np.pi)
+            distances[:, table.straight] = (np.abs(r) + np.maximum(s - table.length, 0.0) + np.maximum(-s, 0.0)
+                                            + angle)
+        for column in table.other:
+            lane = table.lanes[column]
+            distances[:, column] = [lane.distance_with_heading(p, h) for p, h in zip(positions, headings)]
+        return [table.indices[i] for i in np.argmin(distances, axis=1)] if len(table.indices) else []
+
+    @cached_property
+    def _lane_table(self) -> "_LaneTable":
+        from highway_env.road.lane import StraightLane
+
+        indices, lanes = [], []
+        for _from, to_dict in self.network.graph.items():
+            for _to, road in to_dict.items():
+                for i, lane in enumerate(road):
+                    indices.append((_from, _to, i))
+                    lanes.append(lane)
+        straight = np.array([i for i, lane in enumerate(lanes) if type(lane) is StraightLane], dtype=int)
+        chosen = [lanes[i] for i in straight]
+        return _LaneTable(
+            indices=indices, lanes=lanes, straight=straight,
+            other=[i for i in range(len(lanes)) if i not in set(straight.tolist())],
+            start=np.array([lane.start for lane in chosen], dtype=float).reshape(-1, 2),
+            direction=np.array([lane.direction for lane in chosen], dtype=float).reshape(-1, 2),
+            lateral=np.array([lane.direction_lateral for lane in chosen], dtype=float).reshape(-1, 2),
+            length=np.array([lane.length for lane in chosen], dtype=float),
+            heading=np.array([lane.heading for lane in chosen], dtype=float))
 
     def next_lane(self, index: LaneIndex, route=None) -> LaneIndex | None:
         """The lane that continues ``index``: along ``route`` (a :class:`~cilqr_agent.agent.route.Route`) where it
