@@ -305,3 +305,19 @@ def test_intersection_leaves_highway_envs_idm_class_alone():
     env.close()
     with pytest.raises(EnvError, match="other_vehicles_type"):
         make_env("intersection-v0", {"other_vehicles_type": "no.such.Vehicle"})
+
+
+def test_intersection_traffic_arrives_at_its_own_rate_whatever_the_policy_frequency():
+    """The intersections try a new vehicle with spawn_probability at every policy step of their 1 Hz: at the
+    agent's 5 Hz the chance per step is a fifth of it, a user's value too; an impossible value is an error."""
+    from cilqr_agent.agent.environment import spawn_probability_per_step
+
+    assert make_env("intersection-v1").unwrapped.config["spawn_probability"] == pytest.approx(0.6 / 5)
+    assert make_env("intersection-v0", {"spawn_probability": 0.5}).unwrapped.config["spawn_probability"] == \
+        pytest.approx(0.1)
+    assert make_env("intersection-v0", {"policy_frequency": 1}).unwrapped.config["spawn_probability"] == 0.6
+    assert spawn_probability_per_step(0.9, 5, 2) == 1.0  # a chance, capped
+    with pytest.raises(EnvError, match=r"spawn_probability=1\.5"):
+        make_env("intersection-v0", {"spawn_probability": 1.5})
+    with pytest.raises(EnvError, match="spawn_probability='often'"):
+        make_env("intersection-v0", {"spawn_probability": "often"})

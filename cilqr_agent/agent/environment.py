@@ -197,6 +197,10 @@ def make_env(env_id: str, config: dict[str, Any] | None = None, render_mode: str
     if _mutates_vehicle_class(env_class):
         merged["other_vehicles_type"] = own_vehicle_class_path(
             merged.get("other_vehicles_type", defaults["other_vehicles_type"]))
+    if "spawn_probability" in defaults:
+        merged["spawn_probability"] = spawn_probability_per_step(
+            merged.get("spawn_probability", defaults["spawn_probability"]), defaults["policy_frequency"],
+            merged.get("policy_frequency", defaults["policy_frequency"]))
     own_duration = "duration" in defaults and defaults["duration"] is not None
     if not own_duration or spec.max_episode_steps is not None:
         # The registered step limit counts the env's default policy steps; ours are AGENT_POLICY_FREQUENCY's.
@@ -206,6 +210,24 @@ def make_env(env_id: str, config: dict[str, Any] | None = None, render_mode: str
         make_kwargs.setdefault("max_episode_steps", max(1, math.ceil(duration * policy_frequency - 1e-9)))
     patched_spec = dataclasses.replace(spec, entry_point=agent_env_class(env_class))
     return gym.make(patched_spec, config=merged, render_mode=render_mode, **make_kwargs)
+
+
+def spawn_probability_per_step(probability: float, env_frequency: float, policy_frequency: float) -> float:
+    """The chance per policy step that gives the traffic the arrival rate an env's ``spawn_probability`` means.
+
+    The intersections draw a new vehicle with ``spawn_probability`` at every policy step, and their default policy
+    frequency is 1 Hz: at the agent's 5 Hz the same probability would bring five times the attempts per second
+    (15.6 vehicles on the road on average over intersection-v1's 13 s instead of 10.3). So ``probability`` is read
+    per step of the env's own ``env_frequency`` [Hz] and scaled to the same expected attempts per second at
+    ``policy_frequency`` [Hz] (a user's value too)."""
+    try:
+        probability = float(probability)
+    except (TypeError, ValueError):
+        raise EnvError(f"spawn_probability={probability!r} must be a number in [0, 1]") from None
+    if not 0.0 <= probability <= 1.0:
+        raise EnvError(f"spawn_probability={probability!r} must be in [0, 1] (a chance per step of the env's own "
+                       f"{env_frequency} Hz)")
+    return min(1.0, probability * env_frequency / policy_frequency)
 
 
 def agent_env_class(env_class: type) -> type:
