@@ -318,3 +318,23 @@ def test_a_lane_the_ego_is_partly_in_is_kept_at_a_seam():
     lanes = [Lane(id=0, center=arc(20.0), width=5.0), Lane(id=1, center=arc(25.0), width=5.0)]
     assert [lane.id for lane in _mind_the_seams(lanes, 0, (20.0, 1.0))] == [0]        # in its lane: a seam
     assert [lane.id for lane in _mind_the_seams(lanes, 0, (21.8, 1.0))] == [0, 1]     # straddling: kept
+
+
+def test_a_stop_line_goes_once_the_free_plan_crosses_and_stays_while_it_would_wait():
+    """A car standing beyond the yield line: the free plan would stop in the junction, so the ego stops at the line;
+    the car gone, the line goes at the next step while the ego still rolls (it does not first stand); the car back
+    when the ego is too close to stop comfortably before the line, a line already set stays."""
+    blocker = ObstacleState(x=45.0, y=0.0, vx=0.0, vy=0.0, heading=0.0)
+
+    def at(x, speed, obstacles):
+        return dataclasses.replace(_yield_scene(speed, x=x), obstacles=tuple(obstacles))
+
+    behaviour = DrivingBehaviour(PlannerConfig())
+    assert behaviour.step(at(0.0, 8.0, [blocker])).scene.stop_point is not None
+    released = behaviour.step(at(1.6, 7.8, []))
+    assert released.scene.stop_point is None and released.plan.speed[-1] > 7.8
+    behaviour = DrivingBehaviour(PlannerConfig())
+    behaviour.step(at(0.0, 8.0, [blocker]))
+    assert behaviour.step(at(20.0, 8.0, [blocker])).scene.stop_point is not None  # 5.5 m left: it keeps to the line
+    fresh = DrivingBehaviour(PlannerConfig())
+    assert fresh.step(at(20.0, 8.0, [blocker])).scene.stop_point is None  # too late to set one: the free plan

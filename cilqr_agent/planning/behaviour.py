@@ -98,17 +98,17 @@ class DrivingBehaviour:
         """The plan to drive on ``scene``. Where the ego's lane enters a junction without priority
         (``scene.yield_point``), a plan that would slow down past the line (waiting in the junction, across the path
         of traffic with priority) is not taken while the ego can still stop before it: the step is planned again
-        with the line as a stop line (``scene.stop_point``)."""
+        with the line as a stop line (``scene.stop_point``). The free plan is looked at again at every step: once
+        it crosses the junction without waiting in it (the gap has come), the stop line goes; while it would still
+        wait there, a stop line once set stays, even where comfortable braking no longer stops before it."""
         st = self._state
         if scene.yield_point is None or scene.stop_point is not None:
             st.yielding = False
             return self._step(scene)
         line = dataclasses.replace(scene, stop_point=scene.yield_point)
-        if st.yielding and scene.ego.speed >= HALT_SPEED:
-            return self._step(line)  # stopping at the line: kept until the ego stands, then looked at again
         before = dataclasses.replace(st, warm=dict(st.warm))
         decision = self._step(scene)
-        if not _waits_past(decision.plan, scene) or not _can_stop_before(scene, self.config):
+        if not _waits_past(decision.plan, scene) or not (before.yielding or _can_stop_before(scene, self.config)):
             self._state.yielding = False
             return decision
         self._state = before
@@ -272,7 +272,6 @@ class DrivingBehaviour:
                                 candidates=tuple(candidates))
 
 
-HALT_SPEED = 0.5   # [m/s] an ego slower than this stands at a yield line
 CLEAR_SPEED = 3.0  # [m/s] a plan past a yield line that slows below this (or below its speed there) is waiting in
                    # the junction, not driving through it
 SLOWING_TOLERANCE = 0.5  # [m/s]
