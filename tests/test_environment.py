@@ -245,14 +245,14 @@ def test_road_env_runs_the_policy(env_id):
 
 @pytest.mark.sim
 def test_lane_keeping_takes_render_mode_and_steps_with_the_kinematic_ego():
-    from cilqr_agent.agent.environment import DEFAULT_EPISODE_DURATION_S
-
     env = make_env("lane-keeping-v0", render_mode="rgb_array")
     assert env.unwrapped.render_mode == "rgb_array"
     env.close()
     env, policy = _drive_a_little("lane-keeping-v0", steps=5)
     assert len(env.unwrapped.trajectory) >= 5  # its store_data ran on every step
-    assert env.unwrapped.config["duration"] == DEFAULT_EPISODE_DURATION_S
+    # Its registered 200 steps at its own 10 Hz: 20 s, before its 500 m road ends (not 40 s of the default).
+    assert env.unwrapped.config["duration"] == 20.0
+    assert env.spec.max_episode_steps == 20 * env.unwrapped.config["policy_frequency"]
     env.close()
 
 

@@ -57,12 +57,15 @@ AGENT_ACTION = {
 }
 AGENT_POLICY_FREQUENCY = 5  # [Hz] the env keeps its own simulation frequency (15 Hz, or 5 Hz in *-fast)
 
-# [s] The episode duration of envs whose config has no ``duration`` of their own (two-way, merge, merge-generic,
-# lane-keeping): long enough to overtake on two-way-v0. make_env enforces it with gymnasium's TimeLimit, in place
-# of the step limits highway-env registers (two-way-v0: 15 steps, lane-keeping-v0: 200), which count steps at
-# the env's default policy frequency (1 Hz, 10 Hz) and so end two-way-v0 after 3 s at the agent's 5 Hz.
-# A user's ``duration`` [s] in the env config is accepted for every env and replaces it.
+# [s] The episode duration of envs whose config has no ``duration`` of their own (two-way, merge, merge-generic):
+# long enough to overtake on two-way-v0. make_env enforces it with gymnasium's TimeLimit, in place of the step
+# limits highway-env registers, which count steps at the env's default policy frequency and so end two-way-v0
+# (15 steps at 1 Hz) after 3 s at the agent's 5 Hz. A registered limit of at least MIN_REGISTERED_DURATION_S at
+# the env's own frequency is the env's duration instead: lane-keeping-v0's 200 steps at 10 Hz, 20 s, whose road
+# ends after 500 m (in 40 s both drivers drove off its end). A user's ``duration`` [s] in the env config is
+# accepted for every env and replaces both.
 DEFAULT_EPISODE_DURATION_S = 40.0
+MIN_REGISTERED_DURATION_S = 20.0  # [s] two-way-v0's 15 s are too short for an overtake; lane-keeping-v0's 20 s are not
 
 # Goal-conditioned parking: no lanes to follow, the task is a pose on an open lot.
 _GOAL_CONDITIONED_HINT = (
@@ -157,9 +160,10 @@ def make_env(env_id: str, config: dict[str, Any] | None = None, render_mode: str
     highway-env's ``config`` dict. Goal-conditioned parking (parking-v0 and its variants) has no lanes
     and raises :class:`EnvError`.
 
-    Episodes last the env's ``duration`` [s] (its own, or the user's); an env without one (two-way,
-    merge, lane-keeping) gets ``duration`` = :data:`DEFAULT_EPISODE_DURATION_S`, enforced by a
-    ``TimeLimit`` in steps of the agent's policy period.
+    Episodes last the env's ``duration`` [s] (its own, or the user's); an env without one gets its registered
+    step limit at its own policy frequency where that is at least :data:`MIN_REGISTERED_DURATION_S`
+    (lane-keeping: 20 s), else :data:`DEFAULT_EPISODE_DURATION_S` (two-way, merge), enforced by a ``TimeLimit``
+    in steps of the agent's policy period.
 
     Example:
         >>> env = make_env("highway-fast-v0", {"vehicles_count": 5})
@@ -204,7 +208,9 @@ def make_env(env_id: str, config: dict[str, Any] | None = None, render_mode: str
     own_duration = "duration" in defaults and defaults["duration"] is not None
     if not own_duration or spec.max_episode_steps is not None:
         # The registered step limit counts the env's default policy steps; ours are AGENT_POLICY_FREQUENCY's.
-        duration = float(merged.setdefault("duration", DEFAULT_EPISODE_DURATION_S) if not own_duration
+        registered = spec.max_episode_steps / defaults["policy_frequency"] if spec.max_episode_steps else 0.0
+        default = registered if registered >= MIN_REGISTERED_DURATION_S else DEFAULT_EPISODE_DURATION_S
+        duration = float(merged.setdefault("duration", default) if not own_duration
                          else merged.get("duration", defaults["duration"]))
         policy_frequency = merged.get("policy_frequency", defaults["policy_frequency"])
         make_kwargs.setdefault("max_episode_steps", max(1, math.ceil(duration * policy_frequency - 1e-9)))
