@@ -120,7 +120,7 @@ class LaneSampler:
         chosen = [lanes[i] for i in straight]
         return _LaneTable(
             indices=indices, lanes=lanes, straight=straight,
-            other=[i for i in range(len(lanes)) if i not in set(straight.tolist())],
+            other=[i for i, lane in enumerate(lanes) if type(lane) is not StraightLane],
             start=np.array([lane.start for lane in chosen], dtype=float).reshape(-1, 2),
             direction=np.array([lane.direction for lane in chosen], dtype=float).reshape(-1, 2),
             lateral=np.array([lane.direction_lateral for lane in chosen], dtype=float).reshape(-1, 2),
