@@ -338,3 +338,36 @@ def test_a_stop_line_goes_once_the_free_plan_crosses_and_stays_while_it_would_wa
     assert behaviour.step(at(20.0, 8.0, [blocker])).scene.stop_point is not None  # 5.5 m left: it keeps to the line
     fresh = DrivingBehaviour(PlannerConfig())
     assert fresh.step(at(20.0, 8.0, [blocker])).scene.stop_point is None  # too late to set one: the free plan
+
+
+def test_a_follower_closing_in_on_a_waiting_ego_leaves_it_a_plan():
+    """The ego stands at a stop line with a car rolling up behind it: the follower is predicted to stop the standstill
+    gap behind, and its ellipse (which reaches further than that gap) gives way there, so standing is a plan."""
+    follower = ObstacleState(x=-14.0, y=0.0, vx=3.0, vy=0.0, heading=0.0)
+    scene = dataclasses.replace(_straight_scene(0.0, [follower]), stop_point=np.array([3.0, 0.0]))
+    plan = Planner(PlannerConfig()).plan(scene)
+    assert plan.feasible and plan.max_violation <= 1e-3
+    assert plan.xy[:, 0].max() < 3.0
+
+
+def test_the_junction_is_entered_only_on_a_comfortable_plan():
+    """A free plan that crosses the yield line at the vehicle's limits (the emergency tier) is replaced by stopping at
+    the line while the ego can still stop comfortably before it."""
+    from cilqr_agent.planning.behaviour import Decision
+    from cilqr_agent.planning.modes import Mode
+
+    behaviour = DrivingBehaviour(PlannerConfig())
+    scene = _yield_scene(8.0)
+    solved = []
+    real_step = behaviour._step
+
+    def step(s):
+        decision = real_step(s)
+        solved.append(s.stop_point)
+        return decision if s.stop_point is not None else Decision(plan=decision.plan, mode=Mode.EMERGENCY,
+                                                                  target_lane=0, lane_change=False, scene=s)
+
+    behaviour._step = step
+    decision = behaviour.step(scene)
+    assert solved[0] is None and solved[1] is not None  # the free plan drove through the line, at the limits
+    assert decision.scene.stop_point is not None and decision.mode is Mode.PLANNED

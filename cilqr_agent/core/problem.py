@@ -82,7 +82,8 @@ class Obstacles:
         return cls.from_predictions(centers, headings, lengths, widths, speeds, ego_radius=radius,
                                     t_safe=s.t_safe, s_safe=s.s_safe, lateral_factor=s.lateral_factor)
 
-    def around(self, path_xy, path_heading, config: PlannerConfig, lengths, widths, moving=None) -> "Obstacles":
+    def around(self, path_xy, path_heading, config: PlannerConfig, lengths, widths, moving=None,
+               held=None) -> "Obstacles":
         """The ellipses, with those the ego cannot keep out of shrunk to let it.
 
         ``path_xy: (N+1, 2)``, ``path_heading: (N+1,)`` are the ego's poses along its lane while it brakes at once,
@@ -99,6 +100,9 @@ class Obstacles:
           that of an obstacle that does not move (``moving`` False) stays shrunk: the ego, which does not
           reverse, could not make room for it to grow. A stopped obstacle ahead is passed or stopped behind
           with its whole margin, not braked up to.
+        * A follower ``held`` behind the ego (predicted to stop the standstill gap behind that path) is shrunk at each
+          step as an obstacle ahead is: its speed-grown ellipse reaches further than that gap, and a follower
+          closing in on a waiting ego would otherwise leave no plan, not even waiting.
         """
         if not self.count:
             return self
@@ -108,6 +112,8 @@ class Obstacles:
         grows = np.ones(self.count, dtype=bool) if moving is None else np.asarray(moving, dtype=bool)
         ahead = grows & (np.cos(path_heading[0]) * (self.centers[0, :, 0] - path_xy[0, 0]) +
                          np.sin(path_heading[0]) * (self.centers[0, :, 1] - path_xy[0, 1]) > 0.0)
+        if held is not None:
+            ahead |= np.asarray(held, dtype=bool)
         factor = np.ones_like(q)
         factor[:, ahead] = np.where(q[:, ahead] < 1.0, np.sqrt(q[:, ahead]) * ELLIPSE_RECOVERY_SHRINK, 1.0)
         inside = ~ahead & (q[0] < 1.0)

@@ -97,7 +97,8 @@ class DrivingBehaviour:
     def step(self, scene: Scene) -> Decision:
         """The plan to drive on ``scene``. Where the ego's lane enters a junction without priority
         (``scene.yield_point``), a plan that would slow down past the line (waiting in the junction, across the path
-        of traffic with priority) is not taken while the ego can still stop before it: the step is planned again
+        of traffic with priority), or would cross it without being comfortable (at the vehicle's limits, or a
+        fallback), is not taken while the ego can still stop before it: the step is planned again
         with the line as a stop line (``scene.stop_point``). The free plan is looked at again at every step: once
         it crosses the junction without waiting in it (the gap has come), the stop line goes; while it would still
         wait there, a stop line once set stays, even where comfortable braking no longer stops before it."""
@@ -108,7 +109,11 @@ class DrivingBehaviour:
         line = dataclasses.replace(scene, stop_point=scene.yield_point)
         before = dataclasses.replace(st, warm=dict(st.warm))
         decision = self._step(scene)
-        if not _waits_past(decision.plan, scene) or not (before.yielding or _can_stop_before(scene, self.config)):
+        # Into the junction only on a comfortable plan: one at the vehicle's limits (or none) has no margin left for
+        # the traffic with priority.
+        unsure = decision.mode is not Mode.PLANNED and _past_line(decision.plan, scene).size > 0
+        waits = unsure or _waits_past(decision.plan, scene)
+        if not waits or not (before.yielding or _can_stop_before(scene, self.config)):
             self._state.yielding = False
             return decision
         self._state = before
@@ -283,12 +288,17 @@ def _along_ego_lane(scene: Scene, points) -> np.ndarray:
     return s
 
 
+def _past_line(plan: Plan, scene: Scene) -> np.ndarray:
+    """The steps of ``plan`` at which the ego's front is past the yield line."""
+    s = _along_ego_lane(scene, np.vstack([plan.xy, scene.yield_point]))
+    return np.flatnonzero(s[:-1] + 0.5 * scene.ego.length > s[-1])
+
+
 def _waits_past(plan: Plan, scene: Scene) -> bool:
     """Whether ``plan`` would wait in the junction, across the path of traffic with priority: it slows down to cross
     the yield line below ``CLEAR_SPEED`` (creeping in), or past the line below ``CLEAR_SPEED`` or its speed there
     (by more than ``SLOWING_TOLERANCE``). A plan that pulls away from the line through the junction does not."""
-    s = _along_ego_lane(scene, np.vstack([plan.xy, scene.yield_point]))
-    past = np.flatnonzero(s[:-1] + 0.5 * scene.ego.length > s[-1])
+    past = _past_line(plan, scene)
     if not past.size:
         return False
     speed = np.asarray(plan.speed)

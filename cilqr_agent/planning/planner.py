@@ -318,10 +318,11 @@ class Planner:
         centers, headings = predict_obstacles(scene.obstacles, cfg.horizon, cfg.dt)
         lengths, widths = [o.length for o in scene.obstacles], [o.width for o in scene.obstacles]
         path_xy, path_heading = braking_path(scene, cfg)
-        centers = followers_behind(scene, centers, path_xy, lengths, cfg.safety.standstill_gap)
-        ellipses = Obstacles.for_config(centers, headings, lengths, widths, [o.speed for o in scene.obstacles], cfg)
+        kept = followers_behind(scene, centers, path_xy, lengths, cfg.safety.standstill_gap)
+        held = np.any(kept != centers, axis=(0, 2))  # the followers predicted to stop behind the ego
+        ellipses = Obstacles.for_config(kept, headings, lengths, widths, [o.speed for o in scene.obstacles], cfg)
         moving = [o.speed >= LEAVING_MIN_SPEED for o in scene.obstacles]
-        return ellipses.around(path_xy, path_heading, cfg, lengths, widths, moving)
+        return ellipses.around(path_xy, path_heading, cfg, lengths, widths, moving, held=held)
 
 
 def braking_path(scene: Scene, cfg: PlannerConfig) -> tuple[np.ndarray, np.ndarray]:
