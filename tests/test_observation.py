@@ -163,6 +163,18 @@ def test_lane_following_prediction(highway):
     assert scene.horizon == cfg.horizon and scene.dt == cfg.dt
 
 
+def test_a_vehicle_backing_up_is_predicted_at_constant_velocity(highway):
+    """highway-env's drivers back up (its IDM overshoots a target speed of 0): one whose velocity points against its
+    heading moves on as it moves now, not forwards along its lane."""
+    features = features_of(highway)
+    obs = hand_built(features)
+    obs[1] = row(features, x=130.0, y=4.0, vx=-3.0, vy=0.0, heading=0.0)  # facing +x, moving -x
+    scene, _ = scene_from_observation(obs, highway, PlannerConfig())
+    backing = next(o for o in scene.obstacles if round(o.x) == 130)
+    assert backing.trajectory is None and backing.vx == -3.0
+    assert next(o for o in scene.obstacles if round(o.x) == 160).trajectory is not None  # forwards: along its lane
+
+
 def test_constant_velocity_prediction_has_no_trajectories(highway):
     cfg = PlannerConfig.from_dict({"behaviour": {"prediction": "constant_velocity"}})
     scene, _ = scene_from_observation(hand_built(features_of(highway)), highway, cfg)

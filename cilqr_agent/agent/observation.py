@@ -168,9 +168,14 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
     kept = np.flatnonzero(listed & usable & in_range)
     ob_headings = [_heading(others[i], col) for i in kept]
     ob_speeds = np.hypot(values[kept, 2], values[kept, 3])
-    # Lane-following predictions for the moving vehicles, all at once (the others keep constant velocity).
-    # A vehicle that can go several ways at a junction is one obstacle per way (beh.prediction_branches at most).
-    predicted = [n for n in range(len(kept)) if beh.prediction == "lane_following" and ob_speeds[n] > 0.5]
+    # highway-env's drivers back up (its IDM, told to yield, overshoots a target speed of 0: down to -40 m/s), and
+    # steer while they do: one predicted forwards along its lane drives away from what it backs into.
+    backing = values[kept, 2] * np.cos(ob_headings) + values[kept, 3] * np.sin(ob_headings) < 0.0
+    # Lane-following predictions for the vehicles moving forwards, all at once (the others keep constant velocity,
+    # a vehicle backing up too). A vehicle that can go several ways at a junction is one obstacle per way
+    # (beh.prediction_branches at most).
+    predicted = [n for n in range(len(kept))
+                 if beh.prediction == "lane_following" and ob_speeds[n] > 0.5 and not backing[n]]
     paths, owners = follow_lanes_branching(
         network, sampler.closest_lanes(values[kept[predicted], :2], [ob_headings[n] for n in predicted]),
         [values[kept[n], :2] for n in predicted], [ob_headings[n] for n in predicted], ob_speeds[predicted],
