@@ -250,6 +250,9 @@ def test_on_road_flags_give_off_road_and_its_step_count():
     assert m["off_road"] is True and m["off_road_steps"] == 3
     m = episode_metrics(make_trace(straight([20.0] * 6)), dt=DT)
     assert m["off_road"] is False and m["off_road_steps"] == 0
+    # Where the env places the ego at the reset is not the driver's doing: only the steps after it count.
+    m = episode_metrics(make_trace(straight([20.0] * 6), on_road=[False, True, True, True, True, True]), dt=DT)
+    assert m["off_road"] is False and m["off_road_steps"] == 0
 
 
 # ---------------------------------------------------------------------------------------------- planner

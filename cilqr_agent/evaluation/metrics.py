@@ -508,7 +508,8 @@ def episode_metrics(trace, *, dt: float, ego_length: float = 5.0, ego_width: flo
     stall_s = longest_stall(speed[1:], gap[1:], dt)
     distance = path_length(ego[:, :2])
     changes = lane_changes(trace.lane)
-    on_road = np.asarray(trace.on_road, dtype=bool)
+    on_road = np.asarray(trace.on_road, dtype=bool)[1:]  # after the reset too (lane-keeping-v0 places the ego
+                                                         # with a corner on its lane's edge)
     iterations = np.asarray(trace.iterations, dtype=float)
 
     return {
