@@ -70,6 +70,7 @@ class LaneSampler:
         self._lanes: dict[tuple, _LaneSamples] = {}
         self._next: dict[tuple, LaneIndex | None] = {}
         self._previous: dict[tuple, LaneIndex | None] = {}
+        self._successors: dict[LaneIndex, list[LaneIndex]] = {}
 
     @property
     def network(self):
@@ -142,12 +143,11 @@ class LaneSampler:
         """Every lane that continues ``index`` (one per road on from its end that it joins, as :func:`next_lane_index`
         judges a join), the road's own continuation first: the ways a vehicle can go at a junction."""
         index = tuple(index)
-        key = ("all", index)
-        if key not in self._next:
+        if index not in self._successors:
             first = self.next_lane(index)
             others = [lane for lane in continuations(self.network, index) if lane != first]
-            self._next[key] = ([first] if first is not None else []) + others
-        return self._next[key]
+            self._successors[index] = ([first] if first is not None else []) + others
+        return self._successors[index]
 
     def previous_lane(self, index: LaneIndex, route=None) -> LaneIndex | None:
         """The lane that ``index`` continues: along ``route`` the lane of its previous road that leads into it (a

@@ -239,8 +239,7 @@ class Navigator:
         key = tuple(lane_index)
         if key not in self._yields:
             self._yields[key] = first_yield(network, self.route, key)
-        line, distance = self._yields[key]
-        return line if line is not None and distance <= within else None
+        return _within(*self._yields[key], within)
 
 
 @dataclass(frozen=True)
@@ -267,7 +266,11 @@ def yield_line(network, route: Route | None, lane_index: LaneIndex, within: floa
     """
     if route is None:
         return None
-    line, distance = first_yield(network, route, tuple(lane_index))
+    return _within(*first_yield(network, route, tuple(lane_index)), within)
+
+
+def _within(line: YieldLine | None, distance: float, within: float) -> YieldLine | None:
+    """``line`` where the lane that ends at it starts within ``within`` metres (``distance``), else None."""
     return line if line is not None and distance <= within else None
 
 
