@@ -14,6 +14,7 @@ from cilqr_agent.core import geometry
 from cilqr_agent.core.constraints import Z_MAX, Z_NEGLIGIBLE, barrier, control_bound, ellipse_constraint, road_constraints
 from cilqr_agent.core.costs import (N_WEIGHTS, V_DES, W_ACC, W_DACC, W_DSTEER, W_OFF, W_STEER, W_TERMINAL,
                                W_VEL, control_cost, tracking_cost)
+from cilqr_agent.core.drivable import RoadProfile
 from cilqr_agent.core.reference import ReferenceCurve, project
 from finite_differences import central_differences
 
@@ -138,11 +139,13 @@ def test_control_cost_gradient_and_exact_hessian(first):
 
 # --- constraints ---------------------------------------------------------------------------------
 
-def _road(curve, x, d_right, d_left, half_length, half_width):
-    _, d, th, gx, gy = project(curve.s0, curve.h, curve.coef, x[0], x[1], np.nan)
+def _road(curve, x, d_right, d_left, half_length, half_width, profile=None):
+    s, d, th, gx, gy = project(curve.s0, curve.h, curve.coef, x[0], x[1], np.nan)
+    profile = profile or RoadProfile.constant(d_right, d_left)
     c = np.empty(4)
     g = np.empty((4, 4))
-    road_constraints(x, d, th, gx, gy, d_right, d_left, half_length, half_width, c, g)
+    road_constraints(x, s, d, th, gx, gy, profile.s0, profile.h, profile.right, profile.left, half_length,
+                     half_width, c, g)
     return c, g
 
 
@@ -156,6 +159,21 @@ def test_road_constraint_gradients(name):
         _close(g, central_differences(lambda y: _road(curve, y, *args)[0], x))
 
 
+@pytest.mark.parametrize("name", sorted(CURVES))
+def test_road_constraint_gradients_on_a_road_whose_edges_move(name):
+    """Edges that change along the reference (a narrowing, a widening): each corner's edge moves with its own
+    arc length, which moves with the position and the heading."""
+    curve = CURVES[name]
+    rng = np.random.default_rng(27)
+    h = 1.5
+    M = int((curve.s_end - curve.s0) / h) + 2
+    profile = RoadProfile(curve.s0, h, -rng.uniform(1, 6, M), rng.uniform(1, 6, M))
+    for x in _states_near(curve, rng, 25):
+        c, g = _road(curve, x, 0.0, 0.0, 2.5, 1.0, profile)
+        # (the arc length's gradient takes the fitted curve's speed |c'(s)| as 1, true to about 1e-5)
+        _close(g, central_differences(lambda y: _road(curve, y, 0.0, 0.0, 2.5, 1.0, profile)[0], x), rtol=5e-5)
+
+
 def test_road_constraints_are_the_corner_offsets_on_a_straight_road():
     """Along +x the lateral offset of a point is its y: each constraint is a true corner's margin."""
     curve = ReferenceCurve.fit([[-100.0, 0.0], [300.0, 0.0]])
@@ -165,6 +183,25 @@ def test_road_constraints_are_the_corner_offsets_on_a_straight_road():
         c, _ = _road(curve, x, -2.0, 6.0, 2.5, 1.0)
         fl, rl, rr, fr = geometry.footprint(x[0], x[1], x[3], 5.0, 2.0)
         np.testing.assert_allclose(c, [fl[1] - 6.0, -2.0 - fr[1], rl[1] - 6.0, -2.0 - rr[1]], atol=1e-12)
+
+
+def test_each_corner_meets_the_edges_at_its_own_place_along_the_road():
+    """A road whose left edge comes in from 6 to 2 m between x = 100 and 110: the front corners feel it first."""
+    curve = ReferenceCurve.fit([[-100.0, 0.0], [300.0, 0.0]])  # arc length s = x + 100
+    s = np.arange(0.0, 401.0, 1.0)
+    left = np.interp(s - 100.0, [100.0, 110.0], [6.0, 2.0])
+    profile = RoadProfile(0.0, 1.0, np.full(s.shape, -2.0), left)
+    rng = np.random.default_rng(28)
+    for _ in range(30):
+        x = np.array([rng.uniform(95, 115), rng.uniform(-1, 1), 20.0, rng.uniform(-0.5, 0.5)])
+        c, _ = _road(curve, x, 0.0, 0.0, 2.5, 1.0, profile)
+        fl, rl, rr, fr = geometry.footprint(x[0], x[1], x[3], 5.0, 2.0)
+        # a corner's edge is the profile's at the point of the reference beside the car's centre, moved by the
+        # corner's distance along the reference (x + sigma L cos(theta))
+        front, rear = x[0] + 2.5 * np.cos(x[3]), x[0] - 2.5 * np.cos(x[3])
+        edge = lambda at: np.interp(at + 100.0, s, left)
+        expected = [fl[1] - edge(front), -2.0 - fr[1], rl[1] - edge(rear), -2.0 - rr[1]]
+        np.testing.assert_allclose(c, expected, atol=1e-9)
 
 
 def test_ellipse_constraint_value_and_gradient():

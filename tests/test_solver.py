@@ -235,7 +235,7 @@ def brute_force_cost(problem, U):
     objective = barrier_sum = 0.0
     worst = -np.inf
     for k in range(N + 1):
-        _, d, th, gx, gy = project(ref.s0, ref.h, ref.coef, X[k, 0], X[k, 1], np.nan)
+        s, d, th, gx, gy = project(ref.s0, ref.h, ref.coef, X[k, 0], X[k, 1], np.nan)
         scale = w[W_TERMINAL] if k == N else 1.0
         objective += tracking_cost(X[k], d, th, gx, gy, w, scale, np.zeros(4), np.zeros((4, 4)), with_derivatives=False)
         if k < N:
@@ -249,8 +249,9 @@ def brute_force_cost(problem, U):
         if k == 0:
             continue
         c = np.empty(4)
-        road_constraints(X[k], d, th, gx, gy, problem.road[0], problem.road[1], *problem.ego_half_size, c,
-                         np.empty((4, 4)))
+        profile = problem.road_profile
+        road_constraints(X[k], s, d, th, gx, gy, profile.s0, profile.h, profile.right, profile.left,
+                         *problem.ego_half_size, c, np.empty((4, 4)))
         cs = list(c)
         for j in range(obs.count):
             for off in problem.circle_offsets:
@@ -335,7 +336,8 @@ def test_kernel_problem_holds_the_problem_as_documented():
     assert data.model_id == problem.model.model_id
     np.testing.assert_array_equal(data.model_params, problem.model.params)
     assert data.weights is problem.weights and data.obstacle_centers is problem.obstacles.centers
-    assert (data.d_right, data.d_left) == problem.road
+    assert data.road_right is problem.road_profile.right and data.road_left is problem.road_profile.left
+    assert problem.road_profile.at(0.0) == problem.road  # no profile given: the road's edges everywhere
     assert (data.half_length, data.half_width) == problem.ego_half_size
     assert data.obstacle_cos_sin.shape == (N + 1, J, 2)
     np.testing.assert_array_equal(data.obstacle_cos_sin[..., 0], np.cos(problem.obstacles.headings))

@@ -34,6 +34,7 @@ from ..planning.planner import REFERENCE_BEHIND, reference_reach
 from ..planning.scene import DEFAULT_WIDTH, EgoState, Lane, ObstacleState, Scene
 from ..planning.snapshot import MAX_COORDINATE, MAX_SPEED
 from .environment import REQUIRED_FEATURES
+from .drivable import DrivableArea
 from .road import LaneSampler, follow_lanes_branching, lane_geometry
 from .route import Navigator
 
@@ -188,7 +189,8 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
                  for n, i in enumerate(kept) for trajectory in ways.get(n, [None])]
     scene = Scene(ego=ego, obstacles=tuple(obstacles), lanes=tuple(lanes), ego_lane=int(ego_index[2]),
                   desired_speed=float(desired), dt=config.dt, horizon=config.horizon,
-                  previous_action=None if previous_action is None else np.asarray(previous_action, dtype=float))
+                  previous_action=None if previous_action is None else np.asarray(previous_action, dtype=float),
+                  drivable=DrivableArea.of(network).around([lane.center for lane in lanes]))
     if route is not None:
         line = navigator.yield_line(network, ego_index, within=reach)
         if line is not None:

@@ -4,9 +4,10 @@ Each constraint is scaled to a comparable size so that one pair of barrier param
 
 * control bounds: ``(u_i - u_max_i) / r_i`` and ``(u_min_i - u_i) / r_i`` with ``r_i`` half the range;
 * road edges, in metres: the ego's four corners stay between the edges ``d_right < d_left`` given as
-  lateral offsets from the reference curve. A corner's offset is ``d + sigma L sin(e) +- W cos(e)``
-  with ``e = theta - theta_r``, ``L, W`` half the ego's length and width and ``sigma = +-1`` for the
-  front and rear corners (the road is taken as straight across the car's length);
+  lateral offsets from the reference curve, at each arc length (a road profile). A corner's offset is
+  ``d + sigma L sin(e) +- W cos(e)`` with ``e = theta - theta_r``, ``L, W`` half the ego's length and width
+  and ``sigma = +-1`` for the front and rear corners (the road is taken as straight across the car's
+  length), and its edges are the profile's at its own arc length ``s + sigma L cos(e)``;
 * the rates model's levels, scaled by their ranges: the applied acceleration and steering inside their
   bounds, and the bicycle's lateral acceleration ``v^2 sin(beta) / (L/2)`` inside its limit; its lateral
   jerk ``v^2 steering_rate / L`` inside its own (a constraint of state and control);
@@ -27,6 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from ._jit import njit
+from .drivable import edges_at
 from .dynamics import ACC_LEVEL, N_STATE, STEER_LEVEL, V
 
 Z_MAX = 5.0
@@ -51,24 +53,38 @@ def barrier(c, q1, q2):
 
 
 @njit
-def road_constraints(x, d, theta_r, dth_px, dth_py, d_right, d_left, half_length, half_width, c, g):
-    """The four corner-inside-edge constraints into ``c: (4,)`` and their gradients by x into ``g: (4, 4)``."""
+def road_constraints(x, s, d, theta_r, dth_px, dth_py, road_s0, road_h, road_right, road_left, half_length,
+                     half_width, c, g):
+    """The four corner-inside-edge constraints into ``c: (4,)`` and their gradients by x into ``g: (4, 4)``.
+
+    ``s, d, theta_r, dth_px, dth_py`` are the projection of ``x`` on the reference; the edges are the road profile
+    ``road_*`` (see :class:`~cilqr_agent.core.drivable.RoadProfile`), read at each corner's own arc length
+    ``s + sigma L cos(e)``, so that the front corners meet a narrowing road before the rear ones.
+    The arc length moves with the position by ``ds/dp = t / (1 - kappa d)``, ``t`` the reference's tangent;
+    ``kappa / (1 - kappa d)`` is ``dtheta_r/dp . t``, so ``1 / (1 - kappa d) = 1 + d dtheta_r/dp . t``."""
     e = x[3] - theta_r
     se, ce = np.sin(e), np.cos(e)
-    dd = (-np.sin(theta_r), np.cos(theta_r), 0.0, 0.0)
+    ct, st = np.cos(theta_r), np.sin(theta_r)
+    dd = (-st, ct, 0.0, 0.0)
     de = (-dth_px, -dth_py, 0.0, 1.0)
+    stretch = 1.0 + d * (dth_px * ct + dth_py * st)
+    ds = (ct * stretch, st * stretch, 0.0, 0.0)
     i = 0
     for sigma in (1.0, -1.0):
         along = sigma * half_length * se
         d_along = sigma * half_length * ce
+        d_right, d_left, slope_right, slope_left = edges_at(road_s0, road_h, road_right, road_left,
+                                                            s + sigma * half_length * ce)
+        # the corner's arc length s + sigma L cos(e) moves by ds - sigma L sin(e) de
+        s_along = -sigma * half_length * se
         # left edge: d + along + W cos e <= d_left
         c[i] = d + along + half_width * ce - d_left
         for j in range(N_STATE):
-            g[i, j] = dd[j] + (d_along - half_width * se) * de[j]
+            g[i, j] = dd[j] + (d_along - half_width * se) * de[j] - slope_left * (ds[j] + s_along * de[j])
         # right edge: d + along - W cos e >= d_right
         c[i + 1] = d_right - (d + along - half_width * ce)
         for j in range(N_STATE):
-            g[i + 1, j] = -(dd[j] + (d_along + half_width * se) * de[j])
+            g[i + 1, j] = slope_right * (ds[j] + s_along * de[j]) - (dd[j] + (d_along + half_width * se) * de[j])
         i += 2
 
 

@@ -19,6 +19,7 @@ from .constraints import lateral_acceleration
 from .costs import (COMFORT_A_HI, COMFORT_A_LO, COMFORT_JERK, COMFORT_LAT, COMFORT_LAT_JERK, HALF_LENGTH,
                     LATERAL_GAIN, N_WEIGHTS, S_HEADWAY, T_HEADWAY, V_DES, W_ACC, W_BEYOND, W_DACC, W_DSTEER,
                     W_HEADWAY, W_LEVEL_ACC, W_LEVEL_STEER, W_OFF, W_POINT, W_STEER, W_TERMINAL, W_VEL)
+from .drivable import RoadProfile
 from .dynamics import ACC_LEVEL, N_CONTROL, N_STATE, STEER_LEVEL, V, VehicleModel, bicycle_steering
 from ..errors import ProblemError
 from ._jit import njit
@@ -206,6 +207,8 @@ class Problem:
         u_min, u_max: ``(2,)`` control bounds.
         road: ``(d_right, d_left)`` lateral offsets of the drivable edges from the reference [m],
             already shrunk by the ego's road margin; ``(-inf, inf)`` for none.
+        road_profile: the edges at each arc length of the reference, which the solver reads (shrunk likewise);
+            None: ``road`` everywhere.
         obstacles: ellipses over the horizon.
         circle_offsets: ``(C,)`` centres of the ego's covering circles along its heading [m].
         ego_half_size: ``(half length, half width)`` of the ego [m], for the road-edge corners.
@@ -238,6 +241,7 @@ class Problem:
     leader_gap_s: np.ndarray | None = None
     floor_gap: np.ndarray | None = None
     floor_time: float = 0.0
+    road_profile: RoadProfile | None = None
 
     def __post_init__(self) -> None:
         N = self.horizon
@@ -269,6 +273,14 @@ class Problem:
             raise ProblemError(f"x0={self.x0} must be finite")
         if not self.road[0] < self.road[1]:
             raise ProblemError(f"road edges (d_right, d_left)={self.road} need d_right < d_left")
+        if self.road_profile is None:
+            object.__setattr__(self, "road_profile", RoadProfile.constant(*self.road))
+        profile = self.road_profile
+        if not (profile.right.shape == profile.left.shape and profile.right.ndim == 1 and profile.right.size >= 2
+                and profile.h > 0 and np.isfinite(profile.s0) and np.all(profile.right < profile.left)):
+            raise ProblemError("road_profile needs right and left edges of one shape (M >= 2,) with right < left "
+                               f"everywhere and a positive spacing; got spacing {profile.h} and "
+                               f"{int(np.sum(~(profile.right < profile.left)))} samples where right >= left")
         J = self.obstacles.count
         _shape(self.obstacles.centers, (N + 1, J, 2), "obstacles.centers")
         _shape(self.obstacles.headings, (N + 1, J), "obstacles.headings")
@@ -287,8 +299,8 @@ class Problem:
     @classmethod
     def build(cls, x0, reference: ReferenceCurve, config: PlannerConfig | None = None, *,
               desired_speed: float, road: tuple[float, float] = (-np.inf, np.inf),
-              obstacles: Obstacles | None = None, u_prev=None, tier: str = "comfort",
-              leader_s=None, leader_length: float = 5.0, headway_recovery=True,
+              road_profile: RoadProfile | None = None, obstacles: Obstacles | None = None, u_prev=None,
+              tier: str = "comfort", leader_s=None, leader_length: float = 5.0, headway_recovery=True,
               leader_stopped=None) -> "Problem":
         """Assemble a problem from a config.
 
@@ -300,6 +312,8 @@ class Problem:
             desired_speed: ``v_des`` [m/s].
             road: ``(d_right, d_left)`` drivable edges as offsets from the reference [m]; the
                 config's road margin is taken off both.
+            road_profile: the edges along the reference (:func:`~cilqr_agent.core.drivable.road_profile`), the
+                margin taken off likewise; None: ``road`` everywhere.
             obstacles: ellipses over the horizon (see :meth:`Obstacles.from_predictions`).
             u_prev: control applied at the previous step (zeros if None).
             tier: ``"comfort"`` or ``"emergency"``: which of the config's limits the rates model keeps to.
@@ -379,6 +393,7 @@ class Problem:
             u_min=u_min,
             u_max=u_max,
             road=(d_right, d_left),
+            road_profile=None if road_profile is None else road_profile.shrunk(margin),
             obstacles=obstacles if obstacles is not None else Obstacles.none(cfg.horizon),
             circle_offsets=offsets,
             ego_half_size=(cfg.ego_length / 2, cfg.ego_width / 2),

@@ -133,7 +133,7 @@ class SolveResult:
 
 KernelProblem = collections.namedtuple("KernelProblem", (
     "model_id", "model_params", "ref_s0", "ref_h", "ref_coef", "reference_points", "weights",
-    "u_prev", "u_min", "u_max", "d_right", "d_left", "half_length", "half_width",
+    "u_prev", "u_min", "u_max", "road_s0", "road_h", "road_right", "road_left", "half_length", "half_width",
     "obstacle_centers", "obstacle_cos_sin", "obstacle_half_axes", "obstacle_boxes", "circle_offsets", "circle_reach",
     "level_bounds", "level_scales", "steer_bounds", "lateral_jerk", "leader_gap_s", "floor_gap", "floor_time"))
 KernelProblem.__doc__ = """A :class:`~cilqr_agent.core.problem.Problem` as the numba kernels read it (float64 arrays).
@@ -149,7 +149,8 @@ Fields:
     reference_points: ``(N+1, 2)`` time-indexed reference points of the ``W_POINT`` term [m].
     weights: ``(N_WEIGHTS,)`` in the layout of :mod:`cilqr_agent.core.costs`.
     u_prev, u_min, u_max: ``(N_CONTROL,)`` the previous step's control and the control bounds.
-    d_right, d_left: float, the road edges as offsets from the reference [m] (``-inf, inf``: none).
+    road_s0, road_h, road_right, road_left: the road's edges as offsets from the reference [m] at arc lengths
+        ``road_s0 + i road_h`` (:class:`~cilqr_agent.core.drivable.RoadProfile`; ``-inf, inf``: none).
     half_length, half_width: float, half the ego's size [m], for the road-edge corners.
     obstacle_centers: ``(N+1, J, 2)`` predicted ellipse centres [m].
     obstacle_cos_sin: ``(N+1, J, 2)`` cos and sin of the predicted headings.
@@ -169,14 +170,14 @@ Fields:
 
 def kernel_problem(problem: Problem) -> KernelProblem:
     """The kernels' view of ``problem`` (the arrays are shared with it, not copied)."""
-    ref, obs = problem.reference, problem.obstacles
+    ref, obs, profile = problem.reference, problem.obstacles, problem.road_profile
     cos_sin = np.ascontiguousarray(np.stack([np.cos(obs.headings), np.sin(obs.headings)], axis=-1))
     offsets = problem.circle_offsets
     return KernelProblem(
         model_id=problem.model.model_id, model_params=problem.model.params,
         ref_s0=ref.s0, ref_h=ref.h, ref_coef=ref.coef, reference_points=problem.reference_points,
         weights=problem.weights, u_prev=problem.u_prev, u_min=problem.u_min, u_max=problem.u_max,
-        d_right=float(problem.road[0]), d_left=float(problem.road[1]),
+        road_s0=float(profile.s0), road_h=float(profile.h), road_right=profile.right, road_left=profile.left,
         half_length=float(problem.ego_half_size[0]), half_width=float(problem.ego_half_size[1]),
         obstacle_centers=obs.centers, obstacle_cos_sin=cos_sin, obstacle_half_axes=obs.half_axes,
         obstacle_boxes=_obstacle_boxes(obs.centers, obs.half_axes),
@@ -262,11 +263,12 @@ def _evaluate(prob, X, U, proj, q1, q2, viol, cutoff):
     ocent, ohead, oaxes = prob.obstacle_centers, prob.obstacle_cos_sin, prob.obstacle_half_axes
     u_prev, u_min, u_max = prob.u_prev, prob.u_min, prob.u_max
     leader_gap_s, floor_gap, floor_time = prob.leader_gap_s, prob.floor_gap, prob.floor_time
-    d_right, d_left, half_length, half_width = prob.d_right, prob.d_left, prob.half_length, prob.half_width
+    road_s0, road_h, road_right, road_left = prob.road_s0, prob.road_h, prob.road_right, prob.road_left
+    half_length, half_width = prob.half_length, prob.half_width
     lateral_jerk, reach = prob.lateral_jerk, prob.circle_reach
     level_bounds, level_scales, steer_bounds = prob.level_bounds, prob.level_scales, prob.steer_bounds
     rates = prob.model_id == MODEL_RATES
-    road = np.isfinite(d_right) or np.isfinite(d_left)
+    road = np.any(np.isfinite(road_right)) or np.any(np.isfinite(road_left))
     _project_rest(prob, X, proj)
     near = _near_obstacles(prob, X, q2)
     dummy4 = np.empty(n)
@@ -316,8 +318,8 @@ def _evaluate(prob, X, U, proj, q1, q2, viol, cutoff):
             bar += barrier(c, q1, q2)[0]
             viol[VIOL_HEADWAY] = max(viol[VIOL_HEADWAY], c)
         if road:
-            road_constraints(x, proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], d_right, d_left,
-                             half_length, half_width, croad, groad)
+            road_constraints(x, proj[k, 0], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], road_s0, road_h,
+                             road_right, road_left, half_length, half_width, croad, groad)
             for i in range(N_ROAD):
                 bar += barrier(croad[i], q1, q2)[0]
                 viol[VIOL_ROAD] = max(viol[VIOL_ROAD], croad[i])
@@ -345,11 +347,12 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
     ocent, ohead, oaxes = prob.obstacle_centers, prob.obstacle_cos_sin, prob.obstacle_half_axes
     u_prev, u_min, u_max = prob.u_prev, prob.u_min, prob.u_max
     leader_gap_s, floor_gap, floor_time = prob.leader_gap_s, prob.floor_gap, prob.floor_time
-    d_right, d_left, half_length, half_width = prob.d_right, prob.d_left, prob.half_length, prob.half_width
+    road_s0, road_h, road_right, road_left = prob.road_s0, prob.road_h, prob.road_right, prob.road_left
+    half_length, half_width = prob.half_length, prob.half_width
     lateral_jerk, reach = prob.lateral_jerk, prob.circle_reach
     level_bounds, level_scales, steer_bounds = prob.level_bounds, prob.level_scales, prob.steer_bounds
     rates = model_id == MODEL_RATES
-    road = np.isfinite(d_right) or np.isfinite(d_left)
+    road = np.any(np.isfinite(road_right)) or np.any(np.isfinite(road_left))
     near = _near_obstacles(prob, X, q2)
     croad = np.empty(N_ROAD)
     groad = np.zeros((N_ROAD, n))  # road_constraints fills the motion state's entries only
@@ -403,8 +406,8 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
             g[0], g[1], g[V] = g0, g1, g2
             _add_outer(lx_k, lxx_k, g, db, d2b)
         if road:
-            road_constraints(x, proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], d_right, d_left,
-                             half_length, half_width, croad, groad)
+            road_constraints(x, proj[k, 0], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], road_s0, road_h,
+                             road_right, road_left, half_length, half_width, croad, groad)
             for i in range(N_ROAD):
                 _, db, d2b = barrier(croad[i], q1, q2)
                 _add_outer(lx_k, lxx_k, groad[i], db, d2b)

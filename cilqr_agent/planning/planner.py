@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import PlannerConfig, as_config
+from ..core.drivable import road_profile
 from ..core.dynamics import ACC_LEVEL, STEER_LEVEL, THETA, V, bicycle_steering, bicycle_yaw_rate
 from ..core.problem import Obstacles, Problem, comfortable_braking
 from ..core.reference import ReferenceCurve, frenet_on_polyline, points_on_polyline, project_on_polyline
@@ -231,8 +232,10 @@ class Planner:
         with self.times.stage("problem"):
             leader_s, leader_length, recovery, stopped = self._leader(scene, lane, cfg, obstacles, reference,
                                                                       traffic, own)
-            return Problem.build(x0, reference, cfg, desired_speed=scene.desired_speed,
-                                 road=road_edges(scene, reference, anchors), obstacles=obstacles, u_prev=u_prev,
+            road = road_edges(scene, reference, anchors)
+            profile = None if scene.drivable is None else road_profile(scene.drivable, reference, road)
+            return Problem.build(x0, reference, cfg, desired_speed=scene.desired_speed, road=road,
+                                 road_profile=profile, obstacles=obstacles, u_prev=u_prev,
                                  tier=tier, leader_s=leader_s, leader_length=leader_length,
                                  headway_recovery=recovery, leader_stopped=stopped)
 

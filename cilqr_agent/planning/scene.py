@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from ..core.drivable import DrivableGrid
 from ..errors import SnapshotError
 
 DEFAULT_LENGTH = 5.0  # highway-env's Vehicle.LENGTH [m]
@@ -88,6 +89,7 @@ class Scene:
     candidate_lanes: tuple[int, ...] | None = None                   # lane ids to solve; None: the planner's
     yield_point: np.ndarray | None = None  # (2,) where the ego's lane enters a junction without priority [m]
     stop_point: np.ndarray | None = None   # (2,) a stop line on the ego's lane [m]: its plans stop before it
+    drivable: DrivableGrid | None = None   # the road's area around the ego; None: the lanes' strips are the road
     extra: dict[str, Any] = field(default_factory=dict)
 
     def lane_position(self, lane_id: int) -> int:

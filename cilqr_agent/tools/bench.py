@@ -258,8 +258,8 @@ def evaluate_plan(problem: Problem, U: np.ndarray) -> PlanEvaluation:
     ref, w = problem.reference, problem.weights
     obs = problem.obstacles
     cos_h, sin_h = np.cos(obs.headings), np.sin(obs.headings)
-    d_right, d_left = problem.road
-    has_road = bool(np.isfinite(d_right) or np.isfinite(d_left))
+    profile = problem.road_profile
+    has_road = bool(np.any(np.isfinite(profile.right)) or np.any(np.isfinite(profile.left)))
     half_length, half_width = problem.ego_half_size
     lx, lxx, lu, luu = np.zeros(4), np.zeros((4, 4)), np.zeros(2), np.zeros((2, 2))
     c_road, g_road, g = np.empty(4), np.empty((4, 4)), np.empty(4)
@@ -280,7 +280,8 @@ def evaluate_plan(problem: Problem, U: np.ndarray) -> PlanEvaluation:
         if k == 0:
             continue  # the start state is given
         if has_road:
-            road_constraints(x, d, th_r, dth_px, dth_py, d_right, d_left, half_length, half_width, c_road, g_road)
+            road_constraints(x, s_guess, d, th_r, dth_px, dth_py, profile.s0, profile.h, profile.right, profile.left,
+                             half_length, half_width, c_road, g_road)
             worst["road"] = max(worst["road"], float(c_road.max()))
         for j in range(obs.count):
             for offset in problem.circle_offsets:

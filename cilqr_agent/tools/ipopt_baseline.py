@@ -117,10 +117,12 @@ class IpoptResult:
 
 
 def straight_reference(problem: Problem, tol: float = 1e-6) -> tuple[np.ndarray, float]:
-    """Point [m] and heading [rad] of the problem's reference, which must be a straight line.
+    """Point [m] and heading [rad] of the problem's reference, which must be a straight line (with road edges
+    that do not change along it).
 
     Raises:
-        ValueError: if the reference curve deviates from the line through its start by more than ``tol`` [m].
+        ValueError: if the reference curve deviates from the line through its start by more than ``tol`` [m], or
+            the road's edges change along it.
     """
     ref = problem.reference
     p0 = ref.position(ref.s0)
@@ -131,6 +133,10 @@ def straight_reference(problem: Problem, tol: float = 1e-6) -> tuple[np.ndarray,
         if abs(off) > tol or abs(ref.heading(s) - heading) > tol:
             raise ValueError(f"the IPOPT baseline needs a straight reference; the curve leaves the line "
                              f"through its start by {off:.3g} m at s={s:.1f} m")
+    profile = problem.road_profile
+    if not (np.all(profile.right == profile.right[0]) and np.all(profile.left == profile.left[0])):
+        raise ValueError("the IPOPT baseline needs road edges that are the same all along (Problem.road); this "
+                         "problem's road_profile changes along the reference")
     return p0, heading
 
 
