@@ -4,7 +4,8 @@ Where lanes of different shapes meet (a roundabout's entry joining the ring at i
 turns) the road is not a strip of constant width around any one lane: its edges, as offsets from the
 reference, change along the way. The grid holds the union of the lanes (cells of ``cell`` metres, grouped in
 square tiles so that a long road stores only the tiles it covers); :func:`road_profile` walks out from the
-reference along its normal, every ``spacing`` metres of arc length, to where the road ends on either side.
+reference along its normal, every ``spacing`` metres of arc length, to where the road ends on either side,
+but not much beyond the lanes beside the ego (a junction's whole area is road, not a lane to plan in).
 The solver reads the result as a :class:`RoadProfile`, the edges at each arc length.
 """
 
@@ -17,13 +18,18 @@ import numpy as np
 from ._jit import njit
 from .reference import ReferenceCurve, _eval
 
-TILE = 256                # cells per side of a tile
-PROFILE_SPACING = 1.0     # [m] arc length between the profile's samples
-COARSE_STEP = 0.2         # [m] the walk along the normal, first in these steps ...
-FINE_STEP = 0.02          # [m] ... then in these, back from the first miss
-MAX_GAP = 0.3             # [m] a gap in the road narrower than this (where lanes meet imperfectly) is crossed
-MAX_OFFSET = 20.0         # [m] the walk stops this far from the reference on either side
+TILE_BITS = 8
+TILE = 1 << TILE_BITS     # cells per side of a tile
+PROFILE_SPACING = 2.0     # [m] arc length between the profile's samples
+STEP = 0.5                # [m] the walk along the normal goes in these steps; a miss whose next step misses too
+                          # ends the road (so a gap under STEP where lanes meet imperfectly is crossed) ...
+BISECTIONS = 5            # ... and the edge is then found to STEP / 2^BISECTIONS between the last hit and the miss
+WIDEN = 1.0               # [m] the profile's edges stay within this of the edges of the lanes beside the ego
+SNAP_CELLS = 1.5          # an edge found within this many cells of the lanes' own is taken as theirs
+FULL_WALK_EVERY = 4       # every this many samples the walk crosses the whole road, checking it has no gap
 MIN_WIDTH = 1.0           # [m] a sample where less road than this is found across the reference is not trusted
+CENTRE_CLEARANCE = 0.3    # [m] a reference is moved where the road leaves a car on it less than this either side
+CENTRE_SPREAD = 6.0       # [m] ... the move eased in and out over this either way
 
 
 @dataclass(frozen=True)
@@ -108,64 +114,144 @@ def _drivable(tiles, index, ox, oy, cell, x, y):
     if not (u >= 0.0 and v >= 0.0):
         return False
     col, row = int(u), int(v)
-    tr, tc = row // TILE, col // TILE
+    tr, tc = row >> TILE_BITS, col >> TILE_BITS
     if tr >= index.shape[0] or tc >= index.shape[1]:
         return False
     slot = index[tr, tc]
     if slot < 0:
         return False
-    return tiles[slot, row - tr * TILE, col - tc * TILE]
+    return tiles[slot, row & (TILE - 1), col & (TILE - 1)]
 
 
 @njit
-def _walk(tiles, index, ox, oy, cell, px, py, nx, ny, sign):
-    """How far the road goes from ``(px, py)`` along ``sign * (nx, ny)`` [m]: coarse steps until a gap wider than
-    ``MAX_GAP`` (or ``MAX_OFFSET``), then back from the first miss of that gap in fine steps to its last hit."""
-    last = 0.0   # the farthest offset known to be drivable
-    o = 0.0
+def _walk(tiles, index, ox, oy, cell, px, py, nx, ny, guess, limit):
+    """How far the road goes from ``(px, py)`` along ``(nx, ny)`` [m], ``limit`` at the most: steps of ``STEP``
+    until two misses in a row, then bisection between the last hit and the first of them.
+
+    ``guess`` (NaN: none) is where the road ended at the previous sample: when the road still ends within half a step
+    of it (a hit just before, two misses just after) the bracket is taken from there, without walking the road's
+    whole width again."""
+    if np.isfinite(guess) and STEP < guess < limit:
+        lo, hi = guess - 0.5 * STEP, guess + 0.5 * STEP
+        if (_drivable(tiles, index, ox, oy, cell, px + lo * nx, py + lo * ny)
+                and not _drivable(tiles, index, ox, oy, cell, px + hi * nx, py + hi * ny)
+                and not _drivable(tiles, index, ox, oy, cell, px + (hi + STEP) * nx, py + (hi + STEP) * ny)):
+            return min(_bisect(tiles, index, ox, oy, cell, px, py, nx, ny, lo, hi), limit)
+    hit = 0.0
+    o = STEP
     while True:
-        o += COARSE_STEP
-        if o > MAX_OFFSET:
-            return last
-        if _drivable(tiles, index, ox, oy, cell, px + sign * o * nx, py + sign * o * ny):
-            last = o
-        elif o - last > MAX_GAP:
+        if o > limit:  # the road reaches the limit, or ends between the last hit and it
+            if _drivable(tiles, index, ox, oy, cell, px + limit * nx, py + limit * ny):
+                return limit
+            return _bisect(tiles, index, ox, oy, cell, px, py, nx, ny, hit, limit)
+        if _drivable(tiles, index, ox, oy, cell, px + o * nx, py + o * ny):
+            hit = o
+        elif o - hit > STEP:  # the second miss in a row
             break
-    # The edge lies between last and last + COARSE_STEP.
-    o = last
-    while o + FINE_STEP < last + COARSE_STEP:
-        if not _drivable(tiles, index, ox, oy, cell, px + sign * (o + FINE_STEP) * nx,
-                         py + sign * (o + FINE_STEP) * ny):
-            break
-        o += FINE_STEP
-    return o
+        o += STEP
+    return min(_bisect(tiles, index, ox, oy, cell, px, py, nx, ny, hit, hit + STEP), limit)
 
 
 @njit
-def _profile(tiles, index, ox, oy, cell, ref_s0, ref_h, coef, s_from, spacing, count, right, left):
-    """Fill ``right, left: (count,)`` at ``s_from + i spacing``; NaN where the reference point is not drivable."""
-    for i in range(count):
+def _bisect(tiles, index, ox, oy, cell, px, py, nx, ny, lo, hi):
+    """The edge between a hit at offset ``lo`` and a miss at ``hi``, to ``(hi - lo) / 2^BISECTIONS``: the last hit."""
+    for _ in range(BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        if _drivable(tiles, index, ox, oy, cell, px + mid * nx, py + mid * ny):
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+@njit
+def _profile(tiles, index, ox, oy, cell, ref_s0, ref_h, coef, s_from, spacing, lane_right, lane_left, widen,
+             right, left):
+    """Fill ``right, left: (count,)`` at ``s_from + i spacing`` (see :func:`road_profile`); NaN where the reference
+    point is not drivable. Every ``FULL_WALK_EVERY``-th sample walks the road's whole width (the others start
+    from their neighbour's edges)."""
+    reach_left, reach_right = np.nan, np.nan
+    snap = SNAP_CELLS * cell
+    for i in range(right.shape[0]):
         px, py, dx, dy, _, _ = _eval(ref_s0, ref_h, coef, s_from + i * spacing)
         norm = np.sqrt(dx * dx + dy * dy)
         nx, ny = -dy / norm, dx / norm  # the left normal
         if not _drivable(tiles, index, ox, oy, cell, px, py):
-            right[i] = left[i] = np.nan
+            right[i] = left[i] = reach_left = reach_right = np.nan
             continue
-        # Half a cell in from the last drivable point: a cell is drivable when its centre is on a lane.
-        left[i] = _walk(tiles, index, ox, oy, cell, px, py, nx, ny, 1.0) - 0.5 * cell
-        right[i] = -(_walk(tiles, index, ox, oy, cell, px, py, nx, ny, -1.0) - 0.5 * cell)
+        if i % FULL_WALK_EVERY == 0:
+            reach_left = reach_right = np.nan
+        left_limit, right_limit = max(lane_left + widen, 0.0), max(-lane_right + widen, 0.0)
+        reach_left = _walk(tiles, index, ox, oy, cell, px, py, nx, ny, reach_left, left_limit)
+        reach_right = _walk(tiles, index, ox, oy, cell, px, py, -nx, -ny, reach_right, right_limit)
+        # Half a cell in from the last drivable point (a cell is drivable when its centre is on a lane), unless the
+        # walk stopped at its limit ...
+        left[i] = left_limit if reach_left >= left_limit else reach_left - 0.5 * cell
+        right[i] = -right_limit if reach_right >= right_limit else -(reach_right - 0.5 * cell)
+        # ... and where that is the lanes' own edge to within the grid's accuracy, the lanes' edge it is.
+        if abs(left[i] - lane_left) <= snap:
+            left[i] = lane_left
+        if abs(right[i] - lane_right) <= snap:
+            right[i] = lane_right
 
 
-def road_profile(grid: DrivableGrid, reference: ReferenceCurve, fallback: tuple[float, float],
-                 spacing: float = PROFILE_SPACING) -> RoadProfile:
+def road_profile(grid: DrivableGrid, reference: ReferenceCurve, lanes: tuple[float, float],
+                 spacing: float = PROFILE_SPACING, widen: float = WIDEN) -> RoadProfile:
     """The road's edges along ``reference`` (over its whole length), from ``grid``.
 
-    Where the reference itself leaves the drivable cells (a curve fitted across a gap between lanes), or runs
-    along their very edge (less than ``MIN_WIDTH`` across), the edges there are ``fallback`` ``(right, left)`` [m]: the road as the lanes beside the ego give it."""
+    ``lanes`` are the edges ``(right, left)`` [m] of the lanes beside the ego, as offsets from the reference: the
+    profile keeps within ``widen`` metres beyond them (a junction's whole area is road, but not a road to plan
+    across) and narrows them where the road is narrower (where lanes of different shapes meet). Where the
+    reference itself leaves the drivable cells (a curve fitted across a gap between lanes), or runs along their
+    very edge (less than ``MIN_WIDTH`` across), the edges there are ``lanes``' own."""
     count = max(2, int(np.ceil((reference.s_end - reference.s0) / spacing)) + 1)
     right, left = np.empty(count), np.empty(count)
+    lane_right, lane_left = float(lanes[0]), float(lanes[1])
     _profile(grid.tiles, grid.index, float(grid.origin[0]), float(grid.origin[1]), float(grid.cell),
-             reference.s0, reference.h, reference.coef, reference.s0, spacing, count, right, left)
+             reference.s0, reference.h, reference.coef, reference.s0, spacing, lane_right, lane_left, float(widen),
+             right, left)
     missing = np.isnan(right) | (left - right < MIN_WIDTH)
-    right[missing], left[missing] = fallback
+    right[missing], left[missing] = lane_right, lane_left
     return RoadProfile(reference.s0, spacing, right, left)
+
+
+def centred_reference(reference: ReferenceCurve, profile: RoadProfile, half_width: float, half_length: float,
+                      clearance: float = CENTRE_CLEARANCE, spread: float = CENTRE_SPREAD,
+                      spacing: float | None = None) -> tuple[ReferenceCurve, RoadProfile] | None:
+    """The reference moved sideways into the road where the road leaves a car following it too little room, with
+    the profile as offsets from it; None where the road leaves enough everywhere.
+
+    A car of half width ``half_width`` and half length ``half_length`` [m] centred on the reference needs the
+    edges ``half_width + clearance`` away from it over its whole length. Where they are not, the reference moves
+    just far enough (or to the middle of a road narrower than that), the moves eased in and out over ``spread``
+    metres either side. Where highway-env's lanes meet at an angle the curve that joins them runs close to the
+    road's edge: a plan that follows it there has no room to move and stops rather than squeeze through."""
+    h = profile.h
+    count = profile.right.size
+    w = int(np.ceil(half_length / h))
+    # the edges the car meets over its length: the narrowest within half a length either way
+    right = np.array([profile.right[max(0, i - w):i + w + 1].max() for i in range(count)])
+    left = np.array([profile.left[max(0, i - w):i + w + 1].min() for i in range(count)])
+    lo, hi = right + half_width + clearance, left - half_width - clearance
+    shift = np.where(lo <= hi, np.clip(0.0, lo, hi), 0.5 * (lo + hi))
+    if not np.any(shift != 0.0):
+        return None
+    # ease in and out: the largest move nearby, then its average over the neighbourhood
+    k = max(1, int(round(spread / h)))
+    padded = np.concatenate([np.full(k, shift[0]), shift, np.full(k, shift[-1])])
+    windows = np.lib.stride_tricks.sliding_window_view(padded, 2 * k + 1)
+    widest = windows[np.arange(count), np.argmax(np.abs(windows), axis=1)]
+    padded = np.concatenate([np.full(k, widest[0]), widest, np.full(k, widest[-1])])
+    eased = np.lib.stride_tricks.sliding_window_view(padded, 2 * k + 1).mean(axis=1)
+    s = profile.s0 + h * np.arange(count)
+    points = np.empty((count, 2))
+    for i in range(count):
+        x, y, dx, dy, _, _ = _eval(reference.s0, reference.h, reference.coef, s[i])
+        norm = np.hypot(dx, dy)
+        points[i] = x - eased[i] * dy / norm, y + eased[i] * dx / norm
+    moved = ReferenceCurve.fit(points, spacing=reference.h if spacing is None else spacing)
+    # the profile as offsets from the moved curve, resampled at its own arc lengths
+    arc = moved.s0 + np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(points, axis=0).T))])
+    uniform = moved.s0 + h * np.arange(max(2, int(np.ceil((moved.s_end - moved.s0) / h)) + 1))
+    return moved, RoadProfile(moved.s0, h, np.interp(uniform, arc, profile.right - eased),
+                              np.interp(uniform, arc, profile.left - eased))

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import PlannerConfig, as_config
-from ..core.drivable import road_profile
+from ..core.drivable import centred_reference, road_profile
 from ..core.dynamics import ACC_LEVEL, STEER_LEVEL, THETA, V, bicycle_steering, bicycle_yaw_rate
 from ..core.problem import Obstacles, Problem, comfortable_braking
 from ..core.reference import ReferenceCurve, frenet_on_polyline, points_on_polyline, project_on_polyline
@@ -227,13 +227,22 @@ class Planner:
         with self.times.stage("references"):
             reference = ReferenceCurve.fit(lane.center, s_ego - REFERENCE_BEHIND, s_ego + reach,
                                            spacing=cfg.reference_spacing)
+            road = road_edges(scene, reference, anchors)
+            profile = None
+            if scene.drivable is not None:
+                profile = road_profile(scene.drivable, reference, lanes=road)
+                # Where the road leaves a car on the lane's centre too little room (lanes that meet at an angle),
+                # the reference moves into the road.
+                moved = centred_reference(reference, profile, cfg.ego_width / 2 + cfg.safety.road_margin,
+                                          cfg.ego_length / 2, spacing=cfg.reference_spacing)
+                if moved is not None:
+                    reference, profile = moved
+                    road = road_edges(scene, reference, anchors)
         if u_prev is None:
             u_prev = scene.previous_action if scene.previous_action is not None else np.zeros(2)
         with self.times.stage("problem"):
             leader_s, leader_length, recovery, stopped = self._leader(scene, lane, cfg, obstacles, reference,
                                                                       traffic, own)
-            road = road_edges(scene, reference, anchors)
-            profile = None if scene.drivable is None else road_profile(scene.drivable, reference, road)
             return Problem.build(x0, reference, cfg, desired_speed=scene.desired_speed, road=road,
                                  road_profile=profile, obstacles=obstacles, u_prev=u_prev,
                                  tier=tier, leader_s=leader_s, leader_length=leader_length,

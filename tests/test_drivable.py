@@ -1,0 +1,107 @@
+"""The drivable area (agent/drivable.py) and the road edges it gives along a reference (core/drivable.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import cilqr_agent as ca
+from cilqr_agent.agent.drivable import DrivableArea
+from cilqr_agent.core.drivable import RoadProfile, road_profile
+from cilqr_agent.core.reference import ReferenceCurve
+from cilqr_agent.evaluation.episode import footprint_on_road
+
+
+def _network(env_id, seed=0):
+    env = ca.make_env(env_id)
+    env.reset(seed=seed)
+    return env.unwrapped
+
+
+@pytest.mark.parametrize("env_id", ["roundabout-v0", "intersection-v1", "racetrack-v0", "u-turn-v0"])
+def test_a_cell_is_drivable_where_its_centre_is_on_a_lane(env_id):
+    base = _network(env_id)
+    network = base.road.network
+    area = DrivableArea(network)
+    centre = base.vehicle.position
+    grid = area.around([centre[None]], margin=60.0)
+    rng = np.random.default_rng(3)
+    # cell centres (the grid's own definition), at random around the ego
+    cells = np.floor((centre + rng.uniform(-55.0, 55.0, (2000, 2))) / area.cell)
+    points = (cells + 0.5) * area.cell
+    lanes = network.lanes_list()
+    truth = np.array([any(lane.on_lane(p) for lane in lanes) for p in points])
+    assert 0.05 < truth.mean() < 0.9  # (both kinds of cell are tried)
+    np.testing.assert_array_equal(grid.drivable(points), truth)
+
+
+def test_edges_of_a_straight_road_are_the_outer_lanes_edges_within_a_cell():
+    """highway-v0's four 4 m lanes along +x (lane i centred at y = 4 i; the left normal points to higher ids)."""
+    network = _network("highway-v0").road.network
+    area = DrivableArea(network)
+    reference = ReferenceCurve.fit([[100.0, 4.0], [300.0, 4.0]])  # lane 1's centre
+    grid = area.around([[[90.0, 4.0], [310.0, 4.0]]])
+    # lanes 0-3 span y in [-2, 14]: 6 m to the right of lane 1's centre, 10 m to its left
+    found = road_profile(grid, reference, lanes=(-3.0, 3.0), widen=50.0)  # lanes that do not say so
+    assert np.all(found.right >= -6.0) and np.all(found.right <= -6.0 + 2 * area.cell)
+    assert np.all(found.left <= 10.0) and np.all(found.left >= 10.0 - 2 * area.cell)
+    # lanes that do are kept to the bit (the grid is only as accurate as its cells)
+    kept = road_profile(grid, reference, lanes=(-6.0, 10.0))
+    assert np.all(kept.right == -6.0) and np.all(kept.left == 10.0)
+
+
+def test_a_junction_is_road_but_the_profile_keeps_near_the_lanes_beside_the_ego():
+    """Straight across intersection-v1 (south to north at x = 2): the whole junction is drivable, the profile
+    stays within ``widen`` of the ego's lane."""
+    network = _network("intersection-v1").road.network
+    grid = DrivableArea(network).around([[[2.0, 40.0], [2.0, -40.0]]])
+    reference = ReferenceCurve.fit([[2.0, 40.0], [2.0, -40.0]])
+    wide = road_profile(grid, reference, lanes=(-2.0, 2.0), widen=30.0)
+    assert wide.left.max() > 8.0 or -wide.right.min() > 8.0  # the junction's area
+    near = road_profile(grid, reference, lanes=(-2.0, 2.0), widen=1.0)
+    assert np.all(near.right >= -3.0) and np.all(near.left <= 3.0)
+    assert near.left.max() == 3.0 and near.right.min() == -3.0  # (the oncoming lane all along, on the right)
+
+
+def test_where_the_reference_leaves_the_road_the_lanes_edges_hold():
+    network = _network("highway-v0").road.network
+    grid = DrivableArea(network).around([[[90.0, 4.0], [310.0, 4.0]]])
+    reference = ReferenceCurve.fit([[100.0, 40.0], [300.0, 40.0]])  # 26 m beside the road
+    profile = road_profile(grid, reference, lanes=(-2.0, 2.0))
+    assert np.all(profile.right == -2.0) and np.all(profile.left == 2.0)
+
+
+def test_a_profile_is_linear_between_its_samples_and_held_beyond():
+    profile = RoadProfile(10.0, 2.0, np.array([-1.0, -3.0, -3.0]), np.array([1.0, 1.0, 5.0]))
+    assert profile.at(11.0) == (-2.0, 1.0)
+    assert profile.at(13.0) == (-3.0, 3.0)
+    assert profile.at(0.0) == (-1.0, 1.0) and profile.at(99.0) == (-3.0, 5.0)
+    assert RoadProfile.constant(-2.0, np.inf).at(5.0) == (-2.0, np.inf)
+
+
+def test_a_problem_rejects_a_profile_whose_edges_cross():
+    from cilqr_agent.errors import ProblemError
+
+    reference = ReferenceCurve.fit([[0.0, 0.0], [300.0, 0.0]])
+    crossed = RoadProfile(0.0, 10.0, np.array([-2.0, 1.0]), np.array([2.0, 0.5]))
+    with pytest.raises(ProblemError, match="right < left"):
+        ca.Problem.build([0.0, 0.0, 20.0, 0.0], reference, desired_speed=20.0, road=(-2.0, 2.0),
+                         road_profile=crossed)
+
+
+@pytest.mark.sim
+def test_the_ego_enters_the_roundabout_with_every_corner_on_the_road():
+    """roundabout-v0's entry joins the ring at its outer edge; with the road taken as the entry lane's strip
+    around the reference the ego's outer rear corner left the road there (seed 0, 4.2-4.6 s, by up to 0.5 m)."""
+    env = ca.make_env("roundabout-v0")
+    policy = ca.CILQRPolicy(env)
+    obs, _ = env.reset(seed=0)
+    base = env.unwrapped
+    entered = False
+    for _ in range(35):  # 7 s
+        obs, _, terminated, truncated, _ = env.step(policy(obs))
+        assert footprint_on_road(base.road, base.vehicle), base.vehicle.position
+        entered = entered or base.vehicle.lane_index[:2] in {("sx", "se"), ("se", "ex")}
+        if terminated or truncated:
+            break
+    assert entered
