@@ -7,7 +7,7 @@ import pytest
 
 import cilqr_agent as ca
 from cilqr_agent.agent.drivable import DrivableArea
-from cilqr_agent.core.drivable import RoadProfile, road_profile
+from cilqr_agent.core.drivable import RoadProfile, centred_reference, road_profile
 from cilqr_agent.core.reference import ReferenceCurve
 from cilqr_agent.evaluation.episode import footprint_on_road
 
@@ -42,25 +42,27 @@ def test_edges_of_a_straight_road_are_the_outer_lanes_edges_within_a_cell():
     reference = ReferenceCurve.fit([[100.0, 4.0], [300.0, 4.0]])  # lane 1's centre
     grid = area.around([[[90.0, 4.0], [310.0, 4.0]]])
     # lanes 0-3 span y in [-2, 14]: 6 m to the right of lane 1's centre, 10 m to its left
-    found = road_profile(grid, reference, lanes=(-3.0, 3.0), widen=50.0)  # lanes that do not say so
+    found = road_profile(grid, reference, lanes=(-10.0, 20.0))  # lanes said to reach beyond the road
     assert np.all(found.right >= -6.0) and np.all(found.right <= -6.0 + 2 * area.cell)
     assert np.all(found.left <= 10.0) and np.all(found.left >= 10.0 - 2 * area.cell)
-    # lanes that do are kept to the bit (the grid is only as accurate as its cells)
+    # lanes that do reach the road's edges are kept to the bit (the grid is only as accurate as its cells) ...
     kept = road_profile(grid, reference, lanes=(-6.0, 10.0))
     assert np.all(kept.right == -6.0) and np.all(kept.left == 10.0)
+    # ... and lanes inside the road too: the road beyond them is not a lane to plan in
+    inside = road_profile(grid, reference, lanes=(-2.0, 2.0), widen=5.0)
+    assert np.all(inside.right == -2.0) and np.all(inside.left == 2.0)
 
 
-def test_a_junction_is_road_but_the_profile_keeps_near_the_lanes_beside_the_ego():
+def test_a_junction_is_road_but_the_profile_keeps_to_the_lanes_beside_the_ego():
     """Straight across intersection-v1 (south to north at x = 2): the whole junction is drivable, the profile
-    stays within ``widen`` of the ego's lane."""
+    is the ego's lane (nowhere is the road narrower than it)."""
     network = _network("intersection-v1").road.network
     grid = DrivableArea(network).around([[[2.0, 40.0], [2.0, -40.0]]])
     reference = ReferenceCurve.fit([[2.0, 40.0], [2.0, -40.0]])
-    wide = road_profile(grid, reference, lanes=(-2.0, 2.0), widen=30.0)
-    assert wide.left.max() > 8.0 or -wide.right.min() > 8.0  # the junction's area
-    near = road_profile(grid, reference, lanes=(-2.0, 2.0), widen=1.0)
-    assert np.all(near.right >= -3.0) and np.all(near.left <= 3.0)
-    assert near.left.max() == 3.0 and near.right.min() == -3.0  # (the oncoming lane all along, on the right)
+    assert grid.drivable([[12.0, 0.0], [-12.0, 0.0]]).all()  # (the junction's area, beside the lane)
+    for widen in (1.0, 30.0):
+        profile = road_profile(grid, reference, lanes=(-2.0, 2.0), widen=widen)
+        assert np.all(profile.right == -2.0) and np.all(profile.left == 2.0)
 
 
 def test_where_the_reference_leaves_the_road_the_lanes_edges_hold():
@@ -105,3 +107,21 @@ def test_the_ego_enters_the_roundabout_with_every_corner_on_the_road():
         if terminated or truncated:
             break
     assert entered
+
+
+def test_a_reference_too_close_to_the_road_edge_moves_into_the_road_just_there():
+    """A straight road whose left edge comes within 0.5 m of the lane's centre for 10 m (where a joining lane's
+    curve runs along the road's edge): the reference moves right there, eased in and out, and nowhere else."""
+    reference = ReferenceCurve.fit([[0.0, 0.0], [200.0, 0.0]])
+    s = np.arange(0.0, 201.0, 2.0)
+    left = np.where((s >= 80.0) & (s <= 90.0), 0.5, 2.0)
+    profile = RoadProfile(0.0, 2.0, np.full(s.shape, -6.0), left)
+    assert centred_reference(reference, RoadProfile(0.0, 2.0, np.full(s.shape, -2.0), np.full(s.shape, 2.0)),
+                             1.1, 2.5) is None  # room enough: unchanged
+    moved, shifted = centred_reference(reference, profile, half_width=1.1, half_length=2.5)
+    at = lambda x: moved.project([x, 0.0])[1]  # the old centre's offset from the moved curve (+: it moved right)
+    assert at(85.0) == pytest.approx(1.1 + 0.3 - 0.5, abs=0.05)   # just far enough from the edge
+    assert abs(at(20.0)) < 1e-6 and abs(at(150.0)) < 1e-6       # away from it, the lane's centre
+    # the profile follows: the edge the car on the moved curve meets is its half width and the clearance away
+    s85 = moved.project([85.0, -0.9])[0]
+    assert shifted.at(s85)[1] == pytest.approx(1.4, abs=0.05) and shifted.at(s85)[0] == pytest.approx(-5.1, abs=0.05)

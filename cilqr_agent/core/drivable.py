@@ -24,7 +24,8 @@ PROFILE_SPACING = 2.0     # [m] arc length between the profile's samples
 STEP = 0.5                # [m] the walk along the normal goes in these steps; a miss whose next step misses too
                           # ends the road (so a gap under STEP where lanes meet imperfectly is crossed) ...
 BISECTIONS = 5            # ... and the edge is then found to STEP / 2^BISECTIONS between the last hit and the miss
-WIDEN = 1.0               # [m] the profile's edges stay within this of the edges of the lanes beside the ego
+WIDEN = 1.0               # [m] the profile's edges stay within this of the edges of the lanes beside the ego, and go
+NARROWING_REACH = 10.0    # [m] beyond them only this near a place where the other side is narrower than the lanes
 SNAP_CELLS = 1.5          # an edge found within this many cells of the lanes' own is taken as theirs
 FULL_WALK_EVERY = 4       # every this many samples the walk crosses the whole road, checking it has no gap
 MIN_WIDTH = 1.0           # [m] a sample where less road than this is found across the reference is not trusted
@@ -200,8 +201,9 @@ def road_profile(grid: DrivableGrid, reference: ReferenceCurve, lanes: tuple[flo
     """The road's edges along ``reference`` (over its whole length), from ``grid``.
 
     ``lanes`` are the edges ``(right, left)`` [m] of the lanes beside the ego, as offsets from the reference: the
-    profile keeps within ``widen`` metres beyond them (a junction's whole area is road, but not a road to plan
-    across) and narrows them where the road is narrower (where lanes of different shapes meet). Where the
+    profile narrows them where the road is narrower (where lanes of different shapes meet), and only near such a
+    place (``NARROWING_REACH``) goes beyond them on the other side, by ``widen`` metres at the most (a junction's
+    whole area is road, but not a road to plan across). Where the
     reference itself leaves the drivable cells (a curve fitted across a gap between lanes), or runs along their
     very edge (less than ``MIN_WIDTH`` across), the edges there are ``lanes``' own."""
     count = max(2, int(np.ceil((reference.s_end - reference.s0) / spacing)) + 1)
@@ -212,7 +214,17 @@ def road_profile(grid: DrivableGrid, reference: ReferenceCurve, lanes: tuple[flo
              right, left)
     missing = np.isnan(right) | (left - right < MIN_WIDTH)
     right[missing], left[missing] = lane_right, lane_left
+    # The road beyond the lanes serves only to get around a place where the other side is narrower than they are.
+    k = max(1, int(np.ceil(NARROWING_REACH / spacing)))
+    right = np.where(_near(left < lane_left, k), right, np.maximum(right, lane_right))
+    left = np.where(_near(right > lane_right, k), left, np.minimum(left, lane_left))
     return RoadProfile(reference.s0, spacing, right, left)
+
+
+def _near(flags: np.ndarray, k: int) -> np.ndarray:
+    """Whether any of ``flags`` within ``k`` samples either way is set."""
+    padded = np.concatenate([np.zeros(k, bool), flags, np.zeros(k, bool)])
+    return np.lib.stride_tricks.sliding_window_view(padded, 2 * k + 1).any(axis=1)
 
 
 def centred_reference(reference: ReferenceCurve, profile: RoadProfile, half_width: float, half_length: float,
