@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -125,3 +127,26 @@ def test_a_reference_too_close_to_the_road_edge_moves_into_the_road_just_there()
     # the profile follows: the edge the car on the moved curve meets is its half width and the clearance away
     s85 = moved.project([85.0, -0.9])[0]
     assert shifted.at(s85)[1] == pytest.approx(1.4, abs=0.05) and shifted.at(s85)[0] == pytest.approx(-5.1, abs=0.05)
+
+
+def test_a_snapshot_carries_the_drivable_area_and_checks_it():
+    import json
+
+    from cilqr_agent.errors import SnapshotError
+    from cilqr_agent.planning.snapshot import parse_snapshot, to_snapshot
+
+    base = _network("roundabout-v0")
+    grid = DrivableArea(base.road.network).around([base.vehicle.position[None]], margin=40.0)
+    snap = {
+        "ego": {"x": 0.0, "y": 0.0, "heading": 0.0, "speed": 5.0},
+        "lanes": [{"id": 0, "center": [[-50.0, 0.0], [50.0, 0.0]], "width": 4.0}], "ego_lane": 0, "desired_speed": 5.0}
+    scene = dataclasses.replace(parse_snapshot(snap), drivable=grid)
+    written = json.loads(json.dumps(to_snapshot(scene)))
+    back = parse_snapshot(written).drivable
+    np.testing.assert_array_equal(back.index >= 0, grid.index >= 0)
+    rng = np.random.default_rng(5)
+    points = base.vehicle.position + rng.uniform(-40.0, 40.0, (3000, 2))
+    np.testing.assert_array_equal(back.drivable(points), grid.drivable(points))
+    written["drivable"]["tiles"][0][2] = "not a tile"
+    with pytest.raises(SnapshotError, match="drivable"):
+        parse_snapshot(written)

@@ -77,10 +77,15 @@ class DrivableArea:
         if near.size == 0:
             return _EMPTY
         centres = (np.arange(TILE) + 0.5) * self.cell
-        X, Y = np.meshgrid(x0 + centres, y0 + centres)  # [row, col]: rows along y
         tile = np.zeros((TILE, TILE), dtype=np.bool_)
         for i in near:
-            tile |= on_lane(self._lanes[i], X, Y)
+            # only the cells within the lane's box: a long straight lane crosses a tile as a strip
+            x_lo, x_hi, y_lo, y_hi = self._boxes[i]
+            c0, c1 = (int(np.clip(np.floor((v - x0) / self.cell), 0, TILE)) for v in (x_lo, x_hi + self.cell))
+            r0, r1 = (int(np.clip(np.floor((v - y0) / self.cell), 0, TILE)) for v in (y_lo, y_hi + self.cell))
+            if c1 > c0 and r1 > r0:
+                X, Y = np.meshgrid(x0 + centres[c0:c1], y0 + centres[r0:r1])  # [row, col]: rows along y
+                tile[r0:r1, c0:c1] |= on_lane(self._lanes[i], X, Y)
         if not tile.any():
             return _EMPTY
         if self._count == len(self._tiles):

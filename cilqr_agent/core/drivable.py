@@ -11,6 +11,8 @@ The solver reads the result as a :class:`RoadProfile`, the edges at each arc len
 
 from __future__ import annotations
 
+import base64
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -29,6 +31,7 @@ NARROWING_REACH = 10.0    # [m] beyond them only this near a place where the oth
 SNAP_CELLS = 1.5          # an edge found within this many cells of the lanes' own is taken as theirs
 FULL_WALK_EVERY = 4       # every this many samples the walk crosses the whole road, checking it has no gap
 MIN_WIDTH = 1.0           # [m] a sample where less road than this is found across the reference is not trusted
+MIN_SAG = 0.02            # [m] a bend's sag over the car's half length is taken into account from this on
 CENTRE_CLEARANCE = 0.3    # [m] a reference is moved where the road leaves a car on it less than this either side
 CENTRE_SPREAD = 6.0       # [m] ... the move eased in and out over this either way
 
@@ -48,6 +51,31 @@ class DrivableGrid:
     index: np.ndarray
     origin: tuple[float, float]
     cell: float
+
+    def to_dict(self) -> dict:
+        """The grid as JSON-able data: the cell size, the window's origin and shape, and each tile the window holds
+        as ``[row, col, bits]`` (its cells packed 8 to a byte, zlib-compressed, base64)."""
+        tiles = [[int(r), int(c), base64.b64encode(zlib.compress(np.packbits(self.tiles[slot]).tobytes())).decode()]
+                 for (r, c), slot in np.ndenumerate(self.index) if slot >= 0]
+        return {"cell": self.cell, "origin": [float(v) for v in self.origin], "shape": list(self.index.shape),
+                "tiles": tiles}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DrivableGrid":
+        """The grid :meth:`to_dict` wrote (``ValueError`` when the data are not such a grid)."""
+        rows, cols = (int(v) for v in d["shape"])
+        index = np.full((rows, cols), -1, dtype=np.int64)
+        tiles = np.zeros((max(1, len(d["tiles"])), TILE, TILE), dtype=np.bool_)
+        for slot, (r, c, bits) in enumerate(d["tiles"]):
+            packed = np.frombuffer(zlib.decompress(base64.b64decode(bits)), dtype=np.uint8)
+            if packed.size != TILE * TILE // 8 or not (0 <= r < rows and 0 <= c < cols):
+                raise ValueError(f"tile [{r}, {c}] is not a {TILE} x {TILE} tile inside the {rows} x {cols} window")
+            tiles[slot] = np.unpackbits(packed).reshape(TILE, TILE).astype(np.bool_)
+            index[r, c] = slot
+        cell = float(d["cell"])
+        if not cell > 0:
+            raise ValueError(f"cell={cell!r} must be positive [m]")
+        return cls(tiles=tiles, index=index, origin=(float(d["origin"][0]), float(d["origin"][1])), cell=cell)
 
     def drivable(self, points) -> np.ndarray:
         """Whether each of ``points: (M, 2)`` [m] lies in a drivable cell."""
@@ -167,16 +195,17 @@ def _bisect(tiles, index, ox, oy, cell, px, py, nx, ny, lo, hi):
 
 @njit
 def _profile(tiles, index, ox, oy, cell, ref_s0, ref_h, coef, s_from, spacing, lane_right, lane_left, widen,
-             right, left):
+             right, left, curvature):
     """Fill ``right, left: (count,)`` at ``s_from + i spacing`` (see :func:`road_profile`); NaN where the reference
     point is not drivable. Every ``FULL_WALK_EVERY``-th sample walks the road's whole width (the others start
     from their neighbour's edges)."""
     reach_left, reach_right = np.nan, np.nan
     snap = SNAP_CELLS * cell
     for i in range(right.shape[0]):
-        px, py, dx, dy, _, _ = _eval(ref_s0, ref_h, coef, s_from + i * spacing)
+        px, py, dx, dy, ddx, ddy = _eval(ref_s0, ref_h, coef, s_from + i * spacing)
         norm = np.sqrt(dx * dx + dy * dy)
         nx, ny = -dy / norm, dx / norm  # the left normal
+        curvature[i] = (dx * ddy - dy * ddx) / (norm * norm * norm)
         if not _drivable(tiles, index, ox, oy, cell, px, py):
             right[i] = left[i] = reach_left = reach_right = np.nan
             continue
@@ -196,7 +225,7 @@ def _profile(tiles, index, ox, oy, cell, ref_s0, ref_h, coef, s_from, spacing, l
             right[i] = lane_right
 
 
-def road_profile(grid: DrivableGrid, reference: ReferenceCurve, lanes: tuple[float, float],
+def road_profile(grid: DrivableGrid, reference: ReferenceCurve, lanes: tuple[float, float], half_length: float = 0.0,
                  spacing: float = PROFILE_SPACING, widen: float = WIDEN) -> RoadProfile:
     """The road's edges along ``reference`` (over its whole length), from ``grid``.
 
@@ -205,20 +234,26 @@ def road_profile(grid: DrivableGrid, reference: ReferenceCurve, lanes: tuple[flo
     place (``NARROWING_REACH``) goes beyond them on the other side, by ``widen`` metres at the most (a junction's
     whole area is road, but not a road to plan across). Where the
     reference itself leaves the drivable cells (a curve fitted across a gap between lanes), or runs along their
-    very edge (less than ``MIN_WIDTH`` across), the edges there are ``lanes``' own."""
+    very edge (less than ``MIN_WIDTH`` across), the edges there are ``lanes``' own. In a bend the outer edge comes
+    in by the reference's sag over the car's ``half_length`` [m] (the corner constraints take the road as straight
+    across the car's length)."""
     count = max(2, int(np.ceil((reference.s_end - reference.s0) / spacing)) + 1)
-    right, left = np.empty(count), np.empty(count)
+    right, left, curvature = np.empty(count), np.empty(count), np.empty(count)
     lane_right, lane_left = float(lanes[0]), float(lanes[1])
     _profile(grid.tiles, grid.index, float(grid.origin[0]), float(grid.origin[1]), float(grid.cell),
              reference.s0, reference.h, reference.coef, reference.s0, spacing, lane_right, lane_left, float(widen),
-             right, left)
+             right, left, curvature)
     missing = np.isnan(right) | (left - right < MIN_WIDTH)
     right[missing], left[missing] = lane_right, lane_left
     # The road beyond the lanes serves only to get around a place where the other side is narrower than they are.
     k = max(1, int(np.ceil(NARROWING_REACH / spacing)))
     right = np.where(_near(left < lane_left, k), right, np.maximum(right, lane_right))
     left = np.where(_near(right > lane_right, k), left, np.minimum(left, lane_left))
-    return RoadProfile(reference.s0, spacing, right, left)
+    # The corner constraints take the road as straight across the car's length: in a bend the reference falls away
+    # from a corner's tangent line by kappa a^2 / 2 at a = half_length along it, on the bend's outer side.
+    sag = 0.5 * curvature * half_length ** 2
+    sag = np.where(np.abs(sag) >= MIN_SAG, sag, 0.0)
+    return RoadProfile(reference.s0, spacing, right + np.maximum(sag, 0.0), left + np.minimum(sag, 0.0))
 
 
 def _near(flags: np.ndarray, k: int) -> np.ndarray:

@@ -230,7 +230,7 @@ class Planner:
             road = road_edges(scene, reference, anchors)
             profile = None
             if scene.drivable is not None:
-                profile = road_profile(scene.drivable, reference, lanes=road)
+                profile = road_profile(scene.drivable, reference, lanes=road, half_length=cfg.ego_length / 2)
                 # Where the road leaves a car on the lane's centre too little room (lanes that meet at an angle),
                 # the reference moves into the road.
                 moved = centred_reference(reference, profile, cfg.ego_width / 2 + cfg.safety.road_margin,

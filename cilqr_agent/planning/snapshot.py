@@ -31,18 +31,24 @@ Format (world frame, SI units, angles in radians)::
   :meth:`~cilqr_agent.agent.policy.CILQRPolicy.last_snapshot` carries both, so that replaying it
   reproduces the step's solves exactly. Optional ``"stop_point"``: ``[x, y]`` on the ego's lane, a yield
   line its plans stop before (as behind a stopped car, without the room to pull out around it).
+* Optional ``"drivable"``: the road's area around the ego as a grid (``cell`` [m], ``origin`` [m], ``shape`` in
+  tiles, ``tiles`` as ``[row, col, bits]``, see :meth:`~cilqr_agent.core.drivable.DrivableGrid.to_dict`), which
+  narrows the road edges where the road is narrower than the lanes' strips; without it the strips are the road.
 * Optional ``"config"`` (the planner config as a nested dict, which :func:`cilqr_agent.plan_snapshot`
   solves with), ``"time"`` and ``"meta"`` (what the step recorded) are kept as they are.
 """
 
 from __future__ import annotations
 
+import binascii
 import math
+import zlib
 from typing import TYPE_CHECKING, Any, Iterator
 
 import numpy as np
 
 from ..config import HORIZON_RANGE, MAX_DT
+from ..core.drivable import DrivableGrid
 from ..errors import SnapshotError
 from .modes import Mode
 from .scene import DEFAULT_LENGTH, DEFAULT_WIDTH, EgoState, Lane, ObstacleState, Scene, WarmStart
@@ -62,7 +68,8 @@ _LANE_KEYS = {"id", "center", "width", "speed_limit", "ends_after", "route_chang
 _WARM_KEYS = {"lane", "controls", "q1", "q2"}
 _EXTRA_KEYS = ("config", "time", "meta")  # kept as they are (Scene.extra)
 _TOP_KEYS = {"ego", "obstacles", "lanes", "ego_lane", "desired_speed", "dt", "horizon",
-             "previous_controls", "previous_action", "warm_starts", "candidate_lanes", "stop_point", *_EXTRA_KEYS}
+             "previous_controls", "previous_action", "warm_starts", "candidate_lanes", "stop_point", "drivable",
+             *_EXTRA_KEYS}
 
 
 def parse_snapshot(snapshot: dict[str, Any]) -> Scene:
@@ -98,10 +105,17 @@ def parse_snapshot(snapshot: dict[str, Any]) -> Scene:
         if stop_point.shape != (2,) or np.abs(stop_point).max() > MAX_COORDINATE:
             raise SnapshotError(f"stop_point has shape {stop_point.shape}; expected (2,) = [x, y] within "
                                 f"{MAX_COORDINATE:g} m")
+    drivable = snapshot.get("drivable")
+    if drivable is not None:
+        try:
+            drivable = DrivableGrid.from_dict(drivable)
+        except (KeyError, TypeError, ValueError, zlib.error, binascii.Error) as e:
+            raise SnapshotError(f"drivable is not a drivable grid as to_snapshot writes one ({e!r}); leave it out to "
+                                "take the lanes' strips as the road") from None
     return Scene(ego=ego, obstacles=obstacles, lanes=lanes, ego_lane=ego_lane,
                  desired_speed=_bounded(snapshot, "desired_speed", "snapshot", MAX_SPEED), dt=dt, horizon=horizon,
                  previous_controls=prev_u, previous_action=prev_a, warm_starts=warm_starts,
-                 candidate_lanes=candidate_lanes, stop_point=stop_point,
+                 candidate_lanes=candidate_lanes, stop_point=stop_point, drivable=drivable,
                  extra={k: snapshot[k] for k in _EXTRA_KEYS if k in snapshot})
 
 
@@ -225,6 +239,8 @@ def to_snapshot(scene: Scene, config: PlannerConfig | None = None, plan: Plan | 
         snap["candidate_lanes"] = list(scene.candidate_lanes)
     if scene.stop_point is not None:
         snap["stop_point"] = np.asarray(scene.stop_point, dtype=float).tolist()
+    if scene.drivable is not None:
+        snap["drivable"] = scene.drivable.to_dict()
     snap.update(scene.extra)
     if config is not None:
         snap["config"] = config.to_dict()
