@@ -234,9 +234,9 @@ def road_profile(grid: DrivableGrid, reference: ReferenceCurve, lanes: tuple[flo
     place (``NARROWING_REACH``) goes beyond them on the other side, by ``widen`` metres at the most (a junction's
     whole area is road, but not a road to plan across). Where the
     reference itself leaves the drivable cells (a curve fitted across a gap between lanes), or runs along their
-    very edge (less than ``MIN_WIDTH`` across), the edges there are ``lanes``' own. In a bend the outer edge comes
-    in by the reference's sag over the car's ``half_length`` [m] (the corner constraints take the road as straight
-    across the car's length)."""
+    very edge (less than ``MIN_WIDTH`` across), the edges there are ``lanes``' own. Near a narrowing, in a bend, the
+    outer edge comes in by the reference's sag over the car's ``half_length`` [m] (the corner constraints take the
+    road as straight across the car's length)."""
     count = max(2, int(np.ceil((reference.s_end - reference.s0) / spacing)) + 1)
     right, left, curvature = np.empty(count), np.empty(count), np.empty(count)
     lane_right, lane_left = float(lanes[0]), float(lanes[1])
@@ -247,11 +247,14 @@ def road_profile(grid: DrivableGrid, reference: ReferenceCurve, lanes: tuple[flo
     right[missing], left[missing] = lane_right, lane_left
     # The road beyond the lanes serves only to get around a place where the other side is narrower than they are.
     k = max(1, int(np.ceil(NARROWING_REACH / spacing)))
-    right = np.where(_near(left < lane_left, k), right, np.maximum(right, lane_right))
-    left = np.where(_near(right > lane_right, k), left, np.minimum(left, lane_left))
-    # The corner constraints take the road as straight across the car's length: in a bend the reference falls away
-    # from a corner's tangent line by kappa a^2 / 2 at a = half_length along it, on the bend's outer side.
-    sag = 0.5 * curvature * half_length ** 2
+    narrower_left, narrower_right = _near(left < lane_left, k), _near(right > lane_right, k)
+    right = np.where(narrower_left, right, np.maximum(right, lane_right))
+    left = np.where(narrower_right, left, np.minimum(left, lane_left))
+    # Near such a place, where the road's edge is no lane's, the car's corners come close to it: the corner
+    # constraints take the road as straight across the car's length, and in a bend the reference falls away from a
+    # corner's tangent line by kappa a^2 / 2 at a = half_length along it, on the bend's outer side. (Along the lanes
+    # the car's room within its lane leaves more than that.)
+    sag = np.where(narrower_left | narrower_right, 0.5 * curvature * half_length ** 2, 0.0)
     sag = np.where(np.abs(sag) >= MIN_SAG, sag, 0.0)
     return RoadProfile(reference.s0, spacing, right + np.maximum(sag, 0.0), left + np.minimum(sag, 0.0))
 
