@@ -8,22 +8,19 @@ built-in road but the random one) are rasterised in closed form; any other lane 
 
 from __future__ import annotations
 
-import weakref
-
 import numpy as np
 
 from ..core.drivable import TILE, DrivableGrid
+from .per_network import PerNetwork
 
 CELL = 0.1                 # [m] the cells' size
 WINDOW_MARGIN = 15.0       # [m] the window covers the lanes' polylines and this much around them
 _EMPTY = -1                # a tile no lane reaches
 
 
-class DrivableArea:
+class DrivableArea(PerNetwork):
     """The tiles of one road network, built on first use and kept for the network's life (one per network
-    object: :meth:`of`, as :class:`~cilqr_agent.agent.road.LaneSampler`)."""
-
-    _by_network: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
+    object: :meth:`of`)."""
 
     def __init__(self, network, cell: float = CELL) -> None:
         self.cell = float(cell)
@@ -33,16 +30,6 @@ class DrivableArea:
         self._slots: dict[tuple[int, int], int] = {}
         self._tiles = np.zeros((8, TILE, TILE), dtype=np.bool_)
         self._count = 0
-
-    @classmethod
-    def of(cls, network) -> "DrivableArea":
-        try:
-            return cls._by_network[network]
-        except KeyError:
-            area = cls._by_network[network] = cls(network)
-            return area
-        except TypeError:  # not weak-referenceable: no cache
-            return cls(network)
 
     def window(self, x_lo: float, x_hi: float, y_lo: float, y_hi: float) -> DrivableGrid:
         """The tiles covering ``[x_lo, x_hi] x [y_lo, y_hi]`` [m] as a grid (the tiles' array is shared: later

@@ -16,6 +16,7 @@ from functools import cached_property
 import numpy as np
 
 from ..core.reference import locate_on_polyline
+from .per_network import PerNetwork
 from .route import route_successor
 
 LaneIndex = tuple[str, str, int]
@@ -52,18 +53,13 @@ class _LaneTable:
     heading: np.ndarray    # (S,) heading [rad]
 
 
-class LaneSampler:
+class LaneSampler(PerNetwork):
     """Centre points and headings of a road network's lanes at ``SAMPLE_SPACING``, computed lazily in
     chunks and kept for the network's life, so that a planning step reads arrays instead of calling
     ``lane.position`` hundreds of times; also each lane's successor and predecessor.
 
-    One sampler per network object (:meth:`of`). highway-env builds a new network at every reset, so a reset
-    (or another env) gets a new sampler and nothing is read from a road that no longer exists. A network
-    changed in place (lanes added by hand between steps) is not noticed.
+    One sampler per network object (:meth:`of`); it refers to its network weakly.
     """
-
-    # A sampler refers to its network weakly, so that its entry here goes with the network.
-    _by_network: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()
 
     def __init__(self, network) -> None:
         self._network = weakref.ref(network)
@@ -75,16 +71,6 @@ class LaneSampler:
     @property
     def network(self):
         return self._network()
-
-    @classmethod
-    def of(cls, network) -> "LaneSampler":
-        try:
-            return cls._by_network[network]
-        except KeyError:
-            sampler = cls._by_network[network] = cls(network)
-            return sampler
-        except TypeError:  # not weak-referenceable: no cache
-            return cls(network)
 
     def closest_lanes(self, positions, headings) -> list[LaneIndex]:
         """highway-env's ``RoadNetwork.get_closest_lane_index(position, heading)`` for each of ``positions: (V, 2)``
