@@ -232,9 +232,9 @@ def road_profile(grid: DrivableGrid, reference: ReferenceCurve, lanes: tuple[flo
     ``lanes`` are the edges ``(right, left)`` [m] of the lanes beside the ego, as offsets from the reference: the
     profile narrows them where the road is narrower (where lanes of different shapes meet), and only near such a
     place (``NARROWING_REACH``) goes beyond them on the other side, by ``widen`` metres at the most (a junction's
-    whole area is road, but not a road to plan across). Where the
-    reference itself leaves the drivable cells (a curve fitted across a gap between lanes), or runs along their
-    very edge (less than ``MIN_WIDTH`` across), the edges there are ``lanes``' own. Near a narrowing, in a bend, the
+    whole area is road, but not a road to plan across). Where the reference itself leaves the drivable cells (a
+    curve fitted across a gap between lanes), or runs along their very edge (less than ``MIN_WIDTH`` across), the
+    edges there are ``lanes``' own. Near a narrowing, in a bend, the
     outer edge comes in by the reference's sag over the car's ``half_length`` [m] (the corner constraints take the
     road as straight across the car's length)."""
     count = max(2, int(np.ceil((reference.s_end - reference.s0) / spacing)) + 1)
@@ -276,23 +276,25 @@ def centred_reference(reference: ReferenceCurve, profile: RoadProfile, half_widt
     just far enough (or to the middle of a road narrower than that), the moves eased in and out over ``spread``
     metres either side. Where highway-env's lanes meet at an angle the curve that joins them runs close to the
     road's edge: a plan that follows it there has no room to move and stops rather than squeeze through."""
+    need = half_width + clearance
+    if profile.left.min() >= need and profile.right.max() <= -need:
+        return None  # room everywhere (the common case, checked before any window is taken)
     h = profile.h
     count = profile.right.size
     w = int(np.ceil(half_length / h))
     # the edges the car meets over its length: the narrowest within half a length either way
-    right = np.array([profile.right[max(0, i - w):i + w + 1].max() for i in range(count)])
-    left = np.array([profile.left[max(0, i - w):i + w + 1].min() for i in range(count)])
-    lo, hi = right + half_width + clearance, left - half_width - clearance
+    windows = np.lib.stride_tricks.sliding_window_view
+    right = windows(np.concatenate([np.full(w, -np.inf), profile.right, np.full(w, -np.inf)]), 2 * w + 1).max(axis=1)
+    left = windows(np.concatenate([np.full(w, np.inf), profile.left, np.full(w, np.inf)]), 2 * w + 1).min(axis=1)
+    lo, hi = right + need, left - need
     shift = np.where(lo <= hi, np.clip(0.0, lo, hi), 0.5 * (lo + hi))
     if not np.any(shift != 0.0):
         return None
     # ease in and out: the largest move nearby, then its average over the neighbourhood
     k = max(1, int(round(spread / h)))
-    padded = np.concatenate([np.full(k, shift[0]), shift, np.full(k, shift[-1])])
-    windows = np.lib.stride_tricks.sliding_window_view(padded, 2 * k + 1)
-    widest = windows[np.arange(count), np.argmax(np.abs(windows), axis=1)]
-    padded = np.concatenate([np.full(k, widest[0]), widest, np.full(k, widest[-1])])
-    eased = np.lib.stride_tricks.sliding_window_view(padded, 2 * k + 1).mean(axis=1)
+    near = windows(np.concatenate([np.full(k, shift[0]), shift, np.full(k, shift[-1])]), 2 * k + 1)
+    widest = near[np.arange(count), np.argmax(np.abs(near), axis=1)]
+    eased = windows(np.concatenate([np.full(k, widest[0]), widest, np.full(k, widest[-1])]), 2 * k + 1).mean(axis=1)
     s = profile.s0 + h * np.arange(count)
     points = np.empty((count, 2))
     for i in range(count):
