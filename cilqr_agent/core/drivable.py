@@ -82,7 +82,8 @@ class DrivableGrid:
         P = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
         out = np.empty(P.shape[0], dtype=np.bool_)
         for i in range(P.shape[0]):
-            out[i] = _drivable(self.tiles, self.index, self.origin[0], self.origin[1], self.cell, P[i, 0], P[i, 1])
+            out[i] = _drivable(self.tiles, self.index, self.origin[0], self.origin[1], 1.0 / self.cell, P[i, 0],
+                               P[i, 1])
         return out
 
 
@@ -136,10 +137,11 @@ def edges_at(s0, h, right, left, s):
 
 
 @njit
-def _drivable(tiles, index, ox, oy, cell, x, y):
-    """Whether the point ``(x, y)`` lies in a drivable cell of the window (outside the window: not)."""
-    u = (x - ox) / cell
-    v = (y - oy) / cell
+def _drivable(tiles, index, ox, oy, inv_cell, x, y):
+    """Whether the point ``(x, y)`` lies in a drivable cell of the window (outside the window: not); ``inv_cell`` is
+    one over the cells' size."""
+    u = (x - ox) * inv_cell
+    v = (y - oy) * inv_cell
     if not (u >= 0.0 and v >= 0.0):
         return False
     col, row = int(u), int(v)
@@ -153,7 +155,7 @@ def _drivable(tiles, index, ox, oy, cell, x, y):
 
 
 @njit
-def _walk(tiles, index, ox, oy, cell, px, py, nx, ny, guess, limit):
+def _walk(tiles, index, ox, oy, inv_cell, px, py, nx, ny, guess, limit):
     """How far the road goes from ``(px, py)`` along ``(nx, ny)`` [m], ``limit`` at the most: steps of ``STEP``
     until two misses in a row, then bisection between the last hit and the first of them.
 
@@ -162,31 +164,31 @@ def _walk(tiles, index, ox, oy, cell, px, py, nx, ny, guess, limit):
     whole width again."""
     if np.isfinite(guess) and STEP < guess < limit:
         lo, hi = guess - 0.5 * STEP, guess + 0.5 * STEP
-        if (_drivable(tiles, index, ox, oy, cell, px + lo * nx, py + lo * ny)
-                and not _drivable(tiles, index, ox, oy, cell, px + hi * nx, py + hi * ny)
-                and not _drivable(tiles, index, ox, oy, cell, px + (hi + STEP) * nx, py + (hi + STEP) * ny)):
-            return min(_bisect(tiles, index, ox, oy, cell, px, py, nx, ny, lo, hi), limit)
+        if (_drivable(tiles, index, ox, oy, inv_cell, px + lo * nx, py + lo * ny)
+                and not _drivable(tiles, index, ox, oy, inv_cell, px + hi * nx, py + hi * ny)
+                and not _drivable(tiles, index, ox, oy, inv_cell, px + (hi + STEP) * nx, py + (hi + STEP) * ny)):
+            return min(_bisect(tiles, index, ox, oy, inv_cell, px, py, nx, ny, lo, hi), limit)
     hit = 0.0
     o = STEP
     while True:
         if o > limit:  # the road reaches the limit, or ends between the last hit and it
-            if _drivable(tiles, index, ox, oy, cell, px + limit * nx, py + limit * ny):
+            if _drivable(tiles, index, ox, oy, inv_cell, px + limit * nx, py + limit * ny):
                 return limit
-            return _bisect(tiles, index, ox, oy, cell, px, py, nx, ny, hit, limit)
-        if _drivable(tiles, index, ox, oy, cell, px + o * nx, py + o * ny):
+            return _bisect(tiles, index, ox, oy, inv_cell, px, py, nx, ny, hit, limit)
+        if _drivable(tiles, index, ox, oy, inv_cell, px + o * nx, py + o * ny):
             hit = o
         elif o - hit > STEP:  # the second miss in a row
             break
         o += STEP
-    return min(_bisect(tiles, index, ox, oy, cell, px, py, nx, ny, hit, hit + STEP), limit)
+    return min(_bisect(tiles, index, ox, oy, inv_cell, px, py, nx, ny, hit, hit + STEP), limit)
 
 
 @njit
-def _bisect(tiles, index, ox, oy, cell, px, py, nx, ny, lo, hi):
+def _bisect(tiles, index, ox, oy, inv_cell, px, py, nx, ny, lo, hi):
     """The edge between a hit at offset ``lo`` and a miss at ``hi``, to ``(hi - lo) / 2^BISECTIONS``: the last hit."""
     for _ in range(BISECTIONS):
         mid = 0.5 * (lo + hi)
-        if _drivable(tiles, index, ox, oy, cell, px + mid * nx, py + mid * ny):
+        if _drivable(tiles, index, ox, oy, inv_cell, px + mid * nx, py + mid * ny):
             lo = mid
         else:
             hi = mid
@@ -197,37 +199,58 @@ def _bisect(tiles, index, ox, oy, cell, px, py, nx, ny, lo, hi):
 def _profile(tiles, index, ox, oy, cell, ref_s0, ref_h, coef, s_from, spacing, lane_right, lane_left, widen,
              right, left, curvature):
     """Fill ``right, left: (count,)`` at ``s_from + i spacing`` (see :func:`road_profile`); NaN where the reference
-    point is not drivable. Every ``FULL_WALK_EVERY``-th sample walks the road's whole width (the others start
-    from their neighbour's edges)."""
+    point is not drivable. Where the road ends at a lane's edge (drivable just inside it, not just outside nor a step
+    further) that edge is taken at once; every ``FULL_WALK_EVERY``-th sample walks the road's whole width anyway,
+    checking it has no gap, and the others start from their neighbour's edges."""
+    inv_cell = 1.0 / cell
     reach_left, reach_right = np.nan, np.nan
     snap = SNAP_CELLS * cell
+    left_limit, right_limit = max(lane_left + widen, 0.0), max(-lane_right + widen, 0.0)
     for i in range(right.shape[0]):
         px, py, dx, dy, ddx, ddy = _eval(ref_s0, ref_h, coef, s_from + i * spacing)
         norm = np.sqrt(dx * dx + dy * dy)
         nx, ny = -dy / norm, dx / norm  # the left normal
         curvature[i] = (dx * ddy - dy * ddx) / (norm * norm * norm)
-        if not _drivable(tiles, index, ox, oy, cell, px, py):
+        if not _drivable(tiles, index, ox, oy, inv_cell, px, py):
             right[i] = left[i] = reach_left = reach_right = np.nan
             continue
-        if i % FULL_WALK_EVERY == 0:
+        full = i % FULL_WALK_EVERY == 0
+        if full:
             reach_left = reach_right = np.nan
-        left_limit, right_limit = max(lane_left + widen, 0.0), max(-lane_right + widen, 0.0)
-        reach_left = _walk(tiles, index, ox, oy, cell, px, py, nx, ny, reach_left, left_limit)
-        reach_right = _walk(tiles, index, ox, oy, cell, px, py, -nx, -ny, reach_right, right_limit)
-        # Half a cell in from the last drivable point (a cell is drivable when its centre is on a lane), unless the
-        # walk stopped at its limit ...
-        left[i] = left_limit if reach_left >= left_limit else reach_left - 0.5 * cell
-        right[i] = -right_limit if reach_right >= right_limit else -(reach_right - 0.5 * cell)
-        # ... and where that is the lanes' own edge to within the grid's accuracy, the lanes' edge it is.
-        if abs(left[i] - lane_left) <= snap:
-            left[i] = lane_left
-        if abs(right[i] - lane_right) <= snap:
-            right[i] = lane_right
+        if not full and _ends_at(tiles, index, ox, oy, inv_cell, px, py, nx, ny, lane_left, snap):
+            left[i], reach_left = lane_left, lane_left
+        else:
+            reach_left = _walk(tiles, index, ox, oy, inv_cell, px, py, nx, ny, reach_left, left_limit)
+            # Half a cell in from the last drivable point (a cell is drivable when its centre is on a lane), unless
+            # the walk stopped at its limit; where that is the lane's own edge to within the grid's accuracy, the
+            # lane's edge it is.
+            left[i] = left_limit if reach_left >= left_limit else reach_left - 0.5 * cell
+            if abs(left[i] - lane_left) <= snap:
+                left[i] = lane_left
+        if not full and _ends_at(tiles, index, ox, oy, inv_cell, px, py, -nx, -ny, -lane_right, snap):
+            right[i], reach_right = lane_right, -lane_right
+        else:
+            reach_right = _walk(tiles, index, ox, oy, inv_cell, px, py, -nx, -ny, reach_right, right_limit)
+            right[i] = -right_limit if reach_right >= right_limit else -(reach_right - 0.5 * cell)
+            if abs(right[i] - lane_right) <= snap:
+                right[i] = lane_right
+
+
+@njit
+def _ends_at(tiles, index, ox, oy, inv_cell, px, py, nx, ny, edge, snap):
+    """Whether the road along ``(nx, ny)`` from ``(px, py)`` ends within ``snap`` of ``edge`` [m]: drivable
+    ``snap`` inside it, not ``snap`` outside it nor a step further."""
+    if edge <= snap:
+        return False
+    inside, outside = edge - snap, edge + snap
+    return (_drivable(tiles, index, ox, oy, inv_cell, px + inside * nx, py + inside * ny)
+            and not _drivable(tiles, index, ox, oy, inv_cell, px + outside * nx, py + outside * ny)
+            and not _drivable(tiles, index, ox, oy, inv_cell, px + (outside + STEP) * nx, py + (outside + STEP) * ny))
 
 
 def road_profile(grid: DrivableGrid, reference: ReferenceCurve, lanes: tuple[float, float], half_length: float = 0.0,
-                 spacing: float = PROFILE_SPACING, widen: float = WIDEN) -> RoadProfile:
-    """The road's edges along ``reference`` (over its whole length), from ``grid``.
+                 s_from: float | None = None, spacing: float = PROFILE_SPACING, widen: float = WIDEN) -> RoadProfile:
+    """The road's edges along ``reference`` from ``s_from`` (None: its start) to its end, from ``grid``.
 
     ``lanes`` are the edges ``(right, left)`` [m] of the lanes beside the ego, as offsets from the reference: the
     profile narrows them where the road is narrower (where lanes of different shapes meet), and only near such a
@@ -237,11 +260,12 @@ def road_profile(grid: DrivableGrid, reference: ReferenceCurve, lanes: tuple[flo
     edges there are ``lanes``' own. Near a narrowing, in a bend, the
     outer edge comes in by the reference's sag over the car's ``half_length`` [m] (the corner constraints take the
     road as straight across the car's length)."""
-    count = max(2, int(np.ceil((reference.s_end - reference.s0) / spacing)) + 1)
+    start = reference.s0 if s_from is None else min(max(float(s_from), reference.s0), reference.s_end)
+    count = max(2, int(np.ceil((reference.s_end - start) / spacing)) + 1)
     right, left, curvature = np.empty(count), np.empty(count), np.empty(count)
     lane_right, lane_left = float(lanes[0]), float(lanes[1])
     _profile(grid.tiles, grid.index, float(grid.origin[0]), float(grid.origin[1]), float(grid.cell),
-             reference.s0, reference.h, reference.coef, reference.s0, spacing, lane_right, lane_left, float(widen),
+             reference.s0, reference.h, reference.coef, start, spacing, lane_right, lane_left, float(widen),
              right, left, curvature)
     missing = np.isnan(right) | (left - right < MIN_WIDTH)
     right[missing], left[missing] = lane_right, lane_left
@@ -256,13 +280,14 @@ def road_profile(grid: DrivableGrid, reference: ReferenceCurve, lanes: tuple[flo
     # the car's room within its lane leaves more than that.)
     sag = np.where(narrower_left | narrower_right, 0.5 * curvature * half_length ** 2, 0.0)
     sag = np.where(np.abs(sag) >= MIN_SAG, sag, 0.0)
-    return RoadProfile(reference.s0, spacing, right + np.maximum(sag, 0.0), left + np.minimum(sag, 0.0))
+    return RoadProfile(start, spacing, right + np.maximum(sag, 0.0), left + np.minimum(sag, 0.0))
 
 
 def _near(flags: np.ndarray, k: int) -> np.ndarray:
     """Whether any of ``flags`` within ``k`` samples either way is set."""
-    padded = np.concatenate([np.zeros(k, bool), flags, np.zeros(k, bool)])
-    return np.lib.stride_tricks.sliding_window_view(padded, 2 * k + 1).any(axis=1)
+    if not flags.any():
+        return flags
+    return np.convolve(flags, np.ones(2 * k + 1), mode="same") > 0.5
 
 
 def centred_reference(reference: ReferenceCurve, profile: RoadProfile, half_width: float, half_length: float,
@@ -280,12 +305,16 @@ def centred_reference(reference: ReferenceCurve, profile: RoadProfile, half_widt
     if profile.left.min() >= need and profile.right.max() <= -need:
         return None  # room everywhere (the common case, checked before any window is taken)
     h = profile.h
-    count = profile.right.size
+    # over the whole reference (the profile may start further on: it is held before its first sample)
+    s = reference.s0 + h * np.arange(max(2, int(np.ceil((reference.s_end - reference.s0) / h)) + 1))
+    given = profile.s0 + h * np.arange(profile.right.size)
+    edge_right, edge_left = np.interp(s, given, profile.right), np.interp(s, given, profile.left)
+    count = s.size
     w = int(np.ceil(half_length / h))
     # the edges the car meets over its length: the narrowest within half a length either way
     windows = np.lib.stride_tricks.sliding_window_view
-    right = windows(np.concatenate([np.full(w, -np.inf), profile.right, np.full(w, -np.inf)]), 2 * w + 1).max(axis=1)
-    left = windows(np.concatenate([np.full(w, np.inf), profile.left, np.full(w, np.inf)]), 2 * w + 1).min(axis=1)
+    right = windows(np.concatenate([np.full(w, -np.inf), edge_right, np.full(w, -np.inf)]), 2 * w + 1).max(axis=1)
+    left = windows(np.concatenate([np.full(w, np.inf), edge_left, np.full(w, np.inf)]), 2 * w + 1).min(axis=1)
     lo, hi = right + need, left - need
     shift = np.where(lo <= hi, np.clip(0.0, lo, hi), 0.5 * (lo + hi))
     if not np.any(shift != 0.0):
@@ -295,7 +324,6 @@ def centred_reference(reference: ReferenceCurve, profile: RoadProfile, half_widt
     near = windows(np.concatenate([np.full(k, shift[0]), shift, np.full(k, shift[-1])]), 2 * k + 1)
     widest = near[np.arange(count), np.argmax(np.abs(near), axis=1)]
     eased = windows(np.concatenate([np.full(k, widest[0]), widest, np.full(k, widest[-1])]), 2 * k + 1).mean(axis=1)
-    s = profile.s0 + h * np.arange(count)
     points = np.empty((count, 2))
     for i in range(count):
         x, y, dx, dy, _, _ = _eval(reference.s0, reference.h, reference.coef, s[i])
@@ -305,5 +333,5 @@ def centred_reference(reference: ReferenceCurve, profile: RoadProfile, half_widt
     # the profile as offsets from the moved curve, resampled at its own arc lengths
     arc = moved.s0 + np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(points, axis=0).T))])
     uniform = moved.s0 + h * np.arange(max(2, int(np.ceil((moved.s_end - moved.s0) / h)) + 1))
-    return moved, RoadProfile(moved.s0, h, np.interp(uniform, arc, profile.right - eased),
-                              np.interp(uniform, arc, profile.left - eased))
+    return moved, RoadProfile(moved.s0, h, np.interp(uniform, arc, edge_right - eased),
+                              np.interp(uniform, arc, edge_left - eased))

@@ -42,6 +42,7 @@ LEAVING_MIN_SPEED = 2.0  # [m/s] ... when that leader moves at least this fast
 STOPPED_LEADER_CLEARANCE = 8.0  # [m] added to the gap kept behind a leader slower than that (room to pull out)
 # The reference curve's window along its lane (see reference_reach).
 REFERENCE_BEHIND = 20.0  # [m] the reference starts this far behind the ego
+PROFILE_BEHIND = 10.0    # [m] the road's edges are measured from this far behind the ego on (its rear corners, a margin)
 REACH_MIN_SPEED = 5.0    # [m/s] the reach assumes at least this speed, so a slow ego still looks ahead
 REACH_FACTOR = 1.2       # [-] the reach covers this multiple of the horizon's travel at that speed
 REACH_MARGIN = 20.0      # [m] and this much beyond it
@@ -230,7 +231,8 @@ class Planner:
             road = road_edges(scene, reference, anchors)
             profile = None
             if scene.drivable is not None:
-                profile = road_profile(scene.drivable, reference, lanes=road, half_length=cfg.ego_length / 2)
+                profile = road_profile(scene.drivable, reference, lanes=road, half_length=cfg.ego_length / 2,
+                                       s_from=s_ego - PROFILE_BEHIND)
                 # Where the road leaves a car on the lane's centre too little room (lanes that meet at an angle),
                 # the reference moves into the road.
                 moved = centred_reference(reference, profile, cfg.ego_width / 2 + cfg.safety.road_margin,
