@@ -22,14 +22,14 @@ from .reference import ReferenceCurve, _eval
 
 TILE_BITS = 8
 TILE = 1 << TILE_BITS     # cells per side of a tile
-PROFILE_SPACING = 2.0     # [m] arc length between the profile's samples
+PROFILE_SPACING = 2.0     # [m] arc length between the profile's samples (at the least: see road_profile)
 STEP = 0.5                # [m] the walk along the normal goes in these steps; a miss whose next step misses too
                           # ends the road (so a gap under STEP where lanes meet imperfectly is crossed) ...
 BISECTIONS = 5            # ... and the edge is then found to STEP / 2^BISECTIONS between the last hit and the miss
 WIDEN = 1.0               # [m] the profile's edges stay within this of the edges of the lanes beside the ego, and go
 NARROWING_REACH = 10.0    # [m] beyond them only this near a place where the other side is narrower than the lanes
 SNAP_CELLS = 1.5          # an edge found within this many cells of the lanes' own is taken as theirs
-FULL_WALK_EVERY = 4       # every this many samples the walk crosses the whole road, checking it has no gap
+FULL_WALK_EVERY = 8       # every this many samples the walk crosses the whole road, checking it has no gap
 MIN_WIDTH = 1.0           # [m] a sample where less road than this is found across the reference is not trusted
 MIN_SAG = 0.02            # [m] a bend's sag over the car's half length is taken into account from this on
 CENTRE_CLEARANCE = 0.3    # [m] a reference is moved where the road leaves a car on it less than this either side

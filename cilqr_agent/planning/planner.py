@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import PlannerConfig, as_config
-from ..core.drivable import centred_reference, road_profile
+from ..core.drivable import PROFILE_SPACING, centred_reference, road_profile
 from ..core.dynamics import ACC_LEVEL, STEER_LEVEL, THETA, V, bicycle_steering, bicycle_yaw_rate
 from ..core.problem import Obstacles, Problem, comfortable_braking
 from ..core.reference import ReferenceCurve, frenet_on_polyline, points_on_polyline, project_on_polyline
@@ -231,8 +231,11 @@ class Planner:
             road = road_edges(scene, reference, anchors)
             profile = None
             if scene.drivable is not None:
+                # Samples no closer than half the plan's step at the ego's speed (up to 4 m): finer than the stages
+                # see the road, they only cost time.
+                spacing = min(max(PROFILE_SPACING, 0.5 * scene.ego.speed * cfg.dt), 2 * PROFILE_SPACING)
                 profile = road_profile(scene.drivable, reference, lanes=road, half_length=cfg.ego_length / 2,
-                                       s_from=s_ego - PROFILE_BEHIND)
+                                       s_from=s_ego - PROFILE_BEHIND, spacing=spacing)
                 # Where the road leaves a car on the lane's centre too little room (lanes that meet at an angle),
                 # the reference moves into the road.
                 moved = centred_reference(reference, profile, cfg.ego_width / 2 + cfg.safety.road_margin,
