@@ -28,7 +28,7 @@ class DrivableArea(PerNetwork):
         self._lanes = [lane for to_dict in network.graph.values() for road in to_dict.values() for lane in road]
         self._boxes = np.array([_lane_box(lane) for lane in self._lanes]).reshape(-1, 4)
         self._slots: dict[tuple[int, int], int] = {}
-        self._tiles = np.zeros((8, TILE, TILE), dtype=np.bool_)
+        self._tiles = np.zeros((8, TILE, TILE // 8), dtype=np.uint8)  # bits (see DrivableGrid)
         self._count = 0
 
     def window(self, x_lo: float, x_hi: float, y_lo: float, y_hi: float) -> DrivableGrid:
@@ -77,7 +77,7 @@ class DrivableArea(PerNetwork):
             return _EMPTY
         if self._count == len(self._tiles):
             self._tiles = np.concatenate([self._tiles, np.zeros_like(self._tiles)])
-        self._tiles[self._count] = tile
+        self._tiles[self._count] = np.packbits(tile, axis=-1, bitorder="little")
         self._count += 1
         return self._count - 1
 

@@ -41,7 +41,9 @@ class DrivableGrid:
     """The drivable cells around the ego, as tiles.
 
     Attributes:
-        tiles: ``(T, TILE, TILE)`` bool, a cell ``[row, col]`` of a tile is drivable when its centre is on a lane.
+        tiles: ``(T, TILE, TILE // 8)`` uint8, the cells' bits: cell ``[row, col]`` of a tile is bit ``col % 8`` of
+            byte ``[row, col // 8]`` (``np.packbits(..., axis=-1, bitorder="little")``), set when its centre is on a
+            lane. (Bits, not bools: a window's tiles then stay in the cache, which a step's walks hit all over.)
         index: ``(rows, cols)`` int64, the slot in ``tiles`` of the window's tile at ``[row, col]``; -1: no road.
         origin: ``(x, y)`` of the corner of the window's tile ``[0, 0]`` [m]; rows go along y, columns along x.
         cell: the cells' size [m].
@@ -55,7 +57,7 @@ class DrivableGrid:
     def to_dict(self) -> dict:
         """The grid as JSON-able data: the cell size, the window's origin and shape, and each tile the window holds
         as ``[row, col, bits]`` (its cells packed 8 to a byte, zlib-compressed, base64)."""
-        tiles = [[int(r), int(c), base64.b64encode(zlib.compress(np.packbits(self.tiles[slot]).tobytes())).decode()]
+        tiles = [[int(r), int(c), base64.b64encode(zlib.compress(self.tiles[slot].tobytes())).decode()]
                  for (r, c), slot in np.ndenumerate(self.index) if slot >= 0]
         return {"cell": self.cell, "origin": [float(v) for v in self.origin], "shape": list(self.index.shape),
                 "tiles": tiles}
@@ -65,12 +67,12 @@ class DrivableGrid:
         """The grid :meth:`to_dict` wrote (``ValueError`` when the data are not such a grid)."""
         rows, cols = (int(v) for v in d["shape"])
         index = np.full((rows, cols), -1, dtype=np.int64)
-        tiles = np.zeros((max(1, len(d["tiles"])), TILE, TILE), dtype=np.bool_)
+        tiles = np.zeros((max(1, len(d["tiles"])), TILE, TILE // 8), dtype=np.uint8)
         for slot, (r, c, bits) in enumerate(d["tiles"]):
             packed = np.frombuffer(zlib.decompress(base64.b64decode(bits)), dtype=np.uint8)
             if packed.size != TILE * TILE // 8 or not (0 <= r < rows and 0 <= c < cols):
                 raise ValueError(f"tile [{r}, {c}] is not a {TILE} x {TILE} tile inside the {rows} x {cols} window")
-            tiles[slot] = np.unpackbits(packed).reshape(TILE, TILE).astype(np.bool_)
+            tiles[slot] = packed.reshape(TILE, TILE // 8)
             index[r, c] = slot
         cell = float(d["cell"])
         if not cell > 0:
@@ -151,7 +153,8 @@ def _drivable(tiles, index, ox, oy, inv_cell, x, y):
     slot = index[tr, tc]
     if slot < 0:
         return False
-    return tiles[slot, row & (TILE - 1), col & (TILE - 1)]
+    col &= TILE - 1
+    return (tiles[slot, row & (TILE - 1), col >> 3] >> (col & 7)) & 1 == 1
 
 
 @njit
