@@ -142,6 +142,7 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
     beh = config.behaviour
     lanes = []
     speed_limit = None
+    joined = False  # some lane in the window is bridged across lanes that do not meet, or ends
     reach = reference_reach(max(speed, 0.0), beh.desired_speed or 0.0, config) + LANE_MARGIN_AHEAD
     for index in network.all_side_lanes(ego_index):
         geo = lane_geometry(network, index, ego_xy, behind=REFERENCE_BEHIND + LANE_MARGIN_BEHIND, ahead=reach,
@@ -152,6 +153,7 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
                           ends_after=geo.length_ahead if geo.ends else None, route_changes=changes,
                           route_side=side))
         info.lane_indices[lane_id] = tuple(index)
+        joined = joined or geo.bridged or geo.ends
         if tuple(index) == ego_index:
             speed_limit = geo.speed_limit
     desired = desired_speed(beh, speed_limit)
@@ -190,7 +192,8 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
     scene = Scene(ego=ego, obstacles=tuple(obstacles), lanes=tuple(lanes), ego_lane=int(ego_index[2]),
                   desired_speed=float(desired), dt=config.dt, horizon=config.horizon,
                   previous_action=None if previous_action is None else np.asarray(previous_action, dtype=float),
-                  drivable=DrivableArea.of(network).around([lane.center for lane in lanes]))
+                  # Only where some lane is bridged or ends can the road differ from the lanes' strips.
+                  drivable=DrivableArea.of(network).around([lane.center for lane in lanes]) if joined else None)
     if route is not None:
         line = navigator.yield_line(network, ego_index, within=reach)
         if line is not None:

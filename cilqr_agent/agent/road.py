@@ -324,6 +324,8 @@ class LaneGeometry:
         width: lane width at the anchor [m]; speed_limit: [m/s] or None.
         anchor: ``(2,)`` the point on the lane's centre the window is anchored at [m].
         ends: whether the road ends within the window.
+        bridged: whether lanes that do not meet (across a gap, or at an angle) are joined by a curve in the window:
+            there the lane's strip around its centre is not the road.
     """
 
     index: LaneIndex
@@ -332,6 +334,7 @@ class LaneGeometry:
     speed_limit: float | None
     anchor: np.ndarray
     ends: bool
+    bridged: bool = False
 
     # Computed on first use (a scene needs them only where the road ends); cached_property writes the
     # instance's __dict__, which a frozen dataclass allows.
@@ -373,8 +376,10 @@ def lane_geometry(network, index: LaneIndex, position, behind: float, ahead: flo
         current = nxt
         pieces.append(sampler.samples(current, 0.0, remaining)[1])
         remaining -= network.get_lane(current).length
-    return LaneGeometry(index=index, center=_join(pieces), width=float(lane.width_at(s0)),
-                        speed_limit=getattr(lane, "speed_limit", None), anchor=lane.position(s0, 0.0), ends=ends)
+    center, bridged = _join(pieces)
+    return LaneGeometry(index=index, center=center, width=float(lane.width_at(s0)),
+                        speed_limit=getattr(lane, "speed_limit", None), anchor=lane.position(s0, 0.0), ends=ends,
+                        bridged=bridged)
 
 
 def follow_lane(network, index: LaneIndex, position, heading: float, speed: float, horizon: int, dt: float,
@@ -490,14 +495,15 @@ def _bridge(before: np.ndarray, after: np.ndarray, setback: float) -> np.ndarray
     return np.concatenate([head, curve, tail])
 
 
-def _join(pieces: list[np.ndarray]) -> np.ndarray:
-    """Concatenate lane pieces into one polyline that always moves on.
+def _join(pieces: list[np.ndarray]) -> tuple[np.ndarray, bool]:
+    """Concatenate lane pieces into one polyline that always moves on; and whether two of them had to be bridged.
 
     Successive lanes of highway-env do not always meet exactly (up to 2.6 m apart on the racetrack):
     the first points of a piece that are closer than half a sample to the last kept point, or behind
     it along the direction of travel, are dropped, so that the fitted spline does not zig-zag.
     """
     kept = [np.asarray(pieces[0], dtype=float).reshape(-1, 2)]
+    bridged = False
     for piece in pieces[1:]:
         joined = np.concatenate(kept)
         piece = np.asarray(piece, dtype=float).reshape(-1, 2)
@@ -505,10 +511,10 @@ def _join(pieces: list[np.ndarray]) -> np.ndarray:
             turn = abs(np.angle(np.exp(1j * (np.arctan2(*(piece[1] - piece[0])[::-1])
                                             - np.arctan2(*(joined[-1] - joined[-2])[::-1])))))
             if np.hypot(*(piece[0] - joined[-1])) > BRIDGE_MIN_GAP:
-                kept = [_bridge(joined, piece, BRIDGE_SETBACK)]
+                kept, bridged = [_bridge(joined, piece, BRIDGE_SETBACK)], True
                 continue
             if turn > BRIDGE_MIN_TURN:  # lanes that meet at an angle (roundabout-generic's entries and exits)
-                kept = [_bridge(joined, piece, max(BRIDGE_SETBACK, CORNER_SETBACK_PER_RAD * turn))]
+                kept, bridged = [_bridge(joined, piece, max(BRIDGE_SETBACK, CORNER_SETBACK_PER_RAD * turn))], True
                 continue
         start = 0
         if len(joined) >= 2:
@@ -521,4 +527,4 @@ def _join(pieces: list[np.ndarray]) -> np.ndarray:
         kept.append(np.asarray(piece[start:], dtype=float).reshape(-1, 2))
     P = np.concatenate(kept)
     keep = np.concatenate([[True], np.hypot(*np.diff(P, axis=0).T) > 1e-6]) if len(P) > 1 else np.ones(len(P), bool)
-    return P[keep]
+    return P[keep], bridged
