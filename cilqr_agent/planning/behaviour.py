@@ -277,8 +277,9 @@ class DrivingBehaviour:
                                 candidates=tuple(candidates))
 
 
-CLEAR_SPEED = 3.0  # [m/s] a plan past a yield line that slows below this (or below its speed there) is waiting in
-                   # the junction, not driving through it
+CLEAR_SPEED = 4.0  # [m/s] a plan past a yield line that slows below this (or below its speed there) is waiting in
+                   # the junction, not driving through it (3 m/s let roundabout-v0's ego creep into the ring at
+                   # 3.2 m/s behind one car and be hit by the next, seed 49, once the entry's narrowing slowed it)
 SLOWING_TOLERANCE = 0.5  # [m/s]
 
 
