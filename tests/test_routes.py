@@ -264,6 +264,8 @@ def test_a_plan_that_would_wait_past_the_line_is_not_taken():
 
     assert not _waits_past(P(np.full(31, 8.0)), scene)                   # drives through at speed
     assert _waits_past(P(np.maximum(8.0 - 1.5 * t, 1.0), 10.0), _yield_scene(8.0, x=10.0))  # creeps in below 3 m/s
+    # slows to 3.5 m/s to cross (behind a car in the ring, the next one due): roundabout-v0's seed 49 was hit so
+    assert _waits_past(P(np.maximum(8.0 - 1.5 * t, 3.5), 10.0), _yield_scene(8.0, x=10.0))
     stop_in = np.where(t < 4.0, 8.0, np.maximum(8.0 - 4.0 * (t - 4.0), 0.0))
     assert _waits_past(P(stop_in), scene)                                # crosses at 8, then stops inside
     assert not _waits_past(P(np.maximum(8.0 - 3.0 * t, 0.0)), scene)     # stops before the line
