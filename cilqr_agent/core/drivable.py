@@ -260,9 +260,8 @@ def road_profile(grid: DrivableGrid, reference: ReferenceCurve, lanes: tuple[flo
     place (``NARROWING_REACH``) goes beyond them on the other side, by ``widen`` metres at the most (a junction's
     whole area is road, but not a road to plan across). Where the reference itself leaves the drivable cells (a
     curve fitted across a gap between lanes), or runs along their very edge (less than ``MIN_WIDTH`` across), the
-    edges there are ``lanes``' own. Near a narrowing, in a bend, the
-    outer edge comes in by the reference's sag over the car's ``half_length`` [m] (the corner constraints take the
-    road as straight across the car's length)."""
+    edges there are ``lanes``' own. Near a narrowing, in a bend, the outer edge comes in by the reference's sag over
+    the car's ``half_length`` [m] (the corner constraints take the road as straight across the car's length)."""
     start = reference.s0 if s_from is None else min(max(float(s_from), reference.s0), reference.s_end)
     count = max(2, int(np.ceil((reference.s_end - start) / spacing)) + 1)
     right, left, curvature = np.empty(count), np.empty(count), np.empty(count)
