@@ -150,3 +150,20 @@ def test_a_snapshot_carries_the_drivable_area_and_checks_it():
     written["drivable"]["tiles"][0][2] = "not a tile"
     with pytest.raises(SnapshotError, match="drivable"):
         parse_snapshot(written)
+
+
+@pytest.mark.sim
+def test_the_drivable_area_is_read_only_where_lanes_are_bridged_or_end():
+    """A highway's lanes are the road: no grid (and no cost). At roundabout-v0's entry the route's lane is joined to
+    the ring across a gap: there the scene carries one."""
+    from cilqr_agent.agent.observation import scene_from_observation
+    from cilqr_agent.agent.route import Navigator
+    from cilqr_agent.config import PlannerConfig
+
+    def scene(env_id):
+        env = ca.make_env(env_id)
+        obs, _ = env.reset(seed=0)
+        return scene_from_observation(obs, env.unwrapped, PlannerConfig(), navigator=Navigator())[0]
+
+    assert scene("highway-fast-v0").drivable is None
+    assert scene("roundabout-v0").drivable is not None
