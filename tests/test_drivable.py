@@ -96,10 +96,10 @@ def test_a_problem_rejects_a_profile_whose_edges_cross():
 @pytest.mark.sim
 def test_the_ego_enters_the_roundabout_with_every_corner_on_the_road():
     """roundabout-v0's entry joins the ring at its outer edge; with the road taken as the entry lane's strip
-    around the reference the ego's outer rear corner left the road there (seed 0, 4.2-4.6 s, by up to 0.5 m)."""
+    around the reference the ego's outer rear corner left the road there (seed 1, by up to 0.6 m)."""
     env = ca.make_env("roundabout-v0")
     policy = ca.CILQRPolicy(env)
-    obs, _ = env.reset(seed=0)
+    obs, _ = env.reset(seed=1)
     base = env.unwrapped
     entered = False
     for _ in range(35):  # 7 s
