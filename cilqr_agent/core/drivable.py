@@ -202,12 +202,10 @@ def _bisect(tiles, index, ox, oy, inv_cell, px, py, nx, ny, lo, hi):
 def _profile(tiles, index, ox, oy, cell, ref_s0, ref_h, coef, s_from, spacing, lane_right, lane_left, widen,
              right, left, curvature):
     """Fill ``right, left: (count,)`` at ``s_from + i spacing`` (see :func:`road_profile`); NaN where the reference
-    point is not drivable. Where the road ends at a lane's edge (drivable just inside it, not just outside nor a step
-    further) that edge is taken at once; every ``FULL_WALK_EVERY``-th sample walks the road's whole width anyway,
-    checking it has no gap, and the others start from their neighbour's edges."""
+    point is not drivable. Every ``FULL_WALK_EVERY``-th sample walks the road's whole width, checking it has no gap;
+    the others start from their neighbour's edges (see :func:`_edge`)."""
     inv_cell = 1.0 / cell
     reach_left, reach_right = np.nan, np.nan
-    snap = SNAP_CELLS * cell
     left_limit, right_limit = max(lane_left + widen, 0.0), max(-lane_right + widen, 0.0)
     for i in range(right.shape[0]):
         px, py, dx, dy, ddx, ddy = _eval(ref_s0, ref_h, coef, s_from + i * spacing)
@@ -220,23 +218,29 @@ def _profile(tiles, index, ox, oy, cell, ref_s0, ref_h, coef, s_from, spacing, l
         full = i % FULL_WALK_EVERY == 0
         if full:
             reach_left = reach_right = np.nan
-        if not full and _ends_at(tiles, index, ox, oy, inv_cell, px, py, nx, ny, lane_left, snap):
-            left[i], reach_left = lane_left, lane_left
-        else:
-            reach_left = _walk(tiles, index, ox, oy, inv_cell, px, py, nx, ny, reach_left, left_limit)
-            # Half a cell in from the last drivable point (a cell is drivable when its centre is on a lane), unless
-            # the walk stopped at its limit; where that is the lane's own edge to within the grid's accuracy, the
-            # lane's edge it is.
-            left[i] = left_limit if reach_left >= left_limit else reach_left - 0.5 * cell
-            if abs(left[i] - lane_left) <= snap:
-                left[i] = lane_left
-        if not full and _ends_at(tiles, index, ox, oy, inv_cell, px, py, -nx, -ny, -lane_right, snap):
-            right[i], reach_right = lane_right, -lane_right
-        else:
-            reach_right = _walk(tiles, index, ox, oy, inv_cell, px, py, -nx, -ny, reach_right, right_limit)
-            right[i] = -right_limit if reach_right >= right_limit else -(reach_right - 0.5 * cell)
-            if abs(right[i] - lane_right) <= snap:
-                right[i] = lane_right
+        # each side as a distance along its own normal: the right edge's offset is minus its distance
+        left[i], reach_left = _edge(tiles, index, ox, oy, inv_cell, cell, px, py, nx, ny, lane_left, reach_left,
+                                    left_limit, full)
+        far, reach_right = _edge(tiles, index, ox, oy, inv_cell, cell, px, py, -nx, -ny, -lane_right, reach_right,
+                                 right_limit, full)
+        right[i] = -far
+
+
+@njit
+def _edge(tiles, index, ox, oy, inv_cell, cell, px, py, nx, ny, lane_edge, guess, limit, full):
+    """``(edge, reach)``: how far the road goes from ``(px, py)`` along ``(nx, ny)`` [m] as the profile takes it, and
+    where the walk ended (the next sample's guess). Where the road ends at the lane's edge ``lane_edge`` (drivable
+    just inside it, not just outside nor a step further) that edge is taken at once, unless ``full``. Otherwise the
+    walk's last drivable point, half a cell in (a cell is drivable when its centre is on a lane), unless the walk
+    stopped at its ``limit``; and where that is the lane's own edge to within the grid's accuracy, the lane's edge."""
+    snap = SNAP_CELLS * cell
+    if not full and _ends_at(tiles, index, ox, oy, inv_cell, px, py, nx, ny, lane_edge, snap):
+        return lane_edge, lane_edge
+    reach = _walk(tiles, index, ox, oy, inv_cell, px, py, nx, ny, guess, limit)
+    edge = limit if reach >= limit else reach - 0.5 * cell
+    if abs(edge - lane_edge) <= snap:
+        edge = lane_edge
+    return edge, reach
 
 
 @njit
@@ -314,18 +318,17 @@ def centred_reference(reference: ReferenceCurve, profile: RoadProfile, half_widt
     count = s.size
     w = int(np.ceil(half_length / h))
     # the edges the car meets over its length: the narrowest within half a length either way
-    windows = np.lib.stride_tricks.sliding_window_view
-    right = windows(np.concatenate([np.full(w, -np.inf), edge_right, np.full(w, -np.inf)]), 2 * w + 1).max(axis=1)
-    left = windows(np.concatenate([np.full(w, np.inf), edge_left, np.full(w, np.inf)]), 2 * w + 1).min(axis=1)
+    right = _windows(edge_right, w, -np.inf).max(axis=1)
+    left = _windows(edge_left, w, np.inf).min(axis=1)
     lo, hi = right + need, left - need
     shift = np.where(lo <= hi, np.clip(0.0, lo, hi), 0.5 * (lo + hi))
     if not np.any(shift != 0.0):
         return None
     # ease in and out: the largest move nearby, then its average over the neighbourhood
     k = max(1, int(round(spread / h)))
-    near = windows(np.concatenate([np.full(k, shift[0]), shift, np.full(k, shift[-1])]), 2 * k + 1)
+    near = _windows(shift, k)
     widest = near[np.arange(count), np.argmax(np.abs(near), axis=1)]
-    eased = windows(np.concatenate([np.full(k, widest[0]), widest, np.full(k, widest[-1])]), 2 * k + 1).mean(axis=1)
+    eased = _windows(widest, k).mean(axis=1)
     points = np.empty((count, 2))
     for i in range(count):
         x, y, dx, dy, _, _ = _eval(reference.s0, reference.h, reference.coef, s[i])
@@ -337,3 +340,11 @@ def centred_reference(reference: ReferenceCurve, profile: RoadProfile, half_widt
     uniform = moved.s0 + h * np.arange(max(2, int(np.ceil((moved.s_end - moved.s0) / h)) + 1))
     return moved, RoadProfile(moved.s0, h, np.interp(uniform, arc, edge_right - eased),
                               np.interp(uniform, arc, edge_left - eased))
+
+
+def _windows(values: np.ndarray, k: int, fill: float | None = None) -> np.ndarray:
+    """``(n, 2k + 1)``: each of ``values: (n,)`` with its ``k`` neighbours either way, padded beyond the ends with
+    ``fill`` (None: the end values)."""
+    before = np.full(k, values[0] if fill is None else fill)
+    after = np.full(k, values[-1] if fill is None else fill)
+    return np.lib.stride_tricks.sliding_window_view(np.concatenate([before, values, after]), 2 * k + 1)

@@ -133,8 +133,8 @@ class SolveResult:
 
 KernelProblem = collections.namedtuple("KernelProblem", (
     "model_id", "model_params", "ref_s0", "ref_h", "ref_coef", "reference_points", "weights",
-    "u_prev", "u_min", "u_max", "road_s0", "road_h", "road_right", "road_left", "half_length", "half_width",
-    "obstacle_centers", "obstacle_cos_sin", "obstacle_half_axes", "obstacle_boxes", "circle_offsets", "circle_reach",
+    "u_prev", "u_min", "u_max", "road_s0", "road_h", "road_right", "road_left", "road_bounded", "half_length",
+    "half_width", "obstacle_centers", "obstacle_cos_sin", "obstacle_half_axes", "obstacle_boxes", "circle_offsets", "circle_reach",
     "level_bounds", "level_scales", "steer_bounds", "lateral_jerk", "leader_gap_s", "floor_gap", "floor_time"))
 KernelProblem.__doc__ = """A :class:`~cilqr_agent.core.problem.Problem` as the numba kernels read it (float64 arrays).
 
@@ -150,7 +150,8 @@ Fields:
     weights: ``(N_WEIGHTS,)`` in the layout of :mod:`cilqr_agent.core.costs`.
     u_prev, u_min, u_max: ``(N_CONTROL,)`` the previous step's control and the control bounds.
     road_s0, road_h, road_right, road_left: the road's edges as offsets from the reference [m] at arc lengths
-        ``road_s0 + i road_h`` (:class:`~cilqr_agent.core.drivable.RoadProfile`; ``-inf, inf``: none).
+        ``road_s0 + i road_h`` (:class:`~cilqr_agent.core.drivable.RoadProfile`; ``-inf, inf``: none);
+        road_bounded: bool, whether any of them is finite (the kernels skip the road constraints otherwise).
     half_length, half_width: float, half the ego's size [m], for the road-edge corners.
     obstacle_centers: ``(N+1, J, 2)`` predicted ellipse centres [m].
     obstacle_cos_sin: ``(N+1, J, 2)`` cos and sin of the predicted headings.
@@ -178,6 +179,7 @@ def kernel_problem(problem: Problem) -> KernelProblem:
         ref_s0=ref.s0, ref_h=ref.h, ref_coef=ref.coef, reference_points=problem.reference_points,
         weights=problem.weights, u_prev=problem.u_prev, u_min=problem.u_min, u_max=problem.u_max,
         road_s0=float(profile.s0), road_h=float(profile.h), road_right=profile.right, road_left=profile.left,
+        road_bounded=bool(np.isfinite(profile.right).any() or np.isfinite(profile.left).any()),
         half_length=float(problem.ego_half_size[0]), half_width=float(problem.ego_half_size[1]),
         obstacle_centers=obs.centers, obstacle_cos_sin=cos_sin, obstacle_half_axes=obs.half_axes,
         obstacle_boxes=_obstacle_boxes(obs.centers, obs.half_axes),
@@ -268,7 +270,7 @@ def _evaluate(prob, X, U, proj, q1, q2, viol, cutoff):
     lateral_jerk, reach = prob.lateral_jerk, prob.circle_reach
     level_bounds, level_scales, steer_bounds = prob.level_bounds, prob.level_scales, prob.steer_bounds
     rates = prob.model_id == MODEL_RATES
-    road = np.any(np.isfinite(road_right)) or np.any(np.isfinite(road_left))
+    road = prob.road_bounded
     _project_rest(prob, X, proj)
     near = _near_obstacles(prob, X, q2)
     dummy4 = np.empty(n)
@@ -352,7 +354,7 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
     lateral_jerk, reach = prob.lateral_jerk, prob.circle_reach
     level_bounds, level_scales, steer_bounds = prob.level_bounds, prob.level_scales, prob.steer_bounds
     rates = model_id == MODEL_RATES
-    road = np.any(np.isfinite(road_right)) or np.any(np.isfinite(road_left))
+    road = prob.road_bounded
     near = _near_obstacles(prob, X, q2)
     croad = np.empty(N_ROAD)
     groad = np.zeros((N_ROAD, n))  # road_constraints fills the motion state's entries only
