@@ -13,8 +13,9 @@ from cilqr_agent import CILQRSolver, PlannerConfig, Problem, ReferenceCurve, Sta
 from cilqr_agent.core.constraints import (ellipse_value, headway_floor, lateral_acceleration,
                                           lateral_jerk_constraints, level_constraints)
 from cilqr_agent.core.costs import (COMFORT_A_HI, COMFORT_A_LO, COMFORT_JERK, COMFORT_LAT, COMFORT_LAT_JERK,
-                                    HALF_LENGTH, LATERAL_GAIN, N_WEIGHTS, S_HEADWAY, T_HEADWAY, W_BEYOND, W_HEADWAY,
-                                    W_LEVEL_ACC, W_LEVEL_STEER, control_cost, headway_cost, level_cost)
+                                    HALF_LENGTH, LATERAL_GAIN, N_WEIGHTS, S_HEADWAY, SPEED_HI, SPEED_LO, T_HEADWAY,
+                                    W_BEYOND, W_HEADWAY, W_LEVEL_ACC, W_LEVEL_STEER, W_UNHELD, control_cost,
+                                    headway_cost, level_cost)
 from cilqr_agent.core.dynamics import VehicleModel, rates_for_levels
 from cilqr_agent.core.geometry import ego_circles
 from cilqr_agent.core.problem import Obstacles, comfortable_braking
@@ -248,6 +249,22 @@ def test_beyond_comfort_level_terms_values_and_gradients(a, delta):
     cost = lambda z: level_cost(z, w, np.zeros(6), np.zeros((6, 6)), with_derivatives=False)
     np.testing.assert_allclose(lx, central_differences(cost, x), rtol=1e-5, atol=1e-6)
     assert lxx[4, 4] == pytest.approx(40.0 if over_a > 0 else 0.0)
+    assert np.linalg.eigvalsh(lxx).min() >= -1e-9
+
+
+@pytest.mark.parametrize("v, a, unheld", [(-0.05, -2.0, 2.05), (-0.05, 0.01, 0.04), (-0.05, 0.3, 0.0),
+                                          (0.2, -2.0, 0.0), (30.0 - 1e-3, 1.0, 0.0), (30.5, 1.0, -1.5), (30.5, -1.0, 0.0)])
+def test_unheld_acceleration_term_values_and_gradients(v, a, unheld):
+    """Outside the speed range [0, 30] the simulator holds ``v_lo - v`` (``v_hi - v``) where the level asks for
+    less (more): the term is the squared difference, zero inside the range, with an exact gradient and a positive
+    semi-definite Hessian."""
+    w = np.zeros(N_WEIGHTS)
+    w[W_UNHELD], w[SPEED_LO], w[SPEED_HI] = 10.0, 0.0, 30.0
+    x = np.array([0.0, 0.0, v, 0.0, a, 0.0])
+    lx, lxx = np.zeros(6), np.zeros((6, 6))
+    assert level_cost(x, w, lx, lxx, with_derivatives=True) == pytest.approx(10.0 * unheld ** 2, rel=1e-12)
+    cost = lambda z: level_cost(z, w, np.zeros(6), np.zeros((6, 6)), with_derivatives=False)
+    np.testing.assert_allclose(lx, central_differences(cost, x, 1e-7), rtol=1e-5, atol=1e-6)
     assert np.linalg.eigvalsh(lxx).min() >= -1e-9
 
 

@@ -171,6 +171,26 @@ def test_pulls_away_from_standstill_on_a_tight_bend():
     assert plan.speed[-1] > 3.0 and plan.xy[-1, 1] > 2.0  # it moves, round the bend
 
 
+@pytest.mark.parametrize("warm", [False, True])
+def test_pulls_away_after_braking_to_a_stop_on_a_tight_bend(warm):
+    # As highway-env leaves a car braked to a stop: its speed a little below the floor of 0 m/s, the brake still
+    # asked for (which the speed clip swallows), and a warm start that keeps braking. Before the plan started from
+    # the level the simulator holds, and was charged for the part of a level the clip does not hold, every such
+    # plan stood still: the clip took the speed's gradient away.
+    theta = np.linspace(0.0, np.pi / 2, 60)
+    bend = np.column_stack([5.0 + 25.0 * np.sin(theta), 25.0 - 25.0 * np.cos(theta)])
+    center = np.vstack([np.column_stack([np.linspace(-40.0, 4.0, 23), np.zeros(23)]), bend])
+    braking = np.zeros((30, 2))
+    braking[:5, 0] = -3.0  # [m/s^3] back to a braking level within the first second, then held
+    scene = Scene(ego=EgoState(x=0.0, y=0.0, heading=0.0, speed=-0.03), obstacles=(),
+                  lanes=(Lane(id=0, center=center, width=4.0, speed_limit=20.0),), ego_lane=0, desired_speed=20.0,
+                  dt=0.2, horizon=30, previous_action=np.array([-3.0, 0.0]),
+                  previous_controls=braking if warm else None)
+    plan = Planner(PlannerConfig()).plan(scene)
+    assert plan.max_violation <= 1e-3
+    assert plan.speed[-1] > 3.0 and plan.xy[-1, 1] > 2.0  # it moves, round the bend
+
+
 def test_a_vehicle_approaching_a_junction_is_predicted_along_each_way_on():
     net = _base("intersection-v1").road.network
     lane = net.get_lane(("o2", "ir2", 0))  # from the north, 20 m before the junction, at 10 m/s

@@ -41,11 +41,12 @@ from .dynamics import ACC_LEVEL, N_STATE, PX, PY, STEER_LEVEL, V
 # are (levels, or the rates model's jerk and steering rate); W_LEVEL_* weigh the rates model's applied
 # levels in its state; the headway term reads its desired gap from S_HEADWAY + v T_HEADWAY. W_BEYOND weighs
 # how far the emergency tier's levels and rates go past the comfort limits COMFORT_* (zero in the comfort
-# tier); LATERAL_GAIN (v0^2 / L) turns a steering rate into a lateral jerk, and HALF_LENGTH is L / 2.
+# tier); LATERAL_GAIN (v0^2 / L) turns a steering rate into a lateral jerk, and HALF_LENGTH is L / 2. W_UNHELD weighs
+# the part of the acceleration level that the simulator's speed range [SPEED_LO, SPEED_HI] would not hold.
 (W_ACC, W_STEER, W_OFF, W_VEL, V_DES, W_TERMINAL, W_DACC, W_DSTEER, W_POINT, W_LEVEL_ACC, W_LEVEL_STEER,
  W_HEADWAY, T_HEADWAY, S_HEADWAY, W_BEYOND, COMFORT_A_LO, COMFORT_A_HI, COMFORT_LAT, COMFORT_JERK,
- COMFORT_LAT_JERK, LATERAL_GAIN, HALF_LENGTH) = range(22)
-N_WEIGHTS = 22
+ COMFORT_LAT_JERK, LATERAL_GAIN, HALF_LENGTH, W_UNHELD, SPEED_LO, SPEED_HI) = range(25)
+N_WEIGHTS = 25
 
 
 @njit
@@ -134,7 +135,12 @@ def control_cost(u, u_prev, w, first, lu, luu, with_derivatives):
 @njit
 def level_cost(x, w, lx, lxx, with_derivatives):
     """``w_level_acc a^2 + w_level_steer delta^2`` on the applied levels of the rates model's state ``x: (6,)``,
-    and (``W_BEYOND > 0``) the squared excess of ``a`` and of the bicycle's ``|a_lat|`` over the comfort limits."""
+    ``w_unheld r^2`` on the part ``r`` of ``a`` the simulator would not hold at the speed ``v`` (outside its speed
+    range it applies ``v_lo - v`` or ``v_hi - v`` instead of a level beyond it), and (``W_BEYOND > 0``) the squared
+    excess of ``a`` and of the bicycle's ``|a_lat|`` over the comfort limits.
+
+    The unheld term is what lets a plan pull away from a standstill: a braking level held at the speed floor is
+    clipped away, so neither the speed nor any cost moved with it, and the solver saw no way out."""
     a, d = x[ACC_LEVEL], x[STEER_LEVEL]
     if with_derivatives:
         lx[ACC_LEVEL] += 2.0 * w[W_LEVEL_ACC] * a
@@ -142,6 +148,20 @@ def level_cost(x, w, lx, lxx, with_derivatives):
         lxx[ACC_LEVEL, ACC_LEVEL] += 2.0 * w[W_LEVEL_ACC]
         lxx[STEER_LEVEL, STEER_LEVEL] += 2.0 * w[W_LEVEL_STEER]
     cost = w[W_LEVEL_ACC] * a * a + w[W_LEVEL_STEER] * d * d
+    wu, v = w[W_UNHELD], x[V]
+    if wu > 0.0 and (v < w[SPEED_LO] or v > w[SPEED_HI]):
+        held = w[SPEED_LO] - v if v < w[SPEED_LO] else w[SPEED_HI] - v
+        r = max(held - a, 0.0) if v < w[SPEED_LO] else min(held - a, 0.0)  # dr/dv = dr/da = -1 where r != 0
+        if r != 0.0:
+            cost += wu * r * r
+            if with_derivatives:
+                g, h = -2.0 * wu * r, 2.0 * wu
+                lx[V] += g
+                lx[ACC_LEVEL] += g
+                lxx[V, V] += h
+                lxx[V, ACC_LEVEL] += h
+                lxx[ACC_LEVEL, V] += h
+                lxx[ACC_LEVEL, ACC_LEVEL] += h
     wb = w[W_BEYOND]
     if wb > 0.0:
         over = max(a - w[COMFORT_A_HI], w[COMFORT_A_LO] - a, 0.0)  # the limits straddle 0: one side at most

@@ -77,6 +77,12 @@ def _clipped_acceleration(v, acc, v_min, v_max):
     return acc, False
 
 
+def held_acceleration(v: float, acc: float, v_min: float, v_max: float) -> float:
+    """The acceleration [m/s^2] highway-env holds when ``acc`` is asked for at speed ``v`` [m/s]: outside
+    ``[v_min, v_max]``, the one that brings the speed back into the range, where ``acc`` would not."""
+    return float(_clipped_acceleration(float(v), float(acc), float(v_min), float(v_max))[0])
+
+
 @njit
 def step_state(model_id, params, px, py, v, th, acc, u2):
     """x_{k+1} = f(x_k, u_k) on scalars, without allocating: returns ``(px, py, v, theta)``."""

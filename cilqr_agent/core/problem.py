@@ -17,10 +17,12 @@ import numpy as np
 from ..config import PlannerConfig
 from .constraints import lateral_acceleration
 from .costs import (COMFORT_A_HI, COMFORT_A_LO, COMFORT_JERK, COMFORT_LAT, COMFORT_LAT_JERK, HALF_LENGTH,
-                    LATERAL_GAIN, N_WEIGHTS, S_HEADWAY, T_HEADWAY, V_DES, W_ACC, W_BEYOND, W_DACC, W_DSTEER,
-                    W_HEADWAY, W_LEVEL_ACC, W_LEVEL_STEER, W_OFF, W_POINT, W_STEER, W_TERMINAL, W_VEL)
+                    LATERAL_GAIN, N_WEIGHTS, S_HEADWAY, SPEED_HI, SPEED_LO, T_HEADWAY, V_DES, W_ACC, W_BEYOND,
+                    W_DACC, W_DSTEER, W_HEADWAY, W_LEVEL_ACC, W_LEVEL_STEER, W_OFF, W_POINT, W_STEER, W_TERMINAL,
+                    W_UNHELD, W_VEL)
 from .drivable import RoadProfile
-from .dynamics import ACC_LEVEL, N_CONTROL, N_STATE, STEER_LEVEL, V, VehicleModel, bicycle_steering
+from .dynamics import (ACC_LEVEL, N_CONTROL, N_STATE, STEER_LEVEL, V, VehicleModel, bicycle_steering,
+                       held_acceleration)
 from ..errors import ProblemError
 from ._jit import njit
 from .geometry import ego_circles, ellipse_half_axes
@@ -29,6 +31,8 @@ from .reference import ReferenceCurve
 
 ELLIPSE_RECOVERY_TIME = 2.0     # [s] an ellipse the ego starts inside grows back to its size over this
 ELLIPSE_RECOVERY_SHRINK = 0.95  # it starts this fraction of the size that just touches the ego's circles
+UNHELD_WEIGHT = 10.0            # [-] the acceleration level the speed clip would not hold, per the level's own weight
+SPEED_SNAP = 0.1                # [m/s] a start speed this close outside the speed range is planned from the range
 
 
 @dataclass(frozen=True)
@@ -339,6 +343,15 @@ class Problem:
         x0 = np.asarray(x0, dtype=np.float64)
         if rates and x0.shape == (N_STATE,):
             x0 = np.concatenate([x0, u_prev])
+            # Outside its speed range the simulator holds the acceleration that brings the speed back, not the one
+            # asked for: a car stopped with the brake held accelerates by nothing. The plan starts from that level;
+            # from the braking level it could not pull away, the clip swallowing its first jerks (and their gradient).
+            lo, hi = cfg.bounds.speed
+            x0[ACC_LEVEL] = held_acceleration(x0[V], x0[ACC_LEVEL], lo, hi)
+            # A car braked to a stop stands a little below the floor (by one sub-step's braking), where any level
+            # short of lifting it is clipped: planned from the floor itself, a level of zero holds it, unclipped.
+            if lo - SPEED_SNAP <= x0[V] < lo or hi < x0[V] <= hi + SPEED_SNAP:
+                x0[V] = min(max(x0[V], lo), hi)
         # Lateral acceleration v^2 sin(beta) / (L/2) ~ v^2 delta / L (bicycle) or v omega (paper), with
         # the start speed standing for the horizon's: a steering weight that grows with v^4 (or v^2).
         v0 = float(x0[V]) if x0.ndim == 1 and x0.shape[0] > V else 0.0
@@ -353,6 +366,8 @@ class Problem:
             # carried in the state take the acceleration and steering weights.
             weights[W_ACC], weights[W_STEER] = w.jerk, w.lateral_jerk * lateral_gain**2
             weights[W_LEVEL_ACC] = w.acceleration
+            weights[W_UNHELD] = UNHELD_WEIGHT * w.acceleration
+            weights[SPEED_LO], weights[SPEED_HI] = cfg.bounds.speed
             weights[W_LEVEL_STEER] = w.steering + w.lateral_acceleration * lateral_gain**2
             if tier == "emergency":
                 c = cfg.comfort
