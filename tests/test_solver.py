@@ -312,6 +312,30 @@ def test_infeasible_start_returns_a_finite_result_and_a_status():
     assert np.isfinite(result.cost)
 
 
+@pytest.mark.parametrize("model", ["bicycle", "bicycle_rates"])
+def test_a_start_beyond_the_road_edge_is_given_the_way_back(model):
+    """The ego's left corners start 0.5 m beyond the left edge (y = 10): the corners may be beyond the edges by
+    that much (plus a slack) at first, by nothing after 2 s, and a plan exists that comes back in that time.
+    Without the relief every plan violates the road, and the fallback's braking would keep the car off it."""
+    cfg = PlannerConfig(model=model)
+    margin = cfg.safety.road_margin
+    x0 = np.array([0.0, 9.5 - margin, 20.0, 0.0])  # its left corners at y = 10.5 - margin: 0.5 m past the edge
+    problem = lane_problem(2, [(-80.0, 0.0, 20.0)], cfg=cfg, x0=x0)  # (a car far behind in the right lane)
+    relief = problem.road_relief
+    assert relief[0] == pytest.approx(0.5 + 0.1)
+    t = cfg.dt * np.arange(cfg.horizon + 1)
+    np.testing.assert_allclose(relief, 0.6 * np.clip(1.0 - t / 2.0, 0.0, 1.0))
+    result = CILQRSolver(cfg.solver, cfg.barrier).solve(problem)
+    assert result.feasible
+    after = t >= 2.0
+    corners = [geometry.footprint(x, y, h, cfg.ego_length, cfg.ego_width) for x, y, _, h in result.states[after, :4]]
+    assert max(c[:, 1].max() for c in corners) <= EDGES[1] - margin + 1e-3
+    strict = dataclasses.replace(problem, road_relief=np.zeros(cfg.horizon + 1))
+    assert not CILQRSolver(cfg.solver, cfg.barrier).solve(strict).feasible
+    # Inside the edges there is nothing to relieve.
+    assert not lane_problem(2, [(-80.0, 0.0, 20.0)], cfg=cfg).road_relief.any()
+
+
 def test_warm_start_converges_in_fewer_iterations():
     solver = CILQRSolver(CFG.solver, CFG.barrier)
     first = solver.solve(lane_problem(2, PASSING))

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import PlannerConfig
-from .constraints import lateral_acceleration
+from .constraints import lateral_acceleration, road_constraints
 from .costs import (COMFORT_A_HI, COMFORT_A_LO, COMFORT_JERK, COMFORT_LAT, COMFORT_LAT_JERK, HALF_LENGTH,
                     LATERAL_GAIN, N_WEIGHTS, S_HEADWAY, SPEED_HI, SPEED_LO, T_HEADWAY, V_DES, W_ACC, W_BEYOND,
                     W_DACC, W_DSTEER, W_HEADWAY, W_LEVEL_ACC, W_LEVEL_STEER, W_OFF, W_POINT, W_STEER, W_TERMINAL,
@@ -213,6 +213,8 @@ class Problem:
             already shrunk by the ego's road margin; ``(-inf, inf)`` for none.
         road_profile: the edges at each arc length of the reference, which the solver reads (shrunk likewise);
             None: ``road`` everywhere.
+        road_relief: ``(N+1,)`` how far [m] the corners may be beyond those edges at each step (zeros: nowhere):
+            a start already beyond them is given the way back (:func:`road_relief`).
         obstacles: ellipses over the horizon.
         circle_offsets: ``(C,)`` centres of the ego's covering circles along its heading [m].
         ego_half_size: ``(half length, half width)`` of the ego [m], for the road-edge corners.
@@ -246,6 +248,7 @@ class Problem:
     floor_gap: np.ndarray | None = None
     floor_time: float = 0.0
     road_profile: RoadProfile | None = None
+    road_relief: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         N = self.horizon
@@ -254,11 +257,13 @@ class Problem:
         _shape(self.x0, (self.n_state,), "x0")
         if self.level_bounds is None:  # no level limits (the other models, or a problem built by hand)
             object.__setattr__(self, "level_bounds", np.tile([-np.inf, np.inf, np.inf], (N + 1, 1)))
-        for name in ("leader_gap_s", "floor_gap"):
+        for name in ("leader_gap_s", "floor_gap", "road_relief"):
             value = np.full(N + 1, np.nan if name == "leader_gap_s" else 0.0) if getattr(self, name) is None \
                 else np.ascontiguousarray(getattr(self, name), dtype=np.float64)
             object.__setattr__(self, name, value)
             _shape(value, (N + 1,), name)
+        if not (np.all(np.isfinite(self.road_relief)) and np.all(self.road_relief >= 0.0)):
+            raise ProblemError("road_relief must be finite and non-negative [m]")
         _shape(self.level_bounds, (N + 1, 3), "level_bounds")
         if not (np.all(self.level_scales > 0) and self.lateral_jerk > 0):
             raise ProblemError("level_scales and lateral_jerk must be positive")
@@ -399,6 +404,8 @@ class Problem:
             u_min = np.array([cfg.bounds.acceleration[0], second[0]])
             u_max = np.array([cfg.bounds.acceleration[1], second[1]])
         gap_s, floor = _headway(x0, reference, cfg, leader_s, leader_length, headway_recovery, leader_stopped)
+        shrunk = RoadProfile.constant(d_right, d_left) if road_profile is None else road_profile.shrunk(margin)
+        half_size = (cfg.ego_length / 2, cfg.ego_width / 2)
         return cls(
             model=model,
             x0=x0.copy(),
@@ -408,10 +415,11 @@ class Problem:
             u_min=u_min,
             u_max=u_max,
             road=(d_right, d_left),
-            road_profile=None if road_profile is None else road_profile.shrunk(margin),
+            road_profile=shrunk,
+            road_relief=road_relief(x0, reference, shrunk, half_size, cfg.horizon, cfg.dt),
             obstacles=obstacles if obstacles is not None else Obstacles.none(cfg.horizon),
             circle_offsets=offsets,
-            ego_half_size=(cfg.ego_length / 2, cfg.ego_width / 2),
+            ego_half_size=half_size,
             q1=cfg.barrier.q1,
             q2=cfg.barrier.q2,
             u_prev=u_prev,
@@ -420,6 +428,30 @@ class Problem:
             floor_time=cfg.safety.min_time_headway,
             **levels,
         )
+
+
+ROAD_RECOVERY_TIME = 2.0  # [s] a start beyond the road's edges is given this long to come back inside them ...
+ROAD_RELIEF_SLACK = 0.1   # [m] ... starting from this much beyond where it stands
+
+
+def road_relief(x0, reference: ReferenceCurve, profile: RoadProfile, half_size: tuple[float, float], horizon: int,
+                dt: float) -> np.ndarray:
+    """``(N+1,)`` how far [m] the ego's corners may be beyond the road's edges ``profile`` at each step: zero where
+    the start ``x0`` has every corner inside them; otherwise its worst corner's excess (plus ``ROAD_RELIEF_SLACK``),
+    shrinking to zero over ``ROAD_RECOVERY_TIME``. Without it, a car that has left the road (or come within its
+    margin of the edge) has no feasible plan at all, and the fallback's braking keeps it where it is."""
+    relief = np.zeros(horizon + 1)
+    if not (np.isfinite(profile.right).any() or np.isfinite(profile.left).any()):
+        return relief
+    s, d, theta_r = reference.project(np.asarray(x0[:2], dtype=np.float64))
+    c, g = np.empty(4), np.empty((4, N_STATE))
+    road_constraints(np.asarray(x0, dtype=np.float64), s, d, theta_r, 0.0, 0.0, profile.s0, profile.h,
+                     profile.right, profile.left, half_size[0], half_size[1], c, g)
+    excess = float(np.max(c))
+    if excess > 0.0:
+        t = dt * np.arange(horizon + 1)
+        relief[:] = (excess + ROAD_RELIEF_SLACK) * np.clip(1.0 - t / ROAD_RECOVERY_TIME, 0.0, 1.0)
+    return relief
 
 
 FLOOR_MARGIN = 1.0  # [m] the floor's give-way exceeds what braking at once leaves short by this

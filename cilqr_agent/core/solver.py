@@ -133,7 +133,8 @@ class SolveResult:
 
 KernelProblem = collections.namedtuple("KernelProblem", (
     "model_id", "model_params", "ref_s0", "ref_h", "ref_coef", "reference_points", "weights",
-    "u_prev", "u_min", "u_max", "road_s0", "road_h", "road_right", "road_left", "road_bounded", "half_length",
+    "u_prev", "u_min", "u_max", "road_s0", "road_h", "road_right", "road_left", "road_bounded", "road_relief",
+    "half_length",
     "half_width", "obstacle_centers", "obstacle_cos_sin", "obstacle_half_axes", "obstacle_boxes", "circle_offsets", "circle_reach",
     "level_bounds", "level_scales", "steer_bounds", "lateral_jerk", "leader_gap_s", "floor_gap", "floor_time"))
 KernelProblem.__doc__ = """A :class:`~cilqr_agent.core.problem.Problem` as the numba kernels read it (float64 arrays).
@@ -151,7 +152,8 @@ Fields:
     u_prev, u_min, u_max: ``(N_CONTROL,)`` the previous step's control and the control bounds.
     road_s0, road_h, road_right, road_left: the road's edges as offsets from the reference [m] at arc lengths
         ``road_s0 + i road_h`` (:class:`~cilqr_agent.core.drivable.RoadProfile`; ``-inf, inf``: none);
-        road_bounded: bool, whether any of them is finite (the kernels skip the road constraints otherwise).
+        road_bounded: bool, whether any of them is finite (the kernels skip the road constraints otherwise);
+        road_relief: ``(N+1,)`` how far beyond them the corners may be at each step [m].
     half_length, half_width: float, half the ego's size [m], for the road-edge corners.
     obstacle_centers: ``(N+1, J, 2)`` predicted ellipse centres [m].
     obstacle_cos_sin: ``(N+1, J, 2)`` cos and sin of the predicted headings.
@@ -180,6 +182,7 @@ def kernel_problem(problem: Problem) -> KernelProblem:
         weights=problem.weights, u_prev=problem.u_prev, u_min=problem.u_min, u_max=problem.u_max,
         road_s0=float(profile.s0), road_h=float(profile.h), road_right=profile.right, road_left=profile.left,
         road_bounded=bool(np.isfinite(profile.right).any() or np.isfinite(profile.left).any()),
+        road_relief=problem.road_relief,
         half_length=float(problem.ego_half_size[0]), half_width=float(problem.ego_half_size[1]),
         obstacle_centers=obs.centers, obstacle_cos_sin=cos_sin, obstacle_half_axes=obs.half_axes,
         obstacle_boxes=_obstacle_boxes(obs.centers, obs.half_axes),
@@ -323,6 +326,7 @@ def _evaluate(prob, X, U, proj, q1, q2, viol, cutoff):
             road_constraints(x, proj[k, 0], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], road_s0, road_h,
                              road_right, road_left, half_length, half_width, croad, groad)
             for i in range(N_ROAD):
+                croad[i] -= prob.road_relief[k]
                 bar += barrier(croad[i], q1, q2)[0]
                 viol[VIOL_ROAD] = max(viol[VIOL_ROAD], croad[i])
         ct, st = np.cos(x[3]), np.sin(x[3])
@@ -411,7 +415,7 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
             road_constraints(x, proj[k, 0], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], road_s0, road_h,
                              road_right, road_left, half_length, half_width, croad, groad)
             for i in range(N_ROAD):
-                _, db, d2b = barrier(croad[i], q1, q2)
+                _, db, d2b = barrier(croad[i] - prob.road_relief[k], q1, q2)
                 _add_outer(lx_k, lxx_k, groad[i], db, d2b)
         ct, st = np.cos(x[3]), np.sin(x[3])
         for j in near:

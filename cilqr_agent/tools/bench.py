@@ -282,7 +282,7 @@ def evaluate_plan(problem: Problem, U: np.ndarray) -> PlanEvaluation:
         if has_road:
             road_constraints(x, s_guess, d, th_r, dth_px, dth_py, profile.s0, profile.h, profile.right, profile.left,
                              half_length, half_width, c_road, g_road)
-            worst["road"] = max(worst["road"], float(c_road.max()))
+            worst["road"] = max(worst["road"], float(c_road.max()) - problem.road_relief[k])
         for j in range(obs.count):
             for offset in problem.circle_offsets:
                 c = ellipse_constraint(x, offset, obs.centers[k, j, 0], obs.centers[k, j, 1], cos_h[k, j],

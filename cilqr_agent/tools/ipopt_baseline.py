@@ -137,6 +137,9 @@ def straight_reference(problem: Problem, tol: float = 1e-6) -> tuple[np.ndarray,
     if not (np.all(profile.right == profile.right[0]) and np.all(profile.left == profile.left[0])):
         raise ValueError("the IPOPT baseline needs road edges that are the same all along (Problem.road); this "
                          "problem's road_profile changes along the reference")
+    if np.any(problem.road_relief > 0.0):
+        raise ValueError("the IPOPT baseline keeps the corners inside the road's edges at every step; this problem "
+                         "starts beyond them (its road_relief is not zero)")
     return p0, heading
 
 
