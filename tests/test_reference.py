@@ -255,6 +255,15 @@ def test_max_curvature_equals_the_whole_array_formula_bit_for_bit():
             assert ref.max_curvature(s_from, s_to) == expected
 
 
+@pytest.mark.parametrize("turn", [1.0, -1.0])
+def test_curvature_is_signed_one_over_the_radius_on_an_arc(turn):
+    theta = np.linspace(0.0, np.pi, 200)
+    ref = ReferenceCurve.fit(np.column_stack([25.0 * np.sin(theta), turn * (25.0 - 25.0 * np.cos(theta))]))
+    for s in (10.0, 40.0, 70.0):
+        assert ref.curvature(s) == pytest.approx(turn / 25.0, rel=5e-3)  # (a spline through 200 points)
+    assert ref.curvature(ref.s_end + 5.0) == 0.0  # the straight extension beyond the end
+
+
 def test_points_on_polyline_equal_the_whole_array_formula_bit_for_bit():
     rng = np.random.default_rng(6)
     for P, _ in _random_polylines(seed=7, count=90):

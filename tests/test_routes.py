@@ -13,6 +13,7 @@ import cilqr_agent as ca
 from cilqr_agent.agent.road import follow_lanes, follow_lanes_branching, lane_geometry, next_lane_index
 from cilqr_agent.agent.route import Navigator, Route, destination, lane_changes_needed, plan_route, route_successor
 from cilqr_agent.config import PlannerConfig
+from cilqr_agent.core.reference import frenet_on_polyline
 from cilqr_agent.planning.behaviour import DrivingBehaviour, route_lane
 from cilqr_agent.planning.planner import Planner, followers_behind
 from cilqr_agent.planning.scene import EgoState, Lane, ObstacleState, Scene
@@ -189,6 +190,25 @@ def test_pulls_away_after_braking_to_a_stop_on_a_tight_bend(warm):
     plan = Planner(PlannerConfig()).plan(scene)
     assert plan.max_violation <= 1e-3
     assert plan.speed[-1] > 3.0 and plan.xy[-1, 1] > 2.0  # it moves, round the bend
+
+
+def test_braking_fallback_steers_with_the_bend():
+    # On a 25 m circle, as a car going round it: the fallback's braking keeps the steering that follows the circle
+    # (highway-env's bicycle: sin(beta) = kappa L / 2, delta = atan(2 tan(beta)), the car's heading beta short of
+    # its path's) instead of going straight on.
+    theta = np.linspace(-0.5, 2.0, 120)
+    center = np.column_stack([25.0 * np.sin(theta), 25.0 - 25.0 * np.cos(theta)])
+    beta = np.arcsin(2.5 / 25.0)
+    scene = Scene(ego=EgoState(x=0.0, y=0.0, heading=-beta, speed=10.0), obstacles=(),
+                  lanes=(Lane(id=0, center=center, width=4.0, speed_limit=20.0),), ego_lane=0, desired_speed=10.0,
+                  dt=0.2, horizon=30, previous_action=np.array([0.0, 0.198]))
+    behaviour = DrivingBehaviour(PlannerConfig())
+    plan = behaviour._brake_in_lane(scene, [], behaviour.config)
+    expected = np.arctan(2.0 * np.tan(beta))
+    assert plan.steering[1] == pytest.approx(expected, abs=1e-3)
+    assert plan.acceleration[-1] < 0.0
+    _, offsets = frenet_on_polyline(center, plan.xy)
+    assert np.abs(offsets).max() < 0.2  # it brakes round the bend, not off it
 
 
 def test_a_vehicle_approaching_a_junction_is_predicted_along_each_way_on():

@@ -265,6 +265,11 @@ class ReferenceCurve:
         _, _, dx, dy, _, _ = _eval(self.s0, self.h, self.coef, float(s))
         return float(np.arctan2(dy, dx))
 
+    def curvature(self, s: float) -> float:
+        """Signed curvature ``kappa`` at ``s`` [1/m], positive where the curve turns left."""
+        _, _, dx, dy, ddx, ddy = _eval(self.s0, self.h, self.coef, float(s))
+        return float((dx * ddy - dy * ddx) / max(np.hypot(dx, dy), 1e-12) ** 3)
+
     def max_curvature(self, s_from: float | None = None, s_to: float | None = None) -> float:
         """Largest ``|kappa|`` [1/m] of the curve between two arc lengths (the whole curve by default)."""
         K = self.coef.shape[0]

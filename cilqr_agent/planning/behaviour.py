@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import PlannerConfig
-from ..core.dynamics import N_STATE, rates_for_levels
+from ..core.dynamics import N_STATE, bicycle_steering, rates_for_levels
 from ..core.reference import frenet_on_polyline, project_on_polyline
 from .modes import Mode
 from .planner import Candidate, Plan, Planner, least_violating, plan_from_result, total_solve_time
@@ -260,17 +260,22 @@ class DrivingBehaviour:
         return self._brake_in_lane(scene, candidates, cfg), Mode.FALLBACK_BRAKE
 
     def _brake_in_lane(self, scene: Scene, candidates: list[Candidate], cfg: PlannerConfig) -> Plan:
-        """Full braking while a proportional law steers back to the ego lane's centre."""
+        """Full braking along the ego lane: the steering that follows the lane's bend where the ego is, plus a
+        proportional law back to its centre."""
         own = next((c for c in candidates if c.lane == scene.ego_lane), None)
         if own is None:
             own = self.planner.evaluate(scene, scene.ego_lane, np.zeros((cfg.horizon, 2)))
-        _, offset, lane_heading = own.problem.reference.project(scene.ego.state[:2])
+        reference = own.problem.reference
+        s, offset, lane_heading = reference.project(scene.ego.state[:2])
         heading_error = np.arctan2(np.sin(scene.ego.heading - lane_heading), np.cos(scene.ego.heading - lane_heading))
         k_offset, k_heading = LANE_KEEPING_GAINS
         lo, hi = cfg.bounds.steering
+        # Without the bend's own steering, braking through an exit's curve ran the car off the road.
+        bend = float(np.clip(bicycle_steering(reference.curvature(s), 1.0, cfg.ego_length), lo, hi))
         levels = np.zeros((cfg.horizon, 2))
         levels[:, 0] = -cfg.behaviour.fallback_deceleration
-        levels[0, 1] = np.clip(-k_offset * offset - k_heading * heading_error, lo, hi)
+        levels[:, 1] = bend
+        levels[0, 1] = np.clip(bend - k_offset * offset - k_heading * heading_error, lo, hi)
         controls = levels_as_controls(levels, own.problem, cfg)
         braking = self.planner.evaluate(scene, own.lane, controls)
         return plan_from_result(braking.result, own.lane, cfg, solve_time_s=total_solve_time(candidates),
