@@ -134,8 +134,8 @@ class SolveResult:
 KernelProblem = collections.namedtuple("KernelProblem", (
     "model_id", "model_params", "ref_s0", "ref_h", "ref_coef", "reference_points", "weights",
     "u_prev", "u_min", "u_max", "road_s0", "road_h", "road_right", "road_left", "road_bounded", "road_relief",
-    "half_length",
-    "half_width", "obstacle_centers", "obstacle_cos_sin", "obstacle_half_axes", "obstacle_boxes", "circle_offsets", "circle_reach",
+    "half_length", "half_width", "obstacle_centers", "obstacle_cos_sin", "obstacle_half_axes", "obstacle_boxes",
+    "circle_offsets", "circle_reach",
     "level_bounds", "level_scales", "steer_bounds", "lateral_jerk", "leader_gap_s", "floor_gap", "floor_time"))
 KernelProblem.__doc__ = """A :class:`~cilqr_agent.core.problem.Problem` as the numba kernels read it (float64 arrays).
 
