@@ -15,6 +15,7 @@ from cilqr_agent.agent.route import Navigator, Route, destination, lane_changes_
 from cilqr_agent.config import PlannerConfig
 from cilqr_agent.core.reference import frenet_on_polyline
 from cilqr_agent.planning.behaviour import DrivingBehaviour, route_lane
+from cilqr_agent.planning.modes import Mode
 from cilqr_agent.planning.planner import Planner, followers_behind
 from cilqr_agent.planning.scene import EgoState, Lane, ObstacleState, Scene
 from cilqr_agent.planning.snapshot import SnapshotError, parse_snapshot, to_snapshot
@@ -211,6 +212,24 @@ def test_braking_fallback_steers_with_the_bend():
     assert np.abs(offsets).max() < 0.2  # it brakes round the bend, not off it
 
 
+@pytest.mark.parametrize("braking_violation, mode", [(0.9, Mode.FALLBACK_BEST_EFFORT), (0.3, Mode.FALLBACK_BRAKE)])
+def test_the_fallback_brakes_only_where_braking_comes_no_closer_than_the_least_bad_plan(monkeypatch, braking_violation,
+                                                                                        mode):
+    # No plan is acceptable and the least bad one violates by 0.5: braking is taken only if it violates less (a car
+    # coming up behind an ego that would stop in a roundabout's ring makes braking the worse of the two).
+    scene = _straight_scene(15.0, [ObstacleState(x=40.0, y=0.0, vx=15.0, vy=0.0, heading=0.0)])
+    behaviour = DrivingBehaviour(PlannerConfig())
+    cfg = behaviour.planner.scene_config(scene)
+    candidate = behaviour.planner.solve_candidates(scene, list(scene.lanes), {})[0]
+    least_bad = dataclasses.replace(candidate, result=dataclasses.replace(candidate.result, max_violation=0.5))
+    brake = DrivingBehaviour._brake_in_lane
+    monkeypatch.setattr(DrivingBehaviour, "_brake_in_lane",
+                        lambda self, *args: dataclasses.replace(brake(self, *args), max_violation=braking_violation))
+    plan, got = behaviour._fallback(scene, [least_bad], cfg)
+    assert got is mode
+    assert plan.max_violation == (0.5 if mode is Mode.FALLBACK_BEST_EFFORT else braking_violation)
+
+
 def test_a_vehicle_approaching_a_junction_is_predicted_along_each_way_on():
     net = _base("intersection-v1").road.network
     lane = net.get_lane(("o2", "ir2", 0))  # from the north, 20 m before the junction, at 10 m/s
@@ -396,7 +415,6 @@ def test_the_junction_is_entered_only_on_a_comfortable_plan():
     """A free plan that crosses the yield line at the vehicle's limits (the emergency tier) is replaced by stopping at
     the line while the ego can still stop comfortably before it."""
     from cilqr_agent.planning.behaviour import Decision
-    from cilqr_agent.planning.modes import Mode
 
     behaviour = DrivingBehaviour(PlannerConfig())
     scene = _yield_scene(8.0)

@@ -253,11 +253,15 @@ class DrivingBehaviour:
                 return plan_from_result(shifted.result, shifted.lane, cfg, solve_time_s=total_solve_time(candidates),
                                         candidates=tuple(candidates)), Mode.FALLBACK_SHIFTED
         finite = [c for c in candidates if np.all(np.isfinite(c.result.controls))]
-        if finite:
-            least = min(finite, key=least_violating)
-            if least.result.max_violation <= SOFT_VIOLATION:
-                return self.planner.make_plan(least, candidates, scene), Mode.FALLBACK_BEST_EFFORT
-        return self._brake_in_lane(scene, candidates, cfg), Mode.FALLBACK_BRAKE
+        least = min(finite, key=least_violating) if finite else None
+        if least is not None and least.result.max_violation <= SOFT_VIOLATION:
+            return self.planner.make_plan(least, candidates, scene), Mode.FALLBACK_BEST_EFFORT
+        braking = self._brake_in_lane(scene, candidates, cfg)
+        if least is not None and least.result.max_violation < braking.max_violation:
+            # Braking would come closer still (a car coming up behind an ego stopping in a roundabout's ring, or
+            # crossing its path where it would stop in an intersection): the least bad plan goes on.
+            return self.planner.make_plan(least, candidates, scene), Mode.FALLBACK_BEST_EFFORT
+        return braking, Mode.FALLBACK_BRAKE
 
     def _brake_in_lane(self, scene: Scene, candidates: list[Candidate], cfg: PlannerConfig) -> Plan:
         """Full braking along the ego lane: the steering that follows the lane's bend where the ego is, plus a
