@@ -212,22 +212,33 @@ def test_braking_fallback_steers_with_the_bend():
     assert np.abs(offsets).max() < 0.2  # it brakes round the bend, not off it
 
 
-@pytest.mark.parametrize("braking_violation, mode", [(0.9, Mode.FALLBACK_BEST_EFFORT), (0.3, Mode.FALLBACK_BRAKE)])
-def test_the_fallback_brakes_only_where_braking_comes_no_closer_than_the_least_bad_plan(monkeypatch, braking_violation,
-                                                                                        mode):
-    # No plan is acceptable and the least bad one violates by 0.5: braking is taken only if it violates less (a car
-    # coming up behind an ego that would stop in a roundabout's ring makes braking the worse of the two).
+def _violating(result, obstacle, road):
+    violations = dict(result.violations, obstacle=obstacle, road=road)
+    return dataclasses.replace(result, violations=violations, max_violation=max(violations.values()))
+
+
+@pytest.mark.parametrize("braking, least_bad, mode", [
+    ((0.9, 0.0), (0.5, 0.0), Mode.FALLBACK_BEST_EFFORT),  # braking comes closer to a car: the least bad plan goes on
+    ((0.3, 0.0), (0.5, 0.0), Mode.FALLBACK_BRAKE),        # it does not: braking
+    ((0.9, 0.0), (0.5, 0.4), Mode.FALLBACK_BRAKE),        # the least bad plan would leave the road: braking
+])
+def test_the_fallback_brakes_only_where_braking_comes_no_closer_to_the_obstacles(monkeypatch, braking, least_bad, mode):
+    # No plan is acceptable (a car coming up behind an ego that would stop in a roundabout's ring makes braking the
+    # closer of the two to a collision): the violations of obstacles and road, as (obstacle, road).
     scene = _straight_scene(15.0, [ObstacleState(x=40.0, y=0.0, vx=15.0, vy=0.0, heading=0.0)])
     behaviour = DrivingBehaviour(PlannerConfig())
     cfg = behaviour.planner.scene_config(scene)
     candidate = behaviour.planner.solve_candidates(scene, list(scene.lanes), {})[0]
-    least_bad = dataclasses.replace(candidate, result=dataclasses.replace(candidate.result, max_violation=0.5))
-    brake = DrivingBehaviour._brake_in_lane
-    monkeypatch.setattr(DrivingBehaviour, "_brake_in_lane",
-                        lambda self, *args: dataclasses.replace(brake(self, *args), max_violation=braking_violation))
-    plan, got = behaviour._fallback(scene, [least_bad], cfg)
+    bad = dataclasses.replace(candidate, result=_violating(candidate.result, *least_bad))
+    real = DrivingBehaviour._braking
+    monkeypatch.setattr(DrivingBehaviour, "_braking", lambda self, *args: dataclasses.replace(
+        real(self, *args), result=_violating(real(self, *args).result, *braking)))
+    plan, got = behaviour._fallback(scene, [bad], cfg)
     assert got is mode
-    assert plan.max_violation == (0.5 if mode is Mode.FALLBACK_BEST_EFFORT else braking_violation)
+    if mode is Mode.FALLBACK_BEST_EFFORT:
+        assert plan.max_violation == bad.result.max_violation
+    else:
+        assert plan.acceleration[0] < 0.0
 
 
 def test_a_vehicle_approaching_a_junction_is_predicted_along_each_way_on():

@@ -34,6 +34,7 @@ import numpy as np
 from ..config import PlannerConfig
 from ..core.dynamics import N_STATE, bicycle_steering, rates_for_levels
 from ..core.reference import frenet_on_polyline, project_on_polyline
+from ..core.solver import SolveResult
 from .modes import Mode
 from .planner import Candidate, Plan, Planner, least_violating, plan_from_result, total_solve_time
 from .scene import Lane, Scene, WarmStart
@@ -256,16 +257,23 @@ class DrivingBehaviour:
         least = min(finite, key=least_violating) if finite else None
         if least is not None and least.result.max_violation <= SOFT_VIOLATION:
             return self.planner.make_plan(least, candidates, scene), Mode.FALLBACK_BEST_EFFORT
-        braking = self._brake_in_lane(scene, candidates, cfg)
-        if least is not None and least.result.max_violation < braking.max_violation:
+        braking = self._braking(scene, candidates, cfg)
+        if least is not None and _safer_than_braking(least.result, braking.result):
             # Braking would come closer still (a car coming up behind an ego stopping in a roundabout's ring, or
             # crossing its path where it would stop in an intersection): the least bad plan goes on.
             return self.planner.make_plan(least, candidates, scene), Mode.FALLBACK_BEST_EFFORT
-        return braking, Mode.FALLBACK_BRAKE
+        return plan_from_result(braking.result, braking.lane, cfg, solve_time_s=total_solve_time(candidates),
+                                candidates=tuple(candidates)), Mode.FALLBACK_BRAKE
 
     def _brake_in_lane(self, scene: Scene, candidates: list[Candidate], cfg: PlannerConfig) -> Plan:
-        """Full braking along the ego lane: the steering that follows the lane's bend where the ego is, plus a
-        proportional law back to its centre."""
+        """Full braking along the ego lane (:meth:`_braking`) as the plan to drive."""
+        braking = self._braking(scene, candidates, cfg)
+        return plan_from_result(braking.result, braking.lane, cfg, solve_time_s=total_solve_time(candidates),
+                                candidates=tuple(candidates))
+
+    def _braking(self, scene: Scene, candidates: list[Candidate], cfg: PlannerConfig) -> Candidate:
+        """Full braking along the ego lane, evaluated: the steering that follows the lane's bend where the ego is,
+        plus a proportional law back to its centre."""
         own = next((c for c in candidates if c.lane == scene.ego_lane), None)
         if own is None:
             own = self.planner.evaluate(scene, scene.ego_lane, np.zeros((cfg.horizon, 2)))
@@ -281,9 +289,14 @@ class DrivingBehaviour:
         levels[:, 1] = bend
         levels[0, 1] = np.clip(bend - k_offset * offset - k_heading * heading_error, lo, hi)
         controls = levels_as_controls(levels, own.problem, cfg)
-        braking = self.planner.evaluate(scene, own.lane, controls)
-        return plan_from_result(braking.result, own.lane, cfg, solve_time_s=total_solve_time(candidates),
-                                candidates=tuple(candidates))
+        return self.planner.evaluate(scene, own.lane, controls)
+
+
+def _safer_than_braking(plan: SolveResult, braking: SolveResult) -> bool:
+    """Whether ``plan`` comes less close to the obstacles than ``braking`` does, and no further off the road (both
+    violate, or no fallback would be asked for)."""
+    v, b = plan.violations, braking.violations
+    return v["obstacle"] < b["obstacle"] and v["road"] <= max(b["road"], plan.tolerance)
 
 
 CLEAR_SPEED = 4.0  # [m/s] a plan past a yield line that slows below this (or below its speed there) is waiting in
