@@ -204,11 +204,11 @@ def test_braking_fallback_steers_with_the_bend():
                   lanes=(Lane(id=0, center=center, width=4.0, speed_limit=20.0),), ego_lane=0, desired_speed=10.0,
                   dt=0.2, horizon=30, previous_action=np.array([0.0, 0.198]))
     behaviour = DrivingBehaviour(PlannerConfig())
-    plan = behaviour._brake_in_lane(scene, [], behaviour.config)
+    X = behaviour._braking(scene, [], behaviour.config).result.states  # [x, y, v, heading, a, steering]
     expected = np.arctan(2.0 * np.tan(beta))
-    assert plan.steering[1] == pytest.approx(expected, abs=1e-3)
-    assert plan.acceleration[-1] < 0.0
-    _, offsets = frenet_on_polyline(center, plan.xy)
+    assert X[2, 5] == pytest.approx(expected, abs=1e-3)
+    assert X[-1, 4] < 0.0
+    _, offsets = frenet_on_polyline(center, X[:, :2])
     assert np.abs(offsets).max() < 0.2  # it brakes round the bend, not off it
 
 

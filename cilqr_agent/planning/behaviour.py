@@ -265,12 +265,6 @@ class DrivingBehaviour:
         return plan_from_result(braking.result, braking.lane, cfg, solve_time_s=total_solve_time(candidates),
                                 candidates=tuple(candidates)), Mode.FALLBACK_BRAKE
 
-    def _brake_in_lane(self, scene: Scene, candidates: list[Candidate], cfg: PlannerConfig) -> Plan:
-        """Full braking along the ego lane (:meth:`_braking`) as the plan to drive."""
-        braking = self._braking(scene, candidates, cfg)
-        return plan_from_result(braking.result, braking.lane, cfg, solve_time_s=total_solve_time(candidates),
-                                candidates=tuple(candidates))
-
     def _braking(self, scene: Scene, candidates: list[Candidate], cfg: PlannerConfig) -> Candidate:
         """Full braking along the ego lane, evaluated: the steering that follows the lane's bend where the ego is,
         plus a proportional law back to its centre."""
