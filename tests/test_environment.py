@@ -257,6 +257,17 @@ def test_lane_keeping_takes_render_mode_and_steps_with_the_kinematic_ego():
 
 
 @pytest.mark.sim
+def test_lane_keeping_observes_after_it_simulates():
+    # LaneKeepingEnv.step observes before it simulates: each observation was a step old.
+    env = make_env("lane-keeping-v0")
+    env.reset(seed=0)
+    for _ in range(3):
+        obs, *_ = env.step(np.array([0.5, 0.1], dtype=np.float32))
+        np.testing.assert_array_equal(obs, env.unwrapped.observation_type.observe())
+    env.close()
+
+
+@pytest.mark.sim
 def test_two_way_lasts_the_default_duration_not_highway_envs_15_steps():
     from cilqr_agent.agent.environment import DEFAULT_EPISODE_DURATION_S
 

@@ -254,6 +254,10 @@ def kinematic_lane_keeping_class(env_class: type) -> type:
     without one, and every ``env.step`` raised ``AttributeError: 'Vehicle' object has no attribute 'state'``.
     The patch records the kinematic ego's state in BicycleVehicle's layout ``[x, y, heading, speed,
     lateral_speed = 0, yaw_rate]``.
+
+    ``LaneKeepingEnv.step`` also observes before it simulates, so every observation it returned was a step old: the
+    agent planned from where the car had been (0.17 m off at a bend, enough to put a corner off the road). The
+    patched ``step`` observes again after the simulation.
     """
     from highway_env.envs.lane_keeping_env import LaneKeepingEnv
 
@@ -270,6 +274,10 @@ def kinematic_lane_keeping_class(env_class: type) -> type:
             yaw_rate = ego.speed * math.sin(beta) / (ego.LENGTH / 2)
             self.trajectory.append(np.array([[ego.position[0]], [ego.position[1]], [ego.heading], [ego.speed],
                                              [0.0], [yaw_rate]]))
+
+        def step(self, action):
+            _, reward, terminated, truncated, info = super().step(action)
+            return self.observation_type.observe(), reward, terminated, truncated, info
 
     return _remember_patch(_LANE_KEEPING_CLASSES, env_class, KinematicLaneKeeping)
 
