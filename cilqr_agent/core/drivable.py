@@ -104,6 +104,11 @@ class RoadProfile:
         """The same edges everywhere."""
         return cls(0.0, 1.0, np.array([float(right)] * 2), np.array([float(left)] * 2))
 
+    @property
+    def bounded(self) -> bool:
+        """Whether the road has an edge anywhere (the road constraints are skipped otherwise)."""
+        return bool(np.isfinite(self.right).any() or np.isfinite(self.left).any())
+
     def at(self, s: float) -> tuple[float, float]:
         """``(right, left)`` at arc length ``s`` [m]."""
         r, left, _, _ = edges_at(self.s0, self.h, self.right, self.left, float(s))

@@ -441,7 +441,7 @@ def road_relief(x0, reference: ReferenceCurve, profile: RoadProfile, half_size: 
     shrinking to zero over ``ROAD_RECOVERY_TIME``. Without it, a car that has left the road (or come within its
     margin of the edge) has no feasible plan at all, and the fallback's braking keeps it where it is."""
     relief = np.zeros(horizon + 1)
-    if not (np.isfinite(profile.right).any() or np.isfinite(profile.left).any()):
+    if not profile.bounded:
         return relief
     s, d, theta_r = reference.project(np.asarray(x0[:2], dtype=np.float64))
     c, g = np.empty(4), np.empty((4, N_STATE))

@@ -181,7 +181,7 @@ def kernel_problem(problem: Problem) -> KernelProblem:
         ref_s0=ref.s0, ref_h=ref.h, ref_coef=ref.coef, reference_points=problem.reference_points,
         weights=problem.weights, u_prev=problem.u_prev, u_min=problem.u_min, u_max=problem.u_max,
         road_s0=float(profile.s0), road_h=float(profile.h), road_right=profile.right, road_left=profile.left,
-        road_bounded=bool(np.isfinite(profile.right).any() or np.isfinite(profile.left).any()),
+        road_bounded=profile.bounded,
         road_relief=problem.road_relief,
         half_length=float(problem.ego_half_size[0]), half_width=float(problem.ego_half_size[1]),
         obstacle_centers=obs.centers, obstacle_cos_sin=cos_sin, obstacle_half_axes=obs.half_axes,

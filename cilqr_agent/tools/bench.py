@@ -259,7 +259,7 @@ def evaluate_plan(problem: Problem, U: np.ndarray) -> PlanEvaluation:
     obs = problem.obstacles
     cos_h, sin_h = np.cos(obs.headings), np.sin(obs.headings)
     profile = problem.road_profile
-    has_road = bool(np.any(np.isfinite(profile.right)) or np.any(np.isfinite(profile.left)))
+    has_road = profile.bounded
     half_length, half_width = problem.ego_half_size
     lx, lxx, lu, luu = np.zeros(4), np.zeros((4, 4)), np.zeros(2), np.zeros((2, 2))
     c_road, g_road, g = np.empty(4), np.empty((4, 4)), np.empty(4)
