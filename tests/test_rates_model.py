@@ -399,6 +399,34 @@ def test_the_headway_floor_gives_way_only_where_recovery_is_allowed():
         Problem.build(EGO, ref, RATES, desired_speed=25.0, leader_s=leader_s, headway_recovery=np.ones(3, bool))
 
 
+@pytest.mark.parametrize("tier", ["comfort", "emergency"])
+def test_braking_shortfall_says_when_no_plan_keeps_the_headway_floor(tier):
+    """A lane to move into (no recovery) whose leader is 12 m ahead at 20 m/s, the ego at 25: the shortfall is
+    what braking at once at the tier's limits leaves the gap short of 2 m + v 1 s, worked out step by step; the
+    solver finds no plan inside the floor there, and one where the leader is 60 m ahead (shortfall < 0)."""
+    from cilqr_agent.core.problem import braking
+
+    N, dt = RATES.horizon, RATES.dt
+    ref = ReferenceCurve.fit([[-100.0, 4.0], [1000.0, 4.0]])
+    t = dt * np.arange(N + 1)
+    results = {}
+    for ahead in (12.0, 60.0):
+        leader_s = 100.0 + ahead + 5.0 + 20.0 * t  # centre to centre: 5 m of car lengths
+        problem = Problem.build(EGO, ref, RATES, desired_speed=25.0, road=(-2.0, 2.0), leader_s=leader_s, tier=tier,
+                                headway_recovery=False)
+        dist, speeds = braking(25.0, 0.0, RATES, tier)
+        need = RATES.safety.standstill_gap + RATES.safety.min_time_headway * speeds
+        gap = (ahead + 20.0 * t) - dist
+        assert problem.braking_shortfall == pytest.approx(np.max((need - gap)[1:]), abs=1e-9)
+        results[ahead] = problem.braking_shortfall, CILQRSolver(RATES.solver, RATES.barrier).solve(problem)
+    short, result = results[12.0]
+    assert short > 2.0 and result.violations["headway"] > 0.5 * short
+    short, result = results[60.0]
+    assert short < 0.0 and result.feasible
+    no_leader = Problem.build(EGO, ref, RATES, desired_speed=25.0, road=(-2.0, 2.0), tier=tier)
+    assert no_leader.braking_shortfall == -np.inf
+
+
 @pytest.mark.parametrize("model", ["bicycle_rates", "bicycle"])
 @pytest.mark.parametrize("tier", ["comfort", "emergency"])
 def test_braking_profile_equals_the_step_by_step_definition(model, tier):

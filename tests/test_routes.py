@@ -16,7 +16,7 @@ from cilqr_agent.config import PlannerConfig
 from cilqr_agent.core.reference import frenet_on_polyline
 from cilqr_agent.planning.behaviour import DrivingBehaviour, route_lane
 from cilqr_agent.planning.modes import Mode
-from cilqr_agent.planning.planner import Planner, followers_behind
+from cilqr_agent.planning.planner import Planner, followers_behind, lane_anchors
 from cilqr_agent.planning.scene import EgoState, Lane, ObstacleState, Scene
 from cilqr_agent.planning.snapshot import SnapshotError, parse_snapshot, to_snapshot
 from cilqr_agent.planning.traffic import GAP_ALIGN_TIME, GAP_SPEED_MARGIN, gap_speed
@@ -147,6 +147,28 @@ def test_a_route_lane_change_is_commanded_and_taken_into_a_free_lane():
     # No route: the lane is kept (nothing to gain on an empty road).
     free = DrivingBehaviour(PlannerConfig()).step(_straight_scene(20.0, [], lanes=2, ego_lane=0))
     assert free.target_lane == 0
+
+
+def test_a_lane_whose_leader_is_too_close_for_any_plan_is_not_solved_and_the_deferral_says_why():
+    """A route asks for the left lane, where a car drives 8 m ahead of the ego at 20 m/s (the ego at 25): braking at
+    once cannot keep the headway floor behind it, so that lane is not solved (only the ego's is) and the decision
+    says so. 60 m ahead, it is solved and taken."""
+    close = ObstacleState(x=13.0, y=4.0, vx=20.0, vy=0.0, heading=0.0)
+    scene = _straight_scene(25.0, [close], lanes=2, ego_lane=0, route_changes=1, route_side=1)
+    behaviour = DrivingBehaviour(PlannerConfig())
+    decision = behaviour.step(scene)
+    assert behaviour.planner.screened.keys() == {1} and behaviour.planner.screened[1] > 2.0
+    assert decision.lanes == (0,) and not decision.lane_change
+    assert any(note.startswith("lane change deferred: gap (lane 1's leader is too close") for note in decision.notes)
+    # Solved anyway, that lane's plan keeps no headway floor (what the screen spares).
+    problem = behaviour.planner.problem(scene, scene.lanes[1], PlannerConfig(), behaviour.planner._obstacles(
+        scene, PlannerConfig()), lane_anchors(scene), traffic=None)
+    assert problem.braking_shortfall == behaviour.planner.screened[1]
+    assert behaviour.planner.solver.solve(problem).violations["headway"] > 1.0
+    far = dataclasses.replace(close, x=65.0)
+    behaviour = DrivingBehaviour(PlannerConfig())
+    decision = behaviour.step(_straight_scene(25.0, [far], lanes=2, ego_lane=0, route_changes=1, route_side=1))
+    assert behaviour.planner.screened == {} and decision.lanes == (0, 1) and decision.target_lane == 1
 
 
 def test_snapshot_carries_the_route_fields_and_checks_them():

@@ -223,6 +223,11 @@ class Problem:
             first-step change terms; the rates model's start levels, ``x0[4:6]``).
         reference_points: ``(N+1, 2)`` time-indexed reference points for the ``W_POINT`` term (the paper's
             eq. 23, off unless that weight is set; zeros by default) [m].
+        leader_gap_s, floor_gap, floor_time: the headway floor ``gap >= floor_gap + v floor_time`` to the leader
+            (see :func:`_headway`).
+        braking_shortfall: how far [m] braking at once at the tier's limits leaves the gap to the leader short of
+            that floor, at its worst step: braking keeps the gap widest at every step, so where it falls short no
+            plan keeps the floor (``-inf``: no leader).
     """
 
     model: VehicleModel
@@ -249,6 +254,7 @@ class Problem:
     floor_time: float = 0.0
     road_profile: RoadProfile | None = None
     road_relief: np.ndarray | None = None
+    braking_shortfall: float = -np.inf
 
     def __post_init__(self) -> None:
         N = self.horizon
@@ -403,7 +409,8 @@ class Problem:
         else:
             u_min = np.array([cfg.bounds.acceleration[0], second[0]])
             u_max = np.array([cfg.bounds.acceleration[1], second[1]])
-        gap_s, floor = _headway(x0, reference, cfg, leader_s, leader_length, headway_recovery, leader_stopped)
+        gap_s, floor, shortfall = _headway(x0, reference, cfg, leader_s, leader_length, headway_recovery,
+                                           leader_stopped, tier)
         shrunk = RoadProfile.constant(d_right, d_left) if road_profile is None else road_profile.shrunk(margin)
         half_size = (cfg.ego_length / 2, cfg.ego_width / 2)
         return cls(
@@ -426,6 +433,7 @@ class Problem:
             leader_gap_s=gap_s,
             floor_gap=floor,
             floor_time=cfg.safety.min_time_headway,
+            braking_shortfall=shortfall,
             **levels,
         )
 
@@ -458,10 +466,11 @@ FLOOR_MARGIN = 1.0  # [m] the floor's give-way exceeds what braking at once leav
 
 
 def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader_length: float, recovery,
-             stopped) -> tuple[np.ndarray, np.ndarray]:
+             stopped, tier: str = "comfort") -> tuple[np.ndarray, np.ndarray, float]:
     """Where the gap to the leader closes at each step, ``(N+1,)`` on the reference's arc length [m] (NaN: no
-    leader), and the headway floor's gap per step, ``floor_gap`` in ``gap >= floor_gap + v min_time_headway``
-    [m].
+    leader), the headway floor's gap per step, ``floor_gap`` in ``gap >= floor_gap + v min_time_headway`` [m], and
+    how far braking at once at the ``tier``'s limits leaves the gap short of that floor at its worst step after
+    the start [m] (``-inf`` without a leader; see ``Problem.braking_shortfall``).
 
     Where ``recovery`` holds (the ego's own lane), the floor gives way where even braking at once would leave
     the gap short of it: a leader already close, or one predicted to cut in. The braking is at the comfort
@@ -474,26 +483,30 @@ def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader
     N = cfg.horizon
     floor = np.full(N + 1, cfg.safety.standstill_gap)
     if leader_s is None:
-        return np.full(N + 1, np.nan), floor
+        return np.full(N + 1, np.nan), floor, -np.inf
     leader_s = np.asarray(leader_s, dtype=np.float64)
     if leader_s.shape != (N + 1,):
         raise ProblemError(f"leader_s has shape {leader_s.shape}; expected ({N + 1},)")
     recovery = _per_step(recovery, N, "headway_recovery")
     stopped = _per_step(False if stopped is None else stopped, N, "leader_stopped")
     gap_s = leader_s - 0.5 * (leader_length + cfg.ego_length)
+    s0, _, _ = reference.project(x0[:2])
+    a0 = float(x0[ACC_LEVEL]) if x0.shape[0] > ACC_LEVEL else 0.0
+    time_gap = cfg.safety.min_time_headway
     if recovery.any():
-        s0, _, _ = reference.project(x0[:2])
-        a0 = float(x0[ACC_LEVEL]) if x0.shape[0] > ACC_LEVEL else 0.0
         dist, speeds = comfortable_braking(float(x0[V]), a0, cfg)
         if stopped.any():  # behind a stopped leader: braking at the vehicle's limits
             hard_dist, hard_speeds = braking(float(x0[V]), a0, cfg, "emergency")
             dist, speeds = np.where(stopped, hard_dist, dist), np.where(stopped, hard_speeds, speeds)
         # The gap that braking at once would leave, minus what the floor needs.
-        short_by = gap_s - (s0 + dist) - (cfg.safety.standstill_gap + speeds * cfg.safety.min_time_headway)
+        short_by = gap_s - (s0 + dist) - (cfg.safety.standstill_gap + speeds * time_gap)
         short = recovery & np.isfinite(short_by) & (short_by < FLOOR_MARGIN)
         floor[short] += short_by[short] - FLOOR_MARGIN  # room for the barrier's margin: braking at the limits
                                                         # exactly is the edge of what they allow
-    return gap_s, floor
+    dist, speeds = braking(float(x0[V]), a0, cfg, tier)
+    shortfall = (floor + speeds * time_gap - (gap_s - (s0 + dist)))[1:]
+    shortfall = shortfall[np.isfinite(shortfall)]
+    return gap_s, floor, float(shortfall.max()) if shortfall.size else -np.inf
 
 
 def _per_step(flags, N: int, name: str) -> np.ndarray:

@@ -153,7 +153,7 @@ class DrivingBehaviour:
         candidates = self.planner.solve_candidates(scene, lanes, warm_used)
         st.warm = self._warm_starts(candidates, cfg)
         chosen, mode = self._choose(candidates, scene, command), Mode.PLANNED
-        notes = _deferrals(candidates)
+        notes = _deferrals(candidates, self.planner.screened)
         attempts = candidates  # every plan solved this step, for the fallback ladder
         if chosen is None and cfg.model == "bicycle_rates":
             # No comfortable plan: the same lanes at the vehicle's own limits, from the comfortable attempts.
@@ -362,9 +362,11 @@ def _merging_into(scene: Scene, lane: Lane, cfg: PlannerConfig) -> Scene:
     return dataclasses.replace(scene, desired_speed=float(desired))
 
 
-def _deferrals(candidates: list[Candidate]) -> tuple[str, ...]:
-    """Why lane changes were not taken: the courtesy check's reasons, and plans that do not reach their lane."""
-    notes = []
+def _deferrals(candidates: list[Candidate], screened: dict[int, float]) -> tuple[str, ...]:
+    """Why lane changes were not taken: lanes whose leader is too close to solve for (``screened``: their braking
+    shortfall [m]), the courtesy check's reasons, and plans that do not reach their lane."""
+    notes = [f"lane change deferred: gap (lane {lane}'s leader is too close: braking at once would leave the gap "
+             f"{short:.1f} m short of the headway floor)" for lane, short in screened.items()]
     for c in candidates:
         if c.courtesy is not None and not c.courtesy.courteous:
             notes.append(c.courtesy.reason)

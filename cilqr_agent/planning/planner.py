@@ -46,6 +46,10 @@ PROFILE_BEHIND = 10.0    # [m] the road's edges are measured from this far behin
 REACH_MIN_SPEED = 5.0    # [m/s] the reach assumes at least this speed, so a slow ego still looks ahead
 REACH_FACTOR = 1.2       # [-] the reach covers this multiple of the horizon's travel at that speed
 REACH_MARGIN = 20.0      # [m] and this much beyond it
+# A lane to move into is not solved where braking at once leaves the gap to its leader short of the headway floor by
+# more than this: no plan could keep the floor (steering over gains a plan a few tenths of a metre of arc length at
+# most), and such hopeless solves took half of a highway step's iterations.
+SCREEN_SHORTFALL = 2.0   # [m]
 
 
 @dataclass(frozen=True)
@@ -117,6 +121,7 @@ class Planner:
         self.config = as_config(config)
         self.solver = CILQRSolver(self.config.solver, self.config.barrier)
         self.times = StageTimes()  # where the steps' time goes (cleared by whoever reads it)
+        self.screened: dict[int, float] = {}  # lanes the last solve_candidates left out: their braking shortfall [m]
 
     def plan(self, scene: Scene, warm_starts: dict[int, WarmStart] | None = None, tier: str = "comfort") -> Plan:
         """Solve every candidate lane of ``scene`` and return the best plan (headless planning).
@@ -144,6 +149,10 @@ class Planner:
         With ``behaviour.step_time_budget_s`` the solves share that budget: each gets what is left of
         it (anytime: a solve cut short returns its best iterate with ``Status.TIME_BUDGET``), and lanes
         not reached in time are not candidates. The first lane (the ego's) is always solved.
+
+        A lane to move into whose leader is too close for any plan to keep the headway floor (braking at once at
+        the tier's limits leaves the gap ``SCREEN_SHORTFALL`` short of it) is not solved either: ``screened``
+        holds those lanes with their shortfall [m].
         """
         cfg = self.scene_config(scene)
         times = self.times
@@ -157,6 +166,7 @@ class Planner:
                                        cfg.dt)
         budget = cfg.behaviour.step_time_budget_s
         deadline = None if budget is None else time.perf_counter() + budget
+        self.screened = {}
         for lane in lanes:
             remaining = None if deadline is None else deadline - time.perf_counter()
             if remaining is not None and remaining <= 0.0 and candidates:
@@ -166,6 +176,9 @@ class Planner:
                     lane_traffic(lane.center, lane.width, scene.ego.state[:2], obstacles.centers, cfg.dt)
             problem = self.problem(scene, lane, cfg, obstacles, anchors, tier=tier, traffic=traffic, own=own_traffic,
                                    u_prev=u_prev)
+            if lane.id != scene.ego_lane and problem.braking_shortfall > SCREEN_SHORTFALL:
+                self.screened[lane.id] = problem.braking_shortfall
+                continue
             warm = (warm_starts or {}).get(lane.id)
             U0, q1, q2 = (warm.controls, warm.q1, warm.q2) if warm is not None else (scene.previous_controls, None, None)
             if U0 is not None and np.shape(U0) != (cfg.horizon, 2):
