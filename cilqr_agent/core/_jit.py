@@ -43,3 +43,7 @@ def drop_stale_caches(folder: Path) -> bool:
 
 drop_stale_caches(Path(__file__).parent)
 njit = numba.njit(cache=True, nogil=True, fastmath=False)
+# The small functions the solver's loops call once per stage (a cost term, a constraint, a model step): inlined into
+# their callers in numba's own IR. A call numba leaves to LLVM passes its array arguments with their reference
+# counts, which cost more than many of these functions' arithmetic; inlined, they are pruned.
+njit_inline = numba.njit(cache=True, nogil=True, fastmath=False, inline="always")

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._jit import njit
+from ._jit import njit, njit_inline
 from .drivable import edges_at
 from .dynamics import ACC_LEVEL, N_STATE, STEER_LEVEL, V
 
@@ -38,7 +38,7 @@ N_LEVEL = 6           # the rates model's level constraints: acceleration, steer
 HEADWAY_SCALE = 1.0   # [m] the headway floor's constraint is its shortfall in metres, as the road edges'
 
 
-@njit
+@njit_inline
 def barrier(c, q1, q2):
     """``(b, db/dc, d2b/dc2)`` of the exponential barrier, overflow-safe; exactly 0 where negligible."""
     z = q2 * c
@@ -52,7 +52,7 @@ def barrier(c, q1, q2):
     return e * (1.0 + dz + 0.5 * dz * dz), q2 * e * (1.0 + dz), q2 * q2 * e
 
 
-@njit
+@njit_inline
 def road_constraints(x, s, d, theta_r, dth_px, dth_py, road_s0, road_h, road_right, road_left, half_length,
                      half_width, c, g):
     """The four corner-inside-edge constraints into ``c: (4,)`` and their gradients by x into ``g: (4, 4)``.
@@ -88,7 +88,7 @@ def road_constraints(x, s, d, theta_r, dth_px, dth_py, road_s0, road_h, road_rig
         i += 2
 
 
-@njit
+@njit_inline
 def ellipse_value(x, ct, st, offset, ox, oy, cos_h, sin_h, a, b):
     """``1 - q`` alone, for the ego circle ``offset`` metres ahead (``ct, st``: cos and sin of the ego heading)."""
     dx = x[0] + offset * ct - ox
@@ -98,7 +98,7 @@ def ellipse_value(x, ct, st, offset, ox, oy, cos_h, sin_h, a, b):
     return 1.0 - (dl * dl + dt * dt)
 
 
-@njit
+@njit_inline
 def ellipse_constraint(x, offset, ox, oy, cos_h, sin_h, a, b, g):
     """``1 - q`` for the ego circle ``offset`` metres ahead of the centre; its gradient by x into ``g: (4,)``."""
     ct, st = np.cos(x[3]), np.sin(x[3])
@@ -118,7 +118,7 @@ def ellipse_constraint(x, offset, ox, oy, cos_h, sin_h, a, b, g):
     return c
 
 
-@njit
+@njit_inline
 def control_bound(u, i, u_min, u_max, upper):
     """Scaled bound on control ``i``: ``(c, dc/du_i)``; ``(-inf, 0)`` for an infinite bound (none)."""
     bound = u_max[i] if upper else u_min[i]
@@ -132,7 +132,7 @@ def control_bound(u, i, u_min, u_max, upper):
     return (u_min[i] - u[i]) / r, -1.0 / r
 
 
-@njit
+@njit_inline
 def lateral_acceleration(v, steer, half_length):
     """highway-env's bicycle: ``a_lat = v * yaw rate = v^2 sin(beta) / (L/2)``, ``beta = atan(tan(delta) / 2)``;
     returns ``(a_lat, d a_lat / d v, d a_lat / d delta)``."""
@@ -143,7 +143,7 @@ def lateral_acceleration(v, steer, half_length):
     return v * v * sb / half_length, 2.0 * v * sb / half_length, v * v * np.cos(beta) * dbeta / half_length
 
 
-@njit
+@njit_inline
 def level_constraints(x, a_lo, a_hi, a_scale, steer_lo, steer_hi, steer_scale, lat_max, lat_scale, half_length,
                       c, g):
     """The rates model's limits on its applied levels, at state ``x: (6,)``, into ``c: (6,)`` and their
@@ -160,7 +160,7 @@ def level_constraints(x, a_lo, a_hi, a_scale, steer_lo, steer_hi, steer_scale, l
     c[5], g[5, V], g[5, STEER_LEVEL] = (-lat - lat_max) / lat_scale, -dv / lat_scale, -dd / lat_scale
 
 
-@njit
+@njit_inline
 def lateral_jerk_constraints(v, steer_rate, limit, half_length, upper):
     """``|v^2 steering_rate / L| <= limit`` (the lateral jerk of a steering change at small angles), one side:
     returns ``(c, dc/dv, dc/d steering_rate)``, scaled by ``limit``."""
@@ -172,7 +172,7 @@ def lateral_jerk_constraints(v, steer_rate, limit, half_length, upper):
             sign * v * v / (L * limit))
 
 
-@njit
+@njit_inline
 def headway_floor(x, s, theta_r, gap_s, min_gap, min_time):
     """``gap >= min_gap + v min_time`` to the lane's leader (``min_gap`` per step: it gives way where a short
     gap is to recover), ``gap = gap_s - s`` (see

@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._jit import njit
+from ._jit import njit, njit_inline
 from .constraints import lateral_acceleration
 from .dynamics import ACC_LEVEL, N_STATE, PX, PY, STEER_LEVEL, V
 
@@ -49,7 +49,7 @@ from .dynamics import ACC_LEVEL, N_STATE, PX, PY, STEER_LEVEL, V
 N_WEIGHTS = 25
 
 
-@njit
+@njit_inline
 def tracking_cost(x, d, theta_r, dth_px, dth_py, w, scale, lx, lxx, with_derivatives):
     """Offset and tangent-speed terms at state ``x: (n,)`` (its motion entries), times ``scale``; with ``with_derivatives``
     adds their gradient into ``lx: (n,)`` and Hessian into ``lxx: (n, n)``.
@@ -77,7 +77,7 @@ def tracking_cost(x, d, theta_r, dth_px, dth_py, w, scale, lx, lxx, with_derivat
     return cost
 
 
-@njit
+@njit_inline
 def point_cost(x, rx, ry, w, scale, lx, lxx, with_derivatives):
     """``w_point |p - r|^2`` towards the time-indexed reference point ``r = (rx, ry)``, times ``scale``;
     with ``with_derivatives`` adds its gradient and Hessian into ``lx, lxx``."""
@@ -93,7 +93,7 @@ def point_cost(x, rx, ry, w, scale, lx, lxx, with_derivatives):
     return scale * w[W_POINT] * (ex * ex + ey * ey)
 
 
-@njit
+@njit_inline
 def _beyond(value, gain, limit, weight, i, lu, luu, with_derivatives):
     """``weight max(0, |value| - limit)^2`` for control ``i`` (``value = gain u_i``), into ``lu, luu``."""
     over = abs(value) - limit
@@ -106,7 +106,7 @@ def _beyond(value, gain, limit, weight, i, lu, luu, with_derivatives):
     return weight * over * over
 
 
-@njit
+@njit_inline
 def control_cost(u, u_prev, w, first, lu, luu, with_derivatives):
     """Comfort terms of control ``u: (2,)``; rate terms against ``u_prev`` when ``first``; with
     ``with_derivatives`` adds their gradient into ``lu: (2,)`` and Hessian into ``luu: (2, 2)``."""
@@ -132,7 +132,7 @@ def control_cost(u, u_prev, w, first, lu, luu, with_derivatives):
     return cost
 
 
-@njit
+@njit_inline
 def level_cost(x, w, lx, lxx, with_derivatives):
     """``w_level_acc a^2 + w_level_steer delta^2`` on the applied levels of the rates model's state ``x: (6,)``,
     ``w_unheld r^2`` on the part ``r`` of ``a`` the simulator would not hold at the speed ``v`` (outside its speed
@@ -188,7 +188,7 @@ def level_cost(x, w, lx, lxx, with_derivatives):
     return cost
 
 
-@njit
+@njit_inline
 def headway_cost(x, s, theta_r, gap_s, w, lx, lxx, with_derivatives):
     """``w_headway r^2`` with ``r = max(0, s0 + v T - gap)`` the shortfall of the gap to the lane's leader.
 

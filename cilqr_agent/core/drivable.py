@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._jit import njit
+from ._jit import njit, njit_inline
 from .reference import ReferenceCurve, _eval
 
 TILE_BITS = 8
@@ -119,7 +119,7 @@ class RoadProfile:
         return RoadProfile(self.s0, self.h, self.right + margin, self.left - margin)
 
 
-@njit
+@njit_inline
 def edges_at(s0, h, right, left, s):
     """``(right, left, d right / ds, d left / ds)`` of a profile at ``s``: linear between its samples, held
     (slope 0) beyond them; an infinite edge has slope 0."""

@@ -37,7 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._jit import njit
+from ._jit import njit, njit_inline
 from ..errors import ConfigError
 
 N_STATE = 4          # the motion state [px, py, v, theta]: every model's first four state entries
@@ -62,7 +62,7 @@ P_B = P_A + N_STATE * N_STATE
 N_MODEL_PARAMS = P_B + N_STATE * N_CONTROL
 
 
-@njit
+@njit_inline
 def _clipped_acceleration(v, acc, v_min, v_max):
     """highway-env's ``clip_actions``: outside the speed range the acceleration is pulled back into it.
 
@@ -83,7 +83,7 @@ def held_acceleration(v: float, acc: float, v_min: float, v_max: float) -> float
     return float(_clipped_acceleration(float(v), float(acc), float(v_min), float(v_max))[0])
 
 
-@njit
+@njit_inline
 def step_state(model_id, params, px, py, v, th, acc, u2):
     """x_{k+1} = f(x_k, u_k) on scalars, without allocating: returns ``(px, py, v, theta)``."""
     if model_id == MODEL_PAPER:
@@ -112,7 +112,7 @@ def step_state(model_id, params, px, py, v, th, acc, u2):
     return px, py, v, th
 
 
-@njit
+@njit_inline
 def step_jacobians(model_id, params, x, u, A, B):
     """A = df/dx (4x4) and B = df/du (4x2) at ``(x, u)``, written into the given arrays."""
     for i in range(N_STATE):
@@ -188,7 +188,7 @@ def step_jacobians(model_id, params, x, u, A, B):
         px, py, th, v = (px + v * c * h, py + v * s * h, th + v * sb / half_length * h, v + acc * h)
 
 
-@njit
+@njit_inline
 def step(model_id, params, x, u, out):
     """``out = f(x, u)``: the next state of any model, written into ``out`` (the size of ``x``)."""
     if model_id == MODEL_RATES:
@@ -200,7 +200,7 @@ def step(model_id, params, x, u, out):
     out[0], out[1], out[2], out[3] = step_state(model_id, params, x[0], x[1], x[2], x[3], u[0], u[1])
 
 
-@njit
+@njit_inline
 def jacobians(model_id, params, x, u, A, B):
     """``A = df/dx: (n, n)`` and ``B = df/du: (n, 2)`` of any model at ``(x, u)``, written into the arrays.
 
@@ -242,15 +242,26 @@ def follow_levels(levels, applied, lo, hi, dt, U):
             applied[i] += U[k, i] * dt
 
 
+@njit
+def _follow_levels_each(levels, start, lo, hi, dt, U):
+    """:func:`follow_levels` of each of ``levels: (G, N, 2)`` from the same ``start: (2,)``, into ``U``."""
+    for g in range(levels.shape[0]):
+        follow_levels(levels[g], start.copy(), lo, hi, dt, U[g])
+
+
 def rates_for_levels(levels: np.ndarray, start: np.ndarray, dt: float, lo=None, hi=None) -> np.ndarray:
     """The rates model's controls ``(N, 2)`` that apply the levels ``levels: (N, 2)`` starting from the applied
     levels ``start: (2,)``, ``(levels[k] - levels[k-1]) / dt``, or as close as the rate bounds ``lo, hi:
-    (2,)`` allow (None: unbounded)."""
+    (2,)`` allow (None: unbounded). ``levels: (G, N, 2)`` gives the controls of each, ``(G, N, 2)``."""
     levels = np.ascontiguousarray(levels, dtype=np.float64)
     lo = np.full(N_CONTROL, -np.inf) if lo is None else np.asarray(lo, dtype=np.float64)
     hi = np.full(N_CONTROL, np.inf) if hi is None else np.asarray(hi, dtype=np.float64)
     U = np.empty_like(levels)
-    follow_levels(levels, np.array(start, dtype=np.float64), lo, hi, dt, U)
+    start = np.array(start, dtype=np.float64)
+    if levels.ndim == 3:
+        _follow_levels_each(levels, start, lo, hi, dt, U)
+    else:
+        follow_levels(levels, start, lo, hi, dt, U)
     return U
 
 

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from ._jit import njit
+from ._jit import njit, njit_inline
 from ..errors import ProblemError
 
 
@@ -39,7 +39,7 @@ NEWTON_STEP_TOLERANCE = 1e-10  # [m] a projection's Newton iteration stops at a 
 MIN_SLOPE = 1e-6  # [-] g'(s) below this (past a centre of curvature): the Gauss-Newton slope |c'|^2 instead
 
 
-@njit
+@njit_inline
 def _eval(s0, h, coef, s):
     """Point, first and second derivative of the curve at ``s``; straight extensions beyond the ends."""
     K = coef.shape[0]
@@ -65,7 +65,7 @@ def _eval(s0, h, coef, s):
     return x, y, dx, dy, ddx, ddy
 
 
-@njit
+@njit_inline
 def project(s0, h, coef, px, py, s_guess):
     """Closest point of the curve to ``(px, py)``, starting Newton's method at ``s_guess``.
 

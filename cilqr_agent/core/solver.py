@@ -26,12 +26,13 @@ from __future__ import annotations
 
 import collections
 import enum
+import math
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._jit import njit
+from ._jit import njit, njit_inline
 from ..config import BarrierConfig, SolverOptions
 from .constraints import (N_LEVEL, N_ROAD, Z_NEGLIGIBLE, barrier, control_bound, ellipse_constraint, ellipse_value,
                           headway_floor, lateral_jerk_constraints, level_constraints, road_constraints)
@@ -432,7 +433,7 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
                 _add_outer(lx_k, lxx_k, g, db, d2b)
 
 
-@njit
+@njit_inline
 def _far(px, py, cx, cy, a, b, reach, q2):
     """Broad phase: every ego circle (within ``reach`` of the ego's centre ``(px, py)``) is so far outside
     the ellipse (centre ``(cx, cy)``, half axes ``a, b``) that its barrier is negligible: outside the circle
@@ -444,21 +445,21 @@ def _far(px, py, cx, cy, a, b, reach, q2):
     return dx * dx + dy * dy > r * r
 
 
-@njit
+@njit_inline
 def _negligible_radius(q2):
     """``sqrt(q)`` beyond which an ellipse's barrier is negligible (``q >= 1 + 40/q2``, i.e. ``q2 c <= -40``),
     in half axes: the broad phases' radius per unit of the larger half axis."""
     return np.sqrt(1.0 - Z_NEGLIGIBLE / q2)
 
 
-@njit
+@njit_inline
 def _level_constraints(bounds, scales, steer_bounds, half_length, x, c, g):
     """The rates model's level constraints at one step, of its ``bounds`` row (see :func:`level_constraints`)."""
     level_constraints(x, bounds[0], bounds[1], scales[0], steer_bounds[0], steer_bounds[1], scales[1], bounds[2],
                       scales[2], half_length, c, g)
 
 
-@njit
+@njit_inline
 def _add_outer(lx, lxx, g, db, d2b):
     """``l_x += db g``, ``l_xx += d2b g g^T`` over the entries of ``g`` (the first ones of the state when
     ``g`` is shorter: a constraint of the motion state only)."""
@@ -819,11 +820,11 @@ class CILQRSolver:
         Returns ``(U, cost, objective)`` of the best (zero controls if none has a finite cost), with its
         rollout, projections and constraint values left in the workspace's ``X, proj, viol``."""
         ws = self._ws
-        guesses = list(self._cold_start_guesses(problem))
+        guesses = self._cold_start_guesses(problem)
         if warm is not None:
-            guesses.insert(0, warm)
+            guesses = np.concatenate([warm[None], guesses])
         # All guesses in one kernel call (a call from Python type-checks the kernel problem anew).
-        i, best_cost, best_objective = _best_rollout(data, problem.x0, np.array(guesses), q1, q2, ws.X, ws.proj,
+        i, best_cost, best_objective = _best_rollout(data, problem.x0, guesses, q1, q2, ws.X, ws.proj,
                                                      ws.viol, ws.Xn, ws.proj_n, ws.viol_n)
         best = guesses[i] if i >= 0 else None
         if best is None:
@@ -832,67 +833,46 @@ class CILQRSolver:
         return best, best_cost, best_objective
 
     @staticmethod
-    def _cold_start_guesses(problem: Problem):
-        """Open-loop guesses, written as the levels ``[a, u2]`` held over each step; the rates model drives
-        each towards its levels as fast as its rate bounds allow."""
+    def _cold_start_guesses(problem: Problem) -> np.ndarray:
+        """Open-loop guesses ``(G, N, 2)``, written as the levels ``[a, u2]`` held over each step; the rates model
+        drives each towards its levels as fast as its rate bounds allow (all guesses in one call)."""
         N, dt = problem.horizon, problem.model.dt
         rates = problem.model.kind == "bicycle_rates"
         speed = problem.x0[V]
         if rates:  # the levels' own bounds
-            lo = np.array([problem.level_bounds[0, 0], problem.steer_bounds[0]])
-            hi = np.array([problem.level_bounds[0, 1], problem.steer_bounds[1]])
+            lo = (problem.level_bounds[0, 0], problem.steer_bounds[0])
+            hi = (problem.level_bounds[0, 1], problem.steer_bounds[1])
         else:
             lo, hi = problem.u_min, problem.u_max
+        lo, hi = [float(b) for b in lo], [float(b) for b in hi]  # (Python floats: numpy's scalars are slow)
 
         def clip(value, i):
-            return min(max(value, lo[i]), hi[i]) if np.isfinite(lo[i]) and np.isfinite(hi[i]) else value
+            return min(max(value, lo[i]), hi[i]) if math.isfinite(lo[i]) and math.isfinite(hi[i]) else value
 
-        def controls(levels):
-            if not rates:
-                return levels
-            # Steering no faster than the lateral-jerk limit allows at the start speed (with a margin).
-            rate = COLD_START_RATE_MARGIN * problem.lateral_jerk * problem.model.length / max(speed, 1.0) ** 2
-            rate_lo = np.array([problem.u_min[0], max(problem.u_min[1], -rate)])
-            rate_hi = np.array([problem.u_max[0], min(problem.u_max[1], rate)])
-            return rates_for_levels(levels, problem.x0[N_STATE:], dt, rate_lo, rate_hi)
-
+        guesses = []
         for acc in COLD_START_ACCELERATIONS:
             levels = np.zeros((N, N_CONTROL))
             levels[:, 0] = clip(acc, 0)
-            yield controls(levels)
-        if problem.model.kind == "linear":
-            return
-        if speed < COLD_START_MIN_LANE_CHANGE_SPEED and problem.model.kind != "paper":
-            # From (near) standstill on a bend (waiting at a roundabout's entry) neither straight guess stays on the
-            # road, and steering does nothing until the car moves: one that pulls away along the reference.
-            steer_rate = np.inf
-            if rates:
-                steer_rate = min(problem.u_max[1], -problem.u_min[1], COLD_START_RATE_MARGIN * problem.lateral_jerk
-                                 * problem.model.length / max(speed, 1.0) ** 2)
-            yield controls(_pull_away(problem, lambda d: clip(d, 1), clip(COLD_START_SLOW_ACCELERATION, 0),
-                                      steer_rate))
-        # A steering (or yaw-rate) doublet over T moves the car sideways by y = v w0 T^2 / 4, with
-        # w0 the peak yaw rate; the bicycle needs delta0 = 2 (L/2) w0 / v for it (small angles). From
-        # (near) standstill, behind a stopped car, the car instead pulls out at a firm steering angle while
-        # it gathers speed, and straightens up over the same distance.
-        slow = speed < COLD_START_MIN_LANE_CHANGE_SPEED
-        for side in (1.0, -1.0):
-            levels = np.zeros((N, N_CONTROL))
-            if slow and problem.model.kind == "paper":
-                continue
-            if slow:
-                quarter = max(1, N // 4)
-                levels[:, 0] = clip(COLD_START_SLOW_ACCELERATION, 0)
-                levels[:quarter, 1] = clip(side * COLD_START_PULL_OUT_STEERING, 1)
-                levels[quarter:2 * quarter, 1] = clip(-side * COLD_START_PULL_OUT_STEERING, 1)
-            else:
-                steps = max(2, min(N, int(round(COLD_START_LANE_CHANGE_TIME / dt))))
-                T = steps * dt
-                yaw_rate = 4.0 * side * COLD_START_LANE_OFFSET / (speed * T * T)
-                u2 = yaw_rate if problem.model.kind == "paper" else 2.0 * (problem.model.length / 2) * yaw_rate / speed
-                levels[: steps // 2, 1] = clip(u2, 1)
-                levels[steps // 2: steps, 1] = clip(-u2, 1)
-            yield controls(levels)
+            guesses.append(levels)
+        if problem.model.kind != "linear":
+            if speed < COLD_START_MIN_LANE_CHANGE_SPEED and problem.model.kind != "paper":
+                # From (near) standstill on a bend (waiting at a roundabout's entry) neither straight guess stays on
+                # the road, and steering does nothing until the car moves: one that pulls away along the reference.
+                steer_rate = np.inf
+                if rates:
+                    steer_rate = min(problem.u_max[1], -problem.u_min[1], COLD_START_RATE_MARGIN
+                                     * problem.lateral_jerk * problem.model.length / max(speed, 1.0) ** 2)
+                guesses.append(_pull_away(problem, lambda d: clip(d, 1), clip(COLD_START_SLOW_ACCELERATION, 0),
+                                          steer_rate))
+            guesses.extend(_lane_change_guesses(problem, clip))
+        levels = np.array(guesses)
+        if not rates:
+            return levels
+        # Steering no faster than the lateral-jerk limit allows at the start speed (with a margin).
+        rate = COLD_START_RATE_MARGIN * problem.lateral_jerk * problem.model.length / max(speed, 1.0) ** 2
+        rate_lo = np.array([problem.u_min[0], max(problem.u_min[1], -rate)])
+        rate_hi = np.array([problem.u_max[0], min(problem.u_max[1], rate)])
+        return rates_for_levels(levels, problem.x0[N_STATE:], dt, rate_lo, rate_hi)
 
     def evaluate(self, problem: Problem, U: np.ndarray) -> SolveResult:
         """Roll out ``U: (N, 2)`` and report its cost and constraint violations, without optimising."""
@@ -921,6 +901,37 @@ class CILQRSolver:
             history=tuple(state.history), solve_time_s=time.perf_counter() - t_start,
             tolerance=self.barrier.violation_tolerance, max_constraint=float(np.max(viol)), q1=float(state.q1),
             q2=float(state.q2))
+
+
+def _lane_change_guesses(problem: Problem, clip) -> list[np.ndarray]:
+    """Levels ``(N, 2)`` of a lane change to either side, ``clip``-ped to the bounds (none for the paper's model from
+    (near) standstill).
+
+    A steering (or yaw-rate) doublet over T moves the car sideways by y = v w0 T^2 / 4, with w0 the peak yaw rate;
+    the bicycle needs delta0 = 2 (L/2) w0 / v for it (small angles). From (near) standstill, behind a stopped car,
+    the car instead pulls out at a firm steering angle while it gathers speed, and straightens up over the same
+    distance."""
+    N, dt, speed = problem.horizon, problem.model.dt, problem.x0[V]
+    slow = speed < COLD_START_MIN_LANE_CHANGE_SPEED
+    guesses = []
+    for side in (1.0, -1.0):
+        levels = np.zeros((N, N_CONTROL))
+        if slow and problem.model.kind == "paper":
+            continue
+        if slow:
+            quarter = max(1, N // 4)
+            levels[:, 0] = clip(COLD_START_SLOW_ACCELERATION, 0)
+            levels[:quarter, 1] = clip(side * COLD_START_PULL_OUT_STEERING, 1)
+            levels[quarter:2 * quarter, 1] = clip(-side * COLD_START_PULL_OUT_STEERING, 1)
+        else:
+            steps = max(2, min(N, int(round(COLD_START_LANE_CHANGE_TIME / dt))))
+            T = steps * dt
+            yaw_rate = 4.0 * side * COLD_START_LANE_OFFSET / (speed * T * T)
+            u2 = yaw_rate if problem.model.kind == "paper" else 2.0 * (problem.model.length / 2) * yaw_rate / speed
+            levels[: steps // 2, 1] = clip(u2, 1)
+            levels[steps // 2: steps, 1] = clip(-u2, 1)
+        guesses.append(levels)
+    return guesses
 
 
 def _pull_away(problem: Problem, clip, acceleration: float, max_rate: float) -> np.ndarray:
