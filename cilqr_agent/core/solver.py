@@ -15,11 +15,12 @@ One iteration from controls ``U: (N, 2)`` and their rollout ``X: (N+1, n)`` (``n
 A plan that converges while a constraint is still violated gets a steeper barrier (``q1 *= growth``, at
 most ``max_updates`` times) and the iterations go on; a feasible one, with ``q2_final`` set, gets a
 sharper barrier (``q2`` doubled, up to ``q2_final``), so that it may ride closer to the constraints
-(:meth:`CILQRSolver._continue_barrier`).
+(:func:`_iteration_loop`).
 
-The numerical kernels are nopython numba functions; the loop that calls them is Python, so that the time
-budget can be read between iterations (an anytime answer: the accepted iterate is always the best found
-so far).
+The numerical kernels are nopython numba functions, the iteration loop too (each call from Python type-checks
+every argument, the problem's fields included); with a time budget, the loop is called one iteration at a time,
+so that the clock can be read between iterations (an anytime answer: the accepted iterate is always the best
+found so far).
 """
 
 from __future__ import annotations
@@ -618,6 +619,74 @@ def _iteration_kernel(prob, X, U, proj, q1, q2, cost, mu, mu_max, mu_factor, tol
     return STEP_ACCEPTED, mu, alpha, new_cost, new_obj, expected
 
 
+# How the iteration loop's kernel stopped (_iteration_loop's first return value), and the field places of the
+# arrays it reads and writes: the solve's scalars (``state``) and one row of ``history`` per accepted iteration.
+LOOP_GOING, LOOP_CONVERGED, LOOP_NOT_PD, LOOP_LINE_SEARCH_FAILED = range(4)
+(S_Q1, S_Q2, S_Q1_MAX, S_Q2_MAX, S_COST, S_OBJECTIVE, S_MU, S_ITERATIONS) = range(8)
+N_SOLVE_STATE = 8
+(H_COST, H_ALPHA, H_MU, H_EXPECTED, H_VIOLATION, H_Q1, H_Q2) = range(7)
+N_HISTORY = 7
+
+
+@njit
+def _iteration_loop(prob, X, U, proj, viol, state, history, passes, mu_min, mu_max, mu_factor, mu_init, tolerance,
+                    armijo, steps, violation_tolerance, growth, A, B, lx, lu, lxx, luu, lux, K, kff, dV, Xn, Un,
+                    proj_n, viol_n):
+    """Up to ``passes`` iterations (:func:`_iteration_kernel`) from the iterate ``X, U`` (its ``proj, viol``) and the
+    scalars ``state`` (``S_*``), with the barrier continuation once they converge at a barrier that is not the last
+    (see ``CILQRSolver._continue_barrier``), in one call from Python. An accepted step is copied into ``X, U, proj,
+    viol`` and its record into the next row of ``history`` (``H_*``). Returns ``(outcome, passes used)``:
+    ``LOOP_GOING`` (the passes ran out), ``LOOP_CONVERGED``, ``LOOP_NOT_PD`` or ``LOOP_LINE_SEARCH_FAILED``."""
+    q1, q2, q1_max, q2_max = state[S_Q1], state[S_Q2], state[S_Q1_MAX], state[S_Q2_MAX]
+    cost, objective, mu, iterations = state[S_COST], state[S_OBJECTIVE], state[S_MU], int(state[S_ITERATIONS])
+    outcome = LOOP_GOING
+    used = 0
+    while used < passes:
+        used += 1
+        step, mu, alpha, new_cost, new_obj, expected = _iteration_kernel(
+            prob, X, U, proj, q1, q2, cost, mu, mu_max, mu_factor, tolerance, armijo, steps, A, B, lx, lu, lxx, luu,
+            lux, K, kff, dV, Xn, Un, proj_n, viol_n)
+        if step == STEP_NOT_PD:
+            outcome = LOOP_NOT_PD
+            break
+        if step == STEP_REJECTED:
+            mu = max(mu * mu_factor, MU_FLOOR)
+            if mu > mu_max:
+                outcome = LOOP_LINE_SEARCH_FAILED
+                break
+            continue
+        converged = step == STEP_NO_DESCENT  # no descent left to find
+        if step == STEP_ACCEPTED:
+            relative = (cost - new_cost) / max(abs(cost), 1e-12)
+            X[:] = Xn
+            U[:] = Un
+            proj[:] = proj_n
+            viol[:] = viol_n
+            cost, objective = new_cost, new_obj
+            row = history[iterations]
+            row[H_COST], row[H_ALPHA], row[H_MU], row[H_EXPECTED] = cost, alpha, mu, expected
+            row[H_VIOLATION], row[H_Q1], row[H_Q2] = viol.max(), q1, q2
+            iterations += 1
+            mu = max(mu / mu_factor, mu_min)
+            converged = relative < tolerance
+        if not converged:
+            continue
+        # Barrier continuation: a plan still inside a constraint gets a steeper barrier, a feasible one a sharper one.
+        worst = viol.max()
+        if worst > violation_tolerance and q1 * growth <= q1_max * (1 + Q1_MAX_SLACK):
+            q1 *= growth
+        elif q2 < q2_max and worst <= violation_tolerance:
+            q2 = min(Q2_SHARPENING * q2, q2_max)
+        else:
+            outcome = LOOP_CONVERGED
+            break
+        cost, objective = _evaluate(prob, X, U, proj, q1, q2, viol, np.inf)
+        mu = mu_init
+    state[S_Q1], state[S_Q2], state[S_COST], state[S_OBJECTIVE] = q1, q2, cost, objective
+    state[S_MU], state[S_ITERATIONS] = mu, iterations
+    return outcome, used
+
+
 @njit
 def _best_rollout(prob, x0, guesses, q1, q2, X, proj, viol, Xn, proj_n, viol_n):
     """The guess ``guesses[i]: (N, 2)`` of lowest cost, in one call from Python: returns ``(i, cost, objective)``
@@ -633,6 +702,10 @@ def _best_rollout(prob, x0, guesses, q1, q2, X, proj, viol, Xn, proj_n, viol_n):
             proj[:] = proj_n
             viol[:] = viol_n
     return best, best_cost, best_objective
+
+
+_LOOP_STATUS = {LOOP_CONVERGED: Status.CONVERGED, LOOP_NOT_PD: Status.NOT_POSITIVE_DEFINITE,
+                LOOP_LINE_SEARCH_FAILED: Status.LINE_SEARCH_FAILED}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -729,7 +802,6 @@ class CILQRSolver:
         if not np.isfinite(state.cost):
             return self._result(state, ws.viol, Status.NON_FINITE, t_start)
         status = self._iterate(data, state, t_start, budget)
-        ws.X = state.X  # the buffer the last accepted states are in
         return self._result(state, ws.viol, status, t_start)
 
     def _workspace(self, N: int, n: int) -> _Workspace:
@@ -751,63 +823,36 @@ class CILQRSolver:
         return _SolveState(q1, q2, q1_max=q1_max, q2_max=q2_max, mu=self.options.mu_init)
 
     def _iterate(self, data: KernelProblem, state: _SolveState, t_start: float, budget: float | None) -> Status:
-        """Iterate from ``state`` (updated in place) until convergence at the final barrier, a failure
-        or a budget runs out; returns why it stopped."""
-        for _ in range(self.options.max_iterations):
+        """Iterate from ``state`` (updated in place) until convergence at the final barrier, a failure or a budget
+        runs out; returns why it stopped. Without a time budget the whole loop is one kernel call; with one, each
+        iteration is, the clock read before it."""
+        opt, bar, ws = self.options, self.barrier, self._ws
+        scalars = np.zeros(N_SOLVE_STATE)
+        scalars[[S_Q1, S_Q2, S_Q1_MAX, S_Q2_MAX, S_COST, S_OBJECTIVE, S_MU]] = (
+            state.q1, state.q2, state.q1_max, state.q2_max, state.cost, state.objective, state.mu)
+        history = np.empty((opt.max_iterations, N_HISTORY))
+        left, outcome, status = opt.max_iterations, LOOP_GOING, Status.MAX_ITERATIONS
+        while left > 0:
             if budget is not None and time.perf_counter() - t_start > budget:
-                return Status.TIME_BUDGET
-            status = self._iteration(data, state)
-            if status is Status.CONVERGED and self._continue_barrier(data, state):
-                continue  # converged at this barrier, not at the last one: go on with the new barrier
-            if status is not None:
-                return status
-        return Status.MAX_ITERATIONS
-
-    def _iteration(self, data: KernelProblem, state: _SolveState) -> Status | None:
-        """One iteration: quadratise along ``state``, backward pass (``mu`` raised until ``Q_uu`` is
-        positive definite), line search; an accepted step becomes the new ``state``. Returns None to go
-        on, ``CONVERGED`` when no worthwhile decrease is left at this barrier, or why it failed."""
-        opt, ws = self.options, self._ws
-        outcome, state.mu, alpha, new_cost, new_obj, expected = _iteration_kernel(
-            data, state.X, state.U, ws.proj, state.q1, state.q2, state.cost, state.mu, opt.mu_max, opt.mu_factor,
-            opt.tolerance, opt.armijo, opt.line_search_steps, ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu, ws.lux, ws.K,
-            ws.kff, ws.dV, ws.Xn, ws.Un, ws.proj_n, ws.viol_n)
-        if outcome == STEP_NOT_PD:
-            return Status.NOT_POSITIVE_DEFINITE
-        if outcome == STEP_NO_DESCENT:
-            return Status.CONVERGED  # no descent left to find
-        if outcome == STEP_REJECTED:
-            state.mu = max(state.mu * opt.mu_factor, MU_FLOOR)
-            return Status.LINE_SEARCH_FAILED if state.mu > opt.mu_max else None
-        relative = (state.cost - new_cost) / max(abs(state.cost), 1e-12)
-        # Swap buffers: the accepted trajectory becomes the current one.
-        state.X, ws.Xn = ws.Xn, state.X
-        state.U, ws.Un = ws.Un, state.U
-        ws.proj, ws.proj_n = ws.proj_n, ws.proj
-        ws.viol, ws.viol_n = ws.viol_n, ws.viol
-        state.cost, state.objective = new_cost, new_obj
-        state.iterations += 1
-        state.history.append(IterationRecord(state.iterations, float(state.cost), alpha, state.mu, float(expected),
-                                             float(ws.viol.max()), state.q1, state.q2))
-        state.mu = max(state.mu / opt.mu_factor, opt.mu_min)
-        return Status.CONVERGED if relative < opt.tolerance else None
-
-    def _continue_barrier(self, data: KernelProblem, state: _SolveState) -> bool:
-        """Barrier continuation once the iterations have converged: a plan still inside a constraint gets a
-        steeper barrier (``q1 *= growth``, up to ``q1_max``); a feasible one a sharper barrier (``q2``
-        doubled, up to ``q2_max``), so that it may ride closer to the constraints. The cost is evaluated
-        anew at the new barrier and ``mu`` restarts. False when neither applies: the solve has converged."""
-        bar, ws = self.barrier, self._ws
-        worst = ws.viol.max()
-        if worst > bar.violation_tolerance and state.q1 * bar.growth <= state.q1_max * (1 + Q1_MAX_SLACK):
-            state.q1 *= bar.growth
-        elif state.q2 < state.q2_max and worst <= bar.violation_tolerance:
-            state.q2 = min(Q2_SHARPENING * state.q2, state.q2_max)
-        else:
-            return False
-        state.cost, state.objective = _evaluate(data, state.X, state.U, ws.proj, state.q1, state.q2, ws.viol, np.inf)
-        state.mu = self.options.mu_init
-        return True
+                status = Status.TIME_BUDGET
+                break
+            outcome, used = _iteration_loop(
+                data, state.X, state.U, ws.proj, ws.viol, scalars, history, left if budget is None else 1,
+                opt.mu_min, opt.mu_max, opt.mu_factor, opt.mu_init, opt.tolerance, opt.armijo, opt.line_search_steps,
+                bar.violation_tolerance, bar.growth, ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu, ws.lux, ws.K, ws.kff,
+                ws.dV, ws.Xn, ws.Un, ws.proj_n, ws.viol_n)
+            left -= used
+            if outcome != LOOP_GOING:
+                status = _LOOP_STATUS[outcome]
+                break
+        state.q1, state.q2 = float(scalars[S_Q1]), float(scalars[S_Q2])
+        state.cost, state.objective, state.mu = (float(scalars[S_COST]), float(scalars[S_OBJECTIVE]),
+                                                 float(scalars[S_MU]))
+        state.iterations = int(scalars[S_ITERATIONS])
+        state.history = [IterationRecord(i + 1, float(row[H_COST]), float(row[H_ALPHA]), float(row[H_MU]),
+                                         float(row[H_EXPECTED]), float(row[H_VIOLATION]), float(row[H_Q1]),
+                                         float(row[H_Q2])) for i, row in enumerate(history[:state.iterations])]
+        return status
 
     def _cold_start(self, problem: Problem, data: KernelProblem, q1: float, q2: float,
                     warm: np.ndarray | None = None) -> tuple[np.ndarray, float, float]:
