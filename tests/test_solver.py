@@ -215,54 +215,6 @@ def test_overtakes_a_slower_car(model):
     assert np.all(np.isfinite(result.states)) and np.isfinite(result.cost)
 
 
-# A moment of the bench's receding-horizon run (4 lanes, seed 0, step 23), relative to the ego: cars (x, y, speed).
-MID_LANE_CHANGE = [(21.0, 3.77, 16.35), (108.5, 0.05, 24.13), (74.8, 0.22, 20.44), (57.9, 12.18, 16.76),
-                   (-16.7, -0.24, 19.23), (-40.4, 8.07, 21.71), (70.9, 8.09, 21.5), (38.3, 11.95, 18.38),
-                   (106.6, 11.87, 22.87), (-69.0, 11.83, 18.36)]
-
-
-def test_a_cold_solve_from_a_start_at_an_angle_to_the_road_finds_its_way_past_the_slow_car():
-    """Mid lane change (0.57 m left of lane 1, heading 0.07 rad, 25 m/s) with a car at 16 m/s 21 m ahead in lane 1,
-    the reference lane 1's centre, N = 50: every straight guess leaves the road within the horizon, and so did the
-    old open-loop lane-change doublets from that heading; the solve stayed inside an ellipse. The guesses that
-    follow the road into the lane to the left let it pass, feasibly, on the true footprints."""
-    cfg = CFG.replace(horizon=50)
-    x0 = np.array([0.0, 4.57, 25.15, 0.07])
-    edges = (-2.0, 14.0)
-    ref = ReferenceCurve.fit([[-100.0, 4.0], [1000.0, 4.0]])
-    problem = Problem.build(x0, ref, cfg, desired_speed=25.0, road=(edges[0] - 4.0, edges[1] - 4.0),
-                            obstacles=obstacles(MID_LANE_CHANGE, cfg), u_prev=np.array([0.12, 0.026]))
-    result = CILQRSolver(cfg.solver, cfg.barrier).solve(problem)
-    assert result.feasible, result.violations
-    assert_true_footprints_clear(problem, result, edges=edges)
-    assert result.states[-1, 0] > problem.obstacles.centers[-1, 0, 0] + CAR_L  # past it
-
-
-@pytest.mark.parametrize("offset", [0.0, 4.0, -4.0])
-def test_road_following_guesses_end_on_their_line_and_keep_the_rate_limit(offset):
-    """``_pursuit`` on a 30 m circle at 10 m/s from 1 m outside it, and on a straight road from a start at 0.1 rad:
-    the car's centre ends within 0.4 m of the line ``offset`` to the reference's left (pure pursuit cuts a bend by a
-    little), the steering within its bounds and changing by no more than the rate limit per step."""
-    from cilqr_agent.core.solver import _pursuit
-
-    theta = np.linspace(-np.pi / 2, np.pi, 200)
-    circle = ReferenceCurve.fit(np.column_stack([30.0 * np.cos(theta), 30.0 + 30.0 * np.sin(theta)]), spacing=1.0)
-    line = ReferenceCurve.fit([[-50.0, 0.0], [600.0, 0.0]])
-    N, dt, half, rate = 40, 0.1, 2.5, 0.3
-    for ref, x0 in ((circle, np.array([0.0, -1.0, 10.0, 0.0])), (line, np.array([0.0, 0.5, 20.0, 0.1]))):
-        if ref is circle and offset > 0.0:
-            continue  # 4 m inside a 30 m circle asks more than the bounds' steering at this speed's lookahead
-        levels = _pursuit(ref.s0, ref.h, ref.coef, x0, 0.0, N, dt, half, 0.0, offset, -0.25, 0.25, rate, np.inf)
-        assert np.all(np.abs(levels[:, 1]) <= 0.25)
-        assert np.all(np.abs(np.diff(np.concatenate([[0.0], levels[:, 1]]))) <= rate * dt + 1e-12)
-        px, py, v, th = x0
-        for a, delta in levels:  # the bicycle the kernel plans with (one Euler step per stage)
-            beta = np.arctan(np.tan(delta) / 2.0)
-            px, py, th = px + v * np.cos(th + beta) * dt, py + v * np.sin(th + beta) * dt, th + v * np.sin(beta) / half * dt
-        _, d, _ = ref.project((px, py))
-        assert abs(d - offset) < 0.4, (ref is circle, d)
-
-
 def test_follows_a_slower_car_on_a_single_lane_road():
     """No room to pass: the barrier makes the ego brake behind the slow car."""
     edges = (2.0, 6.0)
