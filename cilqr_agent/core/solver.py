@@ -42,17 +42,17 @@ from .dynamics import (MODEL_RATES, N_CONTROL, N_STATE, STEER, STEER_LEVEL, V, j
                        step)
 from ..errors import ProblemError
 from .problem import Problem
-from .reference import _eval, project
+from .reference import project
 
 
 COLD_START_ACCELERATIONS = (0.0, -1.0, -3.0, -5.0, 1.0)  # [m/s^2] constant accelerations tried for a cold start
 COLD_START_LANE_OFFSET = 4.0        # [m] sideways shift of the lane-change guesses (one lane)
-COLD_START_LANE_CHANGE_TIME = 3.0   # [s] the duration of the paper model's (an open-loop yaw-rate doublet)
-COLD_START_MIN_LANE_CHANGE_SPEED = 5.0  # [m/s] slower than this, the guesses that follow the road pull away ...
-COLD_START_SLOW_ACCELERATION = 1.5  # [m/s^2] ... at this (the paper model's lane changes are left out)
-COLD_START_LOOKAHEAD = 8.0         # [m] the guesses that follow the road aim at least this far ahead ...
-COLD_START_LOOKAHEAD_TIME = 1.0    # [s] ... or this long ahead at their speed,
-COLD_START_LATERAL_FRACTION = 0.7  # [-] and gather speed only while the bend ahead asks less than this of the limit
+COLD_START_LANE_CHANGE_TIME = 3.0   # [s] their duration
+COLD_START_MIN_LANE_CHANGE_SPEED = 5.0  # [m/s] slower than this, the lane-change guesses gather speed first:
+COLD_START_SLOW_ACCELERATION = 1.5  # [m/s^2] ... they accelerate at this ...
+COLD_START_PULL_OUT_STEERING = 0.5  # [rad] ... and steer this much (pulling out from behind a stopped car)
+COLD_START_LOOKAHEAD = 8.0         # [m] the pull-away guess (from standstill) aims this far ahead
+COLD_START_LATERAL_FRACTION = 0.7  # [-] ... and gathers speed while its bend asks less than this of the limit
 COLD_START_RATE_MARGIN = 0.8        # [-] the rates model's guesses steer at this fraction of the lateral-jerk limit
 
 MU_FLOOR = 1e-6             # [cost / control^2, as Q_uu] a raised mu is at least this (a raise from mu_min jumps here)
@@ -899,24 +899,17 @@ class CILQRSolver:
             levels = np.zeros((N, N_CONTROL))
             levels[:, 0] = clip(acc, 0)
             guesses.append(levels)
-        if problem.model.kind == "paper":
+        if problem.model.kind != "linear":
+            if speed < COLD_START_MIN_LANE_CHANGE_SPEED and problem.model.kind != "paper":
+                # From (near) standstill on a bend (waiting at a roundabout's entry) neither straight guess stays on
+                # the road, and steering does nothing until the car moves: one that pulls away along the reference.
+                steer_rate = np.inf
+                if rates:
+                    steer_rate = min(problem.u_max[1], -problem.u_min[1], COLD_START_RATE_MARGIN
+                                     * problem.lateral_jerk * problem.model.length / max(speed, 1.0) ** 2)
+                guesses.append(_pull_away(problem, lambda d: clip(d, 1), clip(COLD_START_SLOW_ACCELERATION, 0),
+                                          steer_rate))
             guesses.extend(_lane_change_guesses(problem, clip))
-        elif problem.model.kind != "linear":
-            # Guesses that follow the road, in the lane and into the lanes on either side (a start at an angle to the
-            # road, mid lane change or on a bend, leaves the road along any straight guess); from (near) standstill
-            # they pull away, steering once the car moves (waiting at a roundabout's entry, or behind a stopped car).
-            slow = speed < COLD_START_MIN_LANE_CHANGE_SPEED
-            acc = clip(COLD_START_SLOW_ACCELERATION, 0) if slow else 0.0
-            steer_rate = np.inf
-            if rates:
-                steer_rate = min(problem.u_max[1], -problem.u_min[1], COLD_START_RATE_MARGIN * problem.lateral_jerk
-                                 * problem.model.length / max(speed, 1.0) ** 2)
-            start_steering = float(problem.x0[STEER_LEVEL]) if rates else 0.0
-            ref = problem.reference
-            for offset in (0.0, COLD_START_LANE_OFFSET, -COLD_START_LANE_OFFSET):
-                guesses.append(_pursuit(ref.s0, ref.h, ref.coef, problem.x0, start_steering, N, dt,
-                                        problem.model.length / 2, acc, offset, lo[1], hi[1], steer_rate,
-                                        float(problem.level_bounds[0, 2])))
         levels = np.array(guesses)
         if not rates:
             return levels
@@ -956,62 +949,67 @@ class CILQRSolver:
 
 
 def _lane_change_guesses(problem: Problem, clip) -> list[np.ndarray]:
-    """Levels ``(N, 2)`` of a lane change to either side for the paper's model (yaw-rate control), ``clip``-ped to
-    the bounds; none from (near) standstill.
+    """Levels ``(N, 2)`` of a lane change to either side, ``clip``-ped to the bounds (none for the paper's model from
+    (near) standstill).
 
-    A yaw-rate doublet over T moves the car sideways by y = v w0 T^2 / 4, with w0 the peak yaw rate (the bicycle
-    would need delta0 = 2 (L/2) w0 / v for it, at small angles; its guesses follow the road instead, see
-    :func:`_pursuit`)."""
+    A steering (or yaw-rate) doublet over T moves the car sideways by y = v w0 T^2 / 4, with w0 the peak yaw rate;
+    the bicycle needs delta0 = 2 (L/2) w0 / v for it (small angles). From (near) standstill, behind a stopped car,
+    the car instead pulls out at a firm steering angle while it gathers speed, and straightens up over the same
+    distance."""
     N, dt, speed = problem.horizon, problem.model.dt, problem.x0[V]
-    if speed < COLD_START_MIN_LANE_CHANGE_SPEED:
-        return []
-    steps = max(2, min(N, int(round(COLD_START_LANE_CHANGE_TIME / dt))))
-    T = steps * dt
+    slow = speed < COLD_START_MIN_LANE_CHANGE_SPEED
     guesses = []
     for side in (1.0, -1.0):
         levels = np.zeros((N, N_CONTROL))
-        yaw_rate = 4.0 * side * COLD_START_LANE_OFFSET / (speed * T * T)
-        levels[: steps // 2, 1] = clip(yaw_rate, 1)
-        levels[steps // 2: steps, 1] = clip(-yaw_rate, 1)
+        if slow and problem.model.kind == "paper":
+            continue
+        if slow:
+            quarter = max(1, N // 4)
+            levels[:, 0] = clip(COLD_START_SLOW_ACCELERATION, 0)
+            levels[:quarter, 1] = clip(side * COLD_START_PULL_OUT_STEERING, 1)
+            levels[quarter:2 * quarter, 1] = clip(-side * COLD_START_PULL_OUT_STEERING, 1)
+        else:
+            steps = max(2, min(N, int(round(COLD_START_LANE_CHANGE_TIME / dt))))
+            T = steps * dt
+            yaw_rate = 4.0 * side * COLD_START_LANE_OFFSET / (speed * T * T)
+            u2 = yaw_rate if problem.model.kind == "paper" else 2.0 * (problem.model.length / 2) * yaw_rate / speed
+            levels[: steps // 2, 1] = clip(u2, 1)
+            levels[steps // 2: steps, 1] = clip(-u2, 1)
         guesses.append(levels)
     return guesses
 
 
-@njit
-def _pursuit(ref_s0, ref_h, ref_coef, x0, steering, N, dt, half_length, acceleration, offset, steer_lo, steer_hi,
-             max_rate, lateral_limit):
-    """Levels ``(N, 2)`` ``[a, steering]`` that follow the reference, ``offset`` [m] to its left, on highway-env's
-    kinematic bicycle from ``x0`` (its first four entries) and the applied ``steering`` [rad]: steering by pure
-    pursuit of the point on that line ``max(COLD_START_LOOKAHEAD, v COLD_START_LOOKAHEAD_TIME)`` ahead, within
-    ``[steer_lo, steer_hi]`` and changing by at most ``max_rate`` [rad/s]; ``acceleration`` [m/s^2] (a positive one
-    only while the bend ahead asks less than ``COLD_START_LATERAL_FRACTION`` of ``lateral_limit`` [m/s^2])."""
-    s_end = ref_s0 + ref_coef.shape[0] * ref_h
-    px, py, v, th = x0[0], x0[1], x0[2], x0[3]
+def _pull_away(problem: Problem, clip, acceleration: float, max_rate: float) -> np.ndarray:
+    """Levels ``(N, 2)`` ``[a, steering]`` that pull away along the reference on highway-env's kinematic bicycle:
+    steering by pure pursuit (a point ``COLD_START_LOOKAHEAD`` ahead), ``clip``-ped to the bounds and changing by
+    at most ``max_rate`` [rad/s] (from the start state's steering, for the rates model); ``acceleration`` [m/s^2]
+    until the reference's bend asks ``COLD_START_LATERAL_FRACTION`` of the lateral-acceleration limit."""
+    N, dt, half = problem.horizon, problem.model.dt, problem.model.length / 2
+    ref = problem.reference
+    px, py, v, th = (float(x) for x in problem.x0[:4])
+    previous = float(problem.x0[STEER_LEVEL]) if problem.model.kind == "bicycle_rates" else 0.0
+    lateral_limit = float(problem.level_bounds[0, 2])
     levels = np.empty((N, N_CONTROL))
     s = np.nan
     for k in range(N):
-        s = project(ref_s0, ref_h, ref_coef, px, py, s)[0]
-        ahead = min(s + max(COLD_START_LOOKAHEAD, v * COLD_START_LOOKAHEAD_TIME), s_end)
-        tx, ty, dx, dy, _, _ = _eval(ref_s0, ref_h, ref_coef, ahead)
-        heading_ahead = np.arctan2(dy, dx)
-        tx, ty = tx - offset * np.sin(heading_ahead), ty + offset * np.cos(heading_ahead)
+        s, _, _ = ref.project((px, py), s)
+        ahead = min(s + COLD_START_LOOKAHEAD, ref.s_end)
+        tx, ty = ref.position(ahead)
         # The car's centre moves along th + beta (beta = atan(tan(delta) / 2), its slip angle) on a circle of
-        # curvature sin(beta) / half_length; pure pursuit asks for the circle through the target point.
-        alpha = np.arctan2(ty - py, tx - px) - (th + np.arctan(np.tan(steering) / 2.0))
-        reach = max(np.hypot(tx - px, ty - py), 1e-6)
-        beta = np.arcsin(min(max(2.0 * half_length * np.sin(alpha) / reach, -0.9), 0.9))
-        delta = min(max(np.arctan(2.0 * np.tan(beta)), steer_lo), steer_hi)
-        steering = min(max(delta, steering - max_rate * dt), steering + max_rate * dt)
-        _, _, dx, dy, _, _ = _eval(ref_s0, ref_h, ref_coef, s)
-        turn = heading_ahead - np.arctan2(dy, dx)
-        bend = abs(np.arctan2(np.sin(turn), np.cos(turn))) / max(ahead - s, 1e-6)  # mean curvature ahead [1/m]
-        acc = acceleration
-        if acc > 0.0 and not (v + acc * dt) ** 2 * bend < COLD_START_LATERAL_FRACTION * lateral_limit:
-            acc = 0.0
-        levels[k, 0], levels[k, 1] = acc, steering
-        beta = np.arctan(np.tan(steering) / 2.0)
+        # curvature sin(beta) / half; pure pursuit asks for the circle through the target point.
+        alpha = np.arctan2(ty - py, tx - px) - (th + np.arctan(np.tan(previous) / 2.0))
+        beta = np.arcsin(np.clip(2.0 * half * np.sin(alpha) / COLD_START_LOOKAHEAD, -0.9, 0.9))
+        delta = clip(float(np.arctan(2.0 * np.tan(beta))))
+        if np.isfinite(max_rate):
+            delta = min(max(delta, previous - max_rate * dt), previous + max_rate * dt)
+        turn = np.angle(np.exp(1j * (ref.heading(ahead) - ref.heading(s))))
+        bend = abs(turn) / max(ahead - s, 1e-6)  # the reference's mean curvature ahead [1/m]
+        acc = acceleration if (v + acceleration * dt) ** 2 * bend < COLD_START_LATERAL_FRACTION * lateral_limit else 0.0
+        levels[k] = acc, delta
+        previous = delta
+        beta = np.arctan(np.tan(delta) / 2.0)
         px, py = px + v * np.cos(th + beta) * dt, py + v * np.sin(th + beta) * dt
-        th += v * np.sin(beta) / half_length * dt
+        th += v * np.sin(beta) / half * dt
         v = max(v + acc * dt, 0.0)
     return levels
 
