@@ -633,9 +633,11 @@ def _iteration_loop(prob, X, U, proj, viol, state, history, passes, mu_min, mu_m
                     armijo, steps, violation_tolerance, growth, A, B, lx, lu, lxx, luu, lux, K, kff, dV, Xn, Un,
                     proj_n, viol_n):
     """Up to ``passes`` iterations (:func:`_iteration_kernel`) from the iterate ``X, U`` (its ``proj, viol``) and the
-    scalars ``state`` (``S_*``), with the barrier continuation once they converge at a barrier that is not the last
-    (see ``CILQRSolver._continue_barrier``), in one call from Python. An accepted step is copied into ``X, U, proj,
-    viol`` and its record into the next row of ``history`` (``H_*``). Returns ``(outcome, passes used)``:
+    scalars ``state`` (``S_*``), in one call from Python. Once they converge at a barrier that is not the last, the
+    barrier continues: a plan still inside a constraint gets a steeper barrier (``q1 *= growth``, up to ``q1_max``), a
+    feasible one a sharper barrier (``q2`` doubled, up to ``q2_max``), so that it may ride closer to the constraints;
+    the cost is evaluated anew and ``mu`` restarts. An accepted step is copied into ``X, U, proj, viol`` and its
+    record into the next row of ``history`` (``H_*``). Returns ``(outcome, passes used)``:
     ``LOOP_GOING`` (the passes ran out), ``LOOP_CONVERGED``, ``LOOP_NOT_PD`` or ``LOOP_LINE_SEARCH_FAILED``."""
     q1, q2, q1_max, q2_max = state[S_Q1], state[S_Q2], state[S_Q1_MAX], state[S_Q2_MAX]
     cost, objective, mu, iterations = state[S_COST], state[S_OBJECTIVE], state[S_MU], int(state[S_ITERATIONS])
@@ -671,7 +673,7 @@ def _iteration_loop(prob, X, U, proj, viol, state, history, passes, mu_min, mu_m
             converged = relative < tolerance
         if not converged:
             continue
-        # Barrier continuation: a plan still inside a constraint gets a steeper barrier, a feasible one a sharper one.
+        # Converged at this barrier: continue it, or stop.
         worst = viol.max()
         if worst > violation_tolerance and q1 * growth <= q1_max * (1 + Q1_MAX_SLACK):
             q1 *= growth
