@@ -169,18 +169,27 @@ def test_predictions_together_equal_each_alone(env_id):
     env.close()
 
 
-@pytest.mark.parametrize("env_id", ["highway-v0", "merge-v0", "roundabout-v0", "intersection-v1", "racetrack-v0"])
+@pytest.mark.parametrize("env_id", ["highway-v0", "merge-v0", "roundabout-v0", "roundabout-generic-v0",
+                                    "intersection-v1", "racetrack-v0", "u-turn-v0", "lane-keeping-v0"])
 def test_closest_lanes_equal_highway_env_s_own(env_id):
-    """LaneSampler.closest_lanes (straight lanes for all points at once) picks, for each point and heading, the lane
-    highway-env's RoadNetwork.get_closest_lane_index picks: near the vehicles, far off the road, at any heading."""
+    """LaneSampler.closest_lanes (straight, sinusoidal and circular lanes for all points at once) picks, for each
+    point and heading, the lane highway-env's RoadNetwork.get_closest_lane_index picks: near the vehicles, on and
+    beside every lane (its ends included) with headings near the lane's, far off the road, at any heading."""
     env = ca.make_env(env_id)
     env.reset(seed=1)
     network = env.unwrapped.road.network
     rng = np.random.default_rng(3)
     near = np.array([v.position for v in env.unwrapped.road.vehicles])
-    points = np.concatenate([near + rng.normal(0.0, 3.0, near.shape),
+    on, on_headings = [], []
+    for _from, to_dict in network.graph.items():
+        for _to, road in to_dict.items():
+            for lane in road:
+                for s in np.concatenate([[0.0, lane.length], rng.uniform(-5.0, lane.length + 5.0, 8)]):
+                    on.append(lane.position(s, rng.uniform(-3.0, 3.0)))
+                    on_headings.append(lane.heading_at(s) + rng.normal(0.0, 0.3))
+    points = np.concatenate([near + rng.normal(0.0, 3.0, near.shape), np.array(on),
                              rng.uniform(near.min(axis=0) - 50.0, near.max(axis=0) + 50.0, (200, 2))])
-    headings = rng.uniform(-4.0, 4.0, len(points))
+    headings = np.concatenate([rng.uniform(-4.0, 4.0, len(near)), on_headings, rng.uniform(-4.0, 4.0, 200)])
     got = LaneSampler.of(network).closest_lanes(points, headings)
     assert got == [network.get_closest_lane_index(p, h) for p, h in zip(points, headings)]
     assert LaneSampler.of(network).closest_lanes(np.empty((0, 2)), []) == []

@@ -38,19 +38,40 @@ class _LaneSamples:
     heading_jumps: bool = False  # np.unwrap would change some of the headings: interpolate a window's instead
 
 
+CLOSEST_TIE_TOLERANCE = 1e-9  # [-] relative: lanes this close to the nearest are measured again by highway-env
+
+
 @dataclass(frozen=True)
 class _LaneTable:
-    """Every lane of a network in its order, with the straight ones' geometry as arrays (``closest_lanes``)."""
+    """Every lane of a network in its order, with the geometry of its straight, sinusoidal and circular lanes (most of
+    every road) as arrays (``closest_lanes``)."""
 
     indices: list
     lanes: list
-    straight: np.ndarray   # the columns of the straight lanes
-    other: list            # the columns of the others
-    start: np.ndarray      # (S, 2) of the straight lanes: start point,
-    direction: np.ndarray  # (S, 2) unit direction,
-    lateral: np.ndarray    # (S, 2) unit lateral direction,
-    length: np.ndarray     # (S,) length [m],
-    heading: np.ndarray    # (S,) heading [rad]
+    straight: np.ndarray   # the columns of the straight lanes and of the sinusoidal ones (a straight lane with a
+                           # sine offset),
+    start: np.ndarray      # (S, 2) their start points,
+    direction: np.ndarray  # (S, 2) unit directions,
+    lateral: np.ndarray    # (S, 2) unit lateral directions,
+    length: np.ndarray     # (S,) lengths [m],
+    heading: np.ndarray    # (S,) headings [rad],
+    sine: np.ndarray       # (S, 3) amplitude [m], pulsation [rad/m] and phase [rad] (zeros: a straight lane)
+    is_sine: np.ndarray    # (S,) bool
+    circular: np.ndarray   # the columns of the circular lanes,
+    circle: np.ndarray     # (C, 6) centre x, y, radius, start phase, direction (+-1), length
+    other: list            # the columns of the others (highway-env measures them)
+
+
+def _wrap_to_pi(x):
+    """highway-env's ``utils.wrap_to_pi``, elementwise."""
+    return ((x + np.pi) % (2 * np.pi)) - np.pi
+
+
+def _weighted_distance(s, r, lane_heading, headings, length):
+    """``AbstractLane.distance_with_heading`` for local coordinates ``s, r`` and lane headings ``(V, L)``, vehicle
+    headings ``(V,)`` and lane lengths ``(L,)``: ``|r| + max(s - length, 0) + max(-s, 0) + |heading difference|``."""
+    angle = np.abs(_wrap_to_pi(headings[:, None] - lane_heading))
+    return np.abs(r) + np.maximum(s - length, 0.0) + np.maximum(-s, 0.0) + angle
 
 
 class LaneSampler(PerNetwork):
@@ -75,8 +96,9 @@ class LaneSampler(PerNetwork):
     def closest_lanes(self, positions, headings) -> list[LaneIndex]:
         """highway-env's ``RoadNetwork.get_closest_lane_index(position, heading)`` for each of ``positions: (V, 2)``
         with ``headings: (V,)``, at once: the same weighted distance (lateral offset, distance beyond the ends and
-        heading difference) to every lane in the network's order, the first smallest winning. Straight lanes, most
-        of every road, are measured for all vehicles in one pass; the other lanes by highway-env itself."""
+        heading difference) to every lane in the network's order, the first smallest winning. Straight, sinusoidal
+        and circular lanes are measured for all vehicles in one pass each, in highway-env's formulas; any other lane,
+        and lanes within rounding of the nearest, by highway-env itself."""
         positions = np.asarray(positions, dtype=float).reshape(-1, 2)
         headings = np.asarray(headings, dtype=float).reshape(-1)
         table = self._lane_table
@@ -85,17 +107,40 @@ class LaneSampler(PerNetwork):
             delta = positions[:, None, :] - table.start[None]
             s = delta[..., 0] * table.direction[:, 0] + delta[..., 1] * table.direction[:, 1]
             r = delta[..., 0] * table.lateral[:, 0] + delta[..., 1] * table.lateral[:, 1]
-            angle = np.abs((headings[:, None] - table.heading + np.pi) % (2 * np.pi) - np.pi)
-            distances[:, table.straight] = (np.abs(r) + np.maximum(s - table.length, 0.0) + np.maximum(-s, 0.0)
-                                            + angle)
+            heading = np.broadcast_to(table.heading, s.shape)
+            if table.is_sine.any():  # SineLane: the offset and heading of its sine on the straight lane's
+                amplitude, pulsation, phase = table.sine.T
+                wave = pulsation * s + phase
+                r = np.where(table.is_sine, r - amplitude * np.sin(wave), r)
+                heading = np.where(table.is_sine, heading + np.arctan(amplitude * pulsation * np.cos(wave)), heading)
+            distances[:, table.straight] = _weighted_distance(s, r, heading, headings, table.length)
+        if table.circular.size:  # CircularLane.local_coordinates and heading_at
+            cx, cy, radius, start_phase, direction, length = table.circle.T
+            dx, dy = positions[:, 0, None] - cx, positions[:, 1, None] - cy
+            phi = start_phase + _wrap_to_pi(np.arctan2(dy, dx) - start_phase)
+            s = direction * (phi - start_phase) * radius
+            r = direction * (radius - np.sqrt(dx * dx + dy * dy))
+            heading = (direction * s / radius + start_phase) + np.pi / 2 * direction
+            distances[:, table.circular] = _weighted_distance(s, r, heading, headings, length)
         for column in table.other:
             lane = table.lanes[column]
             distances[:, column] = [lane.distance_with_heading(p, h) for p, h in zip(positions, headings)]
-        return [table.indices[i] for i in np.argmin(distances, axis=1)] if len(table.indices) else []
+        if not len(table.indices):
+            return []
+        choice = np.argmin(distances, axis=1)
+        # The arrays round in other places than highway-env's scalar code (its np.dot, its norm): where two lanes are
+        # within rounding of each other (a vehicle where two lanes meet), highway-env measures those lanes itself.
+        best = distances[np.arange(len(choice)), choice]
+        close = distances <= (best + CLOSEST_TIE_TOLERANCE * np.maximum(np.abs(best), 1.0))[:, None]
+        for v in np.flatnonzero(close.sum(axis=1) > 1):
+            columns = np.flatnonzero(close[v])
+            exact = [table.lanes[c].distance_with_heading(positions[v], headings[v]) for c in columns]
+            choice[v] = columns[int(np.argmin(exact))]
+        return [table.indices[i] for i in choice]
 
     @cached_property
     def _lane_table(self) -> "_LaneTable":
-        from highway_env.road.lane import StraightLane
+        from highway_env.road.lane import CircularLane, SineLane, StraightLane
 
         indices, lanes = [], []
         for _from, to_dict in self.network.graph.items():
@@ -103,16 +148,24 @@ class LaneSampler(PerNetwork):
                 for i, lane in enumerate(road):
                     indices.append((_from, _to, i))
                     lanes.append(lane)
-        straight = np.array([i for i, lane in enumerate(lanes) if type(lane) is StraightLane], dtype=int)
+        straight = np.array([i for i, lane in enumerate(lanes) if type(lane) in (StraightLane, SineLane)], dtype=int)
+        circular = np.array([i for i, lane in enumerate(lanes) if type(lane) is CircularLane], dtype=int)
         chosen = [lanes[i] for i in straight]
+        circles = [lanes[i] for i in circular]
         return _LaneTable(
             indices=indices, lanes=lanes, straight=straight,
-            other=[i for i, lane in enumerate(lanes) if type(lane) is not StraightLane],
             start=np.array([lane.start for lane in chosen], dtype=float).reshape(-1, 2),
             direction=np.array([lane.direction for lane in chosen], dtype=float).reshape(-1, 2),
             lateral=np.array([lane.direction_lateral for lane in chosen], dtype=float).reshape(-1, 2),
             length=np.array([lane.length for lane in chosen], dtype=float),
-            heading=np.array([lane.heading for lane in chosen], dtype=float))
+            heading=np.array([lane.heading for lane in chosen], dtype=float),
+            sine=np.array([(lane.amplitude, lane.pulsation, lane.phase) if type(lane) is SineLane else (0.0, 0.0, 0.0)
+                           for lane in chosen], dtype=float).reshape(-1, 3),
+            is_sine=np.array([type(lane) is SineLane for lane in chosen], dtype=bool),
+            circular=circular,
+            circle=np.array([(*lane.center, lane.radius, lane.start_phase, lane.direction, lane.length)
+                             for lane in circles], dtype=float).reshape(-1, 6),
+            other=[i for i, lane in enumerate(lanes) if type(lane) not in (StraightLane, SineLane, CircularLane)])
 
     def next_lane(self, index: LaneIndex, route=None) -> LaneIndex | None:
         """The lane that continues ``index``: along ``route`` (a :class:`~cilqr_agent.agent.route.Route`) where it
