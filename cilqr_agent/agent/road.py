@@ -55,8 +55,8 @@ class _LaneTable:
     lateral: np.ndarray    # (S, 2) unit lateral directions,
     length: np.ndarray     # (S,) lengths [m],
     heading: np.ndarray    # (S,) headings [rad],
-    sine: np.ndarray       # (S, 3) amplitude [m], pulsation [rad/m] and phase [rad] (zeros: a straight lane)
-    is_sine: np.ndarray    # (S,) bool
+    sine_columns: np.ndarray  # which of those are sinusoidal, and their
+    sine: np.ndarray          # (K, 3) amplitudes [m], pulsations [rad/m] and phases [rad]
     circular: np.ndarray   # the columns of the circular lanes,
     circle: np.ndarray     # (C, 6) centre x, y, radius, start phase, direction (+-1), length
     other: list            # the columns of the others (highway-env measures them)
@@ -107,12 +107,14 @@ class LaneSampler(PerNetwork):
             delta = positions[:, None, :] - table.start[None]
             s = delta[..., 0] * table.direction[:, 0] + delta[..., 1] * table.direction[:, 1]
             r = delta[..., 0] * table.lateral[:, 0] + delta[..., 1] * table.lateral[:, 1]
-            heading = np.broadcast_to(table.heading, s.shape)
-            if table.is_sine.any():  # SineLane: the offset and heading of its sine on the straight lane's
+            heading = table.heading
+            if table.sine_columns.size:  # SineLane: the offset and heading of its sine on the straight lane's
+                heading = np.repeat(heading[None], len(positions), axis=0)
+                k = table.sine_columns
                 amplitude, pulsation, phase = table.sine.T
-                wave = pulsation * s + phase
-                r = np.where(table.is_sine, r - amplitude * np.sin(wave), r)
-                heading = np.where(table.is_sine, heading + np.arctan(amplitude * pulsation * np.cos(wave)), heading)
+                wave = pulsation * s[:, k] + phase
+                r[:, k] -= amplitude * np.sin(wave)
+                heading[:, k] += np.arctan(amplitude * pulsation * np.cos(wave))
             distances[:, table.straight] = _weighted_distance(s, r, heading, headings, table.length)
         if table.circular.size:  # CircularLane.local_coordinates and heading_at
             cx, cy, radius, start_phase, direction, length = table.circle.T
@@ -132,7 +134,7 @@ class LaneSampler(PerNetwork):
         # within rounding of each other (a vehicle where two lanes meet), highway-env measures those lanes itself.
         best = distances[np.arange(len(choice)), choice]
         close = distances <= (best + CLOSEST_TIE_TOLERANCE * np.maximum(np.abs(best), 1.0))[:, None]
-        for v in np.flatnonzero(close.sum(axis=1) > 1):
+        for v in np.flatnonzero(np.count_nonzero(close, axis=1) > 1):
             columns = np.flatnonzero(close[v])
             exact = [table.lanes[c].distance_with_heading(positions[v], headings[v]) for c in columns]
             choice[v] = columns[int(np.argmin(exact))]
@@ -159,9 +161,9 @@ class LaneSampler(PerNetwork):
             lateral=np.array([lane.direction_lateral for lane in chosen], dtype=float).reshape(-1, 2),
             length=np.array([lane.length for lane in chosen], dtype=float),
             heading=np.array([lane.heading for lane in chosen], dtype=float),
-            sine=np.array([(lane.amplitude, lane.pulsation, lane.phase) if type(lane) is SineLane else (0.0, 0.0, 0.0)
-                           for lane in chosen], dtype=float).reshape(-1, 3),
-            is_sine=np.array([type(lane) is SineLane for lane in chosen], dtype=bool),
+            sine_columns=np.array([k for k, lane in enumerate(chosen) if type(lane) is SineLane], dtype=int),
+            sine=np.array([(lane.amplitude, lane.pulsation, lane.phase) for lane in chosen if type(lane) is SineLane],
+                          dtype=float).reshape(-1, 3),
             circular=circular,
             circle=np.array([(*lane.center, lane.radius, lane.start_phase, lane.direction, lane.length)
                              for lane in circles], dtype=float).reshape(-1, 6),
