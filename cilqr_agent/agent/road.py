@@ -132,7 +132,7 @@ class LaneSampler(PerNetwork):
         choice = np.argmin(distances, axis=1)
         # The arrays round in other places than highway-env's scalar code (its np.dot, its norm): where two lanes are
         # within rounding of each other (a vehicle where two lanes meet), highway-env measures those lanes itself.
-        best = distances[np.arange(len(choice)), choice]
+        best = distances.min(axis=1)
         close = distances <= (best + CLOSEST_TIE_TOLERANCE * np.maximum(np.abs(best), 1.0))[:, None]
         for v in np.flatnonzero(np.count_nonzero(close, axis=1) > 1):
             columns = np.flatnonzero(close[v])
