@@ -127,6 +127,8 @@ class SolverOptions:
     line_search_steps: int = 8         # alpha = 1, 1/2, ... tried before mu grows
     armijo: float = 1e-4               # sufficient-decrease fraction of the expected reduction
     time_budget_s: float | None = None # wall-clock budget of one solve [s]; None = unlimited
+    cold_start_retries: int = 2        # range: >= 0; a cold solve (no warm start) that ends infeasible is solved
+                                       # again from the next best cold manoeuvre, up to this often
 
 
 @dataclass(frozen=True)
@@ -335,6 +337,8 @@ def _validate(cfg: PlannerConfig) -> None:
     _check(0 < o.armijo < 1, "solver.armijo", o.armijo, "0 < armijo < 1")
     _check(o.time_budget_s is None or _positive(o.time_budget_s), "solver.time_budget_s", o.time_budget_s,
            "None or > 0 [s]")
+    _check(isinstance(o.cold_start_retries, int) and not isinstance(o.cold_start_retries, bool)
+           and o.cold_start_retries >= 0, "solver.cold_start_retries", o.cold_start_retries, "integer >= 0")
     h = cfg.behaviour
     _check(h.desired_speed is None or (math.isfinite(h.desired_speed) and h.desired_speed >= 0),
            "behaviour.desired_speed", h.desired_speed, "None (lane speed limit) or >= 0 [m/s]")

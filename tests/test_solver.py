@@ -16,7 +16,7 @@ from cilqr_agent.config import PlannerConfig, SolverOptions
 from cilqr_agent.core.constraints import barrier, control_bound, ellipse_constraint, road_constraints
 from cilqr_agent.core.costs import (N_WEIGHTS, V_DES, W_ACC, W_DACC, W_DSTEER, W_OFF, W_POINT, W_STEER, W_TERMINAL,
                                W_VEL, control_cost, tracking_cost)
-from cilqr_agent.core.dynamics import VehicleModel
+from cilqr_agent.core.dynamics import V, VehicleModel
 from cilqr_agent.errors import ProblemError
 from cilqr_agent.core.problem import Obstacles, Problem
 from cilqr_agent.core.reference import ReferenceCurve, project
@@ -632,3 +632,33 @@ def test_evaluation_stops_once_past_the_cutoff():
     assert _evaluate(data, X, U, proj, problem.q1, problem.q2, viol, cost) == (cost, objective)
     assert _evaluate(data, X, U, proj, problem.q1, problem.q2, viol, 0.5 * cost) == (np.inf, np.inf)
     assert CILQRSolver().evaluate(problem, U).cost == cost
+
+
+# Four lanes (centres 0, 4, 8, 12 m) in the bench's traffic: a slower car 21 m ahead in the ego's lane, a faster one
+# coming up 40 m behind in the lane to its left, and eight more (x relative to the ego, y, speed).
+BOXED_IN = [(21.0, 3.8, 16.4), (108.5, 0.0, 24.1), (74.8, 0.2, 20.4), (57.9, 12.2, 16.8), (-16.8, -0.2, 19.2),
+            (-40.4, 8.1, 21.7), (70.9, 8.1, 21.5), (38.3, 12.0, 18.4), (106.6, 11.9, 22.9), (-69.0, 11.8, 18.4)]
+
+
+def test_a_solve_that_ends_infeasible_is_tried_again_from_the_next_starts():
+    """The cold start that looks cheapest (braking hard for the car ahead) stops the ego in the way of the cars
+    coming up behind, and no descent gets it out; from the next starts (gentler braking) the solver finds a
+    collision-free plan. Without retries the cold solve ends infeasible."""
+    cfg = PlannerConfig(model="bicycle", horizon=50)
+    ref = ReferenceCurve.fit([[-100.0, 4.0], [1000.0, 4.0]])
+    problem = Problem.build([0.0, 4.57, 25.15, 0.07], ref, cfg, desired_speed=25.0, road=(-6.0, 10.0),
+                            obstacles=obstacles(BOXED_IN, cfg))
+    once = CILQRSolver(dataclasses.replace(cfg.solver, cold_start_retries=0), cfg.barrier).solve(problem)
+    assert not once.feasible and once.attempts == 1 and once.total_iterations == once.iterations
+    retried = CILQRSolver(cfg.solver, cfg.barrier).solve(problem)
+    assert cfg.solver.cold_start_retries == 2
+    assert retried.feasible and retried.status is Status.CONVERGED
+    assert retried.attempts == 3 and retried.total_iterations > retried.iterations == len(retried.history)
+    assert retried.objective < 0.01 * once.objective  # it keeps its speed instead of stopping
+    assert retried.states[-1, V] > 15.0 > once.states[-1, V]
+    assert_true_footprints_clear(problem, retried, edges=(-2.0, 14.0))
+    # a feasible first solve is not retried, nor one from a warm start (a planner has its own fallbacks)
+    easy = CILQRSolver(cfg.solver, cfg.barrier).solve(lane_problem(2, PASSING, cfg))
+    assert easy.feasible and easy.attempts == 1
+    warm = CILQRSolver(cfg.solver, cfg.barrier).solve(problem, once.controls)
+    assert not warm.feasible and warm.attempts == 1

@@ -26,6 +26,7 @@ found so far).
 from __future__ import annotations
 
 import collections
+import dataclasses
 import enum
 import math
 import time
@@ -106,6 +107,9 @@ class SolveResult:
         tolerance: largest violation still called feasible.
         max_constraint: the largest scaled constraint value itself (negative: the margin left).
         q1, q2: the barrier scale and sharpness at the end (after any continuation steps).
+        attempts: solves from different starts (1, or more where a cold solve ended infeasible and others were
+            tried: see ``SolverOptions.cold_start_retries``); ``iterations`` and ``history`` are those of the one
+            returned, ``total_iterations`` those of every attempt.
     """
 
     states: np.ndarray
@@ -122,6 +126,12 @@ class SolveResult:
     max_constraint: float = -np.inf
     q1: float = 1.0
     q2: float = 10.0
+    attempts: int = 1
+    total_iterations: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.total_iterations is None:
+            object.__setattr__(self, "total_iterations", self.iterations)
 
     @property
     def feasible(self) -> bool:
@@ -794,8 +804,10 @@ class CILQRSolver:
         _project_start(data.ref_s0, data.ref_h, data.ref_coef, problem.x0, ws.proj)
         ws.proj_n[0] = ws.proj[0]
         # A non-finite warm start is reported (NON_FINITE below), not silently replaced.
+        guesses, tried = None, []
         if U is None or bool(np.all(np.isfinite(U))):
-            state.U, state.cost, state.objective = self._cold_start(problem, data, state.q1, state.q2, U)
+            guesses = self._guesses(problem, U)
+            state.U, state.cost, state.objective = self._start_from_best(problem, data, state, guesses, tried)
         else:
             state.U = U
             state.cost, state.objective = _rollout_cost(data, problem.x0, U, ws.X, ws.proj, ws.viol, state.q1,
@@ -804,7 +816,37 @@ class CILQRSolver:
         if not np.isfinite(state.cost):
             return self._result(state, ws.viol, Status.NON_FINITE, t_start)
         status = self._iterate(data, state, t_start, budget)
-        return self._result(state, ws.viol, status, t_start)
+        result = self._result(state, ws.viol, status, t_start)
+        if U0 is not None:
+            return result  # a warm start's solve is the receding horizon's: a planner has its own fallbacks
+        return self._retry(problem, data, result, guesses, tried, q1, q2, t_start, budget)
+
+    def _retry(self, problem: Problem, data: KernelProblem, result: SolveResult, guesses: np.ndarray,
+               tried: list[int], q1: float | None, q2: float | None, t_start: float,
+               budget: float | None) -> SolveResult:
+        """Where a cold solve (no warm start) from the best start ended infeasible, solve again from the next best
+        of the other ``guesses`` (up to ``cold_start_retries`` times, within the time budget); the first that ends
+        feasible is returned, else the first solve's result. The start that looks best at the outset can lead
+        into the wrong basin: braking hard to let a car ahead go, the ego stands in the way of one coming from
+        behind, and no descent from there gets it out."""
+        ws = self._ws
+        total, attempts = result.iterations, 1
+        while not result.feasible and attempts <= self.options.cold_start_retries and len(tried) < len(guesses):
+            if budget is not None and time.perf_counter() - t_start > budget:
+                break
+            state = self._initial_state(problem, q1, q2)
+            state.U, state.cost, state.objective = self._start_from_best(problem, data, state, guesses, tried)
+            state.X = ws.X
+            if not np.isfinite(state.cost):
+                break
+            attempt = self._result(state, ws.viol, self._iterate(data, state, t_start, budget), t_start)
+            total, attempts = total + attempt.iterations, attempts + 1
+            if attempt.feasible:
+                result = attempt
+        if attempts == 1:
+            return result
+        return dataclasses.replace(result, attempts=attempts, total_iterations=total,
+                                   solve_time_s=time.perf_counter() - t_start)
 
     def _workspace(self, N: int, n: int) -> _Workspace:
         """The workspace for horizon ``N`` and state size ``n``: the last one if it fits, else a new one."""
@@ -856,28 +898,34 @@ class CILQRSolver:
                                          float(row[H_Q2])) for i, row in enumerate(history[:state.iterations])]
         return status
 
-    def _cold_start(self, problem: Problem, data: KernelProblem, q1: float, q2: float,
-                    warm: np.ndarray | None = None) -> tuple[np.ndarray, float, float]:
-        """The best of a few open-loop manoeuvres: constant accelerations (coasting, gentle and firm
-        braking, mild acceleration) and a lane change to either side, so that a cold start neither
-        begins by driving through a slower car ahead nor only ever finds the basin of following it.
-        A warm start ``warm`` is one more guess, kept unless a manoeuvre is better: a warm start that has
-        become poor (the traffic moved, or it is stuck in front of a stopped car) gives way.
-
-        Returns ``(U, cost, objective)`` of the best (zero controls if none has a finite cost), with its
-        rollout, projections and constraint values left in the workspace's ``X, proj, viol``."""
-        ws = self._ws
+    def _guesses(self, problem: Problem, warm: np.ndarray | None = None) -> np.ndarray:
+        """The starts a solve chooses from ``(G, N, 2)``: a few open-loop manoeuvres (constant accelerations:
+        coasting, gentle and firm braking, mild acceleration; and a lane change to either side), so that a cold
+        start neither begins by driving through a slower car ahead nor only ever finds the basin of following
+        it. A warm start ``warm`` is one more, first, kept unless a manoeuvre is better: a warm start that has
+        become poor (the traffic moved, or it is stuck in front of a stopped car) gives way."""
         guesses = self._cold_start_guesses(problem)
-        if warm is not None:
-            guesses = np.concatenate([warm[None], guesses])
+        return guesses if warm is None else np.concatenate([warm[None], guesses])
+
+    def _start_from_best(self, problem: Problem, data: KernelProblem, state: _SolveState, guesses: np.ndarray,
+                         tried: list[int]) -> tuple[np.ndarray, float, float]:
+        """The lowest-cost of ``guesses`` not yet in ``tried`` (which it joins) at the barrier of ``state``.
+
+        Returns ``(U, cost, objective)`` (zero controls if none has a finite cost), with its rollout, projections
+        and constraint values left in the workspace's ``X, proj, viol``."""
+        ws = self._ws
+        q1, q2 = state.q1, state.q2
+        left = np.array([i for i in range(len(guesses)) if i not in tried], dtype=np.int64)
         # All guesses in one kernel call (a call from Python type-checks the kernel problem anew).
-        i, best_cost, best_objective = _best_rollout(data, problem.x0, guesses, q1, q2, ws.X, ws.proj,
-                                                     ws.viol, ws.Xn, ws.proj_n, ws.viol_n)
-        best = guesses[i] if i >= 0 else None
-        if best is None:
+        i, best_cost, best_objective = _best_rollout(data, problem.x0, guesses[left] if tried else guesses, q1, q2,
+                                                     ws.X, ws.proj, ws.viol, ws.Xn, ws.proj_n, ws.viol_n)
+        if i < 0:
+            tried.extend(left.tolist())  # none has a finite cost: nothing is left to try
             best = np.zeros((problem.horizon, N_CONTROL))
             best_cost, best_objective = _rollout_cost(data, problem.x0, best, ws.X, ws.proj, ws.viol, q1, q2)
-        return best, best_cost, best_objective
+            return best, best_cost, best_objective
+        tried.append(int(left[i]))
+        return guesses[left[i]], best_cost, best_objective
 
     @staticmethod
     def _cold_start_guesses(problem: Problem) -> np.ndarray:

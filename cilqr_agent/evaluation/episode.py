@@ -174,7 +174,7 @@ def _record(trace: Trace, base, t: float, action=None, reward=None, driver=None)
     trace.status.append(plan.status.value if plan is not None else "none")
     trace.step_time_s.append(policy.diagnostics.step_times_s[-1])
     trace.solve_time_s.append(plan.solve_time_s if plan is not None else 0.0)
-    trace.iterations.append(sum(c.result.iterations for c in plan.candidates) if plan is not None else 0)
+    trace.iterations.append(sum(c.result.total_iterations for c in plan.candidates) if plan is not None else 0)
     trace.plans.append(plan)
 
 

@@ -81,8 +81,9 @@ class Plan:
         acceleration, steering, yaw_rate: ``(N,)`` per step [m/s^2], [rad], [rad/s].
         controls: ``(N, 2)`` the solver's controls (``[jerk, steering rate]``, ``[a, delta]`` or ``[a, omega]``
             by model); acceleration and steering are always the levels to apply over each step.
-        cost: the chosen solve's barrier-augmented cost; iterations; status; solve_time_s: the whole
-            planning step's solve time (all candidates) [s]; lane: the target lane id.
+        cost: the chosen solve's barrier-augmented cost; iterations: its iterations, from every start it tried
+            (see ``SolveResult.attempts``); status; solve_time_s: the whole planning step's solve time (all
+            candidates) [s]; lane: the target lane id.
         max_violation: ``max(0, c)`` over the plan's scaled constraints (0: all hold).
         candidates: every candidate's outcome.
         feasible: the violation is within the barrier's ``violation_tolerance``.
@@ -497,5 +498,5 @@ def plan_from_result(r: SolveResult, lane: int, cfg: PlannerConfig, *, solve_tim
     return Plan(
         t=cfg.dt * np.arange(X.shape[0]), xy=X[:, :2].copy(), heading=X[:, THETA].copy(), speed=X[:, V].copy(),
         acceleration=acceleration, steering=steering, yaw_rate=yaw_rate, controls=U.copy(), cost=r.cost,
-        iterations=r.iterations, status=r.status, solve_time_s=solve_time_s, lane=lane,
+        iterations=r.total_iterations, status=r.status, solve_time_s=solve_time_s, lane=lane,
         max_violation=r.max_violation, model=cfg.model, candidates=candidates, feasible=r.feasible)

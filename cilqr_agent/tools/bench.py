@@ -349,8 +349,9 @@ def _cilqr_sample(solver: CILQRSolver, problem: Problem, U0: np.ndarray | None, 
     result = solver.solve(problem, U0, q1=q1, q2=q2)
     elapsed = time.perf_counter() - t0
     sample, _ = _evaluation_dict(problem, result.controls)
-    sample.update(time_ms=1e3 * elapsed, iterations=result.iterations, status=result.status.value,
-                  feasible=result.feasible, solver_objective=result.objective,
+    # Every attempt's iterations (a solve that ended infeasible tried other starts): the work the time paid for.
+    sample.update(time_ms=1e3 * elapsed, iterations=result.total_iterations, attempts=result.attempts,
+                  status=result.status.value, feasible=result.feasible, solver_objective=result.objective,
                   solver_max_violation=result.max_violation, q1_start=problem.q1 if q1 is None else q1,
                   q1_final=result.q1, q1_grown=bool(result.q1 > problem.q1),
                   q2_start=problem.q2 if q2 is None else q2, q2_final=result.q2)
@@ -481,6 +482,7 @@ def _solver_summary(samples: list[dict]) -> dict:
     if "q1_grown" in samples[0]:  # CILQR: infeasible plans (beyond its tolerance), barrier growth
         out["infeasible_samples"] = sum(not s["feasible"] for s in samples)
         out["q1_grown_samples"] = sum(s["q1_grown"] for s in samples)
+        out["retried_samples"] = sum(s.get("attempts", 1) > 1 for s in samples)
         out["mean_q1_final"] = float(np.mean([s["q1_final"] for s in samples]))
     if "success" in samples[0]:  # IPOPT: also the margins of its successful solves alone
         out["successes"] = sum(s["success"] for s in samples)
@@ -565,7 +567,8 @@ def format_table(results: dict) -> str:
 def format_diagnostics(results: dict) -> str:
     """Where the costs differ: per-problem ratio spread, IPOPT from CILQR's plan, margins, barrier growth."""
     head = (f"{'N':>4} {'obst':>4} {'mode':>4} | {'r med':>6} {'r min':>6} {'r max':>6} | {'local r':>7} "
-            f"{'max':>6} | {'cilqr obst c':>12} {'ipopt obst c':>12} | {'viol n':>6} {'infeas':>6} {'q1 up':>5} | "
+            f"{'max':>6} | {'cilqr obst c':>12} {'ipopt obst c':>12} | {'viol n':>6} {'infeas':>6} {'q1 up':>5} "
+            f"{'retry':>5} | "
             f"ipopt failures")
     lines = [head, "-" * len(head)]
     for cell, mode, c, i, _, cmp_ in _rows(results):
@@ -577,7 +580,8 @@ def format_diagnostics(results: dict) -> str:
             f"{_fmt(cmp_.get('cost_ratio_min'), '.3f', 6)} {_fmt(cmp_.get('cost_ratio_max'), '.3f', 6)} | "
             f"{_fmt(cmp_.get('local_cost_ratio'), '.4f', 7)} {_fmt(cmp_.get('local_cost_ratio_max'), '.3f', 6)} | "
             f"{_fmt(c['closest_by_kind']['obstacle'], '.4f', 12)} {_fmt(ok_closest.get('obstacle'), '.1e', 12)} | "
-            f"{c['violating_samples']:>6} {c['infeasible_samples']:>6} {c['q1_grown_samples']:>5} | {fails}")
+            f"{c['violating_samples']:>6} {c['infeasible_samples']:>6} {c['q1_grown_samples']:>5} "
+            f"{c.get('retried_samples', 0):>5} | {fails}")
     return "\n".join(lines)
 
 
@@ -805,6 +809,7 @@ def format_report(results: dict) -> str:
                   "plan (sums);",
                   "  obst c: largest ellipse c over the run (unitless, negative = margin kept; IPOPT: successful "
                   "solves); viol n: CILQR plans with any c > 0; infeas: beyond the solver's violation_tolerance;",
-                  "  q1 up: CILQR solves ending above the config's q1"]
+                  "  q1 up: CILQR solves ending above the config's q1; retry: cold solves that ended infeasible "
+                  "and were solved again from other starts (solver.cold_start_retries)"]
     lines.append(f"wall time {results['wall_time_s']:.1f} s")
     return "\n".join(lines)
