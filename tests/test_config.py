@@ -67,6 +67,8 @@ def test_unknown_keys_raise_config_error_naming_the_key(data, key):
     ({"solver": {"max_iterations": 0}}, "solver.max_iterations"),
     ({"solver": {"armijo": 1.5}}, "solver.armijo"),
     ({"solver": {"time_budget_s": -1.0}}, "solver.time_budget_s"),
+    ({"solver": {"cold_start_retries": -1}}, "solver.cold_start_retries"),
+    ({"solver": {"cold_start_retries": 1.5}}, "solver.cold_start_retries"),
 ])
 def test_out_of_range_values_raise_config_error_naming_the_key(data, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
