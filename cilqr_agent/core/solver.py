@@ -17,6 +17,9 @@ most ``max_updates`` times) and the iterations go on; a feasible one, with ``q2_
 sharper barrier (``q2`` doubled, up to ``q2_final``), so that it may ride closer to the constraints
 (:func:`_iteration_loop`).
 
+A cold solve starts from the cheapest of a few open-loop manoeuvres; where it ends infeasible it is solved again
+from the next cheapest, up to ``cold_start_retries`` times (:meth:`CILQRSolver._retry`).
+
 The numerical kernels are nopython numba functions, the iteration loop too (each call from Python type-checks
 every argument, the problem's fields included); with a time budget, the loop is called one iteration at a time,
 so that the clock can be read between iterations (an anytime answer: the accepted iterate is always the best
