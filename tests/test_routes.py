@@ -398,10 +398,54 @@ def test_two_way_passing_lane_is_left_to_the_oncoming_traffic():
     scene, info = scene_from_observation(obs, env.unwrapped, PlannerConfig())
     assert info.ego_lane_index == ("a", "b", 1)
     assert [lane.id for lane in scene.lanes] == [1]  # lane 0 of a -> b is the lane of b -> a
+    assert [lane.id for lane in scene.escape_lanes] == [0]  # ... and there only at the vehicle's limits
+    assert parse_snapshot(to_snapshot(scene)).escape_lanes[0].id == 0
     highway = ca.make_env("highway-fast-v0")
     obs, _ = highway.reset(seed=0)
     scene, _ = scene_from_observation(obs, highway.unwrapped, PlannerConfig())
-    assert len(scene.lanes) == 3
+    assert len(scene.lanes) == 3 and scene.escape_lanes == ()
+    assert "escape_lanes" not in to_snapshot(scene)
+
+
+def test_an_ego_in_the_lane_of_the_road_back_has_its_way_back_to_make():
+    from cilqr_agent.agent.observation import _without_oncoming
+    network = ca.make_env("two-way-v0").unwrapped.road.network
+    lanes = [Lane(id=i, center=np.array([[0.0, 4.0 * i], [800.0, 4.0 * i]]), width=4.0) for i in (0, 1)]
+    kept, escape = _without_oncoming(lanes, network, ("a", "b", 0))  # after a swerve
+    assert [lane.id for lane in kept] == [0, 1] and escape == []
+    assert (kept[0].route_changes, kept[0].route_side) == (1, 1) and kept[1].route_side == 0
+    kept, escape = _without_oncoming(lanes, network, ("a", "b", 1))
+    assert [lane.id for lane in kept] == [1] and [lane.id for lane in escape] == [0]
+
+
+def test_escape_lanes_are_road_only_at_the_vehicles_limits():
+    """A crash ahead, stopped 45 m in front of the ego at 25 m/s: braking at 5 m/s^2 takes 62 m. With the lane of the
+    road back beside it as an escape lane, the emergency tier, once it finds no plan on the road, swerves into it
+    and passes; the comfort tier's road, and the emergency tier's first, stay the ego's lane, and without the
+    escape lane no plan keeps clear."""
+    wreck = ObstacleState(x=45.0, y=4.0, vx=0.0, vy=0.0, heading=0.0)
+    back = Lane(id=0, center=np.array([[-100.0, 0.0], [400.0, 0.0]]), width=4.0, speed_limit=30.0)
+    scene = dataclasses.replace(_straight_scene(25.0, [wreck], lanes=2, ego_lane=1), escape_lanes=(back,))
+    scene = dataclasses.replace(scene, lanes=scene.lanes[1:])
+    with pytest.raises(SnapshotError, match="escape_lanes ids"):
+        parse_snapshot({**to_snapshot(scene), "escape_lanes": to_snapshot(scene)["lanes"]})
+    def driven(decision):  # the solve whose plan the step drives: one at the emergency tier
+        (chosen,) = [c for c in decision.plan.candidates if np.array_equal(c.result.states[:, :2], decision.plan.xy)]
+        assert chosen.tier == "emergency"
+        return chosen.result
+
+    decision = DrivingBehaviour(PlannerConfig()).step(scene)
+    assert decision.mode in (Mode.EMERGENCY, Mode.FALLBACK_BEST_EFFORT)  # braking at the limit, a hair beyond
+    swerve = driven(decision)
+    assert swerve.violations["obstacle"] == 0.0 and swerve.violations["road"] == 0.0
+    assert swerve.states[:, 1].min() < 2.0  # into the lane of the road back, no further than its edge
+    assert swerve.states[:, 1].min() - 1.0 >= -2.0 - 0.1
+    on_road = [c for c in decision.plan.candidates if c.result is not swerve]
+    assert len(on_road) == 2  # the comfort tier's, then the emergency tier's on the road: the ego's lane
+    assert all(c.result.states[:, 1].min() - 1.0 >= 2.0 - 0.2 for c in on_road)
+    cornered = DrivingBehaviour(PlannerConfig()).step(dataclasses.replace(scene, escape_lanes=()))
+    assert driven(cornered).violations["obstacle"] > 0.0  # without the escape lane no plan keeps clear
+    assert cornered.plan.xy[:, 1].min() - 1.0 >= 2.0 - 0.2
 
 
 def test_a_lane_the_ego_is_partly_in_is_kept_at_a_seam():

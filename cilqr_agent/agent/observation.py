@@ -157,7 +157,8 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
         if tuple(index) == ego_index:
             speed_limit = geo.speed_limit
     desired = desired_speed(beh, speed_limit)
-    lanes = _mind_the_seams(_without_oncoming(lanes, network, ego_index), int(ego_index[2]), ego_xy)
+    lanes, escape_lanes = _without_oncoming(lanes, network, ego_index)
+    lanes = _mind_the_seams(lanes, int(ego_index[2]), ego_xy)
 
     # The other rows' checks at once; the loop below visits only the vehicles kept.
     others = rows[1:]
@@ -193,7 +194,8 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
                   desired_speed=float(desired), dt=config.dt, horizon=config.horizon,
                   previous_action=None if previous_action is None else np.asarray(previous_action, dtype=float),
                   # Only where some lane is bridged or ends can the road differ from the lanes' strips.
-                  drivable=DrivableArea.of(network).around([lane.center for lane in lanes]) if joined else None)
+                  drivable=DrivableArea.of(network).around([lane.center for lane in lanes + escape_lanes])
+                  if joined else None, escape_lanes=tuple(escape_lanes))
     if route is not None:
         line = navigator.yield_line(network, ego_index, within=reach)
         if line is not None:
@@ -201,14 +203,16 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
     return scene, info
 
 
-def _without_oncoming(lanes: list[Lane], network, ego_index) -> list[Lane]:
-    """The lanes without those beside the ego's that the oncoming traffic drives in: two-way-v0's passing lane is
-    also the lane of the road back, whose vehicles come head on at both speeds' sum. The ego does not pull out
-    into it to overtake (highway-env's oncoming drivers do not give way)."""
+def _without_oncoming(lanes: list[Lane], network, ego_index) -> tuple[list[Lane], list[Lane]]:
+    """The lanes without those beside the ego's that the oncoming traffic drives in, and those: two-way-v0's
+    passing lane is also the lane of the road back, whose vehicles come head on at both speeds' sum. The ego does
+    not pull out into it to overtake (highway-env's oncoming drivers do not give way); only a plan at the
+    vehicle's limits may swerve into it (``Scene.escape_lanes``), around a crash ahead that braking cannot stop
+    short of. An ego that is in such a lane has its way back as a lane change its route needs now."""
     _from, to, _ = ego_index
     back = network.graph.get(to, {}).get(_from, [])
     if not back:
-        return lanes
+        return lanes, []
 
     def oncoming(i: int) -> bool:
         lane = network.get_lane((_from, to, i))
@@ -216,7 +220,16 @@ def _without_oncoming(lanes: list[Lane], network, ego_index) -> list[Lane]:
         return any(np.hypot(*(other.position(0.0, 0.0) - end)) < ONCOMING_TOLERANCE
                    and np.hypot(*(other.position(other.length, 0.0) - start)) < ONCOMING_TOLERANCE for other in back)
 
-    return [lane for lane in lanes if lane.id == int(ego_index[2]) or not oncoming(lane.id)]
+    ego_id = int(ego_index[2])
+    against = {lane.id for lane in lanes if oncoming(lane.id)}
+    kept = [lane for lane in lanes if lane.id == ego_id or lane.id not in against]
+    if ego_id in against:
+        way_back = [lane.id for lane in kept if lane.id not in against]
+        if way_back:
+            side = 1 if min(way_back, key=lambda i: abs(i - ego_id)) > ego_id else -1
+            kept = [dataclasses.replace(lane, route_changes=max(lane.route_changes, 1), route_side=side)
+                    if lane.id == ego_id else lane for lane in kept]
+    return kept, [lane for lane in lanes if lane.id != ego_id and lane.id in against]
 
 
 def _mind_the_seams(lanes: list[Lane], ego_lane: int, ego_xy) -> list[Lane]:

@@ -61,7 +61,9 @@ def replay(snapshot: dict[str, Any] | str | Path, config=None) -> Replay:
     # The tier the step's plan came from: a step that went on to the emergency tier replays that tier.
     tiers = {entry.get("tier", "comfort") for entry in recorded.get("candidates", [])}
     tier = "emergency" if recorded.get("mode") == Mode.EMERGENCY or tiers == {"emergency"} else "comfort"
-    plan = Planner(config if config is not None else snap.get("config")).plan(scene, tier=tier)
+    # ... and with the escape lanes as road where its solves had them (see DrivingBehaviour.step)
+    escape = any(entry.get("escape", False) for entry in recorded.get("candidates", []) if entry.get("tier") == tier)
+    plan = Planner(config if config is not None else snap.get("config")).plan(scene, tier=tier, escape=escape)
     replayed = {c.lane: c.result.controls[0] for c in plan.candidates}
     difference = {}
     for entry in recorded.get("candidates", []):

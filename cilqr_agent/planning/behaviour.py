@@ -15,7 +15,8 @@ Each step:
    commanded one, which is taken as soon as its plan is collision-free; once the ego's footprint is
    inside the commanded lane, that lane alone is the road (it follows its front vehicle);
 3. when no comfortable plan is acceptable, the same lanes are solved again at the vehicle's physical
-   limits (the emergency tier, ``Mode.EMERGENCY``);
+   limits (the emergency tier, ``Mode.EMERGENCY``); where none is acceptable either and the scene has escape
+   lanes (the lane of the road back beside a two-way road's), once more with those as road too;
 4. when no plan is acceptable at all, the fallback ladder: the previous plan shifted by one step if it is
    still collision-free; else the least violating plan of either tier if its violation stays below
    ``SOFT_VIOLATION`` (the margins of the ellipses still keep the footprints apart, or an emergency plan
@@ -161,6 +162,15 @@ class DrivingBehaviour:
             urgent = self.planner.solve_candidates(scene, lanes, urgent_warm, tier="emergency")
             attempts = candidates + urgent
             chosen, mode = self._choose(urgent, scene, command), Mode.EMERGENCY
+            if chosen is None and scene.escape_lanes and _cornered(urgent):
+                # Still none, and no plan on the road keeps out of the ellipses even as far as the fallback's best
+                # effort does: at the vehicle's limits with the lanes beside the road that are no lanes to drive in
+                # (the road back's), for a swerve around a crash ahead that braking cannot stop short of. Short of
+                # that, braking is the sturdier escape (a swerve planned past a car braking ahead at the last
+                # moment meets it when it brakes harder than predicted).
+                urgent = self.planner.solve_candidates(scene, lanes, urgent_warm, tier="emergency", escape=True)
+                attempts = attempts + urgent
+                chosen = self._choose(urgent, scene, command)
             if chosen is not None:
                 candidates, warm_used = urgent, urgent_warm  # (what the step's snapshot replays)
                 st.warm = self._warm_starts(urgent, cfg)
@@ -284,6 +294,11 @@ class DrivingBehaviour:
         levels[0, 1] = np.clip(bend - k_offset * offset - k_heading * heading_error, lo, hi)
         controls = levels_as_controls(levels, own.problem, cfg)
         return self.planner.evaluate(scene, own.lane, controls)
+
+
+def _cornered(candidates: list[Candidate]) -> bool:
+    """Whether every one of ``candidates`` comes into an ellipse deeper than ``SOFT_VIOLATION``."""
+    return all(c.result.violations["obstacle"] > SOFT_VIOLATION for c in candidates)
 
 
 def _safer_than_braking(plan: SolveResult, braking: SolveResult) -> bool:

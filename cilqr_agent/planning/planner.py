@@ -64,6 +64,7 @@ class Candidate:
     courtesy: Courtesy | None = None   # for a plan into another lane: what it asks of that lane's follower
     progress: float = np.nan           # the distance its plan drives over the horizon [m]
     arrives: bool = True               # for a plan into another lane: it ends inside that lane
+    escape: bool = False               # solved with the scene's escape lanes as road too
 
     @property
     def acceptable(self) -> bool:
@@ -124,8 +125,10 @@ class Planner:
         self.times = StageTimes()  # where the steps' time goes (cleared by whoever reads it)
         self.screened: dict[int, float] = {}  # lanes the last solve_candidates left out: their braking shortfall [m]
 
-    def plan(self, scene: Scene, warm_starts: dict[int, WarmStart] | None = None, tier: str = "comfort") -> Plan:
-        """Solve every candidate lane of ``scene`` and return the best plan (headless planning).
+    def plan(self, scene: Scene, warm_starts: dict[int, WarmStart] | None = None, tier: str = "comfort",
+             escape: bool = False) -> Plan:
+        """Solve every candidate lane of ``scene`` and return the best plan (headless planning); with ``escape``,
+        the scene's escape lanes are road too.
 
         ``warm_starts`` maps a lane id to a :class:`WarmStart` (default: the scene's own); the scene's
         ``previous_controls`` serve lanes without one; the rest start cold. The lanes solved are the
@@ -137,13 +140,15 @@ class Planner:
             lanes = self.candidate_lanes(scene)
         self.times.clear()
         candidates = self.solve_candidates(scene, lanes, scene.warm_starts if warm_starts is None else warm_starts,
-                                           tier=tier)
+                                           tier=tier, escape=escape)
         return self.make_plan(best_candidate(candidates), candidates, scene)
 
     def solve_candidates(self, scene: Scene, lanes, warm_starts: dict[int, WarmStart] | None = None,
-                         tier: str = "comfort", u_prev: np.ndarray | None = None) -> list[Candidate]:
+                         tier: str = "comfort", u_prev: np.ndarray | None = None,
+                         escape: bool = False) -> list[Candidate]:
         """One CILQR solve per lane in ``lanes`` (in that order) at the ``tier``'s limits; ranked by cost plus
-        the lane-change cost. A plan into another lane is judged for courtesy to that lane's follower.
+        the lane-change cost. A plan into another lane is judged for courtesy to that lane's follower. With
+        ``escape``, the road takes in the scene's escape lanes (a swerve around a crash ahead).
         ``u_prev`` replaces the scene's previous action in the problems' first-stage change terms only (a
         shield's tracking of a proposal); the scene's stays the ego's present acceleration.
 
@@ -176,7 +181,7 @@ class Planner:
                 traffic = own_traffic if lane.id == scene.ego_lane else \
                     lane_traffic(lane.center, lane.width, scene.ego.state[:2], obstacles.centers, cfg.dt)
             problem = self.problem(scene, lane, cfg, obstacles, anchors, tier=tier, traffic=traffic, own=own_traffic,
-                                   u_prev=u_prev)
+                                   u_prev=u_prev, escape=escape)
             if lane.id != scene.ego_lane and problem.braking_shortfall > SCREEN_SHORTFALL:
                 self.screened[lane.id] = problem.braking_shortfall
                 continue
@@ -196,7 +201,7 @@ class Planner:
             # the ego's lane) is no lane change into that lane, however cheap.
             arrives = not changing or abs(problem.reference.project(result.states[-1, :2])[1]) <= lane.width / 2
             candidates.append(Candidate(lane.id, score, result, problem, tier, kindness,
-                                        self._progress(scene, result), arrives))
+                                        self._progress(scene, result), arrives, escape))
         return candidates
 
     @staticmethod
@@ -227,7 +232,7 @@ class Planner:
 
     def problem(self, scene: Scene, lane, cfg: PlannerConfig, obstacles: Obstacles, anchors: dict, *,
                 tier: str = "comfort", traffic: LaneTraffic | None = None,
-                own: LaneTraffic | None = None, u_prev: np.ndarray | None = None) -> Problem:
+                own: LaneTraffic | None = None, u_prev: np.ndarray | None = None, escape: bool = False) -> Problem:
         """The CILQR problem of following ``lane``: its fitted centre, the road edges, the obstacles, and
         the time gap to the lane's leader.
 
@@ -242,7 +247,8 @@ class Planner:
         with self.times.stage("references"):
             reference = ReferenceCurve.fit(lane.center, s_ego - REFERENCE_BEHIND, s_ego + reach,
                                            spacing=cfg.reference_spacing)
-            road = road_edges(scene, reference, anchors)
+            escape_lanes = scene.escape_lanes if escape else ()
+            road = road_edges(scene, reference, anchors, escape_lanes)
             profile = None
             if scene.drivable is not None:
                 # Samples no closer than half the plan's step at the ego's speed (up to 4 m): finer than the stages
@@ -256,7 +262,7 @@ class Planner:
                                           cfg.ego_length / 2, spacing=cfg.reference_spacing)
                 if moved is not None:
                     reference, profile = moved
-                    road = road_edges(scene, reference, anchors)
+                    road = road_edges(scene, reference, anchors, escape_lanes)
         if u_prev is None:
             u_prev = scene.previous_action if scene.previous_action is not None else np.zeros(2)
         with self.times.stage("problem"):
@@ -461,11 +467,14 @@ def lane_anchors(scene: Scene) -> dict[int, tuple[float, np.ndarray]]:
     return anchors
 
 
-def road_edges(scene: Scene, reference: ReferenceCurve, anchors: dict) -> tuple[float, float]:
-    """``(d_right, d_left)``: the outermost lanes' edges as offsets from ``reference`` beside the ego [m]."""
+def road_edges(scene: Scene, reference: ReferenceCurve, anchors: dict, escape: tuple = ()) -> tuple[float, float]:
+    """``(d_right, d_left)``: the outermost lanes' edges as offsets from ``reference`` beside the ego [m], of the
+    scene's lanes and the ``escape`` lanes (some of ``scene.escape_lanes``)."""
     lows, highs = [], []
-    for lane in scene.lanes:
-        _, d, _ = reference.project(anchors[lane.id][1])
+    xy = scene.ego.state[:2]
+    for lane in scene.lanes + tuple(escape):
+        foot = anchors[lane.id][1] if lane.id in anchors else project_on_polyline(lane.center, xy)[2]
+        _, d, _ = reference.project(foot)
         lows.append(d - lane.width / 2)
         highs.append(d + lane.width / 2)
     return min(lows), max(highs)

@@ -90,6 +90,8 @@ class Scene:
     yield_point: np.ndarray | None = None  # (2,) where the ego's lane enters a junction without priority [m]
     stop_point: np.ndarray | None = None   # (2,) a stop line on the ego's lane [m]: its plans stop before it
     drivable: DrivableGrid | None = None   # the road's area around the ego; None: the lanes' strips are the road
+    escape_lanes: tuple[Lane, ...] = ()    # lanes beside the road that are road only at the vehicle's limits (the
+                                           # emergency tier's): two-way-v0's road back, no lane to overtake in
     extra: dict[str, Any] = field(default_factory=dict)
 
     def lane_position(self, lane_id: int) -> int:

@@ -31,6 +31,8 @@ Format (world frame, SI units, angles in radians)::
   :meth:`~cilqr_agent.agent.policy.CILQRPolicy.last_snapshot` carries both, so that replaying it
   reproduces the step's solves exactly. Optional ``"stop_point"``: ``[x, y]`` on the ego's lane, a yield
   line its plans stop before (as behind a stopped car, without the room to pull out around it).
+* Optional ``"escape_lanes"``: lanes (as in ``lanes``, other ids) beside the road that plans may swerve into only
+  at the vehicle's limits (the emergency tier), such as the lane of the road back beside a two-way road's.
 * Optional ``"drivable"``: the road's area around the ego as a grid (``cell`` [m], ``origin`` [m], ``shape`` in
   tiles, ``tiles`` as ``[row, col, bits]``, see :meth:`~cilqr_agent.core.drivable.DrivableGrid.to_dict`), which
   narrows the road edges where the road is narrower than the lanes' strips; without it the strips are the road.
@@ -69,7 +71,7 @@ _WARM_KEYS = {"lane", "controls", "q1", "q2"}
 _EXTRA_KEYS = ("config", "time", "meta")  # kept as they are (Scene.extra)
 _TOP_KEYS = {"ego", "obstacles", "lanes", "ego_lane", "desired_speed", "dt", "horizon",
              "previous_controls", "previous_action", "warm_starts", "candidate_lanes", "stop_point", "drivable",
-             *_EXTRA_KEYS}
+             "escape_lanes", *_EXTRA_KEYS}
 
 
 def parse_snapshot(snapshot: dict[str, Any]) -> Scene:
@@ -105,6 +107,10 @@ def parse_snapshot(snapshot: dict[str, Any]) -> Scene:
         if stop_point.shape != (2,) or np.abs(stop_point).max() > MAX_COORDINATE:
             raise SnapshotError(f"stop_point has shape {stop_point.shape}; expected (2,) = [x, y] within "
                                 f"{MAX_COORDINATE:g} m")
+    escape_lanes = () if snapshot.get("escape_lanes") is None else _lanes(snapshot["escape_lanes"], "escape_lanes")
+    shared = sorted({lane.id for lane in escape_lanes} & set(ids))
+    if shared:
+        raise SnapshotError(f"escape_lanes ids {shared} are lanes' ids too; lane ids: {ids}")
     drivable = snapshot.get("drivable")
     if drivable is not None:
         try:
@@ -115,7 +121,7 @@ def parse_snapshot(snapshot: dict[str, Any]) -> Scene:
     return Scene(ego=ego, obstacles=obstacles, lanes=lanes, ego_lane=ego_lane,
                  desired_speed=_bounded(snapshot, "desired_speed", "snapshot", MAX_SPEED), dt=dt, horizon=horizon,
                  previous_controls=prev_u, previous_action=prev_a, warm_starts=warm_starts,
-                 candidate_lanes=candidate_lanes, stop_point=stop_point, drivable=drivable,
+                 candidate_lanes=candidate_lanes, stop_point=stop_point, drivable=drivable, escape_lanes=escape_lanes,
                  extra={k: snapshot[k] for k in _EXTRA_KEYS if k in snapshot})
 
 
@@ -126,12 +132,12 @@ def _ego(raw: Any) -> EgoState:
                     speed=_bounded(d, "speed", "ego", MAX_SPEED), **_size(d, "ego"))
 
 
-def _lanes(raw: Any) -> tuple[Lane, ...]:
-    entries = _tables(raw, "lanes", _LANE_KEYS, ("id", "center"), non_empty=True)
+def _lanes(raw: Any, name: str = "lanes") -> tuple[Lane, ...]:
+    entries = _tables(raw, name, _LANE_KEYS, ("id", "center"), non_empty=True)
     lanes = tuple(_lane(d, where) for where, d in entries)
     ids = [lane.id for lane in lanes]
     if len(set(ids)) != len(ids):
-        raise SnapshotError(f"lane ids must be unique; got {ids}")
+        raise SnapshotError(f"{name} ids must be unique; got {ids}")
     return lanes
 
 
@@ -241,6 +247,8 @@ def to_snapshot(scene: Scene, config: PlannerConfig | None = None, plan: Plan | 
         snap["stop_point"] = np.asarray(scene.stop_point, dtype=float).tolist()
     if scene.drivable is not None:
         snap["drivable"] = scene.drivable.to_dict()
+    if scene.escape_lanes:
+        snap["escape_lanes"] = [_lane_dict(lane) for lane in scene.escape_lanes]
     snap.update(scene.extra)
     if config is not None:
         snap["config"] = config.to_dict()
@@ -256,7 +264,8 @@ def _plan_record(plan: Plan, mode: Mode | None) -> dict[str, Any]:
         "first_control": [float(plan.acceleration[0]), float(plan.steering[0])],
         "candidates": [{"lane": c.lane, "tier": c.tier, "score": float(c.score), "cost": float(c.result.cost),
                         "status": c.result.status.value, "max_violation": float(c.result.max_violation),
-                        "first_control": c.result.controls[0].tolist()} for c in plan.candidates],
+                        "first_control": c.result.controls[0].tolist(), **({"escape": True} if c.escape else {})}
+                       for c in plan.candidates],
     }
 
 
