@@ -349,7 +349,7 @@ def _cilqr_sample(solver: CILQRSolver, problem: Problem, U0: np.ndarray | None, 
     result = solver.solve(problem, U0, q1=q1, q2=q2)
     elapsed = time.perf_counter() - t0
     sample, _ = _evaluation_dict(problem, result.controls)
-    # Every attempt's iterations (a solve that ended infeasible tried other starts): the work the time paid for.
+    # Every attempt's iterations (a cold solve that ended infeasible tried other starts): the work the time paid for.
     sample.update(time_ms=1e3 * elapsed, iterations=result.total_iterations, attempts=result.attempts,
                   status=result.status.value, feasible=result.feasible, solver_objective=result.objective,
                   solver_max_violation=result.max_violation, q1_start=problem.q1 if q1 is None else q1,
