@@ -493,17 +493,19 @@ def _headway(x0, reference: ReferenceCurve, cfg: PlannerConfig, leader_s, leader
     s0, _, _ = reference.project(x0[:2])
     a0 = float(x0[ACC_LEVEL]) if x0.shape[0] > ACC_LEVEL else 0.0
     time_gap = cfg.safety.min_time_headway
+    v0 = float(x0[V])
+    at_tier = braking(v0, a0, cfg, tier)  # (distance, speed) braking at once at the tier's limits
     if recovery.any():
-        dist, speeds = comfortable_braking(float(x0[V]), a0, cfg)
+        dist, speeds = at_tier if tier == "comfort" else comfortable_braking(v0, a0, cfg)
         if stopped.any():  # behind a stopped leader: braking at the vehicle's limits
-            hard_dist, hard_speeds = braking(float(x0[V]), a0, cfg, "emergency")
+            hard_dist, hard_speeds = at_tier if tier == "emergency" else braking(v0, a0, cfg, "emergency")
             dist, speeds = np.where(stopped, hard_dist, dist), np.where(stopped, hard_speeds, speeds)
         # The gap that braking at once would leave, minus what the floor needs.
         short_by = gap_s - (s0 + dist) - (cfg.safety.standstill_gap + speeds * time_gap)
         short = recovery & np.isfinite(short_by) & (short_by < FLOOR_MARGIN)
         floor[short] += short_by[short] - FLOOR_MARGIN  # room for the barrier's margin: braking at the limits
                                                         # exactly is the edge of what they allow
-    dist, speeds = braking(float(x0[V]), a0, cfg, tier)
+    dist, speeds = at_tier
     shortfall = (floor + speeds * time_gap - (gap_s - (s0 + dist)))[1:]
     shortfall = shortfall[np.isfinite(shortfall)]
     return gap_s, floor, float(shortfall.max()) if shortfall.size else -np.inf

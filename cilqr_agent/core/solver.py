@@ -918,17 +918,19 @@ class CILQRSolver:
         and constraint values left in the workspace's ``X, proj, viol``."""
         ws = self._ws
         q1, q2 = state.q1, state.q2
-        left = np.array([i for i in range(len(guesses)) if i not in tried], dtype=np.int64)
+        # (the first start of a solve, from all of them, builds no index: it is every solve's)
+        left = np.array([i for i in range(len(guesses)) if i not in tried], dtype=np.int64) if tried else None
         # All guesses in one kernel call (a call from Python type-checks the kernel problem anew).
-        i, best_cost, best_objective = _best_rollout(data, problem.x0, guesses[left] if tried else guesses, q1, q2,
-                                                     ws.X, ws.proj, ws.viol, ws.Xn, ws.proj_n, ws.viol_n)
+        i, best_cost, best_objective = _best_rollout(data, problem.x0, guesses if left is None else guesses[left],
+                                                     q1, q2, ws.X, ws.proj, ws.viol, ws.Xn, ws.proj_n, ws.viol_n)
         if i < 0:
-            tried.extend(left.tolist())  # none has a finite cost: nothing is left to try
+            tried[:] = range(len(guesses))  # none left has a finite cost: nothing is left to try
             best = np.zeros((problem.horizon, N_CONTROL))
             best_cost, best_objective = _rollout_cost(data, problem.x0, best, ws.X, ws.proj, ws.viol, q1, q2)
             return best, best_cost, best_objective
-        tried.append(int(left[i]))
-        return guesses[left[i]], best_cost, best_objective
+        chosen = i if left is None else int(left[i])
+        tried.append(chosen)
+        return guesses[chosen], best_cost, best_objective
 
     @staticmethod
     def _cold_start_guesses(problem: Problem) -> np.ndarray:
@@ -947,6 +949,8 @@ class CILQRSolver:
         def clip(value, i):
             return min(max(value, lo[i]), hi[i]) if math.isfinite(lo[i]) and math.isfinite(hi[i]) else value
 
+        # The rates model steers no faster than the lateral-jerk limit allows at the start speed (with a margin).
+        rate = COLD_START_RATE_MARGIN * problem.lateral_jerk * problem.model.length / max(speed, 1.0) ** 2
         guesses = []
         for acc in COLD_START_ACCELERATIONS:
             levels = np.zeros((N, N_CONTROL))
@@ -956,18 +960,13 @@ class CILQRSolver:
             if speed < COLD_START_MIN_LANE_CHANGE_SPEED and problem.model.kind != "paper":
                 # From (near) standstill on a bend (waiting at a roundabout's entry) neither straight guess stays on
                 # the road, and steering does nothing until the car moves: one that pulls away along the reference.
-                steer_rate = np.inf
-                if rates:
-                    steer_rate = min(problem.u_max[1], -problem.u_min[1], COLD_START_RATE_MARGIN
-                                     * problem.lateral_jerk * problem.model.length / max(speed, 1.0) ** 2)
+                steer_rate = min(problem.u_max[1], -problem.u_min[1], rate) if rates else np.inf
                 guesses.append(_pull_away(problem, lambda d: clip(d, 1), clip(COLD_START_SLOW_ACCELERATION, 0),
                                           steer_rate))
             guesses.extend(_lane_change_guesses(problem, clip))
         levels = np.array(guesses)
         if not rates:
             return levels
-        # Steering no faster than the lateral-jerk limit allows at the start speed (with a margin).
-        rate = COLD_START_RATE_MARGIN * problem.lateral_jerk * problem.model.length / max(speed, 1.0) ** 2
         rate_lo = np.array([problem.u_min[0], max(problem.u_min[1], -rate)])
         rate_hi = np.array([problem.u_max[0], min(problem.u_max[1], rate)])
         return rates_for_levels(levels, problem.x0[N_STATE:], dt, rate_lo, rate_hi)

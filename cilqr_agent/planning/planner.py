@@ -164,7 +164,7 @@ class Planner:
         times = self.times
         with times.stage("prediction"):
             obstacles = self._obstacles(scene, cfg)
-        anchors = lane_anchors(scene)
+        anchors = lane_anchors(scene, scene.escape_lanes if escape else ())
         candidates = []
         own_lane = scene.lanes[scene.lane_position(scene.ego_lane)]
         with times.stage("traffic"):
@@ -457,11 +457,12 @@ def least_violating(candidate: Candidate) -> tuple[float, float]:
     return candidate.result.max_violation, candidate.score
 
 
-def lane_anchors(scene: Scene) -> dict[int, tuple[float, np.ndarray]]:
-    """Per lane id: the arc length along its centre of the point nearest the ego, and that point."""
+def lane_anchors(scene: Scene, extra: tuple = ()) -> dict[int, tuple[float, np.ndarray]]:
+    """Per lane id, of the scene's lanes and the ``extra`` ones (escape lanes): the arc length along its centre of
+    the point nearest the ego, and that point."""
     xy = scene.ego.state[:2]
     anchors = {}
-    for lane in scene.lanes:
+    for lane in scene.lanes + tuple(extra):
         s, _, foot = project_on_polyline(lane.center, xy)
         anchors[lane.id] = (s, foot)
     return anchors
@@ -469,12 +470,10 @@ def lane_anchors(scene: Scene) -> dict[int, tuple[float, np.ndarray]]:
 
 def road_edges(scene: Scene, reference: ReferenceCurve, anchors: dict, escape: tuple = ()) -> tuple[float, float]:
     """``(d_right, d_left)``: the outermost lanes' edges as offsets from ``reference`` beside the ego [m], of the
-    scene's lanes and the ``escape`` lanes (some of ``scene.escape_lanes``)."""
+    scene's lanes and the ``escape`` lanes (some of ``scene.escape_lanes``, anchored in ``anchors`` too)."""
     lows, highs = [], []
-    xy = scene.ego.state[:2]
     for lane in scene.lanes + tuple(escape):
-        foot = anchors[lane.id][1] if lane.id in anchors else project_on_polyline(lane.center, xy)[2]
-        _, d, _ = reference.project(foot)
+        _, d, _ = reference.project(anchors[lane.id][1])
         lows.append(d - lane.width / 2)
         highs.append(d + lane.width / 2)
     return min(lows), max(highs)
