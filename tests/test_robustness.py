@@ -252,13 +252,14 @@ def test_start_with_an_obstacle_right_on_top_of_the_ego_is_finite():
 
 
 def test_fallback_ladder_brakes_when_nothing_is_acceptable(env):
-    """Wedged between cars in every lane: the plan is a braking one and the action is finite."""
+    """Wedged between cars in every lane, 1 m behind one 5 m/s slower: the plan is a braking one and the action is
+    finite. (Behind a car at its own speed the comfort tier finds a way to drop back: that is no wedge.)"""
     policy = CILQRPolicy(env)
     obs, _ = env.reset(seed=0)
     obs = obs.copy()
     ego_x, ego_y = obs[0, 1], obs[0, 2]
     for row, dy in zip(range(1, 5), (-4.0, 0.0, 4.0, 0.0)):
-        obs[row, :] = [1.0, ego_x + (1.0 if dy else 6.0), ego_y + dy, 25.0, 0.0, 1.0, 0.0]
+        obs[row, :] = [1.0, ego_x + (1.0 if dy else 6.0), ego_y + dy, 25.0 if dy else 20.0, 0.0, 1.0, 0.0]
     action = policy(obs)
     assert env.action_space.contains(action) and np.all(np.isfinite(action))
     assert policy.last_mode != Mode.PLANNED

@@ -440,8 +440,10 @@ def test_escape_lanes_are_road_only_at_the_vehicles_limits():
     assert swerve.violations["obstacle"] == 0.0 and swerve.violations["road"] == 0.0
     assert swerve.states[:, 1].min() < 2.0  # into the lane of the road back, no further than its edge
     assert swerve.states[:, 1].min() - 1.0 >= -2.0 - 0.1
-    on_road = [c for c in decision.plan.candidates if c.result is not swerve]
-    assert len(on_road) == 2  # the comfort tier's, then the emergency tier's on the road: the ego's lane
+    # The comfort tier's plan, then the emergency tier's on the road, stay in the ego's lane, and neither keeps clear.
+    on_road = [Planner(PlannerConfig()).solve_candidates(scene, scene.lanes, tier=tier)[0]
+               for tier in ("comfort", "emergency")]
+    assert not any(c.acceptable for c in on_road)
     assert all(c.result.states[:, 1].min() - 1.0 >= 2.0 - 0.2 for c in on_road)
     cornered = DrivingBehaviour(PlannerConfig()).step(dataclasses.replace(scene, escape_lanes=()))
     assert driven(cornered).violations["obstacle"] > 0.0  # without the escape lane no plan keeps clear
