@@ -112,9 +112,10 @@ class BarrierConfig:
     violation_tolerance: float = 1e-3  # largest scaled c accepted as feasible (1e-3 of an ellipse's q)
     q2_final: float | None = None      # after convergence q2 doubles up to this: the plan rides closer to
                                        # the constraints (lower cost, more iterations); None: off
-    limit_sharpness: float = 5.0       # range: >= 1; q2 of the vehicle's own limits (control bounds, comfort
-                                       # levels, lateral jerk) is this times q2: plans use their limits, where
-                                       # the traffic's and the road's constraints keep the wide margin
+    level_sharpness: float = 5.0       # range: >= 1; q2 of the rates model's level limits (acceleration,
+                                       # lateral acceleration, steering) is this times q2: plans use them, where
+                                       # the rates' limits (jerk, lateral jerk), the traffic's and the road's
+                                       # constraints keep the wide margin
 
 
 @dataclass(frozen=True)
@@ -326,8 +327,8 @@ def _validate(cfg: PlannerConfig) -> None:
     _check(isinstance(b.max_updates, int) and b.max_updates >= 0, "barrier.max_updates", b.max_updates, ">= 0")
     _check(math.isfinite(b.violation_tolerance) and b.violation_tolerance >= 0, "barrier.violation_tolerance",
            b.violation_tolerance, ">= 0")
-    _check(math.isfinite(b.limit_sharpness) and b.limit_sharpness >= 1, "barrier.limit_sharpness",
-           b.limit_sharpness, "a number >= 1")
+    _check(math.isfinite(b.level_sharpness) and b.level_sharpness >= 1, "barrier.level_sharpness",
+           b.level_sharpness, "a number >= 1")
     _check(b.q2_final is None or (math.isfinite(b.q2_final) and b.q2_final >= b.q2), "barrier.q2_final",
            b.q2_final, "None or a number >= q2")
     o = cfg.solver

@@ -64,7 +64,7 @@ def test_unknown_keys_raise_config_error_naming_the_key(data, key):
     ({"safety": {"ego_circles": 0}}, "safety.ego_circles"),
     ({"barrier": {"q2": 0.0}}, "barrier.q2"),
     ({"barrier": {"growth": 0.5}}, "barrier.growth"),
-    ({"barrier": {"limit_sharpness": 0.5}}, "barrier.limit_sharpness"),
+    ({"barrier": {"level_sharpness": 0.5}}, "barrier.level_sharpness"),
     ({"solver": {"max_iterations": 0}}, "solver.max_iterations"),
     ({"solver": {"armijo": 1.5}}, "solver.armijo"),
     ({"solver": {"time_budget_s": -1.0}}, "solver.time_budget_s"),

@@ -201,12 +201,12 @@ def test_comfortable_plan_keeps_every_comfort_limit():
     assert np.abs(lat).max() <= c.lateral_acceleration * (1 + 1e-3) and np.abs(lat).max() > 0.3  # it did turn
     assert np.abs(U[:, 0]).max() <= c.jerk * (1 + 1e-3)
     assert np.abs(X[:-1, 2] ** 2 * U[:, 1] / 5.0).max() <= c.lateral_jerk * (1 + 1e-3)
-    assert abs(X[-1, 1] - 8.0) < 0.5  # and it reached the other lane
+    assert abs(X[-1, 1] - 8.0) < 1.0  # and it reached the other lane (the footprint inside its 4 m)
 
 
 def test_a_plan_round_a_bend_uses_its_lateral_comfort_limit():
     """On a ring of 30 m radius, wanting 25 m/s, the plan drives at the 3 m/s^2 comfort limit and within it: the
-    limits' sharper barrier (``barrier.limit_sharpness``) lets it ride them, where the traffic's barrier sharpness
+    limits' sharper barrier (``barrier.level_sharpness``) lets it ride them, where the traffic's barrier sharpness
     alone would keep it more than 15 % clear."""
     radius = 30.0
     phase = np.linspace(-np.pi / 2, 1.5 * np.pi, 400)
@@ -216,15 +216,15 @@ def test_a_plan_round_a_bend_uses_its_lateral_comfort_limit():
     x0 = np.array([0.0, 0.0, 8.0, 0.0, 0.0, steering])
 
     def lateral(sharpness):
-        cfg = RATES.replace(barrier=dataclasses.replace(RATES.barrier, limit_sharpness=sharpness))
+        cfg = RATES.replace(barrier=dataclasses.replace(RATES.barrier, level_sharpness=sharpness))
         problem = Problem.build(x0, ring, cfg, desired_speed=25.0, road=(-2.0, 2.0), obstacles=Obstacles.none(30))
         result = CILQRSolver(cfg.solver, cfg.barrier).solve(problem)
         assert result.feasible
         return np.abs([lateral_acceleration(v, d, half_length)[0] for v, d in result.states[1:, [2, 5]]])
 
     limit = RATES.comfort.lateral_acceleration
-    assert RATES.barrier.limit_sharpness > 1.0
-    used = lateral(RATES.barrier.limit_sharpness)
+    assert RATES.barrier.level_sharpness > 1.0
+    used = lateral(RATES.barrier.level_sharpness)
     assert np.median(used) >= 0.9 * limit and used.max() <= limit * (1 + 1e-3)
     assert np.median(lateral(1.0)) < 0.85 * limit
 

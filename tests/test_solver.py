@@ -244,7 +244,7 @@ def brute_force_cost(problem, U):
             for i in range(2):
                 for upper in (True, False):
                     c, _ = control_bound(U[k], i, problem.u_min, problem.u_max, upper)
-                    barrier_sum += barrier(c, q1, q2 * problem.limit_sharpness)[0]  # the vehicle's own limits
+                    barrier_sum += barrier(c, q1, q2)[0]
                     worst = max(worst, c)
         if k == 0:
             continue

@@ -219,7 +219,8 @@ class Problem:
         circle_offsets: ``(C,)`` centres of the ego's covering circles along its heading [m].
         ego_half_size: ``(half length, half width)`` of the ego [m], for the road-edge corners.
         q1, q2: barrier parameters.
-        limit_sharpness: ``q2``'s factor on the vehicle's own limits (control bounds, comfort levels, lateral jerk).
+        level_sharpness: ``q2``'s factor on the rates model's level limits (acceleration, lateral acceleration,
+            steering).
         u_prev: ``(2,)`` the levels ``[a, u2]`` applied at the previous planning step (the level models'
             first-step change terms; the rates model's start levels, ``x0[4:6]``).
         reference_points: ``(N+1, 2)`` time-indexed reference points for the ``W_POINT`` term (the paper's
@@ -244,7 +245,7 @@ class Problem:
     ego_half_size: tuple[float, float]
     q1: float
     q2: float
-    limit_sharpness: float = 1.0
+    level_sharpness: float = 1.0
     u_prev: np.ndarray = field(default_factory=lambda: np.zeros(N_CONTROL))
     reference_points: np.ndarray | None = None
     level_bounds: np.ndarray | None = None
@@ -431,7 +432,7 @@ class Problem:
             ego_half_size=half_size,
             q1=cfg.barrier.q1,
             q2=cfg.barrier.q2,
-            limit_sharpness=cfg.barrier.limit_sharpness,
+            level_sharpness=cfg.barrier.level_sharpness,
             u_prev=u_prev,
             leader_gap_s=gap_s,
             floor_gap=floor,

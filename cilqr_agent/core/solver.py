@@ -151,7 +151,7 @@ KernelProblem = collections.namedtuple("KernelProblem", (
     "u_prev", "u_min", "u_max", "road_s0", "road_h", "road_right", "road_left", "road_bounded", "road_relief",
     "half_length", "half_width", "obstacle_centers", "obstacle_cos_sin", "obstacle_half_axes", "obstacle_boxes",
     "circle_offsets", "circle_reach",
-    "level_bounds", "level_scales", "steer_bounds", "lateral_jerk", "limit_sharpness", "leader_gap_s", "floor_gap",
+    "level_bounds", "level_scales", "steer_bounds", "lateral_jerk", "level_sharpness", "leader_gap_s", "floor_gap",
     "floor_time"))
 KernelProblem.__doc__ = """A :class:`~cilqr_agent.core.problem.Problem` as the numba kernels read it (float64 arrays).
 
@@ -181,7 +181,7 @@ Fields:
     level_bounds: ``(N+1, 3)`` the rates model's per-step ``[a_min, a_max, a_lat_max]`` [m/s^2];
         level_scales: ``(3,)`` their constraints' scales; steer_bounds: ``(2,)`` the steering's [rad];
         lateral_jerk: float, the lateral-jerk limit [m/s^3] (the rates model only).
-    limit_sharpness: float, the barrier's ``q2`` on those limits and the control bounds is this times ``q2``.
+    level_sharpness: float, the barrier's ``q2`` on those level limits is this times ``q2``.
     leader_gap_s: ``(N+1,)`` where the gap to the lane's leader closes, in the reference's arc length [m]
         (NaN: no leader); floor_gap: ``(N+1,)`` and floor_time: float, the headway floor
         ``gap >= floor_gap + v floor_time`` [m], [s].
@@ -205,7 +205,7 @@ def kernel_problem(problem: Problem) -> KernelProblem:
         obstacle_boxes=_obstacle_boxes(obs.centers, obs.half_axes),
         circle_offsets=offsets, circle_reach=float(np.max(np.abs(offsets))) if offsets.shape[0] else 0.0,
         level_bounds=problem.level_bounds, level_scales=problem.level_scales, steer_bounds=problem.steer_bounds,
-        lateral_jerk=float(problem.lateral_jerk), limit_sharpness=float(problem.limit_sharpness),
+        lateral_jerk=float(problem.lateral_jerk), level_sharpness=float(problem.level_sharpness),
         leader_gap_s=problem.leader_gap_s,
         floor_gap=problem.floor_gap, floor_time=float(problem.floor_time))
 
@@ -292,7 +292,7 @@ def _evaluate(prob, X, U, proj, q1, q2, viol, cutoff):
     level_bounds, level_scales, steer_bounds = prob.level_bounds, prob.level_scales, prob.steer_bounds
     rates = prob.model_id == MODEL_RATES
     road = prob.road_bounded
-    q2_limits = q2 * prob.limit_sharpness
+    q2_levels = q2 * prob.level_sharpness
     _project_rest(prob, X, proj)
     near = _near_obstacles(prob, X, q2)
     dummy4 = np.empty(n)
@@ -320,12 +320,12 @@ def _evaluate(prob, X, U, proj, q1, q2, viol, cutoff):
             for i in range(N_CONTROL):
                 for upper in (True, False):
                     c, _ = control_bound(u, i, u_min, u_max, upper)
-                    bar += barrier(c, q1, q2_limits)[0]
+                    bar += barrier(c, q1, q2)[0]
                     viol[VIOL_CONTROL] = max(viol[VIOL_CONTROL], c)
             if rates:
                 for upper in (True, False):
                     c, _, _ = lateral_jerk_constraints(x[V], u[STEER], lateral_jerk, half_length, upper)
-                    bar += barrier(c, q1, q2_limits)[0]
+                    bar += barrier(c, q1, q2)[0]
                     viol[VIOL_COMFORT] = max(viol[VIOL_COMFORT], c)
         if k == 0:
             continue  # the start state is given: its constraints cannot be acted on
@@ -333,7 +333,7 @@ def _evaluate(prob, X, U, proj, q1, q2, viol, cutoff):
             objective += level_cost(x, w, dummy4, dummy44, with_derivatives=False)
             _level_constraints(level_bounds[k], level_scales, steer_bounds, half_length, x, clevel, glevel)
             for i in range(N_LEVEL):
-                bar += barrier(clevel[i], q1, q2_limits)[0]
+                bar += barrier(clevel[i], q1, q2_levels)[0]
                 viol[VIOL_COMFORT] = max(viol[VIOL_COMFORT], clevel[i])
         gap_s = leader_gap_s[k]
         if np.isfinite(gap_s):
@@ -378,7 +378,7 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
     level_bounds, level_scales, steer_bounds = prob.level_bounds, prob.level_scales, prob.steer_bounds
     rates = model_id == MODEL_RATES
     road = prob.road_bounded
-    q2_limits = q2 * prob.limit_sharpness
+    q2_levels = q2 * prob.level_sharpness
     near = _near_obstacles(prob, X, q2)
     croad = np.empty(N_ROAD)
     groad = np.zeros((N_ROAD, n))  # road_constraints fills the motion state's entries only
@@ -403,13 +403,13 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
             for i in range(N_CONTROL):
                 for upper in (True, False):
                     c, dc = control_bound(u, i, u_min, u_max, upper)
-                    _, db, d2b = barrier(c, q1, q2_limits)
+                    _, db, d2b = barrier(c, q1, q2)
                     lu_k[i] += db * dc
                     luu_k[i, i] += d2b * dc * dc
             if rates:
                 for upper in (True, False):
                     c, gv, gs = lateral_jerk_constraints(x[V], u[STEER], lateral_jerk, half_length, upper)
-                    _, db, d2b = barrier(c, q1, q2_limits)
+                    _, db, d2b = barrier(c, q1, q2)
                     lx_k[V] += db * gv
                     lxx_k[V, V] += d2b * gv * gv
                     lu_k[STEER] += db * gs
@@ -421,7 +421,7 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
             level_cost(x, w, lx_k, lxx_k, with_derivatives=True)
             _level_constraints(level_bounds[k], level_scales, steer_bounds, half_length, x, clevel, glevel)
             for i in range(N_LEVEL):
-                _, db, d2b = barrier(clevel[i], q1, q2_limits)
+                _, db, d2b = barrier(clevel[i], q1, q2_levels)
                 _add_outer(lx_k, lxx_k, glevel[i], db, d2b)
         gap_s = leader_gap_s[k]
         if np.isfinite(gap_s):
