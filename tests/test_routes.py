@@ -407,6 +407,34 @@ def test_two_way_passing_lane_is_left_to_the_oncoming_traffic():
     assert "escape_lanes" not in to_snapshot(scene)
 
 
+def _observed_alone_at(env_id, lane_index, s, speed):
+    """The scene of ``env_id``'s ego alone on the road, ``s`` metres along lane ``lane_index`` at ``speed``."""
+    from cilqr_agent.agent.observation import scene_from_observation
+    base = _base(env_id)
+    lane = base.road.network.get_lane(lane_index)
+    ego = base.vehicle
+    ego.position, ego.heading, ego.speed = lane.position(s, 0.0), lane.heading_at(s), speed
+    base.road.vehicles = [ego]
+    scene, _ = scene_from_observation(base.observation_type.observe(), base, PlannerConfig())
+    return scene
+
+
+def test_the_end_of_the_road_is_a_stop_line_once_comfortable_braking_must_begin():
+    """two-way-v0's road stops at 800 m: at 20 m/s (about 87 m to stop comfortably, the margin included) it is no
+    stop line 100 m before, and one 85 m before, where the plan stops short of it at the comfort limits; merge-v0's ramp, which ends beside
+    lanes that go on, is a lane to leave, and no stop line."""
+    far = _observed_alone_at("two-way-v0", ("a", "b", 1), 700.0, 20.0)
+    assert far.stop_point is None
+    near = _observed_alone_at("two-way-v0", ("a", "b", 1), 715.0, 20.0)
+    np.testing.assert_allclose(near.stop_point, [800.0, 4.0])
+    decision = DrivingBehaviour(PlannerConfig()).step(near)
+    assert decision.mode is Mode.PLANNED
+    assert decision.plan.xy[:, 0].max() + 2.5 <= 800.0  # its front stays on the road
+    assert decision.plan.speed[-1] < 5.0  # braking from 20 m/s over the 6 s horizon, at most 3 m/s^2
+    ramp = _observed_alone_at("merge-v0", ("b", "c", 2), 60.0, 20.0)  # 20 m before the ramp's end
+    assert any(lane.ends_after is not None for lane in ramp.lanes) and ramp.stop_point is None
+
+
 def test_an_ego_in_the_lane_of_the_road_back_has_its_way_back_to_make():
     from cilqr_agent.agent.observation import _without_oncoming
     network = ca.make_env("two-way-v0").unwrapped.road.network

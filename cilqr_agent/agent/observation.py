@@ -44,6 +44,11 @@ LANE_MARGIN_BEHIND = 10.0  # [m] before the reference's start (REFERENCE_BEHIND 
 LANE_MARGIN_AHEAD = 20.0   # [m] beyond the reference's reach
 ONCOMING_TOLERANCE = 1.0   # [m] a lane whose ends are this close to the reverse road's lane's is that lane
 SEAM_TOLERANCE = 0.01      # [m] adjacent lanes whose edges part by more than this leave a strip that is off the road
+DEAD_END_PROBES = (6.0, 9.0)  # [m] beyond the ego lane's end: road at either point (another lane) and it goes on
+                              # (highway-env has a car on a lane up to a car's length, 5 m, beyond its ends)
+DEAD_END_MARGIN = 10.0        # [m] a dead end is a stop line once it is this much nearer than comfortable braking
+DEAD_END_RAMP_TIME = 0.5      # [s] ... plus the ego's speed times this (the braking's jerk-limited build-up)
+DEAD_END_ALONG = 5.0          # [m] lanes beside the ego's that end no more than this beyond its end end with it
 
 
 @dataclass
@@ -141,6 +146,7 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
     info.ego_lane_index = ego_index
     beh = config.behaviour
     lanes = []
+    geometries = {}  # lane id -> its window
     speed_limit = None
     joined = False  # some lane in the window is bridged across lanes that do not meet, or ends
     reach = reference_reach(max(speed, 0.0), beh.desired_speed or 0.0, config) + LANE_MARGIN_AHEAD
@@ -153,6 +159,7 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
                           ends_after=geo.length_ahead if geo.ends else None, route_changes=changes,
                           route_side=side))
         info.lane_indices[lane_id] = tuple(index)
+        geometries[lane_id] = geo
         joined = joined or geo.bridged or geo.ends
         if tuple(index) == ego_index:
             speed_limit = geo.speed_limit
@@ -200,7 +207,33 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
         line = navigator.yield_line(network, ego_index, within=reach)
         if line is not None:
             scene = dataclasses.replace(scene, yield_point=line.point)
+    if scene.yield_point is None:
+        end = _dead_end(network, [geometries[lane.id] for lane in lanes], geometries[int(ego_index[2])], speed, config)
+        if end is not None:
+            scene = dataclasses.replace(scene, stop_point=end)
     return scene, info
+
+
+def _dead_end(network, geometries, ego_geometry, speed: float, config: PlannerConfig) -> np.ndarray | None:
+    """Where the road ends ahead of the ego, once comfortable braking must begin to stop before it (a stop line
+    there, ``Scene.stop_point``), else None. The road ends where every lane of the ego's road ends with the ego's
+    (``geometries``, the windows of its lanes) and no lane goes on beyond it (two-way-v0's road stops at 800 m); a lane
+    that ends beside one going on (merge-v0's ramp) is a lane to leave, not a dead end."""
+    speed = max(speed, 0.0)
+    braking = speed**2 / (2.0 * -config.comfort.acceleration[0]) + DEAD_END_RAMP_TIME * speed + DEAD_END_MARGIN
+    ahead = ego_geometry.length_ahead
+    if not ego_geometry.ends or ahead > braking:
+        return None
+    if not all(geo.ends and geo.length_ahead <= ahead + DEAD_END_ALONG for geo in geometries):
+        return None
+    center = ego_geometry.center
+    end = center[-1]
+    direction = end - center[-2]
+    direction = direction / max(float(np.hypot(*direction)), 1e-9)
+    probes = end[None, :] + np.asarray(DEAD_END_PROBES)[:, None] * direction[None, :]
+    if DrivableArea.of(network).around([probes], margin=1.0).drivable(probes).any():
+        return None
+    return np.array(end, dtype=float)
 
 
 def _without_oncoming(lanes: list[Lane], network, ego_index) -> tuple[list[Lane], list[Lane]]:
