@@ -112,10 +112,11 @@ class BarrierConfig:
     violation_tolerance: float = 1e-3  # largest scaled c accepted as feasible (1e-3 of an ellipse's q)
     q2_final: float | None = None      # after convergence q2 doubles up to this: the plan rides closer to
                                        # the constraints (lower cost, more iterations); None: off
-    level_sharpness: float = 5.0       # range: >= 1; q2 of the rates model's level limits (acceleration,
-                                       # lateral acceleration, steering) is this times q2: plans use them, where
-                                       # the rates' limits (jerk, lateral jerk), the traffic's and the road's
-                                       # constraints keep the wide margin
+    level_sharpness: float = 1.0       # range: >= 1; q2 of the rates model's level limits (acceleration,
+                                       # lateral acceleration, steering) is this times q2: above 1 plans use
+                                       # more of them (5: bends at 2.8 m/s^2 of 3, against 2.45), and leave the
+                                       # comfort tier less room when the traffic moves (more collisions at
+                                       # junctions, see the README); 1: the margin of every other constraint
 
 
 @dataclass(frozen=True)

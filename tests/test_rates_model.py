@@ -205,9 +205,9 @@ def test_comfortable_plan_keeps_every_comfort_limit():
 
 
 def test_a_plan_round_a_bend_uses_its_lateral_comfort_limit():
-    """On a ring of 30 m radius, wanting 25 m/s, the plan drives at the 3 m/s^2 comfort limit and within it: the
-    limits' sharper barrier (``barrier.level_sharpness``) lets it ride them, where the traffic's barrier sharpness
-    alone would keep it more than 15 % clear."""
+    """On a ring of 30 m radius, wanting 25 m/s, a plan with the level limits' barrier 5 times sharper
+    (``barrier.level_sharpness``) drives at the 3 m/s^2 comfort limit and within it, where the traffic's barrier
+    sharpness (the default) keeps it more than 15 % clear."""
     radius = 30.0
     phase = np.linspace(-np.pi / 2, 1.5 * np.pi, 400)
     ring = ReferenceCurve.fit(np.column_stack([radius * np.cos(phase), radius * np.sin(phase) + radius]))
@@ -223,8 +223,8 @@ def test_a_plan_round_a_bend_uses_its_lateral_comfort_limit():
         return np.abs([lateral_acceleration(v, d, half_length)[0] for v, d in result.states[1:, [2, 5]]])
 
     limit = RATES.comfort.lateral_acceleration
-    assert RATES.barrier.level_sharpness > 1.0
-    used = lateral(RATES.barrier.level_sharpness)
+    assert RATES.barrier.level_sharpness == 1.0
+    used = lateral(5.0)
     assert np.median(used) >= 0.9 * limit and used.max() <= limit * (1 + 1e-3)
     assert np.median(lateral(1.0)) < 0.85 * limit
 
