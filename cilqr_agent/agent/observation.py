@@ -49,6 +49,7 @@ DEAD_END_PROBES = (6.0, 9.0)  # [m] beyond the ego lane's end: road at either po
 DEAD_END_MARGIN = 10.0        # [m] a dead end is a stop line once it is this much nearer than comfortable braking
 DEAD_END_RAMP_TIME = 0.5      # [s] ... plus the ego's speed times this (the braking's jerk-limited build-up)
 DEAD_END_ALONG = 5.0          # [m] lanes beside the ego's that end no more than this beyond its end end with it
+DEAD_END_BRAKING = 0.7        # towards a dead end the desired speed is one this share of comfortable braking stops
 
 
 @dataclass
@@ -208,22 +209,33 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
         if line is not None:
             scene = dataclasses.replace(scene, yield_point=line.point)
     if scene.yield_point is None:
-        end = _dead_end(network, [geometries[lane.id] for lane in lanes], geometries[int(ego_index[2])], speed, config)
+        end = _dead_end(network, [geometries[lane.id] for lane in lanes], geometries[int(ego_index[2])])
         if end is not None:
-            scene = dataclasses.replace(scene, stop_point=end)
+            scene = _stopping_at(scene, *end, config)
     return scene, info
 
 
-def _dead_end(network, geometries, ego_geometry, speed: float, config: PlannerConfig) -> np.ndarray | None:
-    """Where the road ends ahead of the ego, once comfortable braking must begin to stop before it (a stop line
-    there, ``Scene.stop_point``), else None. The road ends where every lane of the ego's road ends with the ego's
-    (``geometries``, the windows of its lanes) and no lane goes on beyond it (two-way-v0's road stops at 800 m); a lane
-    that ends beside one going on (merge-v0's ramp) is a lane to leave, not a dead end."""
-    speed = max(speed, 0.0)
-    braking = speed**2 / (2.0 * -config.comfort.acceleration[0]) + DEAD_END_RAMP_TIME * speed + DEAD_END_MARGIN
-    ahead = ego_geometry.length_ahead
-    if not ego_geometry.ends or ahead > braking:
+def _stopping_at(scene: Scene, end: np.ndarray, ahead: float, config: PlannerConfig) -> Scene:
+    """The scene with a dead end ``ahead`` metres ahead of the ego's centre, at ``end``: its desired speed no more than
+    braking at ``DEAD_END_BRAKING`` of the comfort limit stops it from (the horizon is shorter than a stop from
+    highway speeds: the plan must not learn of it too late to brake comfortably), and the end a stop line
+    (``Scene.stop_point``) once comfortable braking must begin."""
+    comfort = -config.comfort.acceleration[0]
+    room = max(ahead - 0.5 * scene.ego.length - config.safety.standstill_gap, 0.0)
+    desired = min(scene.desired_speed, float(np.sqrt(2.0 * DEAD_END_BRAKING * comfort * room)))
+    speed = max(scene.ego.speed, 0.0)
+    braking = speed**2 / (2.0 * comfort) + DEAD_END_RAMP_TIME * speed + DEAD_END_MARGIN
+    return dataclasses.replace(scene, desired_speed=desired, stop_point=end if ahead <= braking else None)
+
+
+def _dead_end(network, geometries, ego_geometry) -> tuple[np.ndarray, float] | None:
+    """Where the road ends ahead of the ego and how far ahead of its centre [m], or None. The road ends where every
+    lane of the ego's road ends with the ego's (``geometries``, the windows of its lanes) and no lane goes on beyond
+    it (two-way-v0's road stops at 800 m); a lane that ends beside one going on (merge-v0's ramp) is a lane to leave,
+    not a dead end."""
+    if not ego_geometry.ends:
         return None
+    ahead = ego_geometry.length_ahead
     if not all(geo.ends and geo.length_ahead <= ahead + DEAD_END_ALONG for geo in geometries):
         return None
     center = ego_geometry.center
@@ -233,7 +245,7 @@ def _dead_end(network, geometries, ego_geometry, speed: float, config: PlannerCo
     probes = end[None, :] + np.asarray(DEAD_END_PROBES)[:, None] * direction[None, :]
     if DrivableArea.of(network).around([probes], margin=1.0).drivable(probes).any():
         return None
-    return np.array(end, dtype=float)
+    return np.array(end, dtype=float), ahead
 
 
 def _without_oncoming(lanes: list[Lane], network, ego_index) -> tuple[list[Lane], list[Lane]]:
