@@ -227,6 +227,9 @@ def test_a_plan_round_a_bend_uses_its_lateral_comfort_limit():
     used = lateral(5.0)
     assert np.median(used) >= 0.9 * limit and used.max() <= limit * (1 + 1e-3)
     assert np.median(lateral(1.0)) < 0.85 * limit
+    problem = Problem.build(x0, ring, RATES, desired_speed=25.0, road=(-2.0, 2.0), obstacles=Obstacles.none(30))
+    with pytest.raises(ProblemError, match="level_sharpness=0.5 must be a number >= 1"):
+        dataclasses.replace(problem, level_sharpness=0.5)
 
 
 def test_a_hard_stop_needs_the_emergency_tier():

@@ -276,6 +276,9 @@ class Problem:
         _shape(self.level_bounds, (N + 1, 3), "level_bounds")
         if not (np.all(self.level_scales > 0) and self.lateral_jerk > 0):
             raise ProblemError("level_scales and lateral_jerk must be positive")
+        if not (np.isfinite(self.level_sharpness) and self.level_sharpness >= 1.0):
+            raise ProblemError(f"level_sharpness={self.level_sharpness!r} must be a number >= 1 (q2's factor on the "
+                               f"level limits; 1: their margin is every other constraint's)")
         _shape(self.weights, (N_WEIGHTS,), "weights")
         points = np.zeros((N + 1, 2)) if self.reference_points is None else self.reference_points
         object.__setattr__(self, "reference_points", np.ascontiguousarray(points, dtype=np.float64))
