@@ -433,6 +433,10 @@ def test_the_end_of_the_road_is_a_stop_line_once_comfortable_braking_must_begin(
     assert decision.plan.speed[-1] < 5.0  # braking from 20 m/s over the 6 s horizon, at most 3 m/s^2
     ramp = _observed_alone_at("merge-v0", ("b", "c", 2), 60.0, 20.0)  # 20 m before the ramp's end
     assert any(lane.ends_after is not None for lane in ramp.lanes) and ramp.stop_point is None
+    # The probes beyond a lane's end lie inside the scene's drivable grid, which reaches this far past its lanes.
+    from cilqr_agent.agent.drivable import WINDOW_MARGIN
+    from cilqr_agent.agent.observation import DEAD_END_PROBES
+    assert max(DEAD_END_PROBES) < WINDOW_MARGIN
 
 
 def test_an_ego_in_the_lane_of_the_road_back_has_its_way_back_to_make():

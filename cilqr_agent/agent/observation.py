@@ -209,7 +209,7 @@ def scene_from_observation(obs, env, config: PlannerConfig, previous_action=None
         if line is not None:
             scene = dataclasses.replace(scene, yield_point=line.point)
     if scene.yield_point is None:
-        end = _dead_end(network, [geometries[lane.id] for lane in lanes], geometries[int(ego_index[2])])
+        end = _dead_end(scene.drivable, [geometries[lane.id] for lane in lanes], geometries[int(ego_index[2])])
         if end is not None:
             scene = _stopping_at(scene, *end, config)
     return scene, info
@@ -228,12 +228,12 @@ def _stopping_at(scene: Scene, end: np.ndarray, ahead: float, config: PlannerCon
     return dataclasses.replace(scene, desired_speed=desired, stop_point=end if ahead <= braking else None)
 
 
-def _dead_end(network, geometries, ego_geometry) -> tuple[np.ndarray, float] | None:
+def _dead_end(drivable, geometries, ego_geometry) -> tuple[np.ndarray, float] | None:
     """Where the road ends ahead of the ego and how far ahead of its centre [m], or None. The road ends where every
-    lane of the ego's road ends with the ego's (``geometries``, the windows of its lanes) and no lane goes on beyond
-    it (two-way-v0's road stops at 800 m); a lane that ends beside one going on (merge-v0's ramp) is a lane to leave,
-    not a dead end."""
-    if not ego_geometry.ends:
+    lane the ego may drive in ends with the ego's (``geometries``, the windows of the scene's lanes) and the road's
+    area around them (``drivable``, the scene's grid) goes on nowhere beyond it (two-way-v0's road stops at 800 m);
+    a lane that ends beside one going on (merge-v0's ramp) is a lane to leave, not a dead end."""
+    if not ego_geometry.ends or drivable is None:  # (a lane that ends always gives the scene its grid)
         return None
     ahead = ego_geometry.length_ahead
     if not all(geo.ends and geo.length_ahead <= ahead + DEAD_END_ALONG for geo in geometries):
@@ -243,7 +243,7 @@ def _dead_end(network, geometries, ego_geometry) -> tuple[np.ndarray, float] | N
     direction = end - center[-2]
     direction = direction / max(float(np.hypot(*direction)), 1e-9)
     probes = end[None, :] + np.asarray(DEAD_END_PROBES)[:, None] * direction[None, :]
-    if DrivableArea.of(network).around([probes], margin=1.0).drivable(probes).any():
+    if drivable.drivable(probes).any():  # (the grid reaches drivable.WINDOW_MARGIN, 15 m, past the lanes' ends)
         return None
     return np.array(end, dtype=float), ahead
 
