@@ -110,8 +110,11 @@ class BarrierConfig:
     growth: float = 10.0               # q1 *= growth while a converged plan still violates
     max_updates: int = 1               # how many times q1 may grow in one solve
     violation_tolerance: float = 1e-3  # largest scaled c accepted as feasible (1e-3 of an ellipse's q)
-    q2_final: float | None = None      # after convergence q2 doubles up to this: the plan rides closer to
-                                       # the constraints (lower cost, more iterations); None: off
+    q2_final: float | None = None      # once a plan converges feasible, the collision constraints' q2 grows (x4)
+                                       # up to this: it rides the obstacles and the road's edges as closely as
+                                       # the hard-constrained optimum (320: within 5 % of IPOPT's cost on the
+                                       # bench); None (or q2): off, the default: in closed loop at junctions the
+                                       # margin it gives up cost collisions (see the README)
     level_sharpness: float = 1.0       # range: >= 1; q2 of the rates model's level limits (acceleration,
                                        # lateral acceleration, steering) is this times q2: above 1 plans use
                                        # more of them (5: bends at 2.8 m/s^2 of 3, against 2.45), and leave the
@@ -331,7 +334,7 @@ def _validate(cfg: PlannerConfig) -> None:
     _check(math.isfinite(b.level_sharpness) and b.level_sharpness >= 1, "barrier.level_sharpness",
            b.level_sharpness, "a number >= 1")
     _check(b.q2_final is None or (math.isfinite(b.q2_final) and b.q2_final >= b.q2), "barrier.q2_final",
-           b.q2_final, "None or a number >= q2")
+           b.q2_final, f"None or a number >= barrier.q2 ({b.q2!r}); set it with q2 (equal to q2: no sharpening)")
     o = cfg.solver
     _check(isinstance(o.max_iterations, int) and o.max_iterations >= 1, "solver.max_iterations",
            o.max_iterations, "integer >= 1")

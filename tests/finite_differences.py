@@ -17,12 +17,14 @@ def central_differences(f, x, eps=1e-6):
     return np.stack(cols, axis=-1)
 
 
-def cost_gradient(solver, problem, U, h=1e-6):
-    """Central differences of the solver's own cost of ``problem`` by each control of ``U: (N, 2)``."""
+def cost_gradient(solver, problem, U, h=1e-6, **barrier):
+    """Central differences of the solver's own cost of ``problem`` by each control of ``U: (N, 2)``, at the problem's
+    barrier or at ``barrier`` (``q1``, ``q2``: :meth:`CILQRSolver.evaluate`'s)."""
     g = np.zeros_like(U)
     for k in range(U.shape[0]):
         for i in range(2):
             e = np.zeros_like(U)
             e[k, i] = h
-            g[k, i] = (solver.evaluate(problem, U + e).cost - solver.evaluate(problem, U - e).cost) / (2 * h)
+            g[k, i] = (solver.evaluate(problem, U + e, **barrier).cost
+                       - solver.evaluate(problem, U - e, **barrier).cost) / (2 * h)
     return g

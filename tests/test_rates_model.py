@@ -181,9 +181,9 @@ def test_converged_rates_plan_is_a_stationary_point_of_the_true_cost(case):
     solver = CILQRSolver(dataclasses.replace(RATES.solver, tolerance=1e-12, max_iterations=500), RATES.barrier)
     result = solver.solve(problem)
     assert result.status is Status.CONVERGED and result.feasible
-    final = dataclasses.replace(problem, q1=result.q1, q2=result.q2)
-    g_start = np.abs(cost_gradient(solver, final, np.zeros_like(result.controls))).max()
-    g_end = np.abs(cost_gradient(solver, final, result.controls)).max()
+    final = dict(q1=result.q1, q2=result.q2)  # the barrier it ended at (steepened, sharpened)
+    g_start = np.abs(cost_gradient(solver, problem, np.zeros_like(result.controls), **final)).max()
+    g_end = np.abs(cost_gradient(solver, problem, result.controls, **final)).max()
     assert g_end < 1e-6 * g_start
 
 

@@ -156,6 +156,7 @@ def test_time_indexed_reference_points_are_the_lq_solution():
 # --- driving problems ----------------------------------------------------------------------------
 
 CFG = PlannerConfig(model="bicycle")  # the level model; the rates model: tests/test_rates_model.py
+SHARPENED = CFG.replace(barrier=dataclasses.replace(CFG.barrier, q2_final=320.0))  # the collision constraints ridden
 LANES = (0.0, 4.0, 8.0)          # lane centres [m]
 EDGES = (-2.0, 10.0)             # road edges [m]
 EGO = np.array([0.0, 4.0, 25.0, 0.0])
@@ -226,12 +227,14 @@ def test_follows_a_slower_car_on_a_single_lane_road():
     assert np.all(result.states[:, 0] < problem.obstacles.centers[:, 0, 0] - CAR_L)
 
 
-def brute_force_cost(problem, U):
+def brute_force_cost(problem, U, q2_collision=None):
     """The barrier-augmented cost of ``U`` summed term by term from the public kernels: every
-    constraint of every stage (no broad phase), the start state's constraints excepted."""
+    constraint of every stage (no broad phase), the start state's constraints excepted; the road's and the
+    obstacles' barrier at ``q2_collision`` (the problem's q2 if None), the control bounds' at the problem's."""
     X = problem.model.rollout(problem.x0, U)
     ref, obs, w, N = problem.reference, problem.obstacles, problem.weights, problem.horizon
     q1, q2 = problem.q1, problem.q2
+    q2_collision = q2 if q2_collision is None else q2_collision
     objective = barrier_sum = 0.0
     worst = -np.inf
     for k in range(N + 1):
@@ -259,7 +262,7 @@ def brute_force_cost(problem, U):
                                              np.cos(obs.headings[k, j]), np.sin(obs.headings[k, j]),
                                              obs.half_axes[k, j, 0], obs.half_axes[k, j, 1], np.empty(4)))
         for c in cs:
-            barrier_sum += barrier(c, q1, q2)[0]
+            barrier_sum += barrier(c, q1, q2_collision)[0]
             worst = max(worst, c)
     return objective + barrier_sum, objective, worst
 
@@ -281,10 +284,14 @@ def test_evaluate_sums_every_term():
         assert res.objective == pytest.approx(objective, rel=1e-12)
         assert res.max_violation == pytest.approx(max(0.0, worst), abs=1e-12)
         np.testing.assert_array_equal(res.states, problem.model.rollout(problem.x0, U))
-    # and a solved plan's reported cost is its true cost
-    result = solver.solve(problem)
-    at_final_q1 = dataclasses.replace(problem, q1=result.q1)  # the barrier may have been steepened
-    assert result.cost == pytest.approx(brute_force_cost(at_final_q1, result.controls)[0], rel=1e-12)
+    # and a solved plan's reported cost is its true cost, at the barrier it ended at (steepened; sharpened too)
+    for barrier in (CFG.barrier, SHARPENED.barrier):
+        result = CILQRSolver(CFG.solver, barrier).solve(problem)
+        assert result.q2 == barrier.q2_final or barrier.q2_final is None
+        assert result.cost == pytest.approx(
+            solver.evaluate(problem, result.controls, q1=result.q1, q2=result.q2).cost, rel=1e-12)
+        at_final_q1 = dataclasses.replace(problem, q1=result.q1)
+        assert result.cost == pytest.approx(brute_force_cost(at_final_q1, result.controls, result.q2)[0], rel=1e-12)
 
 
 def _no_overflow_solve(solver, problem, U0=None, **kw):
@@ -435,18 +442,18 @@ def test_converged_plan_is_a_stationary_point_of_the_true_cost(scenario):
     solver = CILQRSolver(dataclasses.replace(CFG.solver, tolerance=1e-12, max_iterations=500), CFG.barrier)
     result = solver.solve(problem)
     assert result.status is Status.CONVERGED and result.feasible
-    final = dataclasses.replace(problem, q1=result.q1)
+    final = dict(q1=result.q1, q2=result.q2)  # the barrier it ended at (steepened, sharpened)
 
-    g_start = np.abs(cost_gradient(solver, final, np.zeros_like(result.controls))).max()
-    g_end = np.abs(cost_gradient(solver, final, result.controls)).max()
+    g_start = np.abs(cost_gradient(solver, problem, np.zeros_like(result.controls), **final)).max()
+    g_end = np.abs(cost_gradient(solver, problem, result.controls, **final)).max()
     assert g_end < 1e-4 and g_end < 1e-7 * g_start
     # With the default weights (lateral-acceleration term on), the relative bound.
     problem = dataclasses.replace(problem, weights=lane_problem(2, PASSING).weights)
     result = solver.solve(problem)
-    final = dataclasses.replace(problem, q1=result.q1)
+    final = dict(q1=result.q1, q2=result.q2)
     assert result.status is Status.CONVERGED and result.feasible
-    g_start = np.abs(cost_gradient(solver, final, np.zeros_like(result.controls))).max()
-    assert np.abs(cost_gradient(solver, final, result.controls)).max() < 1e-7 * g_start
+    g_start = np.abs(cost_gradient(solver, problem, np.zeros_like(result.controls), **final)).max()
+    assert np.abs(cost_gradient(solver, problem, result.controls, **final)).max() < 1e-7 * g_start
 
 
 def test_indefinite_problem_becomes_a_status():
@@ -539,23 +546,59 @@ def test_non_finite_obstacle_headings_are_rejected():
         dataclasses.replace(problem, obstacles=dataclasses.replace(problem.obstacles, headings=headings))
 
 
+def _closest_ellipse(problem, result):
+    """The largest ellipse constraint value of the plan (negative: the margin it keeps from the nearest)."""
+    return max(_ellipse_values(problem, result.states))
+
+
+def _ellipse_values(problem, X):
+    obs = problem.obstacles
+    return [ellipse_constraint(X[k], off, obs.centers[k, j, 0], obs.centers[k, j, 1], np.cos(obs.headings[k, j]),
+                               np.sin(obs.headings[k, j]), obs.half_axes[k, j, 0], obs.half_axes[k, j, 1], np.empty(4))
+            for k in range(1, problem.horizon + 1) for j in range(obs.count) for off in problem.circle_offsets]
+
+
 def test_sharpened_barrier_rides_closer_at_lower_cost_and_stays_clear():
-    """q2_final: after convergence the barrier sharpens; the plan keeps every true footprint clear
-    while its objective drops below the default plan's."""
+    """q2_final: once a plan converges feasible, the collision constraints' barrier sharpens; the
+    plan keeps every true footprint clear, comes closer to the car it passes and costs less than with the
+    sharpness left at q2; the control bounds keep their margin. configs/precise.toml goes further (q1 = 1, up to
+    640)."""
+    off = PlannerConfig.from_dict({"model": "bicycle"})
+    sharp_cfg = PlannerConfig.from_dict({"model": "bicycle", "barrier": {"q2_final": 320.0}})
     precise = PlannerConfig.from_dict({"model": "bicycle",
                                        "barrier": {"q1": 1.0, "q2": 20.0, "max_updates": 2, "q2_final": 640.0}})
-    problem = lane_problem(2, PASSING, precise)
-    sharp = CILQRSolver(precise.solver, precise.barrier).solve(problem)
-    default = CILQRSolver(CFG.solver, CFG.barrier).solve(lane_problem(2, PASSING))
-    assert sharp.status is Status.CONVERGED and sharp.feasible
-    assert sharp.q2 == 640.0
-    assert_true_footprints_clear(problem, sharp)
-    assert sharp.objective < default.objective
-    assert sharp.max_constraint > default.max_constraint  # closer to the constraints
-    for prev, cur in zip(sharp.history, sharp.history[1:]):
-        assert cur.q2 >= prev.q2
-        if (cur.q1, cur.q2) == (prev.q1, prev.q2):
-            assert cur.cost <= prev.cost
+    cars = [(20.0, 4.0, 15.0), (10.0, 8.0, 24.0)]  # a slow car ahead, a faster one in the lane to pass in
+    soft = CILQRSolver(off.solver, off.barrier).solve(lane_problem(2, cars, off))
+    problem = lane_problem(2, cars, sharp_cfg)
+    sharp = CILQRSolver(sharp_cfg.solver, sharp_cfg.barrier).solve(problem)
+    assert soft.q2 == 10.0 and sharp.q2 == 320.0
+    for result, cfg in ((sharp, sharp_cfg), (CILQRSolver(precise.solver, precise.barrier).solve(
+            lane_problem(2, cars, precise)), precise)):
+        assert result.status is Status.CONVERGED and result.feasible
+        assert_true_footprints_clear(lane_problem(2, cars, cfg), result)
+        for prev, cur in zip(result.history, result.history[1:]):
+            assert cur.q2 >= prev.q2
+            if (cur.q1, cur.q2) == (prev.q1, prev.q2):
+                assert cur.cost <= prev.cost
+    assert sharp.objective < 0.8 * soft.objective  # 432 against 569
+    assert -0.05 < _closest_ellipse(problem, sharp) < 0.0 and _closest_ellipse(problem, soft) < -0.3
+    # the control bounds keep the margin of q2 = 10, as in the soft plan
+    assert np.abs(sharp.controls[:, 1]).max() < 0.9 * problem.u_max[1]
+
+
+def test_a_warm_start_pushed_into_an_ellipse_starts_from_the_soft_barrier():
+    """A receding-horizon warm start passes the sharpness it ended at; where the rollout of its controls now comes
+    into an ellipse (the car ahead braked), the solve starts from the problem's own q2, and comes out feasible."""
+    problem = lane_problem(2, PASSING)
+    solver = CILQRSolver(CFG.solver, SHARPENED.barrier)
+    first = solver.solve(problem)
+    assert first.q2 == 320.0
+    warm = solver.solve(problem, first.controls, q1=first.q1, q2=first.q2)
+    assert warm.q2 == 320.0 and warm.feasible and all(r.q2 == 320.0 for r in warm.history)  # clear: it stays sharp
+    braked = lane_problem(2, [(x - 3.0 if abs(y - 4.0) < 1.0 else x, y, v) for x, y, v in PASSING])
+    assert max(_ellipse_values(braked, braked.model.rollout(braked.x0, first.controls))) > 0.0
+    pushed = solver.solve(braked, first.controls, q1=first.q1, q2=first.q2)
+    assert pushed.history[0].q2 == 10.0 and pushed.feasible and pushed.q2 == 320.0
 
 
 def test_kernel_caches_are_dropped_when_any_source_of_the_folder_changes(tmp_path):

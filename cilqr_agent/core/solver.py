@@ -14,8 +14,13 @@ One iteration from controls ``U: (N, 2)`` and their rollout ``X: (N+1, n)`` (``n
 
 A plan that converges while a constraint is still violated gets a steeper barrier (``q1 *= growth``, at
 most ``max_updates`` times) and the iterations go on; a feasible one, with ``q2_final`` set, gets a
-sharper barrier (``q2`` doubled, up to ``q2_final``), so that it may ride closer to the constraints
-(:func:`_iteration_loop`).
+sharper barrier (``q2`` times ``Q2_SHARPENING``, up to ``q2_final``), so that it may ride as close to the
+obstacles and the road's edges as the hard-constrained optimum does (:func:`_iteration_loop`). Only those, the
+collision constraints, are sharpened: the control bounds, the comfort limits and the headway floor keep the
+problem's own ``q2`` and its margin, which leaves a comfortable plan room to answer the traffic's next move (plans
+that rode their comfort limits cost collisions at junctions). A receding-horizon warm start passes the sharpness it
+ended at; where the traffic's moves have pushed it into a constraint it starts from the problem's own instead, from
+which Newton's steps recover far faster (about ``1/q2`` of a scaled violation per iteration).
 
 A cold solve starts from the cheapest of a few open-loop manoeuvres; where it ends infeasible it is solved again
 from the next cheapest, up to ``cold_start_retries`` times (:meth:`CILQRSolver._retry`).
@@ -61,7 +66,8 @@ COLD_START_RATE_MARGIN = 0.8        # [-] the rates model's guesses steer at thi
 
 MU_FLOOR = 1e-6             # [cost / control^2, as Q_uu] a raised mu is at least this (a raise from mu_min jumps here)
 NO_DESCENT_FRACTION = 1e-3  # [-] converged when the expected decrease is below this times tolerance max(|cost|, 1)
-Q2_SHARPENING = 2.0         # [-] factor of q2 per sharpening step once feasible (up to q2_final)
+Q2_SHARPENING = 4.0         # [-] factor of q2 per sharpening step once feasible (up to q2_final): 10, 40, 160, 320
+                            # takes 35 iterations a cold solve on the bench where doubling took 42, at the same cost
 Q1_MAX_SLACK = 1e-12        # [-] relative: q1 grown to its ceiling by repeated products may round just above it
 LINE_SEARCH_SHRINK = 0.5    # [-] alpha = 1, 1/2, 1/4, ...
 VIOLATION_KINDS = ("control", "road", "obstacle", "comfort", "headway")  # the groups of constraints reported
@@ -152,7 +158,7 @@ KernelProblem = collections.namedtuple("KernelProblem", (
     "half_length", "half_width", "obstacle_centers", "obstacle_cos_sin", "obstacle_half_axes", "obstacle_boxes",
     "circle_offsets", "circle_reach",
     "level_bounds", "level_scales", "steer_bounds", "lateral_jerk", "level_sharpness", "leader_gap_s", "floor_gap",
-    "floor_time"))
+    "floor_time", "q2_soft"))
 KernelProblem.__doc__ = """A :class:`~cilqr_agent.core.problem.Problem` as the numba kernels read it (float64 arrays).
 
 ``N`` is the horizon, ``J`` the number of obstacles, ``C`` that of the ego's covering circles, ``K`` the
@@ -185,6 +191,8 @@ Fields:
     leader_gap_s: ``(N+1,)`` where the gap to the lane's leader closes, in the reference's arc length [m]
         (NaN: no leader); floor_gap: ``(N+1,)`` and floor_time: float, the headway floor
         ``gap >= floor_gap + v floor_time`` [m], [s].
+    q2_soft: float, the barrier's ``q2`` on every constraint but the collision ones (control bounds, comfort limits,
+        headway floor): the problem's own, whatever the continuation does to the ``q2`` of the obstacles and the road.
 """
 
 
@@ -207,7 +215,7 @@ def kernel_problem(problem: Problem) -> KernelProblem:
         level_bounds=problem.level_bounds, level_scales=problem.level_scales, steer_bounds=problem.steer_bounds,
         lateral_jerk=float(problem.lateral_jerk), level_sharpness=float(problem.level_sharpness),
         leader_gap_s=problem.leader_gap_s,
-        floor_gap=problem.floor_gap, floor_time=float(problem.floor_time))
+        floor_gap=problem.floor_gap, floor_time=float(problem.floor_time), q2_soft=float(problem.q2))
 
 
 @njit
@@ -292,7 +300,9 @@ def _evaluate(prob, X, U, proj, q1, q2, viol, cutoff):
     level_bounds, level_scales, steer_bounds = prob.level_bounds, prob.level_scales, prob.steer_bounds
     rates = prob.model_id == MODEL_RATES
     road = prob.road_bounded
-    q2_levels = q2 * prob.level_sharpness
+    # The continuation sharpens the collision constraints only (see the module's docstring).
+    q2s = prob.q2_soft
+    q2_levels = q2s * prob.level_sharpness
     _project_rest(prob, X, proj)
     near = _near_obstacles(prob, X, q2)
     dummy4 = np.empty(n)
@@ -320,12 +330,12 @@ def _evaluate(prob, X, U, proj, q1, q2, viol, cutoff):
             for i in range(N_CONTROL):
                 for upper in (True, False):
                     c, _ = control_bound(u, i, u_min, u_max, upper)
-                    bar += barrier(c, q1, q2)[0]
+                    bar += barrier(c, q1, q2s)[0]
                     viol[VIOL_CONTROL] = max(viol[VIOL_CONTROL], c)
             if rates:
                 for upper in (True, False):
                     c, _, _ = lateral_jerk_constraints(x[V], u[STEER], lateral_jerk, half_length, upper)
-                    bar += barrier(c, q1, q2)[0]
+                    bar += barrier(c, q1, q2s)[0]
                     viol[VIOL_COMFORT] = max(viol[VIOL_COMFORT], c)
         if k == 0:
             continue  # the start state is given: its constraints cannot be acted on
@@ -339,7 +349,7 @@ def _evaluate(prob, X, U, proj, q1, q2, viol, cutoff):
         if np.isfinite(gap_s):
             objective += headway_cost(x, proj[k, 0], proj[k, 2], gap_s, w, dummy4, dummy44, with_derivatives=False)
             c, _, _, _ = headway_floor(x, proj[k, 0], proj[k, 2], gap_s, floor_gap[k], floor_time)
-            bar += barrier(c, q1, q2)[0]
+            bar += barrier(c, q1, q2s)[0]
             viol[VIOL_HEADWAY] = max(viol[VIOL_HEADWAY], c)
         if road:
             road_constraints(x, proj[k, 0], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], road_s0, road_h,
@@ -378,7 +388,9 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
     level_bounds, level_scales, steer_bounds = prob.level_bounds, prob.level_scales, prob.steer_bounds
     rates = model_id == MODEL_RATES
     road = prob.road_bounded
-    q2_levels = q2 * prob.level_sharpness
+    # The continuation sharpens the collision constraints only (see the module's docstring).
+    q2s = prob.q2_soft
+    q2_levels = q2s * prob.level_sharpness
     near = _near_obstacles(prob, X, q2)
     croad = np.empty(N_ROAD)
     groad = np.zeros((N_ROAD, n))  # road_constraints fills the motion state's entries only
@@ -403,13 +415,13 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
             for i in range(N_CONTROL):
                 for upper in (True, False):
                     c, dc = control_bound(u, i, u_min, u_max, upper)
-                    _, db, d2b = barrier(c, q1, q2)
+                    _, db, d2b = barrier(c, q1, q2s)
                     lu_k[i] += db * dc
                     luu_k[i, i] += d2b * dc * dc
             if rates:
                 for upper in (True, False):
                     c, gv, gs = lateral_jerk_constraints(x[V], u[STEER], lateral_jerk, half_length, upper)
-                    _, db, d2b = barrier(c, q1, q2)
+                    _, db, d2b = barrier(c, q1, q2s)
                     lx_k[V] += db * gv
                     lxx_k[V, V] += d2b * gv * gv
                     lu_k[STEER] += db * gs
@@ -427,7 +439,7 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
         if np.isfinite(gap_s):
             headway_cost(x, proj[k, 0], proj[k, 2], gap_s, w, lx_k, lxx_k, with_derivatives=True)
             c, g0, g1, g2 = headway_floor(x, proj[k, 0], proj[k, 2], gap_s, floor_gap[k], floor_time)
-            _, db, d2b = barrier(c, q1, q2)
+            _, db, d2b = barrier(c, q1, q2s)
             g[:] = 0.0
             g[0], g[1], g[V] = g0, g1, g2
             _add_outer(lx_k, lxx_k, g, db, d2b)
@@ -800,7 +812,8 @@ class CILQRSolver:
         ``time_budget_s`` overrides the options' budget for this call. ``q1`` starts the barrier at
         another scale than the problem's (a receding-horizon warm start passes the previous solve's
         final ``q1``, so that it need not climb the barrier continuation again); ``q2`` likewise starts
-        the sharpness within ``[problem.q2, q2_final]``.
+        the sharpness within ``[problem.q2, q2_final]``, where the rollout of ``U0`` keeps every constraint (else
+        at the problem's own).
         """
         t_start = time.perf_counter()
         budget = self.options.time_budget_s if time_budget_s is None else time_budget_s
@@ -811,6 +824,8 @@ class CILQRSolver:
         state = self._initial_state(problem, q1, q2)
         _project_start(data.ref_s0, data.ref_h, data.ref_coef, problem.x0, ws.proj)
         ws.proj_n[0] = ws.proj[0]
+        if U is not None and state.q2 > problem.q2 and self._violated(problem, data, U, state):
+            state = self._initial_state(problem, q1, None)  # a sharpened start pushed into a constraint: soft again
         # A non-finite warm start is reported (NON_FINITE below), not silently replaced.
         guesses, tried = None, []
         if U is None or bool(np.all(np.isfinite(U))):
@@ -828,6 +843,14 @@ class CILQRSolver:
         if U0 is not None:
             return result  # a warm start's solve is the receding horizon's: a planner has its own fallbacks
         return self._retry(problem, data, result, guesses, tried, q1, q2, t_start, budget)
+
+    def _violated(self, problem: Problem, data: KernelProblem, U: np.ndarray, state: _SolveState) -> bool:
+        """Whether the rollout of the finite controls ``U`` violates some constraint beyond the tolerance."""
+        if not bool(np.all(np.isfinite(U))):
+            return False  # (reported as NON_FINITE by the solve)
+        ws = self._ws
+        _rollout_cost(data, problem.x0, U, ws.X, ws.proj, ws.viol, state.q1, state.q2)
+        return bool(ws.viol.max() > self.barrier.violation_tolerance)
 
     def _retry(self, problem: Problem, data: KernelProblem, result: SolveResult, guesses: np.ndarray,
                tried: list[int], q1: float | None, q2: float | None, t_start: float,
@@ -976,9 +999,14 @@ class CILQRSolver:
         rate_hi = np.array([problem.u_max[0], min(problem.u_max[1], rate)])
         return rates_for_levels(levels, problem.x0[N_STATE:], dt, rate_lo, rate_hi)
 
-    def evaluate(self, problem: Problem, U: np.ndarray) -> SolveResult:
-        """Roll out ``U: (N, 2)`` and report its cost and constraint violations, without optimising."""
+    def evaluate(self, problem: Problem, U: np.ndarray, *, q1: float | None = None,
+                 q2: float | None = None) -> SolveResult:
+        """Roll out ``U: (N, 2)`` and report its cost and constraint violations, without optimising; the barrier
+        at the problem's ``q1, q2``, or at those given (a solve's final ones: ``q2`` is then the collision
+        constraints' sharpness, the others keeping the problem's, as in the solve)."""
         t_start = time.perf_counter()
+        q1 = problem.q1 if q1 is None else float(q1)
+        q2 = problem.q2 if q2 is None else float(q2)
         N = problem.horizon
         U = _checked_controls(U, N, "U")
         X = np.empty((N + 1, problem.n_state))
@@ -986,9 +1014,9 @@ class CILQRSolver:
         proj, viol = np.empty((N + 1, 5)), np.empty(len(VIOLATION_KINDS))
         data = kernel_problem(problem)
         _project_start(data.ref_s0, data.ref_h, data.ref_coef, problem.x0, proj)
-        cost, objective = _evaluate(data, X, U, proj, problem.q1, problem.q2, viol, np.inf)
+        cost, objective = _evaluate(data, X, U, proj, q1, q2, viol, np.inf)
         status = Status.EVALUATED if np.isfinite(cost) else Status.NON_FINITE
-        state = _SolveState(problem.q1, problem.q2, X=X, U=U, cost=cost, objective=objective)
+        state = _SolveState(q1, q2, X=X, U=U, cost=cost, objective=objective)
         return self._result(state, viol, status, t_start)
 
     def _result(self, state: _SolveState, viol: np.ndarray, status: Status, t_start: float) -> SolveResult:
