@@ -78,6 +78,24 @@ def test_idm_driver_takes_the_egos_place_and_ignores_the_action():
 
 
 @pytest.mark.sim
+def test_idm_driver_drives_the_route_to_the_agents_destination():
+    """At a junction env the IDM ego drives where the agent is sent (the left turn of intersection-v1 to o1), not
+    a random way: its route ends at the destination, and it leaves the junction by that exit."""
+    env = ca.make_env("intersection-v1", {"initial_vehicle_count": 0, "spawn_probability": 0.0})
+    env.reset(seed=0)
+    driver = make_driver("idm", env)
+    driver.start(env)
+    ego = env.unwrapped.vehicle
+    assert ego.route[-1][1] == "o1"
+    for _ in range(40):
+        _, _, terminated, truncated, _ = env.step(driver.act(None))
+        if terminated or truncated:
+            break
+    assert ego.lane_index[0] == "il1"  # the exit of the left turn
+    env.close()
+
+
+@pytest.mark.sim
 def test_idm_driver_changes_lanes_by_mobil():
     """The reward patch for continuous actions must not undo the IDM ego's own lane choice."""
     result = ca.run_episode(FAST, 1, env_config={"vehicles_count": 30, "duration": 20}, policy="idm")

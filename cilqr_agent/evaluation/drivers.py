@@ -3,8 +3,10 @@
 * ``cilqr``: :class:`~cilqr_agent.agent.policy.CILQRPolicy`, the planner of this package.
 * ``idm``: highway-env's own IDM (longitudinal) + MOBIL (lane changes) driver, an ``IDMVehicle`` put in
   the ego's place after the reset (``IDMVehicle.create_from`` fails for the continuous ego); it aims for
-  the same desired speed as the CILQR agent (the lane's speed limit by default). The action passed to
-  ``env.step`` is then ignored.
+  the same desired speed as the CILQR agent (the lane's speed limit by default) and, where the env gives the
+  ego a destination, drives the route there, as the env's own ego would under its discrete actions (without
+  one, highway-env's drivers take a random way at each junction, and an intersection's arrival counts any
+  exit). The action passed to ``env.step`` is then ignored.
 * ``constant``: a fixed physical control, by default zero acceleration and straight wheels.
 
 Each driver gives the action to send and, after the step, the ``[acceleration, steering]`` the simulator
@@ -20,6 +22,7 @@ from ..errors import ConfigError
 from ..agent.observation import desired_speed
 from ..agent.actions import ActionMap
 from ..agent.policy import CILQRPolicy
+from ..agent.route import destination
 
 POLICIES = ("cilqr", "idm", "constant")
 
@@ -63,6 +66,9 @@ class IDMDriver:
         idm = IDMVehicle(base.road, np.array(ego.position, dtype=float), ego.heading, ego.speed,
                          target_lane_index=ego.lane_index,
                          target_speed=desired_speed(self.config.behaviour, getattr(lane, "speed_limit", None)))
+        goal = destination(base)
+        if goal is not None:
+            idm.plan_route_to(goal)  # the agent's destination (the env's ego gets it under discrete actions)
         vehicles = base.road.vehicles
         vehicles[vehicles.index(ego)] = idm
         base.controlled_vehicles = [idm]
