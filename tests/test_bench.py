@@ -95,3 +95,20 @@ def test_the_step_breakdown_covers_the_policy_call():
     assert result["solves_per_step"] >= 1 and _positive_finite(result["solve_p50_ms"])
     assert _positive_finite(result["env_step"]["mean_ms"])
     assert "policy call" in format_breakdown(result)
+
+
+def test_the_iteration_breakdown_times_each_part_of_an_iteration_for_both_models():
+    from cilqr_agent.tools.iteration_breakdown import PARTS, format_iteration_breakdown, iteration_breakdown
+
+    result = iteration_breakdown(horizon=10, obstacles=3, repeats=10)
+    json.dumps(result, allow_nan=False)
+    assert set(result["models"]) == {"bicycle", "bicycle_rates"}
+    for model, times in result["models"].items():
+        for part in PARTS:
+            assert _positive_finite(times[f"{part}_us"]), (model, part)
+        assert math.isclose(times["iteration_us"], sum(times[f"{part}_us"] for part in PARTS))
+        assert 0 <= times["near_obstacles"] <= 3 and times["solve_iterations"] >= 1
+        assert _positive_finite(times["solve_us_per_iteration"])
+    assert "bicycle_rates" in format_iteration_breakdown(result)
+    with pytest.raises(ValueError, match="repeats"):
+        iteration_breakdown(repeats=1)

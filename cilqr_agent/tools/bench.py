@@ -747,12 +747,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--breakdown-env", default="highway-v0",
                         help="env of the closed-loop step breakdown (default highway-v0)")
     parser.add_argument("--breakdown-steps", type=int, default=60, help="policy steps it times (default 60)")
-    parser.add_argument("--no-breakdown", action="store_true", help="skip the step breakdown")
+    parser.add_argument("--no-breakdown", action="store_true", help="skip the step and iteration breakdowns")
+    parser.add_argument("--iteration-cell", type=_int_list, default=(50, 10),
+                        help="N,J of the iteration breakdown's problem (default 50,10)")
     parser.add_argument("--out", type=Path, default=Path("results/bench.json"), help="JSON output file")
 
 
 def run(args: argparse.Namespace) -> int:
     """``cilqr-agent bench``: run the grid, print the tables, write the JSON."""
+    from .iteration_breakdown import format_iteration_breakdown, iteration_breakdown  # (it builds on this module)
     config = PlannerConfig.from_toml(args.config) if args.config is not None else None
     want_ipopt = not args.no_ipopt
     if want_ipopt and not ipopt_baseline.casadi_available():
@@ -765,6 +768,11 @@ def run(args: argparse.Namespace) -> int:
                         progress=lambda line: print(line, file=sys.stderr, flush=True))
     print(format_report(results))
     if not args.no_breakdown:
+        if len(args.iteration_cell) != 2:
+            raise SystemExit(f"--iteration-cell {args.iteration_cell!r}: give N,J (e.g. 50,10)")
+        results["iteration_breakdown"] = iteration_breakdown(*args.iteration_cell, seed=args.seed, config=config)
+        print()
+        print(format_iteration_breakdown(results["iteration_breakdown"]))
         results["step_breakdown"] = step_breakdown(args.breakdown_env, args.breakdown_steps, seed=args.seed,
                                                    config=config)
         print()
