@@ -161,6 +161,8 @@ def test_csv_and_summary_schema(evaluated):
     assert all(r["package_version"] == ca.__version__ and r["env_id"] == FAST for r in rows)
     assert all(float(r["planning_ms_p50"]) > 0 and int(r["fallbacks"]) >= 0 for r in cilqr)
     assert all(r["planning_ms_p50"] == "" and r["fallbacks"] == "" for r in constant)  # no planner: empty
+    # the simulator's own step, for every driver (the planning step is spent beside it)
+    assert all(0 < float(r["env_step_ms_p50"]) <= float(r["env_step_ms_p95"]) for r in rows)
     assert all(float(r["mean_speed_mps"]) == 25.0 for r in constant)  # holds the initial 25 m/s
     assert sum(json.loads(r["modes"])[Mode.PLANNED] for r in cilqr) <= 20
 
@@ -181,8 +183,13 @@ def test_csv_and_summary_schema(evaluated):
     assert "planner" not in summary["policies"]["constant"]
     assert summary["timing"]["workers"] == 1 and summary["timing"]["episodes"] == 4
 
+    for name in ("cilqr", "constant"):
+        env_ms = summary["policies"][name]["timing"]["env_step_ms"]
+        assert 0 < env_ms["p50"] <= env_ms["p95"] <= env_ms["p100"]
     table = (evaluated / "table.md").read_text()
     assert table.startswith("| policy |") and "| cilqr | 2 |" in table and "| constant | 2 |" in table
+    run_line = next(line for line in table.splitlines() if line.startswith("run: "))
+    assert "env.step (the simulator) p50 / p95 [ms]: cilqr " in run_line and ", constant " in run_line
     for name in ("distributions.png", "timeseries-seed0.png", "trajectories-seed0.png"):
         assert (evaluated / "plots" / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
 

@@ -24,7 +24,7 @@ import cilqr_agent as ca
 from cilqr_agent.cli import EXIT_BAD_INPUT, EXIT_EPISODES_FAILED, EXIT_INTERRUPTED, main as cli_main
 from cilqr_agent.errors import RunLogError
 from cilqr_agent.evaluation import runner
-from cilqr_agent.evaluation.report import results_of
+from cilqr_agent.evaluation.report import TIMING_COLUMNS, results_of
 from cilqr_agent.evaluation.runlog import LOG_NAME, RunLog, read_log
 from fault_env import QUALIFIED_ID as FAULTY
 
@@ -206,7 +206,7 @@ def test_a_dead_worker_is_replaced_and_its_episode_retried_once_then_recorded_as
     assert attempts == {0: 1, 1: 2, 2: 1, 3: 2}
     # the retried episode is the one an unbroken run gives
     alone = ca.evaluate(FAULTY, "1", policies=["constant"], env_config=LIGHT, progress=False)
-    keep = [k for k in alone.rows[0] if k not in ("wall_time_s",)]
+    keep = [k for k in alone.rows[0] if k not in TIMING_COLUMNS]
     assert {k: evaluation.rows[1][k] for k in keep} == {k: alone.rows[0][k] for k in keep}
 
 

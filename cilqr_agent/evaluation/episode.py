@@ -42,6 +42,7 @@ class Trace:
     status: list[str] = field(default_factory=list)
     lane: list[tuple] = field(default_factory=list)           # ego lane index after the step
     step_time_s: list[float] = field(default_factory=list)    # policy call wall time [s]
+    env_step_time_s: list[float] = field(default_factory=list)  # env.step wall time [s] (an IDM ego drives in it)
     solve_time_s: list[float] = field(default_factory=list)   # solver time of the step [s]
     iterations: list[int] = field(default_factory=list)       # solver iterations, all candidates of the step
     others: list[np.ndarray] = field(default_factory=list)    # (V, 3) other vehicles [x, y, heading]
@@ -123,7 +124,9 @@ def _drive(env, env_id, seed, driver, max_duration, plot, progress, capture) -> 
     t, step = 0.0, 0
     while not (terminated or truncated) and t < duration - 1e-9:
         action = driver.act(obs)
+        t_env = time.perf_counter()
         obs, reward, terminated, truncated, info = env.step(action)
+        trace.env_step_time_s.append(time.perf_counter() - t_env)
         t += dt
         _record(trace, base, t, action, reward, driver)
         reached = env_success(base)
@@ -205,7 +208,8 @@ def footprint_on_road(road, vehicle) -> bool:
 def summarise(m: dict[str, Any], driver, *, crashed: bool, wall_time_s: float) -> dict[str, Any]:
     """The printed summary of an episode, from its :func:`~cilqr_agent.evaluation.metrics.episode_metrics` ``m`` (the
     planner's entries are None for a driver that does not plan)."""
-    planner = {key: m[key] for key in ("planning_ms_p50", "planning_ms_p95", "solve_ms_p50", "solve_ms_p95")}
+    planner = {key: m[key] for key in ("planning_ms_p50", "planning_ms_p95", "solve_ms_p50", "solve_ms_p95",
+                                       "env_step_ms_p50", "env_step_ms_p95")}
     planner.update(fallbacks=None, modes=None, errors=[])
     if driver.plans:
         diag = driver.policy.diagnostics
@@ -238,6 +242,9 @@ def format_summary(summary: dict[str, Any]) -> str:
             f"(solver p50 {summary['solve_ms_p50']:.2f} ms  p95 {summary['solve_ms_p95']:.2f} ms)",
             f"fallbacks {summary['fallbacks']}  modes {summary['modes']}",
         ]
+    if summary.get("env_step_ms_p50") is not None:
+        lines.append(f"env.step (the simulator) p50 {summary['env_step_ms_p50']:.2f} ms  "
+                     f"p95 {summary['env_step_ms_p95']:.2f} ms")
     if summary.get("errors"):
         lines.append(f"errors caught: {summary['errors'][:3]}")
     return "\n".join(lines)

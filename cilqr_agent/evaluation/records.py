@@ -48,6 +48,7 @@ class EpisodeRecord:
     step_times_s: list[float]
     solve_times_s: list[float]
     failures: list[dict] = field(default_factory=list)
+    env_step_times_s: list[float] = field(default_factory=list)  # (empty in a run log written before they were kept)
     error: dict[str, str] | None = None
 
     @property
@@ -81,7 +82,7 @@ def keep(record: EpisodeRecord, folder: Path, session: int, attempts: int | None
                           "traceback": f"errors/{name}.txt"}
         _write_durably(folder / entry["error"]["traceback"], record.error["traceback"].encode())
     entry.update(step_times_s=jsonable(record.step_times_s), solve_times_s=jsonable(record.solve_times_s),
-                 session=session, attempts=attempts, finished_at=time.time())
+                 env_step_times_s=jsonable(record.env_step_times_s), session=session, attempts=attempts, finished_at=time.time())
     return entry
 
 
@@ -99,7 +100,8 @@ def from_entry(entry: dict[str, Any], folder: Path) -> EpisodeRecord:
                           f"log, cannot be read ({exc}); delete that episode's line from {folder / 'run.jsonl'} and "
                           "resume to run it again") from None
     return EpisodeRecord(entry["policy"], entry["seed"], row=dict(entry["row"]), series=series,
-                         step_times_s=list(entry["step_times_s"]), solve_times_s=list(entry["solve_times_s"]))
+                         step_times_s=list(entry["step_times_s"]), solve_times_s=list(entry["solve_times_s"]),
+                         env_step_times_s=list(entry.get("env_step_times_s", [])))
 
 
 def write_trace(series: dict[str, Any], path: Path) -> None:

@@ -39,8 +39,9 @@ STATUS_COLUMNS = ("status", "error_type", "error_message", "error_traceback")  #
 # Timings, and how a run was carried out rather than what it measured. Everything else in an output folder
 # is a result: the same episodes give it equal for any workers, backend, interruptions and resumes.
 TIMING_COLUMNS = ("planning_ms_p50", "planning_ms_p95", "planning_ms_max", "solve_ms_p50", "solve_ms_p95",
-                  "wall_time_s")  # of episodes.csv (and of the run log's rows)
-TIMING_ENTRY_KEYS = ("step_times_s", "solve_times_s", "session", "attempts", "finished_at")  # of run.jsonl's episodes
+                  "env_step_ms_p50", "env_step_ms_p95", "wall_time_s")  # of episodes.csv (and of the run log's rows)
+TIMING_ENTRY_KEYS = ("step_times_s", "solve_times_s", "env_step_times_s", "session", "attempts",
+                     "finished_at")  # of run.jsonl's episodes
 TIMING_SUMMARY_KEYS = ("timing", "sessions")  # of summary.json, with TIMING_META_KEYS and each policy's "timing"
 TIMING_META_KEYS = ("command", "machine")     # of summary.json's meta
 TIMING_TABLE_LINE = "run: "  # starts table.md's line on wall time and workers (its last column, planning times, too)
@@ -121,9 +122,11 @@ def summarise_policy(records: list[EpisodeRecord]) -> dict[str, Any]:
         }
     step_times = [t for r in records if r.ok for t in r.step_times_s]
     solve_times = [t for r in records if r.ok for t in r.solve_times_s]
+    env_times = [t for r in records if r.ok for t in r.env_step_times_s]
     summary["timing"] = {
         "planning_ms": {f"p{q}": metrics.percentile_ms(step_times, q) for q in (50, 95, 100)},
         "solve_ms": {f"p{q}": metrics.percentile_ms(solve_times, q) for q in (50, 95, 100)},
+        "env_step_ms": {f"p{q}": metrics.percentile_ms(env_times, q) for q in (50, 95, 100)},
         "episode_wall_time_s": spread("wall_time_s"),
     }
     return summary
@@ -196,8 +199,12 @@ def format_table(summary: dict[str, Any]) -> str:
     episodes = summary["episodes"]
     if episodes["missing"]:
         lines.append(f"incomplete: {episodes['finished']} of {episodes['planned']} episodes finished.")
+    env_steps = [f"{name} {s['timing']['env_step_ms']['p50']:.2f} / {s['timing']['env_step_ms']['p95']:.2f}"
+                 for name, s in summary["policies"].items()
+                 if s["timing"].get("env_step_ms", {}).get("p50") is not None]
     lines.append(f"{TIMING_TABLE_LINE}{timing['episodes']} episodes in {timing['wall_time_s']:.0f} s with "
-                 f"{timing['workers']} worker(s) ({timing['backend']}).")
+                 f"{timing['workers']} worker(s) ({timing['backend']})"
+                 + (f"; env.step (the simulator) p50 / p95 [ms]: {', '.join(env_steps)}." if env_steps else "."))
     return "\n".join(lines)
 
 

@@ -97,7 +97,7 @@ def run_task(task: EpisodeTask) -> EpisodeRecord:
                    failure_events=summary.get("failure_events"))
         return EpisodeRecord(policy=task.policy, seed=task.seed, row=row, series=_series(trace, result.dt),
                              step_times_s=list(trace.step_time_s), solve_times_s=list(trace.solve_time_s),
-                             failures=result.failures)
+                             failures=result.failures, env_step_times_s=list(trace.env_step_time_s))
     except Exception as exc:  # noqa: BLE001 - a failed episode is a result too; the run goes on
         return failed_record(task.policy, task.seed, type(exc).__name__, str(exc), traceback.format_exc())
 
