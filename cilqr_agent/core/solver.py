@@ -66,8 +66,8 @@ COLD_START_RATE_MARGIN = 0.8        # [-] the rates model's guesses steer at thi
 
 MU_FLOOR = 1e-6             # [cost / control^2, as Q_uu] a raised mu is at least this (a raise from mu_min jumps here)
 NO_DESCENT_FRACTION = 1e-3  # [-] converged when the expected decrease is below this times tolerance max(|cost|, 1)
-Q2_SHARPENING = 4.0         # [-] factor of q2 per sharpening step once feasible (up to q2_final): 10, 40, 160, 320
-                            # takes 35 iterations a cold solve on the bench where doubling took 42, at the same cost
+Q2_SHARPENING = 4.0         # [-] factor of q2 per sharpening step once feasible (up to q2_final): 10, 40, 160,
+                            # 320 takes 35 iterations a cold solve on the bench where doubling took 42, at one cost
 Q1_MAX_SLACK = 1e-12        # [-] relative: q1 grown to its ceiling by repeated products may round just above it
 LINE_SEARCH_SHRINK = 0.5    # [-] alpha = 1, 1/2, 1/4, ...
 VIOLATION_KINDS = ("control", "road", "obstacle", "comfort", "headway")  # the groups of constraints reported

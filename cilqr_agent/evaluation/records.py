@@ -82,7 +82,8 @@ def keep(record: EpisodeRecord, folder: Path, session: int, attempts: int | None
                           "traceback": f"errors/{name}.txt"}
         _write_durably(folder / entry["error"]["traceback"], record.error["traceback"].encode())
     entry.update(step_times_s=jsonable(record.step_times_s), solve_times_s=jsonable(record.solve_times_s),
-                 env_step_times_s=jsonable(record.env_step_times_s), session=session, attempts=attempts, finished_at=time.time())
+                 env_step_times_s=jsonable(record.env_step_times_s), session=session, attempts=attempts,
+                 finished_at=time.time())
     return entry
 
 
