@@ -432,7 +432,7 @@ def test_braking_shortfall_says_when_no_plan_keeps_the_headway_floor(tier):
     """A lane to move into (no recovery) whose leader is 12 m ahead at 20 m/s, the ego at 25: the shortfall is
     what braking at once at the tier's limits leaves the gap short of 2 m + v 1 s, worked out step by step; the
     solver finds no plan inside the floor there, and one where the leader is 60 m ahead (shortfall < 0)."""
-    from cilqr_agent.core.problem import braking
+    from cilqr_agent.core.problem import braking, braking_shortfall
 
     N, dt = RATES.horizon, RATES.dt
     ref = ReferenceCurve.fit([[-100.0, 4.0], [1000.0, 4.0]])
@@ -446,6 +446,9 @@ def test_braking_shortfall_says_when_no_plan_keeps_the_headway_floor(tier):
         need = RATES.safety.standstill_gap + RATES.safety.min_time_headway * speeds
         gap = (ahead + 20.0 * t) - dist
         assert problem.braking_shortfall == pytest.approx(np.max((need - gap)[1:]), abs=1e-9)
+        # the same without assembling the problem (how a planner screens a lane out)
+        assert braking_shortfall(EGO, ref, RATES, leader_s=leader_s, tier=tier,
+                                 headway_recovery=False) == problem.braking_shortfall
         results[ahead] = problem.braking_shortfall, CILQRSolver(RATES.solver, RATES.barrier).solve(problem)
     short, result = results[12.0]
     assert short > 2.0 and result.violations["headway"] > 0.5 * short
@@ -453,6 +456,8 @@ def test_braking_shortfall_says_when_no_plan_keeps_the_headway_floor(tier):
     assert short < 0.0 and result.feasible
     no_leader = Problem.build(EGO, ref, RATES, desired_speed=25.0, road=(-2.0, 2.0), tier=tier)
     assert no_leader.braking_shortfall == -np.inf
+    with pytest.raises(ProblemError, match="tier='fast'"):
+        braking_shortfall(EGO, ref, RATES, leader_s=None, tier="fast")
 
 
 @pytest.mark.parametrize("model", ["bicycle_rates", "bicycle"])

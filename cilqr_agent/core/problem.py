@@ -357,18 +357,7 @@ class Problem:
         weights = np.zeros(N_WEIGHTS)
         rates = cfg.model == "bicycle_rates"
         u_prev = np.zeros(N_CONTROL) if u_prev is None else np.asarray(u_prev, dtype=np.float64)
-        x0 = np.asarray(x0, dtype=np.float64)
-        if rates and x0.shape == (N_STATE,):
-            x0 = np.concatenate([x0, u_prev])
-            # Outside its speed range the simulator holds the acceleration that brings the speed back, not the one
-            # asked for: a car stopped with the brake held accelerates by nothing. The plan starts from that level;
-            # from the braking level it could not pull away, the clip swallowing its first jerks (and their gradient).
-            lo, hi = cfg.bounds.speed
-            x0[ACC_LEVEL] = held_acceleration(x0[V], x0[ACC_LEVEL], lo, hi)
-            # A car braked to a stop stands a little below the floor (by one sub-step's braking), where any level
-            # short of lifting it is clipped: planned from the floor itself, a level of zero holds it, unclipped.
-            if lo - SPEED_SNAP <= x0[V] < lo or hi < x0[V] <= hi + SPEED_SNAP:
-                x0[V] = min(max(x0[V], lo), hi)
+        x0 = start_state(x0, cfg, u_prev)
         # Lateral acceleration v^2 sin(beta) / (L/2) ~ v^2 delta / L (bicycle) or v omega (paper), with
         # the start speed standing for the horizon's: a steering weight that grows with v^4 (or v^2).
         v0 = float(x0[V]) if x0.ndim == 1 and x0.shape[0] > V else 0.0
@@ -443,6 +432,35 @@ class Problem:
             braking_shortfall=shortfall,
             **levels,
         )
+
+
+def start_state(x0, cfg: PlannerConfig, u_prev: np.ndarray) -> np.ndarray:
+    """The model's start state from ``x0``: the rates model appends the levels ``u_prev`` to a motion state
+    ``[px, py, v, theta]``, as the simulator will hold them; any other ``x0`` is taken as it is."""
+    x0 = np.asarray(x0, dtype=np.float64)
+    if cfg.model == "bicycle_rates" and x0.shape == (N_STATE,):
+        x0 = np.concatenate([x0, u_prev])
+        # Outside its speed range the simulator holds the acceleration that brings the speed back, not the one
+        # asked for: a car stopped with the brake held accelerates by nothing. The plan starts from that level;
+        # from the braking level it could not pull away, the clip swallowing its first jerks (and their gradient).
+        lo, hi = cfg.bounds.speed
+        x0[ACC_LEVEL] = held_acceleration(x0[V], x0[ACC_LEVEL], lo, hi)
+        # A car braked to a stop stands a little below the floor (by one sub-step's braking), where any level
+        # short of lifting it is clipped: planned from the floor itself, a level of zero holds it, unclipped.
+        if lo - SPEED_SNAP <= x0[V] < lo or hi < x0[V] <= hi + SPEED_SNAP:
+            x0[V] = min(max(x0[V], lo), hi)
+    return x0
+
+
+def braking_shortfall(x0, reference: ReferenceCurve, cfg: PlannerConfig, *, leader_s, leader_length: float = 5.0,
+                      headway_recovery=True, leader_stopped=None, tier: str = "comfort", u_prev=None) -> float:
+    """The :attr:`Problem.braking_shortfall` of the problem :meth:`Problem.build` would assemble from these arguments,
+    without assembling it (a planner screens out lanes by it before building their problems)."""
+    if tier not in ("comfort", "emergency"):
+        raise ProblemError(f"tier={tier!r}; allowed: 'comfort', 'emergency'")
+    u_prev = np.zeros(N_CONTROL) if u_prev is None else np.asarray(u_prev, dtype=np.float64)
+    return _headway(start_state(x0, cfg, u_prev), reference, cfg, leader_s, leader_length, headway_recovery,
+                    leader_stopped, tier)[2]
 
 
 ROAD_RECOVERY_TIME = 2.0  # [s] a start beyond the road's edges is given this long to come back inside them ...

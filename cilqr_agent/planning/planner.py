@@ -26,9 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import PlannerConfig, as_config
-from ..core.drivable import PROFILE_SPACING, centred_reference, road_profile
+from ..core.drivable import PROFILE_SPACING, RoadProfile, centred_reference, road_profile
 from ..core.dynamics import ACC_LEVEL, STEER_LEVEL, THETA, V, bicycle_steering, bicycle_yaw_rate
-from ..core.problem import Obstacles, Problem, comfortable_braking
+from ..core.problem import Obstacles, Problem, braking_shortfall, comfortable_braking
 from ..core.reference import ReferenceCurve, frenet_on_polyline, points_on_polyline, project_on_polyline
 from ..core.solver import CILQRSolver, SolveResult, Status
 from .prediction import predict_obstacles
@@ -116,6 +116,41 @@ class Plan:
         return np.column_stack([self.xy, self.speed, self.heading])
 
 
+@dataclass(frozen=True)
+class LaneProblem:
+    """The arguments of :meth:`Problem.build` for one candidate lane, gathered before the problem is assembled: a
+    lane to move into whose leader is too close is screened out by its braking shortfall alone."""
+
+    x0: np.ndarray
+    reference: ReferenceCurve
+    config: PlannerConfig
+    desired_speed: float
+    road: tuple[float, float]
+    road_profile: RoadProfile | None
+    obstacles: Obstacles
+    u_prev: np.ndarray
+    tier: str
+    leader_s: np.ndarray | None     # (see Problem.build's arguments of these names)
+    leader_length: float
+    headway_recovery: bool | np.ndarray
+    leader_stopped: np.ndarray | None
+
+    def braking_shortfall(self) -> float:
+        """The problem's :attr:`Problem.braking_shortfall`, without assembling it."""
+        return braking_shortfall(self.x0, self.reference, self.config, leader_s=self.leader_s,
+                                 leader_length=self.leader_length, headway_recovery=self.headway_recovery,
+                                 leader_stopped=self.leader_stopped, tier=self.tier, u_prev=self.u_prev)
+
+    def build(self, times: StageTimes) -> Problem:
+        """The problem, its assembly timed as the ``problem`` stage of ``times``."""
+        with times.stage("problem"):
+            return Problem.build(self.x0, self.reference, self.config, desired_speed=self.desired_speed,
+                                 road=self.road, road_profile=self.road_profile, obstacles=self.obstacles,
+                                 u_prev=self.u_prev, tier=self.tier, leader_s=self.leader_s,
+                                 leader_length=self.leader_length, headway_recovery=self.headway_recovery,
+                                 leader_stopped=self.leader_stopped)
+
+
 class Planner:
     """Plans on scenes; keeps one solver (and its workspace) across calls."""
 
@@ -180,11 +215,15 @@ class Planner:
             with times.stage("traffic"):
                 traffic = own_traffic if lane.id == scene.ego_lane else \
                     lane_traffic(lane.center, lane.width, scene.ego.state[:2], obstacles.centers, cfg.dt)
-            problem = self.problem(scene, lane, cfg, obstacles, anchors, tier=tier, traffic=traffic, own=own_traffic,
-                                   u_prev=u_prev, escape=escape)
-            if lane.id != scene.ego_lane and problem.braking_shortfall > SCREEN_SHORTFALL:
-                self.screened[lane.id] = problem.braking_shortfall
-                continue
+            parts = self._lane_problem(scene, lane, cfg, obstacles, anchors, tier=tier, traffic=traffic,
+                                       own=own_traffic, u_prev=u_prev, escape=escape)
+            if lane.id != scene.ego_lane:
+                with times.stage("problem"):
+                    shortfall = parts.braking_shortfall()
+                if shortfall > SCREEN_SHORTFALL:  # (screened before its problem is assembled)
+                    self.screened[lane.id] = shortfall
+                    continue
+            problem = parts.build(times)
             warm = (warm_starts or {}).get(lane.id)
             U0, q1, q2 = (warm.controls, warm.q1, warm.q2) if warm is not None else (scene.previous_controls, None, None)
             if U0 is not None and np.shape(U0) != (cfg.horizon, 2):
@@ -241,7 +280,13 @@ class Planner:
         here when None). A plan into another lane keeps its time gap to the ego lane's leader too for the first
         ``LEAVING_TIME`` seconds, while it is still leaving the lane.
         """
-        x0 = scene.ego.state
+        return self._lane_problem(scene, lane, cfg, obstacles, anchors, tier=tier, traffic=traffic, own=own,
+                                  u_prev=u_prev, escape=escape).build(self.times)
+
+    def _lane_problem(self, scene: Scene, lane, cfg: PlannerConfig, obstacles: Obstacles, anchors: dict, *,
+                      tier: str, traffic: LaneTraffic | None, own: LaneTraffic | None, u_prev: np.ndarray | None,
+                      escape: bool) -> "LaneProblem":
+        """What :meth:`problem` assembles its problem from (see there), gathered before it is assembled."""
         s_ego = anchors[lane.id][0]
         reach = reference_reach(scene.ego.speed, scene.desired_speed, cfg)
         with self.times.stage("references"):
@@ -268,10 +313,8 @@ class Planner:
         with self.times.stage("problem"):
             leader_s, leader_length, recovery, stopped = self._leader(scene, lane, cfg, obstacles, reference,
                                                                       traffic, own)
-            return Problem.build(x0, reference, cfg, desired_speed=scene.desired_speed, road=road,
-                                 road_profile=profile, obstacles=obstacles, u_prev=u_prev,
-                                 tier=tier, leader_s=leader_s, leader_length=leader_length,
-                                 headway_recovery=recovery, leader_stopped=stopped)
+        return LaneProblem(scene.ego.state, reference, cfg, scene.desired_speed, road, profile, obstacles, u_prev,
+                           tier, leader_s, leader_length, recovery, stopped)
 
     @staticmethod
     def _leader(scene: Scene, lane, cfg: PlannerConfig, obstacles: Obstacles, reference: ReferenceCurve,
