@@ -285,7 +285,7 @@ class Planner:
 
     def _lane_problem(self, scene: Scene, lane, cfg: PlannerConfig, obstacles: Obstacles, anchors: dict, *,
                       tier: str, traffic: LaneTraffic | None, own: LaneTraffic | None, u_prev: np.ndarray | None,
-                      escape: bool) -> "LaneProblem":
+                      escape: bool) -> LaneProblem:
         """What :meth:`problem` assembles its problem from (see there), gathered before it is assembled."""
         s_ego = anchors[lane.id][0]
         reach = reference_reach(scene.ego.speed, scene.desired_speed, cfg)
