@@ -208,8 +208,7 @@ def footprint_on_road(road, vehicle) -> bool:
 def summarise(m: dict[str, Any], driver, *, crashed: bool, wall_time_s: float) -> dict[str, Any]:
     """The printed summary of an episode, from its :func:`~cilqr_agent.evaluation.metrics.episode_metrics` ``m`` (the
     planner's entries are None for a driver that does not plan)."""
-    planner = {key: m[key] for key in ("planning_ms_p50", "planning_ms_p95", "solve_ms_p50", "solve_ms_p95",
-                                       "env_step_ms_p50", "env_step_ms_p95")}
+    planner = {key: m[key] for key in ("planning_ms_p50", "planning_ms_p95", "solve_ms_p50", "solve_ms_p95")}
     planner.update(fallbacks=None, modes=None, errors=[])
     if driver.plans:
         diag = driver.policy.diagnostics
@@ -223,6 +222,8 @@ def summarise(m: dict[str, Any], driver, *, crashed: bool, wall_time_s: float) -
         "off_road_steps": m["off_road_steps"],
         "lane_changes": m["lane_changes"],
         **planner,
+        "env_step_ms_p50": m["env_step_ms_p50"],  # the simulator's, for every driver
+        "env_step_ms_p95": m["env_step_ms_p95"],
         "wall_time_s": wall_time_s,
     }
 

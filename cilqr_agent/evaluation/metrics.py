@@ -558,8 +558,8 @@ def episode_metrics(trace, *, dt: float, ego_length: float = 5.0, ego_width: flo
         "solve_ms_p50": percentile_ms(trace.solve_time_s, 50),
         "solve_ms_p95": percentile_ms(trace.solve_time_s, 95),
         # the simulator's own step, beside which the planning step is spent
-        "env_step_ms_p50": percentile_ms(getattr(trace, "env_step_time_s", []), 50),
-        "env_step_ms_p95": percentile_ms(getattr(trace, "env_step_time_s", []), 95),
+        "env_step_ms_p50": percentile_ms(trace.env_step_time_s, 50),
+        "env_step_ms_p95": percentile_ms(trace.env_step_time_s, 95),
         "iterations_mean": float(np.mean(iterations)) if iterations.size else None,
         "iterations_max": int(np.max(iterations)) if iterations.size else None,
         "fallbacks": fallbacks(trace.mode) if len(trace.mode) else None,  # None: the driver does not plan
