@@ -110,6 +110,10 @@ class BarrierConfig:
     growth: float = 10.0               # q1 *= growth while a converged plan still violates
     max_updates: int = 1               # how many times q1 may grow in one solve
     violation_tolerance: float = 1e-3  # largest scaled c accepted as feasible (1e-3 of an ellipse's q)
+    motion_tolerance: float | None = None  # the same for the limits on the ego's own motion (the control bounds
+                                       # and the comfort or emergency limits: a fraction of each limit's scale);
+                                       # the collision constraints (obstacles, road edges, the headway floor)
+                                       # keep violation_tolerance. None: violation_tolerance
     q2_final: float | None = None      # once a plan converges feasible, the collision constraints' q2 grows (x4)
                                        # up to this: it rides the obstacles and the road's edges as closely as
                                        # the hard-constrained optimum (320: within 5 % of IPOPT's cost on the
@@ -331,6 +335,8 @@ def _validate(cfg: PlannerConfig) -> None:
     _check(isinstance(b.max_updates, int) and b.max_updates >= 0, "barrier.max_updates", b.max_updates, ">= 0")
     _check(math.isfinite(b.violation_tolerance) and b.violation_tolerance >= 0, "barrier.violation_tolerance",
            b.violation_tolerance, ">= 0")
+    _check(b.motion_tolerance is None or (math.isfinite(b.motion_tolerance) and b.motion_tolerance >= 0),
+           "barrier.motion_tolerance", b.motion_tolerance, "None or a number >= 0")
     _check(math.isfinite(b.level_sharpness) and b.level_sharpness >= 1, "barrier.level_sharpness",
            b.level_sharpness, "a number >= 1")
     _check(b.q2_final is None or (math.isfinite(b.q2_final) and b.q2_final >= b.q2), "barrier.q2_final",

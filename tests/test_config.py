@@ -65,6 +65,8 @@ def test_unknown_keys_raise_config_error_naming_the_key(data, key):
     ({"barrier": {"q2": 0.0}}, "barrier.q2"),
     ({"barrier": {"growth": 0.5}}, "barrier.growth"),
     ({"barrier": {"level_sharpness": 0.5}}, "barrier.level_sharpness"),
+    ({"barrier": {"motion_tolerance": -0.01}}, "barrier.motion_tolerance"),
+    ({"barrier": {"motion_tolerance": math.nan}}, "barrier.motion_tolerance"),
     ({"solver": {"max_iterations": 0}}, "solver.max_iterations"),
     ({"solver": {"armijo": 1.5}}, "solver.armijo"),
     ({"solver": {"time_budget_s": -1.0}}, "solver.time_budget_s"),

@@ -9,7 +9,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from cilqr_agent import CILQRSolver, PlannerConfig, Problem, ReferenceCurve, Status
+from cilqr_agent import CILQRSolver, PlannerConfig, Problem, ReferenceCurve, Status, plan_snapshot
 from cilqr_agent.core.constraints import (ellipse_value, headway_floor, lateral_acceleration,
                                           lateral_jerk_constraints, level_constraints)
 from cilqr_agent.core.costs import (COMFORT_A_HI, COMFORT_A_LO, COMFORT_JERK, COMFORT_LAT, COMFORT_LAT_JERK,
@@ -20,6 +20,7 @@ from cilqr_agent.core.dynamics import VehicleModel, rates_for_levels
 from cilqr_agent.core.geometry import ego_circles
 from cilqr_agent.core.problem import Obstacles, comfortable_braking
 from cilqr_agent.errors import ProblemError
+from cilqr_agent.tools.step_breakdown import overtaking_snapshot
 from finite_differences import central_differences, cost_gradient
 
 RATES = PlannerConfig()  # the default model
@@ -230,6 +231,24 @@ def test_a_plan_round_a_bend_uses_its_lateral_comfort_limit():
     problem = Problem.build(x0, ring, RATES, desired_speed=25.0, road=(-2.0, 2.0), obstacles=Obstacles.none(30))
     with pytest.raises(ProblemError, match="level_sharpness=0.5 must be a number >= 1"):
         dataclasses.replace(problem, level_sharpness=0.5)
+
+
+def test_the_motion_tolerance_spares_the_iterations_a_hair_past_a_motion_limit_and_no_collision_constraint():
+    """Braking for the car ahead in the overtaking snapshot, the cold solve first converges with its jerk 1.1 % past
+    the comfort limit; with ``barrier.motion_tolerance = 0.02`` that plan is accepted (its obstacles, road and
+    headway floor kept to ``violation_tolerance``), where the default grows the barrier and iterates on."""
+    snapshot = overtaking_snapshot()
+    strict = plan_snapshot(snapshot).candidates[0].result
+    loose = plan_snapshot(snapshot, config={"barrier": {"motion_tolerance": 0.02}}).candidates[0].result
+    assert strict.feasible and strict.max_violation <= RATES.barrier.violation_tolerance
+    assert loose.feasible and loose.iterations < strict.iterations
+    assert RATES.barrier.violation_tolerance < loose.violations["control"] <= 0.02
+    assert max(loose.violations[kind] for kind in ("road", "obstacle", "headway")) <= loose.tolerance
+    # Past the collision constraints' own tolerance a plan is not feasible, whatever the motion tolerance.
+    for kind, value, feasible in [("comfort", 0.015, True), ("control", 0.025, False), ("obstacle", 0.005, False),
+                                  ("road", 0.005, False), ("headway", 0.005, False)]:
+        bent = dataclasses.replace(loose, violations={**loose.violations, kind: value})
+        assert bent.feasible is feasible, kind
 
 
 def test_a_hard_stop_needs_the_emergency_tier():

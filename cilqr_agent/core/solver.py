@@ -72,6 +72,7 @@ Q1_MAX_SLACK = 1e-12        # [-] relative: q1 grown to its ceiling by repeated 
 LINE_SEARCH_SHRINK = 0.5    # [-] alpha = 1, 1/2, 1/4, ...
 VIOLATION_KINDS = ("control", "road", "obstacle", "comfort", "headway")  # the groups of constraints reported
 VIOL_CONTROL, VIOL_ROAD, VIOL_OBSTACLE, VIOL_COMFORT, VIOL_HEADWAY = range(len(VIOLATION_KINDS))  # their places in ``viol``
+MOTION_KINDS = ("control", "comfort")  # the limits on the ego's own motion (``BarrierConfig.motion_tolerance``)
 
 
 class Status(enum.Enum):
@@ -113,7 +114,8 @@ class SolveResult:
             (the rates model's level and lateral-jerk limits) and ``headway`` (the time-gap floor, in metres).
         iterations: accepted iterations; status: why it stopped; history: per-iteration records.
         solve_time_s: wall-clock time of the solve [s].
-        tolerance: largest violation still called feasible.
+        tolerance: largest violation still called feasible; ``motion_tolerance`` that of ``MOTION_KINDS`` (None:
+            ``tolerance``).
         max_constraint: the largest scaled constraint value itself (negative: the margin left).
         q1, q2: the barrier scale and sharpness at the end (after any continuation steps).
         attempts: solves from different starts (1, or more where a cold solve ended infeasible and others were
@@ -132,6 +134,7 @@ class SolveResult:
     history: tuple[IterationRecord, ...]
     solve_time_s: float
     tolerance: float = 0.0
+    motion_tolerance: float | None = None
     max_constraint: float = -np.inf
     q1: float = 1.0
     q2: float = 10.0
@@ -144,8 +147,12 @@ class SolveResult:
 
     @property
     def feasible(self) -> bool:
-        """Every constraint holds to within ``tolerance`` (the barrier's ``violation_tolerance``)."""
-        return bool(self.max_violation <= self.tolerance)
+        """Every constraint holds to within ``tolerance`` (the barrier's ``violation_tolerance``; its
+        ``motion_tolerance`` for ``MOTION_KINDS``)."""
+        if self.motion_tolerance is None:
+            return bool(self.max_violation <= self.tolerance)
+        return all(v <= (self.motion_tolerance if kind in MOTION_KINDS else self.tolerance)
+                   for kind, v in self.violations.items())
 
 
 # ----------------------------------------------------------------------------------------------
@@ -659,8 +666,17 @@ N_HISTORY = 7
 
 
 @njit
+def _exceeds(viol, tolerances):
+    """Whether some kind's largest constraint value ``viol[i]`` exceeds its tolerance ``tolerances[i]``."""
+    for i in range(viol.shape[0]):
+        if viol[i] > tolerances[i]:
+            return True
+    return False
+
+
+@njit
 def _iteration_loop(prob, X, U, proj, viol, state, history, passes, mu_min, mu_max, mu_factor, mu_init, tolerance,
-                    armijo, steps, violation_tolerance, growth, A, B, lx, lu, lxx, luu, lux, K, kff, dV, Xn, Un,
+                    armijo, steps, tolerances, growth, A, B, lx, lu, lxx, luu, lux, K, kff, dV, Xn, Un,
                     proj_n, viol_n):
     """Up to ``passes`` iterations (:func:`_iteration_kernel`) from the iterate ``X, U`` (its ``proj, viol``) and the
     scalars ``state`` (``S_*``), in one call from Python. Once they converge at a barrier that is not the last, the
@@ -704,10 +720,10 @@ def _iteration_loop(prob, X, U, proj, viol, state, history, passes, mu_min, mu_m
         if not converged:
             continue
         # Converged at this barrier: continue it, or stop.
-        worst = viol.max()
-        if worst > violation_tolerance and q1 * growth <= q1_max * (1 + Q1_MAX_SLACK):
+        violated = _exceeds(viol, tolerances)
+        if violated and q1 * growth <= q1_max * (1 + Q1_MAX_SLACK):
             q1 *= growth
-        elif q2 < q2_max and worst <= violation_tolerance:
+        elif q2 < q2_max and not violated:
             q2 = min(Q2_SHARPENING * q2, q2_max)
         else:
             outcome = LOOP_CONVERGED
@@ -802,6 +818,10 @@ class CILQRSolver:
         self.options = options or SolverOptions()
         self.barrier = barrier or BarrierConfig()
         self._ws: _Workspace | None = None
+        # Each of VIOLATION_KINDS' tolerance, as the kernels read it.
+        self._tolerances = np.full(len(VIOLATION_KINDS), self.barrier.violation_tolerance)
+        if self.barrier.motion_tolerance is not None:
+            self._tolerances[[VIOLATION_KINDS.index(kind) for kind in MOTION_KINDS]] = self.barrier.motion_tolerance
 
     def solve(self, problem: Problem, U0: np.ndarray | None = None, *,
               time_budget_s: float | None = None, q1: float | None = None, q2: float | None = None) -> SolveResult:
@@ -850,7 +870,7 @@ class CILQRSolver:
             return False  # (reported as NON_FINITE by the solve)
         ws = self._ws
         _rollout_cost(data, problem.x0, U, ws.X, ws.proj, ws.viol, state.q1, state.q2)
-        return bool(ws.viol.max() > self.barrier.violation_tolerance)
+        return bool(_exceeds(ws.viol, self._tolerances))
 
     def _retry(self, problem: Problem, data: KernelProblem, result: SolveResult, guesses: np.ndarray,
                tried: list[int], q1: float | None, q2: float | None, t_start: float,
@@ -914,7 +934,7 @@ class CILQRSolver:
             outcome, used = _iteration_loop(
                 data, state.X, state.U, ws.proj, ws.viol, scalars, history, left if budget is None else 1,
                 opt.mu_min, opt.mu_max, opt.mu_factor, opt.mu_init, opt.tolerance, opt.armijo, opt.line_search_steps,
-                bar.violation_tolerance, bar.growth, ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu, ws.lux, ws.K, ws.kff,
+                self._tolerances, bar.growth, ws.A, ws.B, ws.lx, ws.lu, ws.lxx, ws.luu, ws.lux, ws.K, ws.kff,
                 ws.dV, ws.Xn, ws.Un, ws.proj_n, ws.viol_n)
             left -= used
             if outcome != LOOP_GOING:
@@ -1029,7 +1049,8 @@ class CILQRSolver:
             states=state.X.copy(), controls=state.U.copy(), cost=float(state.cost), objective=float(state.objective),
             max_violation=float(max(v.values())), violations=v, iterations=state.iterations, status=status,
             history=tuple(state.history), solve_time_s=time.perf_counter() - t_start,
-            tolerance=self.barrier.violation_tolerance, max_constraint=float(np.max(viol)), q1=float(state.q1),
+            tolerance=self.barrier.violation_tolerance, motion_tolerance=self.barrier.motion_tolerance,
+            max_constraint=float(np.max(viol)), q1=float(state.q1),
             q2=float(state.q2))
 
 
