@@ -8,6 +8,7 @@
 from __future__ import annotations
 
 import os
+import secrets
 import shutil
 import signal
 import socket
@@ -41,7 +42,11 @@ def ray_address():
     port = _free_port()
     temp = Path(tempfile.mkdtemp(prefix="ray-"))  # a short path: Ray's socket names must fit in 107 bytes
     marker = temp / "died-once"
-    env = {**os.environ, **RAY_FAULTS, "FAULT_ENV_DIE_ONCE": str(marker),
+    # Ray starts a cluster with token authentication (since 2.5x): the head and the tests' clients share a token
+    # of their own, in the file RAY_AUTH_TOKEN_PATH names (a Ray without token authentication ignores it).
+    token = temp / "auth_token"
+    token.write_text(secrets.token_hex(32))
+    env = {**os.environ, **RAY_FAULTS, "FAULT_ENV_DIE_ONCE": str(marker), "RAY_AUTH_TOKEN_PATH": str(token),
            "PYTHONPATH": os.pathsep.join([str(REPO), str(TESTS), os.environ.get("PYTHONPATH", "")])}
     output = temp / "head.log"  # a file, not a pipe: a pipe nobody reads would fill and block the head
     with open(output, "wb") as sink:
@@ -51,7 +56,9 @@ def ray_address():
                                 env=env, stdout=sink, stderr=subprocess.STDOUT, start_new_session=True)
     try:
         _wait_for_text(head, output, "Ray runtime started", timeout=120)
-        yield f"127.0.0.1:{port}"
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setenv("RAY_AUTH_TOKEN_PATH", str(token))  # for this process's ray.init (the evaluation's driver)
+            yield f"127.0.0.1:{port}"
     finally:
         _end_group(head)
         shutil.rmtree(temp, ignore_errors=True)
