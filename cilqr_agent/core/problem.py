@@ -351,8 +351,7 @@ class Problem:
                 room to pull out around it is braked for, as hard as it takes).
         """
         cfg = config or PlannerConfig()
-        if tier not in ("comfort", "emergency"):
-            raise ProblemError(f"tier={tier!r}; allowed: 'comfort', 'emergency'")
+        _check_tier(tier)
         w = cfg.weights
         weights = np.zeros(N_WEIGHTS)
         rates = cfg.model == "bicycle_rates"
@@ -452,12 +451,17 @@ def start_state(x0, cfg: PlannerConfig, u_prev: np.ndarray) -> np.ndarray:
     return x0
 
 
+def _check_tier(tier: str) -> None:
+    """A :class:`ProblemError` unless ``tier`` is one the config has limits for."""
+    if tier not in ("comfort", "emergency"):
+        raise ProblemError(f"tier={tier!r}; allowed: 'comfort', 'emergency'")
+
+
 def braking_shortfall(x0, reference: ReferenceCurve, cfg: PlannerConfig, *, leader_s, leader_length: float = 5.0,
                       headway_recovery=True, leader_stopped=None, tier: str = "comfort", u_prev=None) -> float:
     """The :attr:`Problem.braking_shortfall` of the problem :meth:`Problem.build` would assemble from these arguments,
     without assembling it (a planner screens out lanes by it before building their problems)."""
-    if tier not in ("comfort", "emergency"):
-        raise ProblemError(f"tier={tier!r}; allowed: 'comfort', 'emergency'")
+    _check_tier(tier)
     u_prev = np.zeros(N_CONTROL) if u_prev is None else np.asarray(u_prev, dtype=np.float64)
     return _headway(start_state(x0, cfg, u_prev), reference, cfg, leader_s, leader_length, headway_recovery,
                     leader_stopped, tier)[2]

@@ -865,7 +865,7 @@ class CILQRSolver:
         return self._retry(problem, data, result, guesses, tried, q1, q2, t_start, budget)
 
     def _violated(self, problem: Problem, data: KernelProblem, U: np.ndarray, state: _SolveState) -> bool:
-        """Whether the rollout of the finite controls ``U`` violates some constraint beyond the tolerance."""
+        """Whether the rollout of the finite controls ``U`` violates some constraint beyond its kind's tolerance."""
         if not bool(np.all(np.isfinite(U))):
             return False  # (reported as NON_FINITE by the solve)
         ws = self._ws
