@@ -20,6 +20,7 @@ from cilqr_agent.core.dynamics import V, VehicleModel
 from cilqr_agent.errors import ProblemError
 from cilqr_agent.core.problem import Obstacles, Problem
 from cilqr_agent.core.reference import ReferenceCurve, project
+from cilqr_agent.core import solver as solver_module
 from cilqr_agent.core.solver import CILQRSolver, KernelProblem, Status, kernel_problem
 
 # --- linear-quadratic problem: CILQR = LQR -------------------------------------------------------
@@ -115,6 +116,38 @@ def test_unconstrained_cilqr_equals_lqr(kind, seed):
     np.testing.assert_allclose(exact.controls, U_ref, rtol=0, atol=1e-9)
     np.testing.assert_allclose(exact.states, X_ref, rtol=0, atol=1e-9)
     assert exact.objective == pytest.approx(J_ref, rel=1e-12)
+
+
+@pytest.mark.parametrize("n", [3, 4, 5, 6, 7])
+def test_the_riccati_pass_gives_the_textbook_gains_at_every_state_size(n):
+    """The backward pass (compiled apart for the models' state sizes 4 and 6, generic for the others) against the
+    textbook recursion written with numpy: the same gains, expected decrease and value function."""
+    rng = np.random.default_rng(n)
+    N, mu = 7, 1e-3
+    A = np.eye(n) + 0.3 * rng.normal(size=(N, n, n))
+    B = rng.normal(size=(N, n, 2))
+    lx, lu = rng.normal(size=(N + 1, n)), rng.normal(size=(N, 2))
+    M = rng.normal(size=(N + 1, n, n))
+    lxx = M @ M.transpose(0, 2, 1) + np.eye(n)
+    R = rng.normal(size=(N, 2, 2))
+    luu = R @ R.transpose(0, 2, 1) + np.eye(2)
+    lux = 0.1 * rng.normal(size=(N, 2, n))
+    K, kff, dV = np.zeros((N, 2, n)), np.zeros((N, 2)), np.zeros(2)
+    assert solver_module._backward(A, B, lx, lu, lxx, luu, lux, mu, K, kff, dV)
+    Vx, Vxx, dV_ref = lx[N], lxx[N], np.zeros(2)
+    for k in range(N - 1, -1, -1):
+        Qx, Qu = lx[k] + A[k].T @ Vx, lu[k] + B[k].T @ Vx
+        Qxx = lxx[k] + A[k].T @ Vxx @ A[k]
+        Quu = luu[k] + B[k].T @ Vxx @ B[k] + mu * np.eye(2)
+        Qux = lux[k] + B[k].T @ Vxx @ A[k]
+        gain, ff = -np.linalg.solve(Quu, Qux), -np.linalg.solve(Quu, Qu)
+        np.testing.assert_allclose(K[k], gain, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(kff[k], ff, rtol=1e-9, atol=1e-12)
+        dV_ref += ff @ Qu, 0.5 * ff @ Quu @ ff
+        Vx = Qx + gain.T @ Quu @ ff + gain.T @ Qu + Qux.T @ ff
+        Vxx = Qxx + gain.T @ Quu @ gain + gain.T @ Qux + Qux.T @ gain
+        Vxx = 0.5 * (Vxx + Vxx.T)
+    np.testing.assert_allclose(dV, dV_ref, rtol=1e-9)
 
 
 def test_lq_solution_sees_the_rate_and_terminal_terms():

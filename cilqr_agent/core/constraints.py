@@ -101,7 +101,13 @@ def ellipse_value(x, ct, st, offset, ox, oy, cos_h, sin_h, a, b):
 @njit_inline
 def ellipse_constraint(x, offset, ox, oy, cos_h, sin_h, a, b, g):
     """``1 - q`` for the ego circle ``offset`` metres ahead of the centre; its gradient by x into ``g: (4,)``."""
-    ct, st = np.cos(x[3]), np.sin(x[3])
+    return ellipse_gradient(x, np.cos(x[3]), np.sin(x[3]), offset, ox, oy, cos_h, sin_h, a, b, g)
+
+
+@njit_inline
+def ellipse_gradient(x, ct, st, offset, ox, oy, cos_h, sin_h, a, b, g):
+    """:func:`ellipse_constraint` given the cos and sin of the ego heading ``ct, st`` (the solver has them: each
+    stage meets several circles and obstacles)."""
     dx = x[0] + offset * ct - ox
     dy = x[1] + offset * st - oy
     dl = cos_h * dx + sin_h * dy

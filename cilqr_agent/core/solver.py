@@ -44,11 +44,11 @@ import numpy as np
 
 from ._jit import njit, njit_inline
 from ..config import BarrierConfig, SolverOptions
-from .constraints import (N_LEVEL, N_ROAD, Z_NEGLIGIBLE, barrier, control_bound, ellipse_constraint, ellipse_value,
+from .constraints import (N_LEVEL, N_ROAD, Z_NEGLIGIBLE, barrier, control_bound, ellipse_gradient, ellipse_value,
                           headway_floor, lateral_jerk_constraints, level_constraints, road_constraints)
 from .costs import W_TERMINAL, control_cost, headway_cost, level_cost, point_cost, tracking_cost
-from .dynamics import (MODEL_RATES, N_CONTROL, N_STATE, STEER, STEER_LEVEL, V, jacobians, rates_for_levels, rollout,
-                       step)
+from .dynamics import (MODEL_RATES, N_CONTROL, N_RATES_STATE, N_STATE, STEER, STEER_LEVEL, V, jacobians,
+                       rates_for_levels, rollout, step)
 from ..errors import ProblemError
 from .problem import Problem
 from .reference import project
@@ -403,7 +403,7 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
     groad = np.zeros((N_ROAD, n))  # road_constraints fills the motion state's entries only
     clevel = np.empty(N_LEVEL)
     glevel = np.empty((N_LEVEL, n))
-    g = np.zeros(n)
+    g = np.zeros(N_STATE)  # the gradient of a constraint of the motion state (an ellipse, the headway floor)
     lx[:] = 0.0
     lu[:] = 0.0
     lxx[:] = 0.0
@@ -441,7 +441,7 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
             _level_constraints(level_bounds[k], level_scales, steer_bounds, half_length, x, clevel, glevel)
             for i in range(N_LEVEL):
                 _, db, d2b = barrier(clevel[i], q1, q2_levels)
-                _add_outer(lx_k, lxx_k, glevel[i], db, d2b)
+                _add_outer(lx_k, lxx_k, glevel[i], db, d2b, n)
         gap_s = leader_gap_s[k]
         if np.isfinite(gap_s):
             headway_cost(x, proj[k, 0], proj[k, 2], gap_s, w, lx_k, lxx_k, with_derivatives=True)
@@ -449,13 +449,13 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
             _, db, d2b = barrier(c, q1, q2s)
             g[:] = 0.0
             g[0], g[1], g[V] = g0, g1, g2
-            _add_outer(lx_k, lxx_k, g, db, d2b)
+            _add_outer(lx_k, lxx_k, g, db, d2b, N_STATE)
         if road:
             road_constraints(x, proj[k, 0], proj[k, 1], proj[k, 2], proj[k, 3], proj[k, 4], road_s0, road_h,
                              road_right, road_left, half_length, half_width, croad, groad)
             for i in range(N_ROAD):
                 _, db, d2b = barrier(croad[i] - prob.road_relief[k], q1, q2)
-                _add_outer(lx_k, lxx_k, groad[i], db, d2b)
+                _add_outer(lx_k, lxx_k, groad[i], db, d2b, N_STATE)
         ct, st = np.cos(x[3]), np.sin(x[3])
         for j in near:
             if _far(x[0], x[1], ocent[k, j, 0], ocent[k, j, 1], oaxes[k, j, 0], oaxes[k, j, 1], reach, q2):
@@ -465,10 +465,10 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
                                   ohead[k, j, 1], oaxes[k, j, 0], oaxes[k, j, 1])
                 if q2 * c <= Z_NEGLIGIBLE:
                     continue  # far outside: the barrier and its derivatives vanish
-                ellipse_constraint(x, offsets[m], ocent[k, j, 0], ocent[k, j, 1], ohead[k, j, 0],
-                                   ohead[k, j, 1], oaxes[k, j, 0], oaxes[k, j, 1], g)
+                ellipse_gradient(x, ct, st, offsets[m], ocent[k, j, 0], ocent[k, j, 1], ohead[k, j, 0],
+                                 ohead[k, j, 1], oaxes[k, j, 0], oaxes[k, j, 1], g)
                 _, db, d2b = barrier(c, q1, q2)
-                _add_outer(lx_k, lxx_k, g, db, d2b)
+                _add_outer(lx_k, lxx_k, g, db, d2b, N_STATE)
 
 
 @njit_inline
@@ -498,22 +498,37 @@ def _level_constraints(bounds, scales, steer_bounds, half_length, x, c, g):
 
 
 @njit_inline
-def _add_outer(lx, lxx, g, db, d2b):
-    """``l_x += db g``, ``l_xx += d2b g g^T`` over the entries of ``g`` (the first ones of the state when
-    ``g`` is shorter: a constraint of the motion state only)."""
-    for i in range(g.shape[0]):
+def _add_outer(lx, lxx, g, db, d2b, size):
+    """``l_x += db g``, ``l_xx += d2b g g^T`` over the first ``size`` entries of ``g``: ``N_STATE`` for a constraint
+    of the motion state only (the ellipses, the road's edges, the headway floor), a constant, so that the loops
+    compile to straight-line code; the state's size otherwise."""
+    for i in range(size):
         if g[i] == 0.0:
             continue
         lx[i] += db * g[i]
-        for j in range(g.shape[0]):
+        for j in range(size):
             lxx[i, j] += d2b * g[i] * g[j]
 
 
 @njit
 def _backward(A, B, lx, lu, lxx, luu, lux, mu, K, kff, dV):
-    """Riccati pass; gains into ``K: (N, 2, n)`` and ``kff: (N, 2)``. False if ``Q_uu`` is not PD."""
-    N = A.shape[0]
+    """Riccati pass; gains into ``K: (N, 2, n)`` and ``kff: (N, 2)``. False if ``Q_uu`` is not PD.
+
+    The models' two state sizes reach :func:`_riccati` as constants: its loops over the state then have a length
+    known when they are compiled and become straight-line code, twice as fast (the same operations in the same
+    order, so the same gains to the bit)."""
     n = A.shape[1]
+    if n == N_STATE:
+        return _riccati(A, B, lx, lu, lxx, luu, lux, mu, K, kff, dV, N_STATE)
+    if n == N_RATES_STATE:
+        return _riccati(A, B, lx, lu, lxx, luu, lux, mu, K, kff, dV, N_RATES_STATE)
+    return _riccati(A, B, lx, lu, lxx, luu, lux, mu, K, kff, dV, n)
+
+
+@njit_inline
+def _riccati(A, B, lx, lu, lxx, luu, lux, mu, K, kff, dV, n):
+    """:func:`_backward` for states of size ``n``."""
+    N = A.shape[0]
     Vx = lx[N].copy()
     Vxx = lxx[N].copy()
     Qx = np.empty(n)
