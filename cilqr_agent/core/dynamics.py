@@ -114,7 +114,8 @@ def step_state(model_id, params, px, py, v, th, acc, u2):
 
 @njit_inline
 def step_jacobians(model_id, params, x, u, A, B):
-    """A = df/dx (4x4) and B = df/du (4x2) at ``(x, u)``, written into the given arrays."""
+    """A = df/dx (4x4) and B = df/du (4x2) at ``(x, u)``, written into the first ``N_STATE`` rows (and columns of
+    ``A``) of the given arrays, which may be larger (the rates model's: no views, which cost reference counts)."""
     for i in range(N_STATE):
         for j in range(N_STATE):
             A[i, j] = 1.0 if i == j else 0.0
@@ -213,7 +214,7 @@ def jacobians(model_id, params, x, u, A, B):
     dt = params[P_DT]
     w = (x[ACC_LEVEL] + u[0] * dt, x[STEER_LEVEL] + u[1] * dt)  # a tuple: no allocation per stage
     A[:, :] = 0.0
-    step_jacobians(MODEL_BICYCLE, params, x, w, A[:N_STATE, :N_STATE], B[:N_STATE])  # B_b, scaled below
+    step_jacobians(MODEL_BICYCLE, params, x, w, A, B)  # into the first N_STATE rows and columns; B_b scaled below
     for i in range(N_STATE):
         for j in range(N_CONTROL):
             A[i, N_STATE + j] = B[i, j]
