@@ -103,6 +103,7 @@ def test_the_iteration_breakdown_times_each_part_of_an_iteration_for_both_models
     result = iteration_breakdown(horizon=10, obstacles=3, repeats=10)
     json.dumps(result, allow_nan=False)
     assert set(result["models"]) == {"bicycle", "bicycle_rates"}
+    assert result["loops"] >= 5 and result["loops"] * result["calls_per_loop"] <= 10
     for model, times in result["models"].items():
         for part in PARTS:
             assert _positive_finite(times[f"{part}_us"]), (model, part)

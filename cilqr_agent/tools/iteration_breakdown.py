@@ -21,6 +21,8 @@ from .bench import build_problem, make_scenario
 
 MODELS = ("bicycle", "bicycle_rates")
 PARTS = ("quadratize", "backward", "forward", "evaluate")
+LOOP_CALLS = 10  # calls per timed loop: short loops, so that the best of them finds the machine undisturbed (a shared
+                 # VM's speed swings by half from one second to the next)
 
 # Not cached on disk: numba checks a cached function against its own file only, and these call the solver's kernels.
 _loop = numba.njit(cache=False, nogil=True)
@@ -55,17 +57,21 @@ def _evaluate_loop(n, prob, X, U, proj, q1, q2, viol):
 def iteration_breakdown(horizon: int = 50, obstacles: int = 10, seed: int = 0, repeats: int = 2000,
                         config: PlannerConfig | None = None) -> dict:
     """Per-part times of one iteration [us] on the bench's problem with ``obstacles`` cars at ``horizon`` steps:
-    ``{"horizon", "obstacles", "repeats", "models": {model: {"<part>_us": ..., "iteration_us", "near_obstacles",
-    "solve_iterations", "solve_us_per_iteration"}}}``. ``iteration_us`` is the sum of the parts, one line-search trial;
-    ``solve_us_per_iteration`` is the cold solve's time over its iterations, its start and the calls from Python
-    included. Each part's time is the best of five loops of ``repeats // 5`` calls (the least disturbed by the
-    machine's other work)."""
+    ``{"horizon", "obstacles", "repeats", "loops", "calls_per_loop", "models": {model: {"<part>_us": ...,
+    "iteration_us", "near_obstacles", "solve_iterations", "solve_us_per_iteration"}}}``. ``iteration_us`` is the sum
+    of the parts, one line-search trial; ``solve_us_per_iteration`` is the cold solve's time over its iterations, its
+    start and the calls from Python included. Each part's time is the best of ``loops = repeats // calls_per_loop``
+    loops of ``calls_per_loop = min(LOOP_CALLS, repeats // 5)`` calls each (the least disturbed by the machine's other
+    work)."""
     if horizon < 1 or obstacles < 0 or repeats < 5:
         raise ValueError(f"horizon={horizon!r}, obstacles={obstacles!r}, repeats={repeats!r}: need N >= 1, J >= 0 "
                          "and at least 5 repeats")
     base = config or PlannerConfig()
     scenario = make_scenario(obstacles, seed)
-    out = {"horizon": int(horizon), "obstacles": int(obstacles), "repeats": int(repeats), "models": {}}
+    calls_per_loop = min(LOOP_CALLS, repeats // 5)
+    loops = repeats // calls_per_loop
+    out = {"horizon": int(horizon), "obstacles": int(obstacles), "repeats": int(repeats), "loops": loops,
+           "calls_per_loop": calls_per_loop, "models": {}}
     for model in MODELS:
         cfg = base.replace(model=model, horizon=int(horizon))
         x0 = scenario.ego if model == "bicycle" else np.concatenate([scenario.ego, [0.0, 0.0]])
@@ -93,10 +99,10 @@ def iteration_breakdown(horizon: int = 50, obstacles: int = 10, seed: int = 0, r
         for part, (loop, args) in calls.items():
             loop(1, *args)  # compiles
             best = np.inf
-            for _ in range(5):
+            for _ in range(loops):
                 t0 = time.perf_counter()
-                loop(repeats // 5, *args)
-                best = min(best, (time.perf_counter() - t0) / (repeats // 5))
+                loop(calls_per_loop, *args)
+                best = min(best, (time.perf_counter() - t0) / calls_per_loop)
             times[f"{part}_us"] = 1e6 * best
         times["iteration_us"] = sum(times[f"{part}_us"] for part in PARTS)
         times["near_obstacles"] = int(S._near_obstacles(data, X, q2).shape[0])
@@ -111,7 +117,7 @@ def format_iteration_breakdown(result: dict) -> str:
     head = (f"{'model':<14} " + " ".join(f"{part + ' us':>13}" for part in PARTS)
             + f" {'one iteration':>14} {'cold solve: its, us/it':>23}")
     lines = [f"one CILQR iteration at N = {result['horizon']}, {result['obstacles']} obstacles (compiled loops, best of "
-             f"5 x {result['repeats'] // 5}; one line-search trial):", head, "-" * len(head)]
+             f"{result['loops']} x {result['calls_per_loop']}; one line-search trial):", head, "-" * len(head)]
     for model, t in result["models"].items():
         lines.append(f"{model:<14} " + " ".join(f"{t[part + '_us']:13.1f}" for part in PARTS)
                      + f" {t['iteration_us']:14.1f} {t['solve_iterations']:>12d} {t['solve_us_per_iteration']:10.1f}")
