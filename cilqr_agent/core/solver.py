@@ -441,7 +441,7 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
             _level_constraints(level_bounds[k], level_scales, steer_bounds, half_length, x, clevel, glevel)
             for i in range(N_LEVEL):
                 _, db, d2b = barrier(clevel[i], q1, q2_levels)
-                _add_outer(lx_k, lxx_k, glevel[i], db, d2b, n)
+                _add_outer(lx_k, lxx_k, glevel[i], db, d2b, N_RATES_STATE)  # the rates model: n == N_RATES_STATE
         gap_s = leader_gap_s[k]
         if np.isfinite(gap_s):
             headway_cost(x, proj[k, 0], proj[k, 2], gap_s, w, lx_k, lxx_k, with_derivatives=True)
@@ -500,8 +500,8 @@ def _level_constraints(bounds, scales, steer_bounds, half_length, x, c, g):
 @njit_inline
 def _add_outer(lx, lxx, g, db, d2b, size):
     """``l_x += db g``, ``l_xx += d2b g g^T`` over the first ``size`` entries of ``g``: ``N_STATE`` for a constraint
-    of the motion state only (the ellipses, the road's edges, the headway floor), a constant, so that the loops
-    compile to straight-line code; the state's size otherwise."""
+    of the motion state only (the ellipses, the road's edges, the headway floor), ``N_RATES_STATE`` for the rates
+    model's level limits; constants, so that the loops compile to straight-line code."""
     for i in range(size):
         if g[i] == 0.0:
             continue
