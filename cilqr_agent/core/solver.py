@@ -317,7 +317,7 @@ def _evaluate(prob, X, U, proj, q1, q2, viol, cutoff):
     dummy2 = np.empty(N_CONTROL)
     dummy22 = np.empty((N_CONTROL, N_CONTROL))
     croad = np.empty(N_ROAD)
-    groad = np.empty((N_ROAD, n))
+    groad = np.empty((N_ROAD, N_STATE))
     clevel = np.empty(N_LEVEL)
     glevel = np.empty((N_LEVEL, n))
     objective = 0.0
@@ -400,7 +400,7 @@ def _quadratize(prob, X, U, proj, q1, q2, A, B, lx, lu, lxx, luu, lux):
     q2_levels = q2s * prob.level_sharpness
     near = _near_obstacles(prob, X, q2)
     croad = np.empty(N_ROAD)
-    groad = np.zeros((N_ROAD, n))  # road_constraints fills the motion state's entries only
+    groad = np.empty((N_ROAD, N_STATE))  # road_constraints writes every entry: its gradients are the motion state's
     clevel = np.empty(N_LEVEL)
     glevel = np.empty((N_LEVEL, n))
     g = np.zeros(N_STATE)  # the gradient of a constraint of the motion state (an ellipse, the headway floor)
